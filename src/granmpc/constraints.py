@@ -1,0 +1,298 @@
+"""Constraints: linear rows and convex obstacles that a position must stay outside of.
+
+Every constraint the QP sees is a row ``lower <= n^T y <= upper`` on a predicted nominal quantity
+(see ``DESIGN.md``).  Linear state and input sets become :class:`LinearRows`.  An obstacle is a
+convex region ``O`` in a position space (named model coordinates, e.g. ``("px", "py")``); the
+non-convex constraint ``p not in int(O)`` is replaced, at every sequential-convex iteration, by a
+**supporting halfspace** of ``O`` chosen at the current iterate ``p_hat``:
+
+    n^T p <= c     with    {p : n^T p <= c} ∩ int(O) = ∅.
+
+Because ``O`` is convex such a halfspace lies inside the true feasible region, so every iterate
+that satisfies it satisfies the true constraint (the paper linearises the ellipse function
+``g_k`` of eq. ``ell_con`` at the predicted state; the supporting halfspace is the same idea,
+moved to touch the ellipse, which is never more conservative than the first-order cut).
+
+Normals are unit vectors pointing *into* the obstacle side: the halfspace is ``n^T p <= c``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ._validate import as_matrix, as_vector
+from .errors import DimensionError, ValidationError
+from .sets import Box, ConvexSet, Polytope
+
+__all__ = ["LinearRows", "Obstacle", "EllipseObstacle", "BoxObstacle", "PolytopeObstacle"]
+
+
+@dataclass(frozen=True, eq=False)
+class LinearRows:
+    """Two-sided rows ``lower <= N y <= upper`` (``±inf`` for an absent side).
+
+    Built from a set with :meth:`from_set`; a :class:`~granmpc.sets.Box` gives one row per bounded
+    coordinate, a general polytope one row per facet.
+    """
+
+    N: np.ndarray
+    lower: np.ndarray
+    upper: np.ndarray
+
+    @classmethod
+    def from_set(cls, S: Polytope | None, dim: int) -> LinearRows:
+        if S is None:
+            return cls(np.zeros((0, dim)), np.zeros(0), np.zeros(0))
+        if S.dim != dim:
+            raise DimensionError(f"constraint set has dimension {S.dim}; expected {dim}")
+        if isinstance(S, Box):
+            keep = np.isfinite(S.lower) | np.isfinite(S.upper)
+            return cls(np.eye(dim)[keep], S.lower[keep], S.upper[keep])
+        keep = np.isfinite(S.h)
+        return cls(S.H[keep], np.full(int(keep.sum()), -np.inf), S.h[keep])
+
+    @property
+    def count(self) -> int:
+        return self.N.shape[0]
+
+    def tightened(self, S: ConvexSet | None) -> tuple[np.ndarray, np.ndarray]:
+        """Bounds of ``N y ∈ [lower, upper] ⊖ N S``: ``lower + h_S(-n)``, ``upper - h_S(n)`` (exact)."""
+        lo, hi = self.lower.copy(), self.upper.copy()
+        if S is None or self.count == 0:
+            return lo, hi
+        f_hi, f_lo = np.isfinite(hi), np.isfinite(lo)
+        if f_hi.any():
+            hi[f_hi] -= S.support(self.N[f_hi])
+        if f_lo.any():
+            lo[f_lo] += S.support(-self.N[f_lo])
+        return lo, hi
+
+
+class Obstacle:
+    """A convex region a position must stay outside of (possibly moving with the step index)."""
+
+    coordinates: tuple[str, ...]
+
+    @property
+    def dim(self) -> int:
+        return len(self.coordinates)
+
+    def supporting_halfspaces(self, points: np.ndarray, steps: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Unit normals ``n`` (k, d) and offsets ``c`` (k,) of supporting halfspaces at ``points``.
+
+        Parameters
+        ----------
+        points : (k, d) ndarray
+            Linearisation points (current iterate of the predicted positions).
+        steps : (k,) ndarray of int
+            Absolute time steps of the points (for moving obstacles).
+        """
+        raise NotImplementedError  # pragma: no cover
+
+    def distance_function(self, points: np.ndarray, steps: np.ndarray) -> np.ndarray:
+        """A function that is ``>= 0`` exactly outside the open obstacle (for checks)."""
+        raise NotImplementedError  # pragma: no cover
+
+    def enlarged(self, radius_per_axis: np.ndarray, radius: float) -> Obstacle:
+        """The obstacle enlarged for the paper's simplified robust constraint (Section 4.1)."""
+        raise NotImplementedError  # pragma: no cover
+
+
+def _coords(coordinates: Sequence[str], d: int) -> tuple[str, ...]:
+    c = tuple(str(s) for s in coordinates)
+    if len(c) != d:
+        raise DimensionError(f"coordinates must name {d} position coordinates; got {list(c)}")
+    return c
+
+
+@dataclass(frozen=True, eq=False)
+class EllipseObstacle(Obstacle):
+    """Axis-aligned ellipse ``sum_j ((p_j - m_j(k)) / a_j)^2 < 1`` (paper eq. ``ell_con``).
+
+    Parameters
+    ----------
+    center : (d,) array_like
+        Centre at step 0.
+    semi_axes : (d,) array_like
+        Semi-axes ``a, b`` (the paper's ``a = b = 1`` includes both radii).
+    velocity : (d,) array_like, optional
+        Centre velocity per second; the centre at step ``k`` is ``center + velocity * k * dt``.
+    dt : float
+        Sampling time of the step index.
+    coordinates : sequence of str
+        Names of the position coordinates the ellipse lives in.
+    fallback_direction : (d,) array_like, optional
+        Direction used when a linearisation point coincides with the centre (default: last axis).
+    """
+
+    center: np.ndarray
+    semi_axes: np.ndarray
+    velocity: np.ndarray | None = None
+    dt: float = 1.0
+    coordinates: tuple[str, ...] = ("px", "py")
+    fallback_direction: np.ndarray | None = field(default=None)
+    name: str = "ellipse"
+
+    def __post_init__(self) -> None:
+        c = as_vector(self.center, "center")
+        d = c.size
+        a = as_vector(self.semi_axes, "semi_axes", size=d)
+        if np.any(a <= 0):
+            raise ValidationError(f"semi_axes must be positive; got {a.tolist()}")
+        v = np.zeros(d) if self.velocity is None else as_vector(self.velocity, "velocity", size=d)
+        if not (np.isfinite(self.dt) and self.dt > 0):
+            raise ValidationError(f"dt must be positive; got {self.dt}")
+        fb = np.eye(d)[-1] if self.fallback_direction is None else as_vector(self.fallback_direction,
+                                                                              "fallback_direction", size=d)
+        object.__setattr__(self, "center", c)
+        object.__setattr__(self, "semi_axes", a)
+        object.__setattr__(self, "velocity", v)
+        object.__setattr__(self, "coordinates", _coords(self.coordinates, d))
+        object.__setattr__(self, "fallback_direction", fb / np.linalg.norm(fb))
+
+    def centers(self, steps) -> np.ndarray:
+        """Centre positions at the given absolute steps, shape (k, d)."""
+        k = np.asarray(steps, dtype=float).reshape(-1, 1)
+        return self.center + k * (self.dt * self.velocity)
+
+    def supporting_halfspaces(self, points, steps):
+        m = self.centers(steps)
+        rel = (np.asarray(points, dtype=float) - m) / self.semi_axes  # in unit-circle coordinates
+        r = np.linalg.norm(rel, axis=1)
+        small = r < 1e-9
+        if small.any():
+            rel[small] = self.fallback_direction / self.semi_axes
+            r[small] = np.linalg.norm(rel[small], axis=1)
+        u = rel / r[:, None]  # unit-circle boundary point (radial projection)
+        q = m + u * self.semi_axes  # boundary point of the ellipse
+        g = u / self.semi_axes  # outward normal of the ellipse at q (gradient direction)
+        g /= np.linalg.norm(g, axis=1, keepdims=True)
+        # outside: g^T (p - q) >= 0  <=>  (-g)^T p <= -g^T q
+        n = -g
+        return n, np.einsum("ij,ij->i", n, q)
+
+    def distance_function(self, points, steps):
+        rel = (np.asarray(points, dtype=float) - self.centers(steps)) / self.semi_axes
+        return np.sum(rel**2, axis=1) - 1.0
+
+    def enlarged(self, radius_per_axis, radius):
+        return EllipseObstacle(self.center, self.semi_axes + radius, self.velocity, self.dt, self.coordinates,
+                               self.fallback_direction, self.name)
+
+
+@dataclass(frozen=True, eq=False)
+class BoxObstacle(Obstacle):
+    """Static axis-aligned box ``lower < p < upper`` (the paper's road narrowing).
+
+    The supporting halfspace at ``p_hat`` passes through the box point closest to ``p_hat``
+    (diagonal near a corner); for a point inside the box, the facet of least penetration.
+
+    Parameters
+    ----------
+    lower, upper : (d,) array_like
+        Corners of the region to stay outside of (enlarge by the robot radius yourself, or use
+        ``margin``).
+    margin : float
+        Added on every side (e.g. the robot radius 0.5 of the paper).
+    """
+
+    lower: np.ndarray
+    upper: np.ndarray
+    margin: float = 0.0
+    coordinates: tuple[str, ...] = ("px", "py")
+    name: str = "box"
+
+    def __post_init__(self) -> None:
+        lo = as_vector(self.lower, "lower")
+        hi = as_vector(self.upper, "upper", size=lo.size)
+        if self.margin < 0:
+            raise ValidationError(f"margin must be non-negative; got {self.margin}")
+        lo, hi = lo - self.margin, hi + self.margin
+        if np.any(lo >= hi):
+            raise ValidationError(f"box obstacle needs lower < upper; got {lo.tolist()} and {hi.tolist()}")
+        object.__setattr__(self, "lower", lo)
+        object.__setattr__(self, "upper", hi)
+        object.__setattr__(self, "margin", 0.0)
+        object.__setattr__(self, "coordinates", _coords(self.coordinates, lo.size))
+
+    def supporting_halfspaces(self, points, steps):
+        p = np.asarray(points, dtype=float)
+        q = np.clip(p, self.lower, self.upper)
+        diff = p - q
+        dist = np.linalg.norm(diff, axis=1)
+        outside = dist > 1e-9
+        n = np.zeros_like(p)
+        c = np.zeros(p.shape[0])
+        if outside.any():
+            g = diff[outside] / dist[outside, None]
+            n[outside] = -g
+            c[outside] = np.einsum("ij,ij->i", -g, q[outside])
+        inside = ~outside
+        if inside.any():
+            pin = p[inside]
+            d = pin.shape[1]
+            pen = np.hstack([self.upper - pin, pin - self.lower])  # distance to each face (2d)
+            face = np.argmin(pen, axis=1)
+            axis = face % d
+            sign = np.where(face < d, 1.0, -1.0)  # outward normal of the face
+            g = np.zeros_like(pin)
+            g[np.arange(pin.shape[0]), axis] = sign
+            bound = np.where(face < d, self.upper[axis], -self.lower[axis])  # g^T q on the face
+            n[inside] = -g
+            c[inside] = -bound
+        return n, c
+
+    def distance_function(self, points, steps):
+        p = np.asarray(points, dtype=float)
+        q = np.clip(p, self.lower, self.upper)
+        out = np.linalg.norm(p - q, axis=1)
+        inside_depth = np.min(np.hstack([self.upper - p, p - self.lower]), axis=1)
+        return np.where(out > 0, out, -np.maximum(inside_depth, 0.0))
+
+    def enlarged(self, radius_per_axis, radius):
+        r = np.asarray(radius_per_axis, dtype=float)
+        return BoxObstacle(self.lower - r, self.upper + r, 0.0, self.coordinates, self.name)
+
+
+@dataclass(frozen=True, eq=False)
+class PolytopeObstacle(Obstacle):
+    """Static convex polytope ``{p : H p < h}``; linearised by the facet of largest signed distance.
+
+    Parameters
+    ----------
+    H : (r, d) array_like
+    h : (r,) array_like
+    """
+
+    H: np.ndarray
+    h: np.ndarray
+    coordinates: tuple[str, ...] = ("px", "py")
+    name: str = "polytope"
+
+    def __post_init__(self) -> None:
+        H = as_matrix(self.H, "H")
+        h = as_vector(self.h, "h", size=H.shape[0])
+        norms = np.linalg.norm(H, axis=1)
+        if np.any(norms == 0):
+            raise ValidationError("H must not have zero rows")
+        object.__setattr__(self, "H", H / norms[:, None])
+        object.__setattr__(self, "h", h / norms)
+        object.__setattr__(self, "coordinates", _coords(self.coordinates, H.shape[1]))
+
+    def supporting_halfspaces(self, points, steps):
+        p = np.asarray(points, dtype=float)
+        i = np.argmax(p @ self.H.T - self.h, axis=1)
+        # outside the facet: H_i p >= h_i  <=>  -H_i p <= -h_i
+        return -self.H[i], -self.h[i]
+
+    def distance_function(self, points, steps):
+        p = np.asarray(points, dtype=float)
+        return np.max(p @ self.H.T - self.h, axis=1)
+
+    def enlarged(self, radius_per_axis, radius):
+        r = np.asarray(radius_per_axis, dtype=float)
+        return PolytopeObstacle(self.H, self.h + np.abs(self.H) @ r, self.coordinates, self.name)
+

@@ -1,0 +1,295 @@
+"""Linear prediction models and the projection between them (paper Section 2).
+
+Sign convention (used everywhere in granmpc)
+--------------------------------------------
+Feedback gains stabilise with ``u = -K x``: the closed-loop matrix is ``Phi = A - B K`` and the
+tube / stochastic input decompositions of the paper read
+
+    u_k = -K x_k + nu_k          (paper: u_k = K x_k + nu_k, with Phi = A + B K)
+    v_k = -K_c xi_k + c_k
+
+so the paper's printed gains (``K = [[3.77, 4.67, 0, 0], [0, 0, 3.77, 4.67]]``,
+``K_c = diag(2.32, 4.14)``) are used as printed: with the paper's own ``Phi = A + B K`` they would
+be destabilising for the robot, which shows the printed values assume ``u = -K x``.
+
+* :class:`LinearModel` — the detailed model, paper eq. ``detailed``:
+  ``x+ = A x + B u + d``, ``d in D`` (bounded, compact, convex, contains the origin).
+* :class:`GaussianModel` — the coarse model, paper eq. ``coarse``:
+  ``xi+ = A xi + B v + G w``, ``w ~ N(0, Sigma_w)``.
+* :class:`Projection` — paper Assumption 1: ``(xi, v) = Proj(x, u)``, linear.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.linalg
+
+from ._validate import as_matrix
+from .errors import DimensionError, StabilityError, ValidationError
+from .sets import Box, ConvexSet, Polytope, Zonotope
+
+__all__ = ["LinearModel", "GaussianModel", "Projection", "lqr_gain", "spectral_radius"]
+
+
+def spectral_radius(M: np.ndarray) -> float:
+    """Largest eigenvalue modulus of a square matrix."""
+    return float(np.max(np.abs(np.linalg.eigvals(M)))) if M.size else 0.0
+
+
+def lqr_gain(A, B, Q, R) -> np.ndarray:
+    """Infinite-horizon discrete LQR gain ``K`` for ``u = -K x`` (granmpc's sign convention)."""
+    A = as_matrix(A, "A")
+    B = as_matrix(B, "B", shape=(A.shape[0], None))
+    Q = as_matrix(Q, "Q", shape=A.shape)
+    R = as_matrix(R, "R", shape=(B.shape[1], B.shape[1]))
+    P = scipy.linalg.solve_discrete_are(A, B, Q, R)
+    return np.linalg.solve(R + B.T @ P @ B, B.T @ P @ A)
+
+
+def _names(names: Sequence[str] | None, n: int, prefix: str, arg: str) -> tuple[str, ...]:
+    if names is None:
+        return tuple(f"{prefix}{i}" for i in range(n))
+    out = tuple(str(s) for s in names)
+    if len(out) != n:
+        raise DimensionError(f"{arg} has the wrong length: expected {n} names, got {len(out)} ({list(out)})")
+    if len(set(out)) != n:
+        raise ValidationError(f"{arg} must be unique; got {list(out)}")
+    return out
+
+
+def _contains_origin(D: ConvexSet) -> bool:
+    if isinstance(D, Box):
+        return bool(np.all(D.lower <= 0) and np.all(D.upper >= 0))
+    if isinstance(D, Polytope):
+        return bool(np.all(D.h >= -1e-12))
+    if isinstance(D, Zonotope):
+        return D.contains(np.zeros(D.dim))
+    raise ValidationError(f"disturbance must be a Box, Polytope or Zonotope; got {type(D).__name__}")
+
+
+@dataclass(frozen=True, eq=False)
+class _Model:
+    A: np.ndarray
+    B: np.ndarray
+    gain: np.ndarray | None = None
+    state_names: Sequence[str] | None = None
+    input_names: Sequence[str] | None = None
+    name: str = "model"
+
+    def _check_common(self) -> None:
+        A = as_matrix(self.A, "A")
+        if A.shape[0] != A.shape[1]:
+            raise DimensionError(f"A must be square; got shape {A.shape}")
+        n = A.shape[0]
+        B = as_matrix(self.B, "B", shape=(n, None))
+        m = B.shape[1]
+        K = np.zeros((m, n)) if self.gain is None else as_matrix(self.gain, "gain", shape=(m, n))
+        Phi = A - B @ K
+        rho = spectral_radius(Phi)
+        if self.gain is not None and rho >= 1:
+            raise StabilityError(f"gain does not stabilise model '{self.name}': spectral radius of"
+                                 f" Phi = A - B K is {rho:.6g}, expected < 1 (granmpc uses u = -K x;"
+                                 " a gain written for u = +K x must be negated)")
+        object.__setattr__(self, "A", A)
+        object.__setattr__(self, "B", B)
+        object.__setattr__(self, "gain", K)
+        object.__setattr__(self, "state_names", _names(self.state_names, n, "x", "state_names"))
+        object.__setattr__(self, "input_names", _names(self.input_names, m, "u", "input_names"))
+
+    @property
+    def nx(self) -> int:
+        """Number of states."""
+        return self.A.shape[0]
+
+    @property
+    def nu(self) -> int:
+        """Number of inputs."""
+        return self.B.shape[1]
+
+    @property
+    def Phi(self) -> np.ndarray:
+        """Closed-loop matrix ``A - B K`` (paper: ``A + B K``, see the module's sign convention)."""
+        return self.A - self.B @ self.gain
+
+    def state_index(self, names: Sequence[str], arg: str = "names") -> np.ndarray:
+        """Indices of the named states (clear error for an unknown name)."""
+        return _index(self.state_names, names, f"{arg} (states of model '{self.name}')")
+
+    def input_index(self, names: Sequence[str], arg: str = "names") -> np.ndarray:
+        """Indices of the named inputs."""
+        return _index(self.input_names, names, f"{arg} (inputs of model '{self.name}')")
+
+
+def _index(have: Sequence[str], want: Sequence[str], arg: str) -> np.ndarray:
+    out = []
+    for w in want:
+        if w not in have:
+            raise ValidationError(f"{arg}: unknown name '{w}'; expected one of {list(have)}")
+        out.append(have.index(w))
+    return np.array(out, dtype=int)
+
+
+@dataclass(frozen=True, eq=False)
+class LinearModel(_Model):
+    """Detailed model ``x+ = A x + B u + d``, ``d in D`` (paper eq. ``detailed``).
+
+    Parameters
+    ----------
+    A : (n, n) array_like
+    B : (n, m) array_like
+    disturbance : Box, Polytope or Zonotope, optional
+        The bounded disturbance set ``D``; it must contain the origin.  Required for robust
+        segments.
+    gain : (m, n) array_like, optional
+        Tube feedback ``K`` for ``u = -K x + nu``; ``Phi = A - B K`` must be Schur stable.
+    state_names, input_names : sequence of str, optional
+    name : str
+    """
+
+    disturbance: ConvexSet | None = field(default=None, kw_only=True)
+
+    def __post_init__(self) -> None:
+        self._check_common()
+        D = self.disturbance
+        if D is not None:
+            if not isinstance(D, ConvexSet):
+                raise ValidationError(f"disturbance must be a granmpc set (Box, Polytope, Zonotope); got"
+                                      f" {type(D).__name__}")
+            if D.dim != self.nx:
+                raise DimensionError(f"disturbance has dimension {D.dim}; model '{self.name}' has {self.nx}"
+                                     " states")
+            if not _contains_origin(D):
+                raise ValidationError(f"disturbance of model '{self.name}' must contain the origin"
+                                      f" (paper Section 2); got {D!r}")
+
+
+@dataclass(frozen=True, eq=False)
+class GaussianModel(_Model):
+    """Coarse model ``xi+ = A xi + B v + G w``, ``w ~ N(0, Sigma_w)`` (paper eq. ``coarse``).
+
+    Parameters
+    ----------
+    A, B : array_like
+    G : (n, q) array_like
+        Noise input matrix ``G_c``.
+    noise_cov : (q, q) array_like
+        Covariance ``Sigma_w``; symmetric positive semidefinite.
+    gain : (m, n) array_like, optional
+        Feedback ``K_c`` for ``v = -K_c xi + c``.
+    """
+
+    G: np.ndarray = field(default=None, kw_only=True)  # type: ignore[assignment]
+    noise_cov: np.ndarray = field(default=None, kw_only=True)  # type: ignore[assignment]
+
+    def __post_init__(self) -> None:
+        self._check_common()
+        G = np.eye(self.nx) if self.G is None else as_matrix(self.G, "G", shape=(self.nx, None))
+        if self.noise_cov is None:
+            raise ValidationError(f"noise_cov is required for GaussianModel '{self.name}'")
+        S = as_matrix(self.noise_cov, "noise_cov", shape=(G.shape[1], G.shape[1]))
+        if not np.allclose(S, S.T, atol=1e-12, rtol=1e-10):
+            raise ValidationError(f"noise_cov must be symmetric; max |S - S^T| = {np.abs(S - S.T).max():.3g}")
+        lam = float(np.linalg.eigvalsh(0.5 * (S + S.T)).min())
+        if lam < -1e-12 * max(1.0, np.abs(S).max()):
+            raise ValidationError(f"noise_cov must be positive semidefinite; its smallest eigenvalue is {lam:.6g}")
+        object.__setattr__(self, "G", G)
+        object.__setattr__(self, "noise_cov", 0.5 * (S + S.T))
+
+    def covariances(self, steps: int, initial=None) -> np.ndarray:
+        """Error covariances ``Sigma_0 .. Sigma_steps`` of paper eq. ``propagation``.
+
+        ``Sigma_{k+1} = Phi Sigma_k Phi^T + G Sigma_w G^T`` with ``Sigma_0 = initial`` (default 0,
+        paper Assumption 2).
+
+        Returns
+        -------
+        (steps + 1, n, n) ndarray
+        """
+        n = self.nx
+        S = np.zeros((n, n)) if initial is None else as_matrix(initial, "initial", shape=(n, n))
+        W = self.G @ self.noise_cov @ self.G.T
+        Phi = self.Phi
+        out = np.empty((steps + 1, n, n))
+        out[0] = S
+        for k in range(steps):
+            S = Phi @ S @ Phi.T + W
+            out[k + 1] = S
+        return out
+
+
+@dataclass(frozen=True, eq=False)
+class Projection:
+    """Linear projection ``[xi; v] = M [x; u]`` between two models (paper Assumption 1).
+
+    Parameters
+    ----------
+    matrix : (n_xi + n_v, n_x + n_u) array_like
+    source, target : LinearModel or GaussianModel
+        The models it maps from and to.
+    """
+
+    matrix: np.ndarray
+    source: _Model
+    target: _Model
+
+    def __post_init__(self) -> None:
+        rows = self.target.nx + self.target.nu
+        cols = self.source.nx + self.source.nu
+        M = as_matrix(self.matrix, "projection matrix", shape=(rows, cols))
+        rank = int(np.linalg.matrix_rank(M))
+        if rank < rows:
+            raise ValidationError(f"projection matrix must be surjective (paper Assumption 1a): rank {rank},"
+                                  f" expected {rows}")
+        object.__setattr__(self, "matrix", M)
+
+    @property
+    def state_part(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(P_x, P_u)`` with ``xi = P_x x + P_u u``."""
+        n = self.target.nx
+        return self.matrix[:n, : self.source.nx], self.matrix[:n, self.source.nx:]
+
+    @property
+    def input_part(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(Q_x, Q_u)`` with ``v = Q_x x + Q_u u``."""
+        n = self.target.nx
+        return self.matrix[n:, : self.source.nx], self.matrix[n:, self.source.nx:]
+
+    @property
+    def uses_input(self) -> bool:
+        """Whether the projection depends on the source input ``u`` at the switching step."""
+        return bool(np.any(self.matrix[:, self.source.nx:] != 0))
+
+    def __call__(self, x, u=None) -> tuple[np.ndarray, np.ndarray]:
+        x = np.asarray(x, dtype=float)
+        u = np.zeros(self.source.nu) if u is None else np.asarray(u, dtype=float)
+        y = self.matrix @ np.concatenate([x, u])
+        return y[: self.target.nx], y[self.target.nx:]
+
+    def error_map(self) -> np.ndarray:
+        """Map of a state error under the source feedback: ``e_xi = (P_x - P_u K) e_x``."""
+        Px, Pu = self.state_part
+        return Px - Pu @ self.source.gain
+
+    def project_sets(self, state_set: Box, input_set: Box) -> tuple[Box, Box]:
+        """``(Xi, V) = Proj(X, U)`` (paper Assumption 1b) for boxes and coordinate-selection maps.
+
+        Exact when every row of the matrix has a single non-zero entry (a scaled selection, as in
+        the paper's robot); other cases must give the coarse constraint sets explicitly.
+        """
+        if not (isinstance(state_set, Box) and isinstance(input_set, Box)):
+            raise ValidationError("project_sets needs Box state and input sets; give the coarse sets explicitly")
+        M = self.matrix
+        if np.any(np.count_nonzero(M, axis=1) != 1):
+            raise ValidationError("project_sets is exact only for coordinate-selection projections (one non-zero"
+                                  " per row); give the coarse constraint sets explicitly")
+        lo = np.concatenate([state_set.lower, input_set.lower])
+        hi = np.concatenate([state_set.upper, input_set.upper])
+        col = np.argmax(M != 0, axis=1)
+        scale = M[np.arange(M.shape[0]), col]
+        a, b = scale * lo[col], scale * hi[col]
+        lo_t, hi_t = np.minimum(a, b), np.maximum(a, b)
+        n = self.target.nx
+        return Box(lo_t[:n], hi_t[:n]), Box(lo_t[n:], hi_t[n:])

@@ -1,0 +1,117 @@
+"""What the library computes for a scenario's robust tightening, beside the paper's published values.
+
+Used by ``granmpc sets``.  For the robot scenario both readings of the paper's disturbance
+``|d|_inf <= 0.1`` are computed: on the velocities only (the scenario's reading, the paper's text:
+"accounting for d_vx and d_vy") and on all four states.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .constraints import BoxObstacle, EllipseObstacle, LinearRows
+from .invariant import minimal_rpi
+from .scenario import Scenario
+from .sets import Box
+
+__all__ = ["tightening_report", "format_report"]
+
+
+def _reading(scen: Scenario, model_name: str, epsilon: float) -> dict:
+    m = scen.models[model_name]
+    res = minimal_rpi(m.Phi, m.disturbance, epsilon)
+    Z = res.Z
+    eye = np.eye(m.nx)
+    hZ = dict(zip(m.state_names, np.round(Z.support(eye), 6).tolist()))
+    X, U, _ = scen.sets[model_name]
+    Xr, Ur = LinearRows.from_set(X, m.nx), LinearRows.from_set(U, m.nu)
+    xlo, xhi = Xr.tightened(Z)
+    ulo, uhi = Ur.tightened(Z.linear_map(-m.gain))
+    state_bounds = {m.state_names[int(np.argmax(n))]: [float(a), float(b)] for n, a, b in zip(Xr.N, xlo, xhi)}
+    input_bounds = {m.input_names[int(np.argmax(n))]: [float(a), float(b)] for n, a, b in zip(Ur.N, ulo, uhi)}
+    tightened: dict = {"state_bounds": state_bounds, "input_bounds": input_bounds}
+    if input_bounds:
+        tightened["input_max"] = round(min(b for _, b in input_bounds.values()), 4)
+    vel = [b for name, (_, b) in state_bounds.items() if name.startswith("v")]
+    if vel:
+        tightened["velocity_max"] = round(min(vel), 4)
+    if "py" in state_bounds:
+        tightened["py_bounds"] = [round(v, 4) for v in state_bounds["py"]]
+    r_state, exact_state = Z.max_norm(None)
+    obstacles = []
+    for o in scen.obstacles:
+        if not set(o.coordinates) <= set(m.state_names):
+            continue
+        idx = m.state_index(o.coordinates)
+        per_axis = Z.support(eye[idx])
+        r_pos, _ = Z.max_norm(idx)
+        entry = {"name": getattr(o, "name", type(o).__name__), "support_along_axes": per_axis.round(4).tolist()}
+        if isinstance(o, EllipseObstacle):
+            entry["semi_axes"] = o.semi_axes.tolist()
+            entry["enlarged_semi_axes_state_norm"] = (o.semi_axes + r_state).round(4).tolist()
+            entry["enlarged_semi_axes_position_norm"] = (o.semi_axes + r_pos).round(4).tolist()
+            tightened.setdefault("ellipse_axes", entry["enlarged_semi_axes_state_norm"])
+        if isinstance(o, BoxObstacle):
+            lo, hi = o.lower - per_axis, o.upper + per_axis
+            entry["corners"] = [lo.round(4).tolist(), hi.round(4).tolist()]
+            tightened.setdefault("box", entry["corners"])
+        obstacles.append(entry)
+    tightened["obstacles"] = obstacles
+    tightened["max_norm_state"] = round(r_state, 4)
+    D = m.disturbance
+    disturbed = ([n for n, w in zip(m.state_names, D.upper) if w > 0] if isinstance(D, Box) else list(m.state_names))
+    return {"model": model_name, "disturbed_states": disturbed, "s": res.s, "alpha": res.alpha,
+            "epsilon": res.epsilon, "error_bound": res.error_bound, "inflation": res.inflation,
+            "seconds": res.seconds, "generators": getattr(Z, "order", None), "max_norm_exact": exact_state,
+            "hZ": hZ, "tightened": tightened}
+
+
+def tightening_report(scen: Scenario, epsilon: float | None = None) -> dict:
+    """The ``granmpc sets`` JSON object for the first robust model of the scenario."""
+    eps = float(epsilon if epsilon is not None else scen.tightening.get("epsilon", 1e-4))
+    name = next((n for n, m in scen.models.items() if getattr(m, "disturbance", None) is not None), None)
+    if name is None:
+        from .errors import ScenarioError
+
+        raise ScenarioError(f"{scen.source}: no model with a disturbance set; nothing to tighten")
+    main = _reading(scen, name, eps)
+    readings = {"scenario": main}
+    D = scen.models[name].disturbance
+    if isinstance(D, Box) and np.any(D.upper == 0):
+        w = float(D.upper.max())
+        alt = scen.with_disturbance(np.full(D.dim, w))
+        readings["all_states"] = _reading(alt, name, eps)
+    paper = dict(scen.paper)
+    return {**main, "scenario": scen.source, "reading": "scenario", "paper": paper, "readings": readings}
+
+
+def format_report(rep: dict) -> str:
+    """Plain-text table: paper | each reading."""
+    names = list(rep["readings"])
+    cols = [rep["readings"][n] for n in names]
+    head = ["quantity", "paper"] + [f"{n} (d on {', '.join(c['disturbed_states'])})" for n, c in zip(names, cols)]
+    rows = [["s", "-"] + [str(c["s"]) for c in cols],
+            ["alpha", "-"] + [f"{c['alpha']:.3g}" for c in cols],
+            ["epsilon", "-"] + [f"{c['epsilon']:.3g}" for c in cols],
+            ["inflation delta", "-"] + [f"{c['inflation']:.3g}" for c in cols],
+            ["time to compute Z [s]", "-"] + [f"{c['seconds']:.4f}" for c in cols]]
+    for s in cols[0]["hZ"]:
+        rows.append([f"h_Z({s})", "-"] + [f"{c['hZ'][s]:.4f}" for c in cols])
+    paper = rep.get("paper", {})
+
+    def fmt(v):
+        if isinstance(v, list):
+            return "(" + ", ".join(fmt(x) for x in v) + ")"
+        return f"{v:.4g}" if isinstance(v, float) else str(v)
+
+    for key, label in (("input_max", "|a_nom| <="), ("velocity_max", "|v_nom| <="), ("py_bounds", "py_nom in"),
+                       ("ellipse_axes", "robust ellipse a, b"), ("box", "robust box corners")):
+        if key in cols[0]["tightened"] or key in paper:
+            rows.append([label, fmt(paper.get(key, "-"))] + [fmt(c["tightened"].get(key, "-")) for c in cols])
+    rows.append(["max ||z|| (state)", "1.10 (implied)" if paper else "-"]
+                + [f"{c['tightened']['max_norm_state']:.4f}" for c in cols])
+    widths = [max(len(r[i]) for r in rows + [head]) for i in range(len(head))]
+    line = lambda r: "  ".join(x.ljust(w) for x, w in zip(r, widths))  # noqa: E731
+    out = [f"scenario: {rep['scenario']}   model: {rep['model']}", line(head), line(["-" * w for w in widths])]
+    out += [line(r) for r in rows]
+    return "\n".join(out)
