@@ -222,7 +222,7 @@ class Controller:
         best = None
         status = Status.MAX_ITERATIONS
         qp_status = QPStatus.SOLVED
-        for it in range(self.sqp_max_iterations):
+        for _ in range(self.sqp_max_iterations):
             qp.linearise(best if best is not None else np.empty(0), k, points if best is None else None)
             be.update(l=qp.l, u=qp.u, Ax=qp.Adata)
             res = be.solve()

@@ -299,7 +299,7 @@ class Zonotope(ConvexSet):
         if G.shape[1] == 0:
             return Zonotope(self.center, G)
         # canonical sign: first non-zero entry positive, then merge equal directions
-        first = np.argmax(np.abs(G) > tol, axis=0)
+        first = np.argmax(np.abs(G) > 0, axis=0)
         sign = np.sign(G[first, np.arange(G.shape[1])])
         G = G * sign
         unit = np.round(G / np.linalg.norm(G, axis=0), 12)
