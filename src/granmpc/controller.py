@@ -152,29 +152,34 @@ class Controller:
         self._since_plan = 0  # steps since the plan was made
 
     def _shift_tables(self) -> None:
-        """For each obstacle-row group, the columns of its position ``s`` steps later."""
-        N = self.horizon.length
+        """Per obstacle: the position columns at each absolute horizon step (for shifted warm starts)."""
+        self._tables: list[dict[int, np.ndarray]] = []
         by_obstacle: dict[int, dict[int, np.ndarray]] = {}
         for ob in self.qp.obstacle_rows:
             table = by_obstacle.setdefault(id(ob.source), {})
             for t, cols in zip(ob.steps, ob.cols):
                 table[int(t)] = cols  # later segments overwrite the shared boundary step
-        self._tables = []
-        for ob in self.qp.obstacle_rows:
-            table = by_obstacle[id(ob.source)]
-            self._tables.append((table, N))
+        self._tables = [by_obstacle[id(ob.source)] for ob in self.qp.obstacle_rows]
+        self._shift_cache: dict[int, list[np.ndarray]] = {}
+
+    def _shift_columns(self, shift: int) -> list[np.ndarray]:
+        """Column indices (k, d) of each group's positions ``shift`` steps later (computed once per shift)."""
+        if shift not in self._shift_cache:
+            N = self.horizon.length
+            out = []
+            for ob, table in zip(self.qp.obstacle_rows, self._tables):
+                rows = []
+                for t, own in zip(ob.steps, ob.cols):
+                    tt = min(int(t) + shift, N)
+                    while tt >= 0 and tt not in table:
+                        tt -= 1
+                    rows.append(table[tt] if tt >= 0 else own)
+                out.append(np.array(rows, dtype=int).reshape(ob.cols.shape))
+            self._shift_cache[shift] = out
+        return self._shift_cache[shift]
 
     def _shifted_points(self, shift: int) -> list[np.ndarray]:
-        pts = []
-        for ob, (table, N) in zip(self.qp.obstacle_rows, self._tables):
-            rows = []
-            for t, own in zip(ob.steps, ob.cols):
-                tt = min(int(t) + shift, N)
-                while tt not in table:
-                    tt -= 1
-                rows.append(self._x[table[tt]] if tt >= 0 else self._x[own])
-            pts.append(np.array(rows))
-        return pts
+        return [self._x[cols] for cols in self._shift_columns(shift)]
 
     def _cold_points(self, x0: np.ndarray, k: int) -> list[np.ndarray]:
         guess = self.initial_guess(k, x0, self.horizon.length) if self.initial_guess else None
