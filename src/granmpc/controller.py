@@ -111,12 +111,15 @@ class Controller:
         Cold-start linearisation positions; default: hold the current position.
     backoff : float
         Extra tightening of every inequality row against solver inaccuracy (see :class:`HorizonQP`).
+    shift_warm_start : bool
+        Seed the QP with the previous solution shifted one step (else: OSQP's own warm start with
+        the unshifted previous solution).  The obstacle linearisation is always shifted.
     """
 
     def __init__(self, horizon: Horizon, obstacles=(), *, tightening=None, robust_obstacles: str = "support",
                  enlargement_coordinates: str = "state", epsilon: float = 1e-4, solver: str = "osqp",
                  solver_settings: dict | None = None, sqp_tolerance: float = 1e-3, sqp_max_iterations: int = 10,
-                 initial_guess=None, backoff: float = 1e-4):
+                 initial_guess=None, backoff: float = 1e-4, shift_warm_start: bool = True):
         if not isinstance(horizon, Horizon):
             raise ValidationError(f"horizon must be a Horizon; got {type(horizon).__name__}")
         if not (sqp_tolerance > 0):
@@ -131,6 +134,7 @@ class Controller:
         self.sqp_tolerance = float(sqp_tolerance)
         self.sqp_max_iterations = int(sqp_max_iterations)
         self.initial_guess = initial_guess
+        self.shift_warm_start = bool(shift_warm_start)
         self._shift_tables()
         self.reset()
 
@@ -161,6 +165,13 @@ class Controller:
                 table[int(t)] = cols  # later segments overwrite the shared boundary step
         self._tables = [by_obstacle[id(ob.source)] for ob in self.qp.obstacle_rows]
         self._shift_cache: dict[int, list[np.ndarray]] = {}
+        # primal warm start: every segment's states and inputs moved one step earlier (last repeated)
+        perm = np.arange(self.qp.n_variables)
+        for xc, uc in zip(self.qp.x_cols, self.qp.u_cols):
+            perm[xc[:-1].ravel()] = xc[1:].ravel()
+            if uc.shape[0] > 1:
+                perm[uc[:-1].ravel()] = uc[1:].ravel()
+        self._primal_shift = perm
 
     def _shift_columns(self, shift: int) -> list[np.ndarray]:
         """Column indices (k, d) of each group's positions ``shift`` steps later (computed once per shift)."""
@@ -221,7 +232,12 @@ class Controller:
         x0 = as_vector(state, "state", size=m0.nx)
         qp, be = self.qp, self.backend
         qp.set_initial_state(x0)
-        points = self._shifted_points(self._since_plan + 1) if self._x is not None else self._cold_points(x0, k)
+        if self._x is not None:
+            points = self._shifted_points(self._since_plan + 1)
+            if self.shift_warm_start:
+                be.warm_start(x=self._x[self._primal_shift])
+        else:
+            points = self._cold_points(x0, k)
         qp_iters = 0
         sqp_iters = 0
         best = None
