@@ -245,7 +245,8 @@ class Controller:
         qp_status = QPStatus.SOLVED
         for _ in range(self.sqp_max_iterations):
             qp.linearise(best if best is not None else np.empty(0), k, points if best is None else None)
-            be.update(l=qp.l, u=qp.u, Ax=qp.Adata)
+            # l changes only with x0 (first iteration); u and A.data with every linearisation
+            be.update(l=qp.l if best is None else None, u=qp.u, Ax=qp.Adata)
             res = be.solve()
             qp_iters += res.iterations
             sqp_iters += 1

@@ -217,9 +217,10 @@ class HorizonQP:
         self.lift_cols = np.zeros(0, dtype=int)
         if first.kind == ROBUST:
             Z = self.tightening[0].Z
-            if isinstance(Z, Zonotope) and Z.to_polytope() is not None:
+            H_rep = Z.to_polytope() if isinstance(Z, Zonotope) else None
+            if H_rep is not None:
                 # exact and free of the degenerate lifting variables (better conditioned QP)
-                self.lift = ("polytope", Z.to_polytope())
+                self.lift = ("polytope", H_rep)
                 m = 0
             elif isinstance(Z, Zonotope):
                 self.lift = ("zonotope", Z)
