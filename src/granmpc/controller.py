@@ -157,7 +157,6 @@ class Controller:
 
     def _shift_tables(self) -> None:
         """Per obstacle: the position columns at each absolute horizon step (for shifted warm starts)."""
-        self._tables: list[dict[int, np.ndarray]] = []
         by_obstacle: dict[int, dict[int, np.ndarray]] = {}
         for ob in self.qp.obstacle_rows:
             table = by_obstacle.setdefault(id(ob.source), {})
@@ -234,7 +233,8 @@ class Controller:
         qp.set_initial_state(x0)
         if self._x is not None:
             points = self._shifted_points(self._since_plan + 1)
-            if self.shift_warm_start:
+            if self.shift_warm_start and self._since_plan == 0:
+                # the one-step shift matches only a plan made at the previous step (not after a fallback)
                 be.warm_start(x=self._x[self._primal_shift])
         else:
             points = self._cold_points(x0, k)
