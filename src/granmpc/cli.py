@@ -4,7 +4,10 @@ Sub-commands:
 
 * ``granmpc sets [SCENARIO] [--json] [--epsilon E]`` — the invariant set and the tightened
   constraints the library computes, beside the paper's published values;
-* ``granmpc step [SCENARIO] [--method M] [--json]`` — one controller step from the start state.
+* ``granmpc step [SCENARIO] [--method M] [--json]`` — one controller step from the start state;
+* ``granmpc reproduce [--runs 100] [--out DIR] [--jobs N] [--tightening paper]`` — the paper's
+  simulation study (Section 4): Monte Carlo campaign, margin sweep, ``summary.json``, ``report.md``
+  and figures; resumes an interrupted study.
 
 Bad input gives a one-line message on stderr and exit code 2, never a traceback.
 """
@@ -36,6 +39,21 @@ def _parser() -> argparse.ArgumentParser:
     st.add_argument("scenario", nargs="?", default="robot_paper")
     st.add_argument("--method", default="granularity")
     st.add_argument("--json", action="store_true")
+    r = sub.add_parser("reproduce", help="the paper's simulation study: campaign, sweep, report and figures")
+    r.add_argument("--runs", type=int, default=100, help="Monte Carlo runs per method (default 100)")
+    r.add_argument("--out", default="granmpc-paper", help="study folder (default ./granmpc-paper)")
+    r.add_argument("--jobs", type=int, default=None, help="worker processes (default: all cores)")
+    r.add_argument("--tightening", default="paper", help="paper (default), paper-literal or computed")
+    r.add_argument("--ellipse-margin", type=float, default=None,
+                   help="robust ellipse margin of --tightening paper (default: granmpc.paper.DEFAULT_ELLIPSE_MARGIN)")
+    r.add_argument("--sweep-runs", type=int, default=10, help="runs per margin and method of the sweep (0: skip)")
+    r.add_argument("--side-runs", type=int, default=10,
+                   help="runs per method of the other two tightening modes (0: skip)")
+    r.add_argument("--disturbance", default="uniform", help="uniform (default) or worst-case")
+    r.add_argument("--max-steps", type=int, default=None, help="step limit per run (default: scenario, 100)")
+    r.add_argument("--no-figures", action="store_true", help="skip figures and animations")
+    r.add_argument("--no-animations", action="store_true", help="skip the GIF animations")
+    r.add_argument("--quiet", action="store_true", help="no progress bars")
     return p
 
 
@@ -69,10 +87,42 @@ def _cmd_step(args) -> int:
     return 0 if info.feasible else 1
 
 
+def _cmd_reproduce(args) -> int:
+    from .campaign import CampaignInterrupted
+    from .reproduce import reproduce
+    from .simulate import DISTURBANCE_MODES
+
+    if args.disturbance not in DISTURBANCE_MODES:
+        raise ValidationError(f"--disturbance must be one of {DISTURBANCE_MODES}; got {args.disturbance!r}")
+    if args.jobs is not None and args.jobs < 1:
+        raise ValidationError(f"--jobs must be at least 1; got {args.jobs}")
+    if args.max_steps is not None and args.max_steps < 1:
+        raise ValidationError(f"--max-steps must be at least 1; got {args.max_steps}")
+    log = (lambda *a: None) if args.quiet else (lambda *a: print(*a, file=sys.stderr))
+    try:
+        summary = reproduce(args.out, runs=args.runs, jobs=args.jobs, tightening=args.tightening,
+                            ellipse_margin=args.ellipse_margin, sweep_runs=args.sweep_runs, side_runs=args.side_runs,
+                            disturbance=args.disturbance, max_steps=args.max_steps, progress=not args.quiet,
+                            figures=not args.no_figures, animations=not (args.no_figures or args.no_animations),
+                            log=log)
+    except CampaignInterrupted as exc:
+        print(f"granmpc: {exc}", file=sys.stderr)
+        return 130
+    M = summary["methods"]
+    print(f"{'method':<14}{'runs':>6}{'passed':>8}{'collisions':>12}{'fallback':>10}{'before box':>12}"
+          f"{'mean ms':>10}{'cost':>9}")
+    for m, x in M.items():
+        print(f"{m:<14}{x['runs']:>6}{x['passed']:>8}{x['collisions']:>12}{x['fallback_steps']:>10}"
+              f"{x['stopped_before_box']:>12}{1e3 * x['mean_solve_time_s']:>10.2f}{x['mean_stage_cost']:>9.2f}")
+    print(f"solve-time ratio granularity / single_rsmpc: {summary['solve_time_ratio']:.3f};"
+          f" report: {args.out}/report.md")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     try:
-        return {"sets": _cmd_sets, "step": _cmd_step}[args.command](args)
+        return {"sets": _cmd_sets, "step": _cmd_step, "reproduce": _cmd_reproduce}[args.command](args)
     except (ValidationError, OSError) as exc:
         print(f"granmpc: error: {exc}", file=sys.stderr)
         return 2

@@ -274,6 +274,25 @@ class Controller:
                         cost=qp.objective(best), nominal_state=x_nom0, plan=self._plan, residual=qp.residual(best))
         return u, info
 
+    def _rest_point(self, x_end: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Steady state ``(x_s, u_s)`` (``x_s = A x_s + B u_s``) nearest ``x_end`` in the state.
+
+        For the robot this is "stand still at the last planned position": braking instead of
+        chasing the plan's final velocity.
+        """
+        m = self.model
+        if getattr(self, "_rest_basis", None) is None:
+            M = np.hstack([m.A - np.eye(m.nx), m.B])
+            _, sv, Vt = np.linalg.svd(M)
+            rank = int(np.sum(sv > 1e-10 * max(1.0, sv.max(initial=0.0))))
+            self._rest_basis = Vt[rank:].T  # (nx + nu, r) basis of the steady states
+        Nb = self._rest_basis
+        if Nb.shape[1] == 0:
+            return np.zeros(m.nx), np.zeros(m.nu)
+        coef, *_ = np.linalg.lstsq(Nb[: m.nx], x_end, rcond=None)
+        y = Nb @ coef
+        return y[: m.nx], y[m.nx:]
+
     def _fallback(self, x0, k, t0, sqp_iters, qp_iters, qp_status) -> tuple[np.ndarray, StepInfo]:
         m0 = self.model
         if self._plan is None:
@@ -288,9 +307,11 @@ class Controller:
                 u = seg.inputs[i] - K @ (x0 - seg.states[i])
                 status, msg = Status.FALLBACK, f"QP {qp_status}: step {i} of the plan made at k={k - i} applied"
             else:
-                u = -K @ (x0 - seg.states[-1])
+                xs, us = self._rest_point(seg.states[-1])
+                u = us - K @ (x0 - xs)
                 status, msg = (Status.FALLBACK_EXHAUSTED,
-                               f"QP {qp_status}: plan of k={k - i} used up; tube feedback to its last nominal state")
+                               f"QP {qp_status}: plan of k={k - i} used up; tube feedback to the steady state"
+                               " nearest its last nominal state")
         info = StepInfo(status, u, time.perf_counter() - t0, sqp_iters, qp_iters, qp_status,
                         plan=self._plan or [], fallback_steps=self._since_plan if self._plan else 1, message=msg)
         return u, info

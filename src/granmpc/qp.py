@@ -88,15 +88,44 @@ class _Builder:
 
 @dataclass(frozen=True)
 class RobustTightening:
-    """What a robust segment is tightened with: the tube set ``Z`` (and how it was obtained)."""
+    """What a robust segment is tightened with: the tube set ``Z`` (and how it was obtained).
+
+    By default the nominal constraints are computed from ``Z`` (paper Section 3.1:
+    ``X ⊖ Z``, ``U ⊖ K Z`` and the obstacle halfspaces moved by ``h_{CZ}``).  Published or
+    hand-made tightened constraints can be given instead; ``Z`` is then still the set of the
+    initial constraint ``x_0 - x_nom_0 ∈ Z`` and of the tube feedback, and the given values
+    replace the computed ones unchanged (no further tightening).
+
+    Parameters
+    ----------
+    Z : ConvexSet
+        Tube set (robust positively invariant for ``Phi`` and the disturbance).
+    rpi : RPIResult, optional
+        How ``Z`` was computed.
+    state_set, input_set, rate_set : Box or Polytope, optional
+        Tightened nominal state set, nominal input set (on ``u_nom = -K x_nom + nu``) and input-rate set.
+    obstacles : dict {obstacle name: Obstacle}, optional
+        Geometry the nominal positions must avoid, used without further margin (e.g. the
+        paper's enlarged ellipse ``a = b = 2.10`` and box).  Obstacles not named keep the
+        computed margin.
+    """
 
     Z: ConvexSet
     rpi: RPIResult | None = None
+    state_set: ConvexSet | None = None
+    input_set: ConvexSet | None = None
+    rate_set: ConvexSet | None = None
+    obstacles: dict | None = None
 
     @classmethod
     def compute(cls, model, epsilon: float = 1e-4) -> RobustTightening:
         res = minimal_rpi(model.Phi, model.disturbance, epsilon)
         return cls(res.Z, res)
+
+    @property
+    def explicit(self) -> bool:
+        """Whether any tightened constraint is given rather than computed."""
+        return any(v is not None for v in (self.state_set, self.input_set, self.rate_set, self.obstacles))
 
 
 @dataclass
@@ -373,12 +402,24 @@ class HorizonQP:
             U = LinearRows.from_set(s.input_set, m.nu)
             Rr = LinearRows.from_set(s.input_rate, m.nu)
             if s.kind == ROBUST:
-                Z = self.tightening[j].Z
-                xlo, xhi = X.tightened(Z)
+                tt = self.tightening[j]
+                Z = tt.Z
+                if tt.state_set is not None:
+                    X = LinearRows.from_set(tt.state_set, m.nx)
+                    xlo, xhi = X.lower, X.upper
+                else:
+                    xlo, xhi = X.tightened(Z)
                 _check_fit(X, xlo, xhi, "state", m.name, j)
-                ulo, uhi = U.tightened(error_input_set(Z, K) if isinstance(Z, Zonotope) else _MappedSet(Z, -K))
+                if tt.input_set is not None:
+                    U = LinearRows.from_set(tt.input_set, m.nu)
+                    ulo, uhi = U.lower, U.upper
+                else:
+                    ulo, uhi = U.tightened(error_input_set(Z, K) if isinstance(Z, Zonotope) else _MappedSet(Z, -K))
                 _check_fit(U, ulo, uhi, "input", m.name, j)
-                if Rr.count:
+                if tt.rate_set is not None:
+                    Rr = LinearRows.from_set(tt.rate_set, m.nu)
+                    rlo, rhi = Rr.lower, Rr.upper
+                elif Rr.count:
                     rate_set = (error_rate_set(Z, m.disturbance, m.Phi, K) if isinstance(Z, Zonotope)
                                 else _MappedSet(Z, -K @ (m.Phi - np.eye(m.nx))))
                     rlo, rhi = Rr.tightened(rate_set)
@@ -432,9 +473,16 @@ class HorizonQP:
                 steps = starts[j] + np.arange(k)
                 C = np.eye(m.nx)[idx]
                 if s.kind == ROBUST:
-                    Z = self.tightening[j].Z
+                    tt = self.tightening[j]
+                    Z = tt.Z
                     geom, gens, mset = o, None, None
-                    if self.robust_obstacles == "enlarge":
+                    given = (tt.obstacles or {}).get(o.name)
+                    if given is not None:
+                        if tuple(given.coordinates) != tuple(o.coordinates):
+                            raise ValidationError(f"tightening.obstacles[{o.name!r}] lives in {given.coordinates};"
+                                                  f" the obstacle in {o.coordinates}")
+                        geom = given
+                    elif self.robust_obstacles == "enlarge":
                         coords = None if self.enlargement_coordinates == "state" else idx
                         radius, _ = Z.max_norm(coords)
                         per_axis = Z.support(C)

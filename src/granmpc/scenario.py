@@ -25,7 +25,8 @@ from .sets import Box, Polytope
 __all__ = ["Scenario", "load_scenario", "scenario_path"]
 
 _TOP = {"scenario", "models", "projections", "obstacles", "methods", "tightening", "paper"}
-_SCENARIO = {"name", "description", "dt", "initial_state", "max_steps", "risk", "robot_radius", "target"}
+_SCENARIO = {"name", "description", "dt", "initial_state", "max_steps", "risk", "robot_radius", "target",
+             "target_radius"}
 _MODEL_COMMON = {"kind", "state_names", "input_names", "A", "B", "gain", "state_lower", "state_upper",
                  "input_lower", "input_upper", "input_rate_lower", "input_rate_upper", "Q", "R", "reference",
                  "terminal", "project_constraints_from"}
@@ -78,6 +79,7 @@ class Scenario:
     risk: float
     robot_radius: float
     target: np.ndarray
+    target_radius: float
     models: dict[str, LinearModel | GaussianModel]
     sets: dict[str, tuple[Box | Polytope | None, Box | Polytope | None, Box | None]]
     costs: dict[str, Cost]
@@ -268,7 +270,8 @@ def _build(raw: dict, src: str) -> Scenario:
             name=str(sc.get("name", Path(src).stem)), description=str(sc.get("description", "")), dt=dt,
             initial_state=np.array(get("initial_state"), dtype=float), max_steps=int(sc.get("max_steps", 100)),
             risk=float(get("risk")), robot_radius=float(sc.get("robot_radius", 0.0)),
-            target=np.array(sc.get("target", []), dtype=float), models=models, sets=sets, costs=costs,
+            target=np.array(sc.get("target", []), dtype=float),
+            target_radius=float(sc.get("target_radius", 0.5)), models=models, sets=sets, costs=costs,
             projections=projections, obstacles=obstacles, methods=methods, tightening=tightening, paper=paper,
             source=src, raw=raw)
         for name in methods:  # every method must build

@@ -1,0 +1,256 @@
+"""Figures of the paper's study (its Figures 2-6, whose files are missing from the paper) and animations.
+
+All figures are drawn from recorded runs (:class:`~granmpc.simulate.Run`), never from a live
+controller, so they can be rebuilt from the Parquet files of a campaign.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from .constraints import BoxObstacle
+from .paper import METHODS, study_tightening
+from .simulate import moving_obstacle
+
+__all__ = ["scenario_figure", "step_figure", "cost_figure", "solve_time_figure", "margin_sweep_figure",
+           "animate_run", "COLORS", "LABELS"]
+
+COLORS = {"granularity": "tab:orange", "single_rsmpc": "tab:purple", "single_rmpc": "tab:red"}
+LABELS = {"granularity": "granularity R+SMPC", "single_rsmpc": "single-model R+SMPC",
+          "single_rmpc": "single-model RMPC"}
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _landscape(ax, scenario, k: int | None = None, show_obstacle: bool = True):
+    """Road, static box (true and robot-radius enlarged), target; the obstacle at step ``k``."""
+    import matplotlib.patches as mp
+
+    model = scenario.models[scenario.methods[next(iter(scenario.methods))][0]["model"]]
+    X = scenario.sets[model.name][0]
+    iy = model.state_names.index("py")
+    r = scenario.robot_radius
+    lo, hi = X.lower[iy] - r, X.upper[iy] + r
+    ax.axhline(lo, color="k", lw=2)
+    ax.axhline(hi, color="k", lw=2)
+    for ob in scenario.obstacles:
+        if isinstance(ob, BoxObstacle):
+            core_lo, core_hi = ob.lower + r, ob.upper - r  # the scenario's box margin is the robot radius
+            if np.any(core_lo >= core_hi):
+                core_lo, core_hi = ob.lower, ob.upper
+            ax.add_patch(mp.Rectangle(core_lo, *(core_hi - core_lo), color="0.35", zorder=2))
+            ax.add_patch(mp.Rectangle(ob.lower, *(ob.upper - ob.lower), fill=False, ec="0.35", ls="-", lw=0.8))
+    if show_obstacle:
+        ob = moving_obstacle(scenario)
+        if ob is not None:
+            c = ob.centers([0 if k is None else k])[0]
+            ax.add_patch(mp.Circle(c, r, color="tab:blue", alpha=0.8, zorder=3))
+            ax.add_patch(mp.Ellipse(c, *(2 * ob.semi_axes), fill=False, ec="tab:blue", ls="--", lw=1.5, zorder=3))
+    ax.plot(*scenario.target, marker="x", color="tab:green", ms=10, mew=2.5, zorder=4)
+    ax.set_xlim(-1, 21)
+    ax.set_ylim(lo - 0.5, hi + 0.5)
+    ax.set_aspect("equal")
+    ax.set_xlabel("$p_x$ [m]")
+    ax.set_ylabel("$p_y$ [m]")
+
+
+def scenario_figure(scenario, path: str | Path) -> Path:
+    """The setup (paper Fig. 2): robot, moving obstacle and its velocity, box, road, target."""
+    import matplotlib.patches as mp
+
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(10, 3.2))
+    _landscape(ax, scenario, 0)
+    ax.add_patch(mp.Circle(scenario.initial_state[[0, 2]], scenario.robot_radius, color="tab:orange", zorder=3))
+    ob = moving_obstacle(scenario)
+    if ob is not None:
+        c = ob.center
+        ax.annotate("", c + 2.0 * ob.velocity / np.linalg.norm(ob.velocity), c,
+                    arrowprops={"arrowstyle": "->", "color": "tab:blue", "lw": 2})
+        ax.text(c[0], c[1] - 0.85, f"moving obstacle, $v_x$ = {ob.velocity[0]:g} m/s", ha="center", fontsize=8)
+    ax.text(scenario.initial_state[0], -0.85, "robot (start)", ha="center", fontsize=8)
+    ax.text(*(scenario.target + [0, 0.35]), "target", ha="center", fontsize=8, color="tab:green")
+    ax.text(13, 2.5, "static box", ha="center", va="center", color="w", fontsize=8, zorder=5)
+    ax.set_title("Simulation scenario (paper Section 4.1); dashed: safety ellipse a = b = 1")
+    fig.tight_layout()
+    fig.savefig(path, dpi=130)
+    plt.close(fig)
+    return Path(path)
+
+
+def _robust_geometry(scenario, tightening: str, margin):
+    """Robust ellipse semi-axes, robust box corners and tightened p_y bounds of a tightening mode."""
+    tt = study_tightening(scenario, tightening, None if np.isnan(margin) else margin)
+    ell = moving_obstacle(scenario)
+    box = next(o for o in scenario.obstacles if isinstance(o, BoxObstacle))
+    model = scenario.models["detailed"]
+    iy = model.state_names.index("py")
+    if tt is not None:
+        e = tt.obstacles[ell.name]
+        b = tt.obstacles[box.name]
+        return e.semi_axes, (b.lower, b.upper), (tt.state_set.lower[iy], tt.state_set.upper[iy])
+    from .invariant import minimal_rpi
+
+    Z = minimal_rpi(model.Phi, model.disturbance, float(scenario.tightening.get("epsilon", 1e-4))).Z
+    idx = model.state_index(ell.coordinates)
+    C = np.eye(model.nx)[idx]
+    h = Z.support(np.vstack([C, -C]))
+    X = scenario.sets["detailed"][0]
+    return (ell.semi_axes + Z.max_norm(idx)[0], (box.lower - h[2:], box.upper + h[:2]),
+            (X.lower[iy] + h[3], X.upper[iy] - h[1]))
+
+
+def step_figure(run, scenario, k: int, path: str | Path | None = None, ax=None, title: str | None = None):
+    """One step of a run (paper Figs. 3 and 4).
+
+    Past positions orange; planned robust trajectory (predicted from the measured state under the
+    tube feedback, d = 0) red circles; planned stochastic trajectory purple asterisks; robust
+    constraints at the current obstacle position dotted red; safety ellipse of the obstacle dashed blue.
+    """
+    import matplotlib.patches as mp
+
+    plt = _plt()
+    own = ax is None
+    if own:
+        fig, ax = plt.subplots(figsize=(10, 3.4))
+    k = int(min(k, run.steps - 1))
+    _landscape(ax, scenario, k)
+    axes, (blo, bhi), (ylo, yhi) = _robust_geometry(scenario, str(run.labels.get("tightening", "computed")),
+                                                   float(run.labels.get("ellipse_margin", np.nan)))
+    c = moving_obstacle(scenario).centers([k])[0]
+    ax.add_patch(mp.Ellipse(c, *(2 * np.asarray(axes)), fill=False, ec="tab:red", ls=":", lw=1.5, zorder=3))
+    ax.add_patch(mp.Rectangle(blo, *(np.asarray(bhi) - blo), fill=False, ec="tab:red", ls=":", lw=1.5, zorder=3))
+    for y in (ylo, yhi):
+        ax.axhline(y, color="tab:red", ls=":", lw=1.2)
+    p = run.positions()
+    ax.plot(p[: k + 1, 0], p[: k + 1, 1], "o-", color="tab:orange", ms=3, lw=1, zorder=4, label="past steps")
+    ax.add_patch(mp.Circle(p[k], scenario.robot_radius, fill=False, ec="tab:orange", lw=1.2, zorder=4))
+    if k < len(run.robust_predictions) and run.robust_predictions[k].size:
+        q = run.robust_predictions[k]
+        ax.plot(q[:, 0], q[:, 1], "o", mfc="none", color="tab:red", ms=5, zorder=5, label="planned robust")
+    if k < len(run.stochastic_plans) and run.stochastic_plans[k].size:
+        q = run.stochastic_plans[k]
+        ax.plot(q[:, 0], q[:, 1], "*", color="tab:purple", ms=6, zorder=5, label="planned stochastic")
+    ax.set_title(title or f"{LABELS.get(run.method, run.method)}, step k = {k} (run {run.labels.get('run', '')},"
+                 f" {run.status[k]})", fontsize=10)
+    ax.legend(loc="lower right", fontsize=7, ncol=3)
+    if own:
+        fig.tight_layout()
+        fig.savefig(path, dpi=130)
+        plt.close(fig)
+        return Path(path)
+    return ax
+
+
+def _per_step(runs, values, limit):
+    M = np.full((len(runs), limit), np.nan)
+    for i, v in enumerate(values):
+        n = min(limit, len(v))
+        M[i, :n] = v[:n]
+    return M
+
+
+def cost_figure(runs_by_method: dict, padded_costs: dict, path, limit: int) -> Path:
+    """Mean stage cost per step over the runs (paper Fig. 5)."""
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(7, 3.5))
+    for m in METHODS:
+        if not runs_by_method.get(m):
+            continue
+        M = _per_step(runs_by_method[m], padded_costs[m], limit)
+        ax.plot(np.arange(limit), np.nanmean(M, axis=0), color=COLORS[m], label=LABELS[m], lw=1.8)
+    ax.set_xlabel("step k")
+    ax.set_ylabel(r"mean $l(x_k, u_k)$")
+    ax.set_title(f"Cost comparison ({len(next(iter(runs_by_method.values())))} runs per method)")
+    ax.legend()
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=130)
+    plt.close(fig)
+    return Path(path)
+
+
+def solve_time_figure(runs_by_method: dict, path, limit: int) -> Path:
+    """Per-step solve time normalised by the mean of single-model R+SMPC; dashed means (paper Fig. 6)."""
+    plt = _plt()
+    base = np.mean(np.concatenate([r.solve_time for r in runs_by_method["single_rsmpc"]]))
+    fig, ax = plt.subplots(figsize=(7, 3.5))
+    for m in METHODS:
+        if not runs_by_method.get(m):
+            continue
+        M = _per_step(runs_by_method[m], [r.solve_time for r in runs_by_method[m]], limit)
+        active = np.isfinite(M).any(axis=0)  # steps some run reached (runs stop at the target)
+        mean_k = np.nansum(M[:, active], axis=0) / np.isfinite(M[:, active]).sum(axis=0)
+        ax.plot(np.arange(limit)[active], mean_k / base, color=COLORS[m], label=LABELS[m], lw=1.2)
+        mean = np.mean(np.concatenate([r.solve_time for r in runs_by_method[m]])) / base
+        ax.axhline(mean, color=COLORS[m], ls="--", lw=1.2)
+    ax.set_xlabel("step k")
+    ax.set_ylabel("solve time / mean of single-model R+SMPC")
+    ax.set_title(f"Computational effort (base: {base * 1e3:.2f} ms per step)")
+    ax.legend()
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=130)
+    plt.close(fig)
+    return Path(path)
+
+
+def margin_sweep_figure(table: list[dict], path, band: list[float], chosen: float | None, literal: float,
+                        computed: float) -> Path:
+    """Pass rate of each method against the robust ellipse margin."""
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(7, 3.8))
+    style = {"granularity": ("o", "-", 9), "single_rsmpc": ("s", "--", 6), "single_rmpc": ("^", ":", 6)}
+    for m in METHODS:
+        rows = [d for d in table if d["method"] == m]
+        mk, ls, ms = style[m]
+        ax.plot([d["margin"] for d in rows], [d["pass_rate"] for d in rows], marker=mk, ls=ls, ms=ms, mfc="none",
+                mew=1.5, color=COLORS[m], label=LABELS[m])
+    for b in band:
+        ax.axvspan(b - 0.02, b + 0.02, color="tab:green", alpha=0.2, lw=0)
+    ax.axvline(literal, color="k", ls="--", lw=1)
+    ax.text(literal, 1.04, "published 1.10", ha="right", fontsize=8)
+    ax.axvline(computed, color="0.4", ls=":", lw=1)
+    ax.text(computed, 1.04, "computed from D", ha="left", fontsize=8)
+    if chosen is not None:
+        ax.axvline(chosen, color="tab:green", lw=1.5)
+        ax.text(chosen, -0.12, f"default {chosen:g}", ha="center", fontsize=8, color="tab:green")
+    ax.set_ylim(-0.18, 1.1)
+    ax.set_xlabel("robust ellipse margin (semi-axis - 1) [m]")
+    ax.set_ylabel("share of runs passed")
+    runs = table[0]["runs"] if table else 0
+    ax.set_title(f"Margin sweep ({runs} runs per point; green: both R+SMPC pass, RMPC never)", fontsize=10)
+    ax.legend(fontsize=8, loc="center right")
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=130)
+    plt.close(fig)
+    return Path(path)
+
+
+def animate_run(run, scenario, path, fps: int = 10, every: int = 1) -> Path:
+    """GIF of one run: the robot, its plans and the obstacle, step by step."""
+    plt = _plt()
+    from matplotlib.animation import FuncAnimation, PillowWriter
+
+    fig, ax = plt.subplots(figsize=(8, 2.8))
+    frames = list(range(0, run.steps, every))
+
+    def draw(k):
+        ax.clear()
+        step_figure(run, scenario, k, ax=ax, title=f"{LABELS.get(run.method, run.method)}: t = {k * scenario.dt:.1f} s")
+
+    anim = FuncAnimation(fig, draw, frames=frames, interval=1000 / fps)
+    anim.save(path, writer=PillowWriter(fps=fps), dpi=70)
+    plt.close(fig)
+    return Path(path)
+
