@@ -37,7 +37,7 @@ METHODS = ("granularity", "single_rsmpc", "single_rmpc")
 
 #: Robust ellipse margin (semi-axis - 1) of ``--tightening paper``; chosen inside the band measured
 #: by ``granmpc reproduce``'s margin sweep (README, "Where the paper's numbers lead").
-DEFAULT_ELLIPSE_MARGIN = 0.6
+DEFAULT_ELLIPSE_MARGIN = 0.3
 
 
 def _paper_obstacles(scenario):

@@ -64,6 +64,13 @@ def outcome(run, scenario) -> dict:
     hit = sorted(name for name, v in viol.items() if name != "other state bounds" and np.any(v > 0))
     box = next((o for o in scenario.obstacles if isinstance(o, BoxObstacle)), None)
     left_of_box = bool(p[-1, 0] < box.lower[0]) if box is not None else False
+    # steps spent standing (speed < 0.1) in front of the box, behind the obstacle
+    names = run.state_names
+    speed = np.linalg.norm(run.states[:, [names.index("vx"), names.index("vy")]], axis=1) if {"vx", "vy"} <= set(
+        names) else np.zeros(len(p))
+    ob_xs = ob.centers(np.arange(len(p)))[:, 0] if ob is not None else np.full(len(p), np.inf)
+    waiting = int(np.sum((speed < 0.1) & (p[:, 0] < box.lower[0]) & (p[:, 0] > box.lower[0] - 2.0)
+                         & (p[:, 0] < ob_xs))) if box is not None else 0
     model = scenario.models[scenario.methods[run.method][0]["model"]] if run.method in scenario.methods else None
     cost = scenario.costs[model.name] if model is not None else None
     limit = int(scenario.max_steps)
@@ -77,6 +84,7 @@ def outcome(run, scenario) -> dict:
         "passed": bool(run.reached_target and overtook), "collision": bool(hit), "collision_with": hit,
         "other_state_violation": bool(np.any(viol["other state bounds"] > 0)),
         "stopped_before_box": bool(not overtook and left_of_box), "final_position": p[-1].tolist(),
+        "steps_waiting_before_box": waiting,
         "infeasible_steps": run.infeasible_steps, "fallback_steps": run.fallback_steps, "steps": T,
         "padded_cost": padded,
     }
@@ -96,6 +104,7 @@ def _method_summary(runs, outs) -> dict:
         "median_solve_time_s": float(np.median(times)) if times.size else float("nan"),
         "mean_stage_cost": float(np.nanmean(costs)) if costs.size else float("nan"),
         "stopped_before_box": int(sum(o["stopped_before_box"] for o in outs)),
+        "runs_waiting_before_box": int(sum(o["steps_waiting_before_box"] >= 5 for o in outs)),
         "reached_target": int(sum(o["reached_target"] for o in outs)),
         "runs_with_fallback": int(sum(o["fallback_steps"] > 0 for o in outs)),
         "collision_with": sorted({n for o in outs for n in o["collision_with"]}),
@@ -160,13 +169,19 @@ def band(table: list[dict], share: float = PASS_SHARE) -> list[float]:
 
 # ---------------------------------------------------------------------------------------------- study
 def study_specs(scenario, *, runs: int, tightening: str, ellipse_margin: float | None, sweep_runs: int,
-                side_runs: int, disturbance: str = "uniform", max_steps: int | None = None) -> dict:
-    """The campaign specs of every part of the study, by part name."""
+                side_runs: int, disturbance: str = "uniform", max_steps: int | None = None,
+                sweep_margins=None) -> dict:
+    """The campaign specs of every part of the study, by part name.
+
+    The sweep covers ``sweep_margins`` (default :data:`SWEEP_MARGINS`) plus the margin computed
+    from ``D`` and the published one.
+    """
     parts = {"main": campaign_specs(METHODS, runs, tightening=tightening,
                                     ellipse_margin=ellipse_margin if tightening == "paper" else None,
                                     disturbance=disturbance, max_steps=max_steps, group="main")}
     if sweep_runs:
-        margins = sorted({round(computed_margin(scenario), 4), *SWEEP_MARGINS, round(literal_margin(scenario), 4)})
+        grid = SWEEP_MARGINS if sweep_margins is None else tuple(float(m) for m in sweep_margins)
+        margins = sorted({round(computed_margin(scenario), 4), *grid, round(literal_margin(scenario), 4)})
         parts["sweep"] = [s for m in margins for s in campaign_specs(
             METHODS, sweep_runs, tightening="paper", ellipse_margin=m, disturbance=disturbance,
             max_steps=max_steps, group="sweep", base_seed=1000)]
@@ -182,7 +197,7 @@ def reproduce(out_dir: str | Path = "granmpc-paper", *, runs: int = 100, jobs: i
               tightening: str = "paper", ellipse_margin: float | None = None, sweep_runs: int = 10,
               side_runs: int = 10, disturbance: str = "uniform", max_steps: int | None = None,
               scenario: str = "robot_paper", progress: bool = True, figures: bool = True,
-              animations: bool = True, log=print) -> dict:
+              animations: bool = True, sweep_margins=None, log=print) -> dict:
     """Run (or resume) the whole study and write ``summary.json``, ``report.md`` and ``figures/``.
 
     Returns the summary dictionary.  Finished runs are never recomputed: rerunning the same call
@@ -213,7 +228,8 @@ def reproduce(out_dir: str | Path = "granmpc-paper", *, runs: int = 100, jobs: i
             raise ValidationError(f"{out}: holds a study with {k} = {a!r}, not {b!r}; use another --out")
     cfg_file.write_text(json.dumps(config, indent=2))
     parts = study_specs(scen, runs=runs, tightening=tightening, ellipse_margin=ellipse_margin,
-                        sweep_runs=sweep_runs, side_runs=side_runs, disturbance=disturbance, max_steps=max_steps)
+                        sweep_runs=sweep_runs, side_runs=side_runs, disturbance=disturbance, max_steps=max_steps,
+                        sweep_margins=sweep_margins)
     t0 = time.perf_counter()
     failed = {}
     for part, specs in parts.items():

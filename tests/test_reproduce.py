@@ -1,0 +1,248 @@
+"""Closed-loop simulation, campaigns (atomic files, resume), summary from Parquet, figures, reproduce CLI."""
+
+import json
+import struct
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from granmpc.campaign import campaign_specs, load_runs, run_campaign
+from granmpc.cli import main
+from granmpc.paper import DEFAULT_ELLIPSE_MARGIN, literal_margin, study_controller, study_tightening
+from granmpc.reproduce import outcome, reproduce, summarize
+from granmpc.simulate import Run, simulate, true_violations
+
+METHODS = ("granularity", "single_rsmpc", "single_rmpc")
+
+
+@pytest.fixture(scope="module")
+def short_run(robot):
+    ctrl = study_controller(robot, "granularity", "paper")
+    return simulate(robot, ctrl, method="granularity", seed=3, max_steps=12, labels={"tightening": "paper",
+                                                                                   "ellipse_margin": 0.3})
+
+
+def test_simulate_follows_the_real_system(robot, short_run):
+    r = short_run
+    det = robot.models["detailed"]
+    assert r.steps == 12 and r.states.shape == (13, 4) and r.inputs.shape == (12, 2)
+    # x_{k+1} = A x_k + B u_k + d_k exactly, d_k in D (velocities only)
+    pred = r.states[:-1] @ det.A.T + r.inputs @ det.B.T + r.disturbances
+    np.testing.assert_allclose(r.states[1:], pred, atol=1e-12)
+    assert np.all(np.abs(r.disturbances[:, [1, 3]]) <= 0.1) and np.all(r.disturbances[:, [0, 2]] == 0)
+    # stage cost of the paper's comparison, l = ||x - (19,0,0,0)||_Q + ||u||_R
+    Q, R = np.diag([1, 0.1, 1, 0.1]), np.diag([0.1, 0.1])
+    e = r.states[:-1] - [19, 0, 0, 0]
+    np.testing.assert_allclose(r.stage_cost, np.einsum("ki,ij,kj->k", e, Q, e)
+                               + np.einsum("ki,ij,kj->k", r.inputs, R, r.inputs), rtol=1e-12)
+    # tube: the real state stays in x_nom + Z at every step (Z from D)
+    Z = study_tightening(robot, "paper").Z
+    err = r.states[:-1] - r.nominal
+    assert np.all(Z.to_polytope().H @ err.T <= Z.to_polytope().h[:, None] + 1e-6)
+    assert len(r.robust_plans) == 12 and r.robust_plans[0].shape == (8, 2)
+    assert r.stochastic_plans[0].shape == (14, 2)
+    # the robust prediction starts at the measured position and ends on the nominal plan (Phi stable)
+    np.testing.assert_allclose(r.robust_predictions[5][0], r.positions()[5], atol=1e-12)
+
+
+def test_seeded_runs_are_reproducible(robot, short_run):
+    again = simulate(robot, study_controller(robot, "granularity", "paper"), method="granularity", seed=3,
+                     max_steps=12)
+    np.testing.assert_array_equal(again.disturbances, short_run.disturbances)
+    np.testing.assert_allclose(again.states, short_run.states, atol=1e-9)
+    other = simulate(robot, study_controller(robot, "granularity", "paper"), seed=4, max_steps=3)
+    assert not np.allclose(other.disturbances, short_run.disturbances[:3])
+
+
+def test_parquet_round_trip(tmp_path, short_run):
+    f = tmp_path / "r.parquet"
+    short_run.to_frame().to_parquet(f, index=False)
+    back = Run.from_frame(pd.read_parquet(f))
+    for name in ("states", "inputs", "disturbances", "nominal", "stage_cost", "solve_time", "residual"):
+        np.testing.assert_array_equal(getattr(back, name), getattr(short_run, name))
+    assert list(back.status) == list(short_run.status) and back.seed == 3 and back.method == "granularity"
+    for a, b in zip(back.stochastic_plans, short_run.stochastic_plans):
+        np.testing.assert_array_equal(a, b)
+    assert back.labels["ellipse_margin"] == 0.3
+
+
+def test_worst_case_disturbance_is_a_vertex_towards_the_obstacle(robot):
+    ctrl = study_controller(robot, "granularity", "paper")
+    r = simulate(robot, ctrl, seed=0, disturbance="worst-case", max_steps=6)
+    assert np.all(np.abs(r.disturbances[:, [1, 3]]) == 0.1)
+    # at the start the nearest true constraint is the road's lower bound p_y >= -0.5: push down
+    assert np.all(r.disturbances[:2, 3] == -0.1)
+    with pytest.raises(ValueError, match="disturbance must be one of"):
+        simulate(robot, ctrl, disturbance="gaussian", max_steps=2)
+
+
+def test_true_violations_of_known_points(robot):
+    X = np.zeros((4, 4))
+    X[0, [0, 2]] = [6.0, 0.5]   # inside the unit safety circle of the obstacle at k = 0
+    X[1, [0, 2]] = [12.0, 1.6]  # inside the box enlarged by the robot radius (11-0.5 .. 15+0.5, 1.5 ..)
+    X[2, [0, 2]] = [0.0, 2.7]   # above the road bound 2.5
+    X[3, [0, 1, 2]] = [0.0, 3.5, 0.0]  # too fast, but not a collision
+    v = true_violations(X, robot)
+    assert v["moving obstacle"][0] == pytest.approx(1 - 0.25) and v["moving obstacle"][1:].max() == 0
+    assert v["static box"][1] == pytest.approx(0.1) and v["static box"][[0, 2, 3]].max() == 0
+    assert v["position bounds"][2] == pytest.approx(0.2) and v["other state bounds"][3] == pytest.approx(0.5)
+
+
+def test_steady_state_fallback_brakes_at_the_last_planned_position(robot):
+    ctrl = robot.controller("granularity")
+    xs, us = ctrl._rest_point(np.array([4.0, 2.0, 1.0, -1.0]))
+    np.testing.assert_allclose(xs, [4.0, 0.0, 1.0, 0.0], atol=1e-12)
+    np.testing.assert_allclose(us, [0.0, 0.0], atol=1e-12)
+
+
+def test_paper_tightening_uses_published_values(robot):
+    tt = study_tightening(robot, "paper-literal")
+    np.testing.assert_allclose(tt.state_set.upper[[1, 2, 3]], [2.26, 2.22, 2.26])
+    np.testing.assert_allclose(tt.input_set.upper, [1.73, 1.73])
+    np.testing.assert_allclose(tt.obstacles["moving obstacle"].semi_axes, [2.10, 2.10])
+    np.testing.assert_allclose(tt.obstacles["static box"].lower, [10.2, 1.2])
+    assert literal_margin(robot) == pytest.approx(1.10)
+    paper = study_tightening(robot, "paper")
+    np.testing.assert_allclose(paper.obstacles["moving obstacle"].semi_axes, 1 + DEFAULT_ELLIPSE_MARGIN)
+    assert study_tightening(robot, "computed") is None
+    with pytest.raises(ValueError, match="tightening must be one of"):
+        study_tightening(robot, "exact")
+    # the controller's robust rows are the published ones, not X - Z
+    ctrl = study_controller(robot, "single_rmpc", "paper-literal")
+    rows, X, lo, hi = ctrl.qp.state_rows[0]
+    np.testing.assert_allclose(hi[0], [2.26, 2.22, 2.26])
+
+
+def test_published_ellipse_blocks_and_default_margin_separates_the_methods(robot):
+    """Issue 3, item 6, on one seed: literal 2.10 -> no R+SMPC pass; default margin -> both pass, RMPC not."""
+    res = {}
+    for mode in ("paper-literal", "paper"):
+        for m in METHODS:
+            run = simulate(robot, study_controller(robot, m, mode), method=m, seed=0)
+            res[mode, m] = outcome(run, robot)
+    assert not res["paper-literal", "granularity"]["passed"]
+    assert not res["paper-literal", "single_rsmpc"]["passed"]
+    assert res["paper", "granularity"]["passed"] and res["paper", "single_rsmpc"]["passed"]
+    assert not res["paper", "single_rmpc"]["passed"]
+    assert not any(o["collision"] for o in res.values())
+
+
+def _campaign(tmp, specs):
+    return run_campaign(specs, tmp, "robot_paper", jobs=1, progress=False)
+
+
+def test_resume_completes_only_missing_runs_and_equals_uninterrupted(tmp_path):
+    specs = campaign_specs(METHODS, 2, tightening="paper", max_steps=6)
+    full = tmp_path / "full"
+    _campaign(full, specs)
+    part = tmp_path / "part"
+    first = _campaign(part, specs[:4])  # "interrupted" after 4 of 6 runs
+    assert len(first.done) == 4
+    (part / "runs" / ".stale.999.tmp").write_text("half-written")  # left by a killed worker
+    again = _campaign(part, specs)
+    assert [s.key for s in again.done] == [s.key for s in specs[4:]]
+    assert [s.key for s in again.skipped] == [s.key for s in specs[:4]]
+    assert not list((part / "runs").glob(".*.tmp"))
+    a, b = load_runs(full, specs), load_runs(part, specs)
+    for x, y in zip(a, b):
+        np.testing.assert_array_equal(x.states, y.states)
+        np.testing.assert_array_equal(x.inputs, y.inputs)
+        assert list(x.status) == list(y.status)
+    third = _campaign(part, specs)
+    assert not third.done and len(third.skipped) == 6
+
+
+def test_parallel_campaign_equals_serial(tmp_path):
+    specs = campaign_specs(("granularity", "single_rmpc"), 2, max_steps=5)
+    _campaign(tmp_path / "serial", specs)
+    run_campaign(specs, tmp_path / "parallel", "robot_paper", jobs=2, progress=False)
+    for x, y in zip(load_runs(tmp_path / "serial", specs), load_runs(tmp_path / "parallel", specs)):
+        np.testing.assert_array_equal(x.states, y.states)
+
+
+def test_failed_run_is_reported_and_others_saved(tmp_path):
+    specs = campaign_specs(("granularity",), 1, max_steps=3) + campaign_specs(("no_such_method",), 1, max_steps=3)
+    res = _campaign(tmp_path, specs)
+    assert len(res.done) == 1 and len(res.failed) == 1
+    key = next(iter(res.failed))
+    assert "no_such_method" in key and "unknown method" in res.failed[key]
+    assert (tmp_path / "failed" / f"{key}.txt").exists()
+
+
+@pytest.fixture(scope="module")
+def small_study(tmp_path_factory):
+    out = tmp_path_factory.mktemp("study")
+    summary = reproduce(out, runs=2, jobs=2, sweep_runs=1, side_runs=1, max_steps=24, sweep_margins=(0.3,),
+                        progress=False, log=lambda *a: None)
+    return out, summary
+
+
+def test_summary_is_recomputed_from_the_parquet_files(small_study):
+    out, summary = small_study
+    assert json.loads((out / "summary.json").read_text()) == json.loads(json.dumps(summary))
+    assert set(summary["methods"]) == set(METHODS) and summary["runs"] == 2
+    # independent recomputation from the raw files with pandas only
+    frames = [pd.read_parquet(f) for f in sorted((out / "main" / "runs").glob("*.parquet"))]
+    assert len(frames) == 6
+    df = pd.concat(frames)
+    steps = df[df["status"] != "end"]
+    for m in METHODS:
+        t = steps.loc[steps["method"] == m, "solve_time_s"]
+        assert summary["methods"][m]["mean_solve_time_s"] == pytest.approx(t.mean(), rel=1e-12)
+        assert summary["methods"][m]["median_solve_time_s"] == pytest.approx(t.median(), rel=1e-12)
+        fb = steps.loc[steps["method"] == m, "status"].isin(["fallback", "fallback_exhausted", "no_plan"]).sum()
+        assert summary["methods"][m]["fallback_steps"] == fb
+    g = steps.loc[steps["method"] == "granularity", "solve_time_s"].mean()
+    s = steps.loc[steps["method"] == "single_rsmpc", "solve_time_s"].mean()
+    assert summary["solve_time_ratio"] == pytest.approx(g / s, rel=1e-12)
+    report = (out / "report.md").read_text()
+    assert "| claim | paper | measured | holds | explanation |" in report and "73 %" in report
+
+
+def _png_size(path):
+    head = path.read_bytes()[:24]
+    assert head[:8] == b"\x89PNG\r\n\x1a\n", path
+    return struct.unpack(">II", head[16:24])
+
+
+def test_figures_are_built_from_a_small_run(small_study):
+    out, _ = small_study
+    names = ["scenario", "granularity_k08", "granularity_k16", "granularity_k23", "single_rmpc_k08", "cost",
+             "solve_time", "margin_sweep"]
+    for n in names:
+        w, h = _png_size(out / "figures" / f"{n}.png")
+        assert w > 500 and h > 200
+        assert (out / "figures" / f"{n}.png").stat().st_size > 10_000
+    for m in METHODS:
+        gif = (out / "figures" / f"{m}.gif").read_bytes()
+        assert gif[:6] in (b"GIF89a", b"GIF87a") and len(gif) > 10_000
+
+
+def test_rerun_of_a_finished_study_reuses_every_run(small_study):
+    out, summary = small_study
+    msgs = []
+    again = reproduce(out, runs=2, jobs=1, sweep_runs=1, side_runs=1, max_steps=24, sweep_margins=(0.3,),
+                      progress=False, figures=False, log=msgs.append)
+    assert all(" 0 runs done" in m for m in msgs if "runs done" in m)
+    assert again["methods"] == summary["methods"]
+
+
+def test_summarize_counts_passed_runs(robot, short_run):
+    s = summarize([short_run], robot, "paper")
+    assert s["methods"]["granularity"]["runs"] == 1 and s["methods"]["granularity"]["passed"] == 0
+    assert s["methods"]["single_rmpc"]["runs"] == 0
+
+
+def test_reproduce_cli_errors_are_one_line(tmp_path, capsys):
+    for argv, needle in ((["--runs", "0"], "--runs must be at least 1"),
+                         (["--tightening", "exact"], "--tightening must be one of"),
+                         (["--disturbance", "gauss"], "--disturbance must be one of"),
+                         (["--jobs", "0"], "--jobs must be at least 1")):
+        assert main(["reproduce", "--out", str(tmp_path / "x"), *argv]) == 2
+        err = capsys.readouterr().err.strip()
+        assert err.startswith("granmpc: error:") and needle in err and "\n" not in err
+    (tmp_path / "y").mkdir()
+    (tmp_path / "y" / "config.json").write_text(json.dumps({"scenario": "robot_paper", "tightening": "computed"}))
+    assert main(["reproduce", "--out", str(tmp_path / "y"), "--runs", "1"]) == 2
+    assert "holds a study with tightening = 'computed'" in capsys.readouterr().err
