@@ -246,3 +246,15 @@ def test_reproduce_cli_errors_are_one_line(tmp_path, capsys):
     (tmp_path / "y" / "config.json").write_text(json.dumps({"scenario": "robot_paper", "tightening": "computed"}))
     assert main(["reproduce", "--out", str(tmp_path / "y"), "--runs", "1"]) == 2
     assert "holds a study with tightening = 'computed'" in capsys.readouterr().err
+
+
+def test_cold_start_above_separates_local_optima_from_infeasibility(robot):
+    """RMPC's failure at the default margin is the solver's local optimum; the literal 2.10 blocks for real."""
+    rmpc = simulate(robot, study_controller(robot, "single_rmpc", "paper", cold_start="above"), method="single_rmpc",
+                    seed=0)
+    assert outcome(rmpc, robot)["passed"]
+    lit = simulate(robot, study_controller(robot, "granularity", "paper-literal", cold_start="above"),
+                   method="granularity", seed=0)
+    assert not outcome(lit, robot)["passed"] and lit.infeasible_steps > 0
+    with pytest.raises(ValueError, match="cold_start must be one of"):
+        study_controller(robot, "granularity", cold_start="below")

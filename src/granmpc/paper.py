@@ -29,10 +29,13 @@ from .errors import ValidationError
 from .qp import RobustTightening
 from .sets import Box
 
-__all__ = ["TIGHTENING_MODES", "DEFAULT_ELLIPSE_MARGIN", "METHODS", "study_tightening", "study_controller",
-           "literal_margin", "computed_margin"]
+__all__ = ["TIGHTENING_MODES", "DEFAULT_ELLIPSE_MARGIN", "METHODS", "COLD_STARTS", "study_tightening",
+           "study_controller", "literal_margin", "computed_margin", "above_guess"]
 
 TIGHTENING_MODES = ("paper", "paper-literal", "computed")
+#: cold-start linearisation of the sequential-convex solver at step 0: ``hold`` (the controller's
+#: default: every predicted position at the current one) or ``above`` (:func:`above_guess`)
+COLD_STARTS = ("hold", "above")
 METHODS = ("granularity", "single_rsmpc", "single_rmpc")
 
 #: Robust ellipse margin (semi-axis - 1) of ``--tightening paper``; chosen inside the band measured
@@ -114,13 +117,29 @@ def study_tightening(scenario, mode: str = "paper", ellipse_margin: float | None
                             input_set=Box(np.full(m.nu, -umax), np.full(m.nu, umax)), obstacles=obstacles)
 
 
+def above_guess(height: float = 2.0, length: float = 10.0):
+    """Cold-start guess that passes above the obstacle: ``p_y`` ramps to ``height`` over the first
+    quarter of the horizon while ``p_x`` advances ``length`` metres (a path over the top)."""
+
+    def guess(k, x0, N):
+        t = np.arange(N + 1) / N
+        return {("px", "py"): np.column_stack([x0[0] + t * length, np.minimum(height, 4 * height * t)])}
+
+    return guess
+
+
 def study_controller(scenario, method: str, mode: str = "paper", ellipse_margin: float | None = None,
-                     tightening: RobustTightening | None = None, **options):
+                     tightening: RobustTightening | None = None, cold_start: str = "hold", **options):
     """Controller of one of the paper's methods under a tightening mode.
 
     ``tightening`` may pass a pre-computed :func:`study_tightening` (shared between controllers).
-    Every robust segment of the method uses it.
+    Every robust segment of the method uses it.  ``cold_start="above"`` starts the
+    sequential-convex iterations of the first step from :func:`above_guess`.
     """
+    if cold_start not in COLD_STARTS:
+        raise ValidationError(f"cold_start must be one of {COLD_STARTS}; got {cold_start!r}")
+    if cold_start == "above":
+        options.setdefault("initial_guess", above_guess())
     tt = tightening if tightening is not None else study_tightening(scenario, mode, ellipse_margin)
     if tt is None:
         return scenario.controller(method, **options)

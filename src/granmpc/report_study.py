@@ -69,12 +69,31 @@ def claims(summary: dict, scen, extra: dict) -> list[tuple[str, str, str, str, s
     sim = summary.get("similarity", {})
     rows = []
 
+    above = extra.get("cold-start-above", {})
+    ab_main = above.get(summary["tightening"], {}).get("methods") if above else None
+    ab_lit = above.get("paper-literal", {}).get("methods") if above else None
+
+    def fallback_text(m):
+        st = ", ".join(f"{v} {k}" for k, v in sorted(m.get("fallback_qp_status", {}).items()))
+        return f"{m['fallback_steps']} fallback steps in {m['runs_with_fallback']} runs (last QP status: {st})"
+
     def passing(name, m):
         ok = m["passed"] == m["runs"] and m["fallback_steps"] == 0 and m["collisions"] == 0
-        why = "" if ok else (
-            f"{m['runs'] - m['passed']} runs did not pass; {m['runs_with_fallback']} runs had steps without a"
-            " feasible plan (fallback applied). Without a terminal set the short robust segment has no recursive"
-            " feasibility (paper Section 3.5); see the margin sweep for where this happens.")
+        why = ""
+        if not ok:
+            parts = []
+            if m["passed"] < m["runs"]:
+                parts.append(f"{m['runs'] - m['passed']} runs did not pass.")
+            if m["fallback_steps"]:
+                parts.append(fallback_text(m) + ".")
+                if m["infeasible_steps"] == 0:
+                    parts.append("No QP was infeasible: OSQP stopped at its iteration limit, a solver effect;"
+                                 " the controller applied its fallback (the shifted tail of the last plan) and"
+                                 " recovered at the next step.")
+                else:
+                    parts.append("Infeasible QPs: without a terminal set the short robust segment is not"
+                                 " recursively feasible (paper Section 3.5); see the margin sweep.")
+            why = " ".join(parts)
         rows.append((f"{name} passes the moving obstacle in all runs without feasibility issues",
                      "100 of 100", f"{m['passed']} of {m['runs']} passed; {m['fallback_steps']} fallback steps,"
                      f" {m['infeasible_steps']} infeasible QPs, {m['collisions']} collisions", _yes(ok), why))
@@ -91,18 +110,25 @@ def claims(summary: dict, scen, extra: dict) -> list[tuple[str, str, str, str, s
                  _yes(ok), "" if ok else "The two stochastic segments differ in their dynamics and noise model;"
                  " see the cost figure."))
     ok = r["passed"] == 0
+    why = "" if ok else "With this tightening the robust ellipse is small enough for RMPC to overtake; see the sweep."
+    if ab_main is not None:
+        a = ab_main["single_rmpc"]
+        why += (f" Started from a path above the obstacle (cold start `above`) RMPC passes in {a['passed']} of"
+                f" {a['runs']} runs" + (": robust constraints over the whole horizon do allow passing here; with the"
+                                        " default cold start the first plan stays behind the obstacle and the"
+                                        " sequential-convex iterations keep that local optimum."
+                                        if a["passed"] else "."))
     rows.append(("Single-model RMPC never passes the moving obstacle", "0 of 100",
-                 f"{r['passed']} of {r['runs']} passed", _yes(ok),
-                 "" if ok else "With this tightening the robust ellipse is small enough for RMPC to overtake;"
-                 " see the margin sweep."))
+                 f"{r['passed']} of {r['runs']} passed", _yes(ok), why.strip()))
     ok = r["stopped_before_box"] == r["runs"]
+    fp = r.get("mean_final_position") or [float("nan")] * 2
     rows.append(("Single-model RMPC stops in front of the static box", "yes (Fig. 4)",
                  f"{r['stopped_before_box']} of {r['runs']} runs ended behind the obstacle and left of the box;"
-                 f" {r['reached_target']} reached the target", _yes(ok),
-                 "" if ok else "RMPC waits in front of the box while the obstacle passes, then follows it through"
-                 " the gap below the box (the paper does not say what happens after k = 8); the metric counts"
-                 " where the run ended."))
-    ok = r["mean_stage_cost"] > g["mean_stage_cost"]
+                 f" {r.get('runs_waiting_before_box', 0)} stood >= 1 s in front of it; mean final position"
+                 f" ({fp[0]:.1f}, {fp[1]:.2f})", _yes(ok),
+                 "" if ok else "RMPC does not pass, but it does not stop either: it follows the obstacle at a"
+                 " distance through the gap below the box (the mean final position is behind the obstacle, right of"
+                 " the box's left edge). The paper's text shows only step k = 8."))
     rows.append(("RMPC's cost stays higher than granularity R+SMPC's", "yes (Fig. 5)",
                  f"mean stage cost {r['mean_stage_cost']:.2f} vs {g['mean_stage_cost']:.2f}", _yes(ok), ""))
     T = summary["solve_time_ratio"]
@@ -148,13 +174,18 @@ def claims(summary: dict, scen, extra: dict) -> list[tuple[str, str, str, str, s
     lit = extra.get("paper-literal")
     if lit is not None:
         L = lit["methods"]
+        why = ("The robust ellipse of 2.10 leaves no way past the obstacle in time (README, issue 3 item 6): the"
+               f" R+SMPC plans commit to passing and then lose feasibility in front of the box"
+               f" ({L['granularity']['infeasible_steps']} infeasible QPs for granularity).")
+        if ab_lit is not None:
+            why += (" Started from a path above the obstacle, "
+                    + ", ".join(f"{m} passes {ab_lit[m]['passed']} of {ab_lit[m]['runs']}" for m in METHODS)
+                    + ": not a local optimum of the solver.")
         rows.append(("With every published value as printed (--tightening paper-literal) the R+SMPC methods pass",
                      "100 of 100", f"granularity {L['granularity']['passed']} of {L['granularity']['runs']},"
                      f" single R+SMPC {L['single_rsmpc']['passed']} of {L['single_rsmpc']['runs']},"
                      f" RMPC {L['single_rmpc']['passed']} of {L['single_rmpc']['runs']}",
-                     _yes(L["granularity"]["passed"] == L["granularity"]["runs"]),
-                     "The robust ellipse of 2.10 leaves no way past the obstacle in time (README, item 6 of issue 3);"
-                     " the R+SMPC plans commit to passing and then lose feasibility in front of the box."))
+                     _yes(L["granularity"]["passed"] == L["granularity"]["runs"]), why))
     return rows
 
 
@@ -191,9 +222,11 @@ def write_report(out: Path, scen, runs_by: dict, summary: dict, extra: dict, fig
              f"{1e3 * M[m]['median_solve_time_s']:.2f}", f"{M[m]['mean_stage_cost']:.2f}"] for m in METHODS]
     lines += ["## Summary (`summary.json`)", "", _table(head, rows), "",
               f"Solve-time ratio granularity / single-model R+SMPC (means): {summary['solve_time_ratio']:.3f}", ""]
-    others = summary.get("other_tightening_modes", {})
+    others = dict(summary.get("other_tightening_modes", {}))
+    for mode, S in extra.get("cold-start-above", {}).items():
+        others[f"{mode}, cold start above"] = S
     if others:
-        lines += ["## Other tightening modes", ""]
+        lines += ["## Other tightening modes and the cold start above the obstacle", ""]
         rows = []
         for mode, S in others.items():
             for m in METHODS:

@@ -6,7 +6,10 @@ Parts, each a campaign of :mod:`granmpc.campaign` in its own folder ``DIR/<part>
 * ``sweep``: the robust ellipse margin swept over a grid (``sweep_runs`` runs per margin and
   method, paper values otherwise), to find the band of margins in which both R+SMPC methods pass
   and single-model RMPC does not (issue 3, item 6); its largest margin is the published one;
-* ``literal`` and ``computed``: the other two tightening modes with ``side_runs`` runs each.
+* ``paper-literal`` and ``computed``: the other two tightening modes with ``side_runs`` runs each;
+* ``cold-start-above``: the main tightening and the literal one with the sequential-convex
+  solver's first step started from a path above the obstacle (``side_runs`` runs each), which
+  separates local optima of the solver from what the constraints allow.
 
 Everything in ``summary.json`` and ``report.md`` is computed from the Parquet files of the runs
 (:func:`summarize`), never from constants, so an interrupted or resumed study reports the same.
@@ -23,6 +26,7 @@ import numpy as np
 
 from .campaign import campaign_specs, load_runs, run_campaign
 from .constraints import BoxObstacle
+from .controller import Status
 from .errors import ValidationError
 from .paper import (
     DEFAULT_ELLIPSE_MARGIN,
@@ -108,6 +112,11 @@ def _method_summary(runs, outs) -> dict:
         "reached_target": int(sum(o["reached_target"] for o in outs)),
         "runs_with_fallback": int(sum(o["fallback_steps"] > 0 for o in outs)),
         "collision_with": sorted({n for o in outs for n in o["collision_with"]}),
+        "fallback_qp_status": {str(k): int(v) for k, v in zip(*np.unique(
+            np.concatenate([r.qp_status[np.isin(r.status, Status.FAILED)] for r in runs] or [np.zeros(0, str)]),
+            return_counts=True))},
+        "mean_final_position": (np.mean([o["final_position"] for o in outs], axis=0).round(3).tolist()
+                                if outs else None),
         "p95_solve_time_s": float(np.percentile(times, 95)) if times.size else float("nan"),
         "steps": int(times.size),
     }
@@ -190,6 +199,13 @@ def study_specs(scenario, *, runs: int, tightening: str, ellipse_margin: float |
             if mode != tightening:
                 parts[mode] = campaign_specs(METHODS, side_runs, tightening=mode, disturbance=disturbance,
                                              max_steps=max_steps, group=mode)
+        above = []
+        for mode in dict.fromkeys((tightening, "paper-literal")):
+            above += campaign_specs(METHODS, side_runs, tightening=mode,
+                                    ellipse_margin=ellipse_margin if mode == "paper" else None,
+                                    disturbance=disturbance, max_steps=max_steps, group="cold-start-above",
+                                    cold_start="above")
+        parts["cold-start-above"] = above
     return parts
 
 
@@ -254,6 +270,11 @@ def reproduce(out_dir: str | Path = "granmpc-paper", *, runs: int = 100, jobs: i
     for mode in TIGHTENING_MODES:
         if mode in runs_by:
             extra[mode] = summarize(runs_by[mode], scen, mode)
+    if "cold-start-above" in runs_by:
+        extra["cold-start-above"] = {mode: summarize([r for r in runs_by["cold-start-above"]
+                                                      if r.labels["tightening"] == mode], scen, mode)
+                                     for mode in dict.fromkeys((tightening, "paper-literal"))}
+        summary["cold_start_above"] = extra["cold-start-above"]
     summary["other_tightening_modes"] = {m: extra[m] for m in TIGHTENING_MODES if m in extra}
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     from .report_study import write_report
