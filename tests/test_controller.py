@@ -78,7 +78,24 @@ def test_no_plan_first_step_failure(robot):
     ctrl = robot.controller("single_rmpc")
     u, info = ctrl.step(np.array([0.0, 0.0, 5.0, 0.0]), 0)
     assert info.status == Status.NO_PLAN
-    np.testing.assert_array_equal(u, 0.0)
+    np.testing.assert_allclose(u, 0.0, atol=1e-12)  # at rest: the brake input is zero
+    # moving: brake towards the steady state at the current position, u = -K (0, vx, 0, vy)
+    x = np.array([1.0, 2.0, 5.0, -1.0])
+    u, info = ctrl.step(x, 1)
+    assert info.status == Status.NO_PLAN and "brake" in info.message
+    np.testing.assert_allclose(u, -robot.models["detailed"].gain @ np.array([0.0, 2.0, 0.0, -1.0]), atol=1e-9)
+
+
+def test_infeasible_linearisation_is_retried_from_the_cold_start(robot):
+    """A guess through the obstacle's robust ellipse gives an infeasible QP; the retry from "hold" solves it."""
+    from granmpc.paper import study_controller
+
+    def bad_guess(k, x0, N):  # every predicted position deep in the box's robust region
+        return {("px", "py"): np.tile([13.0, 2.9], (N + 1, 1))}
+
+    ctrl = study_controller(robot, "single_rmpc", "paper-literal", initial_guess=bad_guess)
+    u, info = ctrl.step(robot.initial_state, 0)
+    assert info.feasible and "re-linearised" in info.message
 
 
 def test_disturbance_too_large(robot):

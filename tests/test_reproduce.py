@@ -258,3 +258,15 @@ def test_cold_start_above_separates_local_optima_from_infeasibility(robot):
     assert not outcome(lit, robot)["passed"] and lit.infeasible_steps > 0
     with pytest.raises(ValueError, match="cold_start must be one of"):
         study_controller(robot, "granularity", cold_start="below")
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_tube_holds_under_the_worst_case_adversary(robot, method):
+    """Vertex disturbances towards the nearest constraint: x - x_nom stays in Z, no true constraint is hit."""
+    run = simulate(robot, study_controller(robot, method, "paper"), method=method, seed=0, disturbance="worst-case",
+                   max_steps=40)
+    Zp = study_tightening(robot, "paper").Z.to_polytope()
+    ok = np.isin(run.status, ("optimal", "max_iterations", "stalled"))
+    err = (run.states[:-1] - run.nominal)[ok]
+    assert ok.sum() >= 35 and np.all(Zp.H @ err.T <= Zp.h[:, None] + 1e-6)
+    assert not outcome(run, robot)["collision"]

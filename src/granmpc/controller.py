@@ -37,7 +37,7 @@ class Status:
     STALLED = "stalled"  #: a later iteration failed; the previous (feasible) iterate is used
     FALLBACK = "fallback"  #: QP failed; shifted tail of the last feasible plan applied
     FALLBACK_EXHAUSTED = "fallback_exhausted"  #: QP failed and the last plan's robust part is used up
-    NO_PLAN = "no_plan"  #: QP failed before any plan existed; zero input applied
+    NO_PLAN = "no_plan"  #: QP failed before any plan existed; feedback to the nearest steady state (brake)
 
     FEASIBLE = (OPTIMAL, MAX_ITERATIONS, STALLED)
     FAILED = (FALLBACK, FALLBACK_EXHAUSTED, NO_PLAN)
@@ -191,8 +191,8 @@ class Controller:
     def _shifted_points(self, shift: int) -> list[np.ndarray]:
         return [self._x[cols] for cols in self._shift_columns(shift)]
 
-    def _cold_points(self, x0: np.ndarray, k: int) -> list[np.ndarray]:
-        guess = self.initial_guess(k, x0, self.horizon.length) if self.initial_guess else None
+    def _cold_points(self, x0: np.ndarray, k: int, use_guess: bool = True) -> list[np.ndarray]:
+        guess = self.initial_guess(k, x0, self.horizon.length) if self.initial_guess and use_guess else None
         m0 = self.model
         pts = []
         for ob in self.qp.obstacle_rows:
@@ -238,15 +238,47 @@ class Controller:
                 be.warm_start(x=self._x[self._primal_shift])
         else:
             points = self._cold_points(x0, k)
+        best, status, qp_status, sqp_iters, qp_iters = self._iterate(points, k)
+        retried = False
+        if best is None and qp_status == QPStatus.INFEASIBLE and (self._x is not None or self.initial_guess):
+            # the shifted plan (or the user's guess) gave an infeasible linearisation: retry once from
+            # the plain cold start (every predicted position at the current one)
+            retried = True
+            b2, status, qp_status, s2, q2 = self._iterate(self._cold_points(x0, k, use_guess=False), k)
+            best, sqp_iters, qp_iters = b2, sqp_iters + s2, qp_iters + q2
+        if best is None:
+            return self._fallback(x0, k, t0, sqp_iters, qp_iters, qp_status)
+        self._x = best
+        self._plan = self._extract_plan(best, k)
+        self._since_plan = 0
+        first = self.horizon.segments[0]
+        x_nom0 = best[qp.x_cols[0][0]]
+        nu0 = best[qp.u_cols[0][0]]
+        u = -first.model.gain @ x0 + nu0
+        info = StepInfo(status, u, time.perf_counter() - t0, sqp_iters, qp_iters, qp_status,
+                        cost=qp.objective(best), nominal_state=x_nom0, plan=self._plan, residual=qp.residual(best),
+                        message="re-linearised from the cold start after an infeasible first attempt" if retried
+                        else "")
+        return u, info
+
+    def _iterate(self, points: list[np.ndarray], k: int):
+        """Sequential-convex iterations from the linearisation ``points``.
+
+        Returns ``(best, status, qp_status, sqp_iterations, qp_iterations)``; ``best`` is ``None``
+        when the first QP has no solution.
+        """
+        qp, be = self.qp, self.backend
         qp_iters = 0
         sqp_iters = 0
         best = None
         status = Status.MAX_ITERATIONS
         qp_status = QPStatus.SOLVED
+        first = True
         for _ in range(self.sqp_max_iterations):
             qp.linearise(best if best is not None else np.empty(0), k, points if best is None else None)
-            # l changes only with x0 (first iteration); u and A.data with every linearisation
-            be.update(l=qp.l if best is None else None, u=qp.u, Ax=qp.Adata)
+            # l changes only with x0 (first QP of the step); u and A.data with every linearisation
+            be.update(l=qp.l if first else None, u=qp.u, Ax=qp.Adata)
+            first = False
             res = be.solve()
             qp_iters += res.iterations
             sqp_iters += 1
@@ -261,18 +293,7 @@ class Controller:
             if moved <= self.sqp_tolerance:
                 status = Status.OPTIMAL
                 break
-        if best is None:
-            return self._fallback(x0, k, t0, sqp_iters, qp_iters, qp_status)
-        self._x = best
-        self._plan = self._extract_plan(best, k)
-        self._since_plan = 0
-        first = self.horizon.segments[0]
-        x_nom0 = best[qp.x_cols[0][0]]
-        nu0 = best[qp.u_cols[0][0]]
-        u = -first.model.gain @ x0 + nu0
-        info = StepInfo(status, u, time.perf_counter() - t0, sqp_iters, qp_iters, qp_status,
-                        cost=qp.objective(best), nominal_state=x_nom0, plan=self._plan, residual=qp.residual(best))
-        return u, info
+        return best, status, qp_status, sqp_iters, qp_iters
 
     def _rest_point(self, x_end: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Steady state ``(x_s, u_s)`` (``x_s = A x_s + B u_s``) nearest ``x_end`` in the state.
@@ -296,8 +317,10 @@ class Controller:
     def _fallback(self, x0, k, t0, sqp_iters, qp_iters, qp_status) -> tuple[np.ndarray, StepInfo]:
         m0 = self.model
         if self._plan is None:
-            u = np.zeros(m0.nu)
-            status, msg = Status.NO_PLAN, f"QP {qp_status} and no earlier plan: zero input applied"
+            xs, us = self._rest_point(x0)
+            u = us - m0.gain @ (x0 - xs)
+            status, msg = Status.NO_PLAN, (f"QP {qp_status} and no earlier plan: tube feedback to the steady state"
+                                           " nearest the current state (brake)")
         else:
             self._since_plan += 1
             i = self._since_plan

@@ -129,6 +129,7 @@ def claims(summary: dict, scen, extra: dict) -> list[tuple[str, str, str, str, s
                  "" if ok else "RMPC does not pass, but it does not stop either: it follows the obstacle at a"
                  " distance through the gap below the box (the mean final position is behind the obstacle, right of"
                  " the box's left edge). The paper's text shows only step k = 8."))
+    ok = r["mean_stage_cost"] > g["mean_stage_cost"]
     rows.append(("RMPC's cost stays higher than granularity R+SMPC's", "yes (Fig. 5)",
                  f"mean stage cost {r['mean_stage_cost']:.2f} vs {g['mean_stage_cost']:.2f}", _yes(ok), ""))
     T = summary["solve_time_ratio"]
