@@ -167,7 +167,8 @@ def cost_figure(runs_by_method: dict, padded_costs: dict, path, limit: int) -> P
         if not runs_by_method.get(m):
             continue
         M = _per_step(runs_by_method[m], padded_costs[m], limit)
-        ax.plot(np.arange(limit), np.nanmean(M, axis=0), color=COLORS[m], label=LABELS[m], lw=1.8)
+        ax.plot(np.arange(limit), np.nanmean(M, axis=0), color=COLORS[m], label=LABELS[m],
+                lw=4 if m == "granularity" else 1.8, ls="--" if m == "single_rsmpc" else "-")
     ax.set_xlabel("step k")
     ax.set_ylabel(r"mean $l(x_k, u_k)$")
     ax.set_title(f"Cost comparison ({len(next(iter(runs_by_method.values())))} runs per method)")

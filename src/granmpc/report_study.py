@@ -175,9 +175,14 @@ def claims(summary: dict, scen, extra: dict) -> list[tuple[str, str, str, str, s
     lit = extra.get("paper-literal")
     if lit is not None:
         L = lit["methods"]
-        why = ("The robust ellipse of 2.10 leaves no way past the obstacle in time (README, issue 3 item 6): the"
-               f" R+SMPC plans commit to passing and then lose feasibility in front of the box"
-               f" ({L['granularity']['infeasible_steps']} infeasible QPs for granularity).")
+        lg = L["granularity"]
+        fpl = lg.get("mean_final_position") or [float("nan")] * 2
+        why = ("Issue 3 item 6: to be ahead of the obstacle where the box region starts (x = 10.2) the robot would"
+               " have to get there by t = 4.1 s; from rest with |a| <= 1.73 and |v| <= 2.26 it needs 5.2 s."
+               f" Measured for granularity R+SMPC: {lg.get('runs_waiting_before_box', 0)} of {lg['runs']} runs stand"
+               " >= 1 s in front of the box (what the paper reports for RMPC), then follow the obstacle below the"
+               f" box; {lg['reached_target']} reach the target within 20 s (mean final position ({fpl[0]:.1f},"
+               f" {fpl[1]:.2f}), beside the obstacle at x = 18); {lg['infeasible_steps']} infeasible QPs.")
         if ab_lit is not None:
             why += (" Started from a path above the obstacle, "
                     + ", ".join(f"{m} passes {ab_lit[m]['passed']} of {ab_lit[m]['runs']}" for m in METHODS)
@@ -208,7 +213,8 @@ def write_report(out: Path, scen, runs_by: dict, summary: dict, extra: dict, fig
     lines += [f"Tightening: `{summary['tightening']}`"
               + (f" with robust ellipse margin {margin:g} (semi-axes {1 + margin:g}; the paper publishes 2.10)"
                  if margin is not None else "")
-              + f"; {summary['runs']} runs per method; simulation wall time {extra.get('wall_time_s', 0):.0f} s.", ""]
+              + f"; {summary['runs']} runs per method; simulation time of this invocation"
+              f" {extra.get('wall_time_s', 0):.0f} s (runs saved by earlier invocations are reused).", ""]
     if margin is not None:
         lines += ["**Deviation from the paper.** The published robust ellipse a = b = 2.10 is replaced by"
                   f" {1 + margin:g}: read literally, the published values leave no way past the obstacle (see"

@@ -68,13 +68,12 @@ def outcome(run, scenario) -> dict:
     hit = sorted(name for name, v in viol.items() if name != "other state bounds" and np.any(v > 0))
     box = next((o for o in scenario.obstacles if isinstance(o, BoxObstacle)), None)
     left_of_box = bool(p[-1, 0] < box.lower[0]) if box is not None else False
-    # steps spent standing (speed < 0.1) in front of the box, behind the obstacle
+    # steps spent standing (speed < 0.1) within 2 m in front of the box
     names = run.state_names
     speed = np.linalg.norm(run.states[:, [names.index("vx"), names.index("vy")]], axis=1) if {"vx", "vy"} <= set(
         names) else np.zeros(len(p))
-    ob_xs = ob.centers(np.arange(len(p)))[:, 0] if ob is not None else np.full(len(p), np.inf)
-    waiting = int(np.sum((speed < 0.1) & (p[:, 0] < box.lower[0]) & (p[:, 0] > box.lower[0] - 2.0)
-                         & (p[:, 0] < ob_xs))) if box is not None else 0
+    waiting = int(np.sum((speed < 0.1) & (p[:, 0] < box.lower[0]) & (p[:, 0] > box.lower[0] - 2.0))
+                  ) if box is not None else 0
     model = scenario.models[scenario.methods[run.method][0]["model"]] if run.method in scenario.methods else None
     cost = scenario.costs[model.name] if model is not None else None
     limit = int(scenario.max_steps)
@@ -101,6 +100,7 @@ def _method_summary(runs, outs) -> dict:
     return {
         "runs": len(runs),
         "passed": int(sum(o["passed"] for o in outs)),
+        "overtook": int(sum(o["overtook"] for o in outs)),
         "collisions": int(sum(o["collision"] for o in outs)),
         "infeasible_steps": int(sum(o["infeasible_steps"] for o in outs)),
         "fallback_steps": int(sum(o["fallback_steps"] for o in outs)),
