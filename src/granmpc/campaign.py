@@ -112,6 +112,21 @@ def execute(spec: RunSpec, scenario_source: str, runs_dir: str | Path) -> Path:
     return out
 
 
+def _ignore_sigint() -> None:
+    """Worker initializer: Ctrl-C is handled by the parent, which lets running runs finish.
+
+    The worker leaves the terminal's process group (a Ctrl-C there reaches only the parent) and
+    ignores SIGINT; OSQP's own interrupt check would otherwise abort a solve mid-run.
+    """
+    import signal
+
+    try:
+        os.setpgrp()
+    except OSError:  # pragma: no cover - not permitted on some platforms
+        pass
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
 def _execute_safe(spec: RunSpec, scenario_source: str, runs_dir: str):
     try:
         execute(spec, scenario_source, runs_dir)
@@ -171,7 +186,7 @@ def run_campaign(specs: list[RunSpec], out_dir: str | Path, scenario_source: str
             for s in todo:
                 record(*_execute_safe(s, scenario_source, str(runs_dir)))
         else:
-            with ProcessPoolExecutor(max_workers=min(jobs, len(todo))) as pool:
+            with ProcessPoolExecutor(max_workers=min(jobs, len(todo)), initializer=_ignore_sigint) as pool:
                 pending = {pool.submit(_execute_safe, s, scenario_source, str(runs_dir)) for s in todo}
                 try:
                     while pending:
@@ -179,12 +194,16 @@ def run_campaign(specs: list[RunSpec], out_dir: str | Path, scenario_source: str
                         for f in finished:
                             record(*f.result())
                 except KeyboardInterrupt:
+                    # drop the queued runs, let the running ones finish and be saved
                     for f in pending:
                         f.cancel()
-                    pool.shutdown(wait=False, cancel_futures=True)
+                    pool.shutdown(wait=True, cancel_futures=True)
                     raise
     except KeyboardInterrupt:
         bar.close()
+        # what is on disk counts (runs finished while the pool shut down included)
+        recorded = {s.key for s in res.done}
+        res.done += [s for s in todo if s.key not in recorded and (runs_dir / f"{s.key}.parquet").exists()]
         raise CampaignInterrupted(res, len(specs)) from None
     bar.close()
     return res

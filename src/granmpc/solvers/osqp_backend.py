@@ -74,5 +74,8 @@ class OSQPBackend(QPBackend):
         res = self._solver.solve(raise_error=False)
         dt = time.perf_counter() - t0
         info = res.info
-        status = _STATUS.get(str(info.status).lower(), QPStatus.ERROR)
+        name = str(info.status).lower()
+        if "interrupted" in name:  # OSQP caught Ctrl-C: never report it as a failed QP
+            raise KeyboardInterrupt("OSQP solve interrupted")
+        status = _STATUS.get(name, QPStatus.ERROR)
         return QPResult(np.array(res.x), np.array(res.y), status, int(info.iter), float(info.obj_val), dt)
