@@ -39,27 +39,30 @@ class RunSpec:
     max_steps: int | None = None
     group: str = "main"  #: campaign part (``main``, ``sweep``, ...), part of the file name
     cold_start: str = "hold"  #: see :data:`granmpc.paper.COLD_STARTS`
+    solver: str = "osqp"  #: QP back-end of the controller
 
     @property
     def key(self) -> str:
         """File stem, unique per spec."""
         m = "default" if self.ellipse_margin is None else f"{self.ellipse_margin:.4f}"
         cs = "" if self.cold_start == "hold" else f"__cs-{self.cold_start}"
+        cs += "" if self.solver == "osqp" else f"__{self.solver}"
         return f"{self.group}__{self.method}__{self.tightening}__m{m}__{self.disturbance}{cs}__run{self.run:04d}"
 
     def labels(self) -> dict:
         return {"run": self.run, "tightening": self.tightening,
                 "ellipse_margin": float("nan") if self.ellipse_margin is None else float(self.ellipse_margin),
-                "group": self.group, "cold_start": self.cold_start}
+                "group": self.group, "cold_start": self.cold_start, "solver": self.solver}
 
 
 def campaign_specs(methods, runs: int, *, tightening: str = "paper", ellipse_margin: float | None = None,
                    disturbance: str = "uniform", base_seed: int = 0, max_steps: int | None = None,
-                   group: str = "main", cold_start: str = "hold") -> list[RunSpec]:
+                   group: str = "main", cold_start: str = "hold", solver: str = "osqp") -> list[RunSpec]:
     """Specs of ``runs`` runs per method (run-major order, so partial campaigns cover all methods)."""
     if int(runs) < 0:
         raise ValidationError(f"runs must be non-negative; got {runs}")
-    return [RunSpec(m, i, base_seed + i, tightening, ellipse_margin, disturbance, max_steps, group, cold_start)
+    return [RunSpec(m, i, base_seed + i, tightening, ellipse_margin, disturbance, max_steps, group, cold_start,
+                    solver)
             for i in range(int(runs)) for m in methods]
 
 
@@ -102,7 +105,7 @@ def execute(spec: RunSpec, scenario_source: str, runs_dir: str | Path) -> Path:
     if tkey not in _CACHE:
         _CACHE[tkey] = study_tightening(scen, spec.tightening, spec.ellipse_margin)
     ctrl = study_controller(scen, spec.method, spec.tightening, spec.ellipse_margin, tightening=_CACHE[tkey],
-                            cold_start=spec.cold_start)
+                            cold_start=spec.cold_start, solver=spec.solver)
     run = simulate(scen, ctrl, method=spec.method, seed=spec.seed, disturbance=spec.disturbance,
                    max_steps=spec.max_steps, labels=spec.labels())
     out = Path(runs_dir) / f"{spec.key}.parquet"

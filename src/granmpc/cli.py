@@ -50,6 +50,8 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--side-runs", type=int, default=10,
                    help="runs per method of the other two tightening modes (0: skip)")
     r.add_argument("--disturbance", default="uniform", help="uniform (default) or worst-case")
+    r.add_argument("--solver", default="osqp",
+                   help="QP back-end of the study (default osqp, the solver the study's margin band was measured with)")
     r.add_argument("--max-steps", type=int, default=None, help="step limit per run (default: scenario, 100)")
     r.add_argument("--no-figures", action="store_true", help="skip figures and animations")
     r.add_argument("--no-animations", action="store_true", help="skip the GIF animations")
@@ -103,7 +105,8 @@ def _cmd_reproduce(args) -> int:
         summary = reproduce(args.out, runs=args.runs, jobs=args.jobs, tightening=args.tightening,
                             ellipse_margin=args.ellipse_margin, sweep_runs=args.sweep_runs, side_runs=args.side_runs,
                             disturbance=args.disturbance, max_steps=args.max_steps, progress=not args.quiet,
-                            figures=not args.no_figures, animations=not (args.no_figures or args.no_animations),
+                            figures=not args.no_figures, solver=args.solver,
+                            animations=not (args.no_figures or args.no_animations),
                             log=log)
     except CampaignInterrupted as exc:
         print(f"granmpc: {exc}", file=sys.stderr)

@@ -102,7 +102,8 @@ class Controller:
     enlargement_coordinates : {"state", "position"}
     epsilon : float
         Accuracy of the minimal RPI approximation.
-    solver : {"osqp", "clarabel"}
+    solver : {"piqp", "osqp", "clarabel"}
+        QP back-end (default ``"piqp"``, chosen by measurement: see ``docs/performance.md``).
     solver_settings : dict, optional
     sqp_tolerance : float
         Stop when the predicted positions move less than this (∞-norm, in position units).
@@ -117,7 +118,7 @@ class Controller:
     """
 
     def __init__(self, horizon: Horizon, obstacles=(), *, tightening=None, robust_obstacles: str = "support",
-                 enlargement_coordinates: str = "state", epsilon: float = 1e-4, solver: str = "osqp",
+                 enlargement_coordinates: str = "state", epsilon: float = 1e-4, solver: str = "piqp",
                  solver_settings: dict | None = None, sqp_tolerance: float = 1e-3, sqp_max_iterations: int = 10,
                  initial_guess=None, backoff: float = 1e-4, shift_warm_start: bool = True):
         if not isinstance(horizon, Horizon):
@@ -130,6 +131,11 @@ class Controller:
         self.qp = HorizonQP(horizon, obstacles, tightening, robust_obstacles, enlargement_coordinates, epsilon,
                             backoff)
         self.backend = make_backend(solver, **(solver_settings or {}))
+        # placeholder numbers for the rows that are free until the first step (initial set, obstacles),
+        # so that every back-end sees finite bounds at set-up; step() overwrites them before any solve
+        x_start = np.zeros(self.horizon.segments[0].model.nx)
+        self.qp.set_initial_state(x_start)
+        self.qp.linearise(np.empty(0), 0, [np.zeros(ob.cols.shape) for ob in self.qp.obstacle_rows])
         self.backend.setup(self.qp.P, self.qp.q, self.qp.A, self.qp.l, self.qp.u)
         self.sqp_tolerance = float(sqp_tolerance)
         self.sqp_max_iterations = int(sqp_max_iterations)

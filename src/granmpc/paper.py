@@ -33,6 +33,8 @@ __all__ = ["TIGHTENING_MODES", "DEFAULT_ELLIPSE_MARGIN", "METHODS", "COLD_STARTS
            "study_controller", "literal_margin", "computed_margin", "above_guess"]
 
 TIGHTENING_MODES = ("paper", "paper-literal", "computed")
+#: QP back-end of the study unless told otherwise (its margin band was measured with it)
+STUDY_SOLVER = "osqp"
 #: cold-start linearisation of the sequential-convex solver at step 0: ``hold`` (the controller's
 #: default: every predicted position at the current one) or ``above`` (:func:`above_guess`)
 COLD_STARTS = ("hold", "above")
@@ -134,12 +136,15 @@ def study_controller(scenario, method: str, mode: str = "paper", ellipse_margin:
 
     ``tightening`` may pass a pre-computed :func:`study_tightening` (shared between controllers).
     Every robust segment of the method uses it.  ``cold_start="above"`` starts the
-    sequential-convex iterations of the first step from :func:`above_guess`.
+    sequential-convex iterations of the first step from :func:`above_guess`.  The QP back-end
+    is :data:`STUDY_SOLVER` unless ``solver=`` is given.
     """
     if cold_start not in COLD_STARTS:
         raise ValidationError(f"cold_start must be one of {COLD_STARTS}; got {cold_start!r}")
     if cold_start == "above":
         options.setdefault("initial_guess", above_guess())
+    # the study's band of margins was measured with OSQP (README); the library default is PIQP
+    options.setdefault("solver", STUDY_SOLVER)
     tt = tightening if tightening is not None else study_tightening(scenario, mode, ellipse_margin)
     if tt is None:
         return scenario.controller(method, **options)

@@ -179,7 +179,7 @@ def band(table: list[dict], share: float = PASS_SHARE) -> list[float]:
 # ---------------------------------------------------------------------------------------------- study
 def study_specs(scenario, *, runs: int, tightening: str, ellipse_margin: float | None, sweep_runs: int,
                 side_runs: int, disturbance: str = "uniform", max_steps: int | None = None,
-                sweep_margins=None) -> dict:
+                sweep_margins=None, solver: str = "osqp") -> dict:
     """The campaign specs of every part of the study, by part name.
 
     The sweep covers ``sweep_margins`` (default :data:`SWEEP_MARGINS`) plus the margin computed
@@ -187,24 +187,24 @@ def study_specs(scenario, *, runs: int, tightening: str, ellipse_margin: float |
     """
     parts = {"main": campaign_specs(METHODS, runs, tightening=tightening,
                                     ellipse_margin=ellipse_margin if tightening == "paper" else None,
-                                    disturbance=disturbance, max_steps=max_steps, group="main")}
+                                    disturbance=disturbance, max_steps=max_steps, solver=solver, group="main")}
     if sweep_runs:
         grid = SWEEP_MARGINS if sweep_margins is None else tuple(float(m) for m in sweep_margins)
         margins = sorted({round(computed_margin(scenario), 4), *grid, round(literal_margin(scenario), 4)})
         parts["sweep"] = [s for m in margins for s in campaign_specs(
             METHODS, sweep_runs, tightening="paper", ellipse_margin=m, disturbance=disturbance,
-            max_steps=max_steps, group="sweep", base_seed=1000)]
+            max_steps=max_steps, solver=solver, group="sweep", base_seed=1000)]
     if side_runs:
         for mode in TIGHTENING_MODES:
             if mode != tightening:
                 parts[mode] = campaign_specs(METHODS, side_runs, tightening=mode, disturbance=disturbance,
-                                             max_steps=max_steps, group=mode)
+                                             max_steps=max_steps, solver=solver, group=mode)
         above = []
         for mode in dict.fromkeys((tightening, "paper-literal")):
             above += campaign_specs(METHODS, side_runs, tightening=mode,
                                     ellipse_margin=ellipse_margin if mode == "paper" else None,
-                                    disturbance=disturbance, max_steps=max_steps, group="cold-start-above",
-                                    cold_start="above")
+                                    disturbance=disturbance, max_steps=max_steps, solver=solver,
+                                    group="cold-start-above", cold_start="above")
         parts["cold-start-above"] = above
     return parts
 
@@ -213,7 +213,7 @@ def reproduce(out_dir: str | Path = "granmpc-paper", *, runs: int = 100, jobs: i
               tightening: str = "paper", ellipse_margin: float | None = None, sweep_runs: int = 10,
               side_runs: int = 10, disturbance: str = "uniform", max_steps: int | None = None,
               scenario: str = "robot_paper", progress: bool = True, figures: bool = True,
-              animations: bool = True, sweep_margins=None, log=print) -> dict:
+              animations: bool = True, sweep_margins=None, solver: str = "osqp", log=print) -> dict:
     """Run (or resume) the whole study and write ``summary.json``, ``report.md`` and ``figures/``.
 
     Returns the summary dictionary.  Finished runs are never recomputed: rerunning the same call
@@ -228,13 +228,16 @@ def reproduce(out_dir: str | Path = "granmpc-paper", *, runs: int = 100, jobs: i
             raise ValidationError(f"{name} must be non-negative; got {v}")
     if runs < 1:
         raise ValidationError(f"--runs must be at least 1; got {runs}")
+    if solver not in ("osqp", "piqp", "clarabel"):
+        raise ValidationError(f"--solver must be 'osqp', 'piqp' or 'clarabel'; got {solver!r}")
     scen = load_scenario(scenario)
     if ellipse_margin is None:
         ellipse_margin = DEFAULT_ELLIPSE_MARGIN
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     config = {"scenario": scen.source if scenario != "robot_paper" else "robot_paper", "tightening": tightening,
-              "ellipse_margin": ellipse_margin, "disturbance": disturbance, "max_steps": max_steps}
+              "ellipse_margin": ellipse_margin, "disturbance": disturbance, "max_steps": max_steps,
+              "solver": solver}
     cfg_file = out / "config.json"
     if cfg_file.exists():
         old = json.loads(cfg_file.read_text())
@@ -245,7 +248,7 @@ def reproduce(out_dir: str | Path = "granmpc-paper", *, runs: int = 100, jobs: i
     cfg_file.write_text(json.dumps(config, indent=2))
     parts = study_specs(scen, runs=runs, tightening=tightening, ellipse_margin=ellipse_margin,
                         sweep_runs=sweep_runs, side_runs=side_runs, disturbance=disturbance, max_steps=max_steps,
-                        sweep_margins=sweep_margins)
+                        sweep_margins=sweep_margins, solver=solver)
     t0 = time.perf_counter()
     failed = {}
     for part, specs in parts.items():
@@ -260,6 +263,7 @@ def reproduce(out_dir: str | Path = "granmpc-paper", *, runs: int = 100, jobs: i
     runs_by = {part: load_runs(out / part, specs) for part, specs in parts.items()}
     summary = summarize(runs_by["main"], scen, tightening)
     summary["ellipse_margin"] = ellipse_margin if tightening == "paper" else None
+    summary["solver"] = solver
     summary["similarity"] = similarity(runs_by["main"], scen)
     extra = {"summary": summary, "wall_time_s": wall}
     if "sweep" in runs_by:

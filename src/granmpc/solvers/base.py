@@ -53,7 +53,7 @@ class QPBackend:
 
 
 def make_backend(name: str = "osqp", **settings) -> QPBackend:
-    """Back-end by name: ``"osqp"`` (default) or ``"clarabel"``."""
+    """Back-end by name: ``"osqp"`` (default), ``"piqp"`` or ``"clarabel"``."""
     if name == "osqp":
         from .osqp_backend import OSQPBackend
 
@@ -62,6 +62,10 @@ def make_backend(name: str = "osqp", **settings) -> QPBackend:
         from .clarabel_backend import ClarabelBackend
 
         return ClarabelBackend(**settings)
+    if name == "piqp":
+        from .piqp_backend import PIQPBackend
+
+        return PIQPBackend(**settings)
     from ..errors import ValidationError
 
-    raise ValidationError(f"solver must be 'osqp' or 'clarabel'; got {name!r}")
+    raise ValidationError(f"solver must be 'osqp', 'piqp' or 'clarabel'; got {name!r}")
