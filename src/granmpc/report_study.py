@@ -111,7 +111,7 @@ def claims(summary: dict, scen, extra: dict) -> list[tuple[str, str, str, str, s
                  " see the cost figure."))
     ok = r["passed"] == 0
     why = "" if ok else "With this tightening the robust ellipse is small enough for RMPC to overtake; see the sweep."
-    if ab_main is not None:
+    if ab_main is not None and r["passed"] < r["runs"]:
         a = ab_main["single_rmpc"]
         why += (f" Started from a path above the obstacle (cold start `above`) RMPC passes in {a['passed']} of"
                 f" {a['runs']} runs" + (": robust constraints over the whole horizon do allow passing here; with the"
