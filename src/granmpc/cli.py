@@ -56,6 +56,19 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--no-figures", action="store_true", help="skip figures and animations")
     r.add_argument("--no-animations", action="store_true", help="skip the GIF animations")
     r.add_argument("--quiet", action="store_true", help="no progress bars")
+    b = sub.add_parser("bench", help="time of one controller step by method and horizon, vs an IPOPT reference")
+    b.add_argument("--json", action="store_true", help="print the JSON object")
+    b.add_argument("--horizons", default="20,40,80,160", help="total horizons N (Ns = 7), comma-separated")
+    b.add_argument("--steps", type=int, default=40, help="closed-loop steps per episode (default 40)")
+    b.add_argument("--episodes", type=int, default=2, help="episodes per case (default 2)")
+    b.add_argument("--solvers", default="piqp", help="QP back-ends, comma-separated (first: the main one)")
+    b.add_argument("--no-reference", action="store_true", help="skip the IPOPT reference")
+    b.add_argument("--reference-steps", type=int, default=None, help="reference solves per horizon (default: all"
+                   " steps of episode 0)")
+    b.add_argument("--sqp-iterations", type=int, default=10,
+                   help="sequential-convex iterations per step (default 10 = converged; 1 = real-time iteration)")
+    b.add_argument("--out", default=None, help="also write the JSON object to this file")
+    b.add_argument("--quiet", action="store_true", help="no progress bar")
     return p
 
 
@@ -122,10 +135,40 @@ def _cmd_reproduce(args) -> int:
     return 0
 
 
+def _cmd_bench(args) -> int:
+    from .bench import bench, format_bench
+
+    try:
+        horizons = [int(h) for h in args.horizons.split(",") if h.strip()]
+    except ValueError:
+        raise ValidationError(f"--horizons must be comma-separated integers; got {args.horizons!r}") from None
+    solvers = tuple(s.strip() for s in args.solvers.split(",") if s.strip())
+    if args.sqp_iterations < 1:
+        raise ValidationError(f"--sqp-iterations must be at least 1; got {args.sqp_iterations}")
+    if args.steps < 1:
+        raise ValidationError(f"--steps must be at least 1; got {args.steps}")
+    if not solvers:
+        raise ValidationError("--solvers must name at least one back-end")
+    for s in solvers:
+        if s not in ("piqp", "osqp", "clarabel"):
+            raise ValidationError(f"--solvers: unknown back-end {s!r} (piqp, osqp, clarabel)")
+    out = bench(horizons, args.steps, args.episodes, solvers=solvers, reference=not args.no_reference,
+                reference_steps=args.reference_steps, sqp_max_iterations=args.sqp_iterations,
+                progress=not (args.quiet or args.json))
+    text = json.dumps(out, indent=2)
+    if args.out:
+        from pathlib import Path
+
+        Path(args.out).write_text(text)
+    print(text if args.json else format_bench(out))
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     try:
-        return {"sets": _cmd_sets, "step": _cmd_step, "reproduce": _cmd_reproduce}[args.command](args)
+        return {"sets": _cmd_sets, "step": _cmd_step, "reproduce": _cmd_reproduce,
+                "bench": _cmd_bench}[args.command](args)
     except (ValidationError, OSError) as exc:
         print(f"granmpc: error: {exc}", file=sys.stderr)
         return 2

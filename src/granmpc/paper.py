@@ -131,12 +131,14 @@ def above_guess(height: float = 2.0, length: float = 10.0):
 
 
 def study_controller(scenario, method: str, mode: str = "paper", ellipse_margin: float | None = None,
-                     tightening: RobustTightening | None = None, cold_start: str = "hold", **options):
+                     tightening: RobustTightening | None = None, cold_start: str = "hold",
+                     steps: list[int] | None = None, **options):
     """Controller of one of the paper's methods under a tightening mode.
 
     ``tightening`` may pass a pre-computed :func:`study_tightening` (shared between controllers).
-    Every robust segment of the method uses it.  ``cold_start="above"`` starts the
-    sequential-convex iterations of the first step from :func:`above_guess`.  The QP back-end
+    Every robust segment of the method uses it; ``steps`` overrides the segment lengths.
+    ``cold_start="above"`` starts the sequential-convex iterations of the first step from
+    :func:`above_guess`.  The QP back-end
     is :data:`STUDY_SOLVER` unless ``solver=`` is given.
     """
     if cold_start not in COLD_STARTS:
@@ -147,7 +149,7 @@ def study_controller(scenario, method: str, mode: str = "paper", ellipse_margin:
     options.setdefault("solver", STUDY_SOLVER)
     tt = tightening if tightening is not None else study_tightening(scenario, mode, ellipse_margin)
     if tt is None:
-        return scenario.controller(method, **options)
-    h = scenario.horizon(method)
+        return scenario.controller(method, steps, **options)
+    h = scenario.horizon(method, steps)
     robust = {j: tt for j, s in enumerate(h.segments) if s.kind == "robust"}
-    return scenario.controller(method, tightening=robust, **options)
+    return scenario.controller(method, steps, tightening=robust, **options)

@@ -18,8 +18,10 @@ from .base import QPBackend, QPResult, QPStatus
 
 __all__ = ["PIQPBackend"]
 
-#: eps 1e-6 (absolute and relative) like the OSQP default; the constraint back-off covers it
-DEFAULT_SETTINGS = dict(eps_abs=1e-6, eps_rel=1e-6, verbose=False)
+#: eps 1e-6 (absolute and relative) like the OSQP default; the constraint back-off covers it.
+#: Re-using the Ruiz preconditioner across the in-place updates saved ~10 % of the step time
+#: (docs/performance.md).
+DEFAULT_SETTINGS = dict(eps_abs=1e-6, eps_rel=1e-6, verbose=False, preconditioner_reuse_on_update=True)
 
 
 class PIQPBackend(QPBackend):

@@ -1,0 +1,230 @@
+"""``granmpc bench``: the time of one controller step, by method and horizon, beside an IPOPT reference.
+
+For each horizon ``N`` (``Ns = 7`` fixed, ``Nl = N - 7``; single-model RMPC: ``N`` robust steps)
+the three methods run closed-loop robot episodes *interleaved*: at every step ``k`` each method
+steps once on its own trajectory (A B C A B C ...), so a drift of the machine's speed hits all
+alike.  The time is the wall time of the whole ``Controller.step`` (linearisation, QP updates, all
+sequential-convex iterations).  The reference (:class:`~granmpc.nlp.ReferenceNLP`, IPOPT via
+CasADi) solves the granularity OCP at the states the granularity controller visited, in the same
+run, warm-started like the controller (previous solution shifted by one step).
+"""
+
+from __future__ import annotations
+
+import resource
+import time
+import tracemalloc
+
+import numpy as np
+
+from .errors import ValidationError
+from .paper import METHODS, study_controller
+
+__all__ = ["bench", "format_bench"]
+
+
+def _steps(method: str, N: int, Ns: int = 7) -> list[int]:
+    if method == "single_rmpc":
+        return [N]
+    if N <= Ns:
+        raise ValidationError(f"--horizons: N must exceed Ns = {Ns}; got {N}")
+    return [Ns, N - Ns]
+
+
+def _stats(times, sqp, qpi, ctrl) -> dict:
+    t = np.asarray(times)
+    return {"median_step_s": float(np.median(t)), "p95_step_s": float(np.percentile(t, 95)),
+            "p99_step_s": float(np.percentile(t, 99)), "mean_step_s": float(t.mean()),
+            "sqp_iterations": float(np.mean(sqp)), "qp_iterations": float(np.mean(qpi)),
+            "n_variables": int(ctrl.qp.n_variables), "n_constraints": int(ctrl.qp.n_constraints),
+            "nnz": int(ctrl.qp.A.nnz + ctrl.qp.P.nnz), "steps": int(t.size)}
+
+
+def bench(horizons=(20, 40, 80, 160), steps: int = 40, episodes: int = 2, *, solvers=("piqp",),
+          tightening: str = "paper", reference: bool = True, reference_steps: int | None = None,
+          scenario: str = "robot_paper", sqp_max_iterations: int = 10, progress: bool = True) -> dict:
+    """Run the benchmark; returns the JSON object of ``granmpc bench --json``.
+
+    Parameters
+    ----------
+    horizons : iterable of int
+        Total horizons ``N``.
+    steps : int
+        Closed-loop steps per episode.
+    episodes : int
+        Episodes per case (disturbance seeds 0, 1, ...).
+    solvers : iterable of str
+        QP back-ends; every (method, solver) pair is a case.
+    reference : bool
+        Also time the IPOPT reference (needs the ``nlp`` extra; skipped with a note otherwise).
+    reference_steps : int, optional
+        Solve the reference at every step of the first ``reference_steps`` steps of episode 0
+        (default: all steps of episode 0).
+    sqp_max_iterations : int
+        Sequential-convex iterations per step (10: converged, the library default; 1: real-time
+        iteration — every QP solution is feasible for the true constraints, optimality is reached
+        over the steps).
+    """
+    from tqdm.auto import tqdm
+
+    from .nlp import ReferenceNLP, have_casadi
+    from .qp import RobustTightening
+    from .scenario import load_scenario
+
+    horizons = [int(n) for n in horizons]
+    if not horizons or min(horizons) < 8:
+        raise ValidationError(f"--horizons must be integers > 7; got {horizons}")
+    if steps < 1 or episodes < 1:
+        raise ValidationError(f"--steps and episodes must be positive; got {steps}, {episodes}")
+    scen = load_scenario(scenario)
+    det = scen.models["detailed"]
+    t0 = time.perf_counter()
+    RobustTightening.compute(det, float(scen.tightening.get("epsilon", 1e-4)))
+    rpi_seconds = time.perf_counter() - t0
+    from .paper import study_tightening
+
+    tt = study_tightening(scen, tightening)
+    do_ref = reference and have_casadi()
+    cases, refs = [], []
+    total = len(horizons) * episodes * steps
+    bar = tqdm(total=total, desc="bench", unit="step", disable=not progress, dynamic_ncols=True)
+    for N in horizons:
+        names = [(m, s) for s in solvers for m in METHODS]
+        data = {c: {"t": [], "sqp": [], "qp": []} for c in names}
+        ctrls, peak = {}, {}
+        for c in names:
+            tracemalloc.start()
+            ctrls[c] = study_controller(scen, c[0], tightening, tightening=tt, solver=c[1],
+                                        steps=_steps(c[0], N), sqp_max_iterations=sqp_max_iterations)
+            peak[c] = tracemalloc.get_traced_memory()[1]
+            tracemalloc.stop()
+        ref_states = []
+        for ep in range(episodes):
+            xs = {c: scen.initial_state.copy() for c in names}
+            rng = {c: np.random.default_rng(ep) for c in names}
+            for c in names:
+                ctrls[c].reset()
+            for k in range(steps):
+                for c in names:
+                    ctrl = ctrls[c]
+                    if ep == 0 and c == ("granularity", solvers[0]):
+                        guess = ctrl._x[ctrl._primal_shift] if ctrl._x is not None else None
+                        ref_states.append((k, xs[c].copy(), guess))
+                    s0 = time.perf_counter()
+                    u, info = ctrl.step(xs[c], k)
+                    data[c]["t"].append(time.perf_counter() - s0)
+                    data[c]["sqp"].append(info.sqp_iterations)
+                    data[c]["qp"].append(info.qp_iterations)
+                    xs[c] = det.A @ xs[c] + det.B @ u + rng[c].uniform(det.disturbance.lower, det.disturbance.upper)
+                bar.update(1)
+        for c in names:
+            row = {"method": c[0], "N": N, "solver": c[1], **_stats(data[c]["t"], data[c]["sqp"], data[c]["qp"],
+                                                                     ctrls[c])}
+            row["setup_peak_memory_mb"] = peak[c] / 2**20
+            cases.append(row)
+        if do_ref:
+            base = ctrls[("granularity", solvers[0])]
+            nlp = ReferenceNLP(study_controller(scen, "granularity", tightening, tightening=tt, solver=solvers[0],
+                                                steps=_steps("granularity", N)))
+            times, iters, ok = [], [], 0
+            prev = None
+            for k, x, _ in ref_states[: reference_steps or len(ref_states)]:
+                guess = np.zeros(base.qp.n_variables) if prev is None else prev[base._primal_shift]
+                r = nlp.solve(x, k, guess)
+                times.append(r.seconds)
+                iters.append(r.iterations)
+                ok += int(r.success)
+                prev = r.x
+            row = {"method": "granularity", "N": N, "solver": "ipopt", **_stats(times, [1] * len(times), iters, base),
+                   "successes": ok}
+            refs.append(row)
+    bar.close()
+    out = {"cases": cases, "reference": refs, "rpi_seconds": rpi_seconds,
+           "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
+           "solvers": list(solvers), "tightening": tightening, "steps": steps, "episodes": episodes,
+           "sqp_max_iterations": sqp_max_iterations}
+    main_solver = solvers[0]
+
+    def med(method, N, solver=main_solver):
+        return next(c["median_step_s"] for c in cases if c["method"] == method and c["N"] == N
+                    and c["solver"] == solver)
+
+    out["ratio_granularity_vs_single"] = {str(N): med("granularity", N) / med("single_rsmpc", N) for N in horizons}
+    out["ratio_granularity_vs_single_mean"] = {
+        str(N): next(c["mean_step_s"] for c in cases if c["method"] == "granularity" and c["N"] == N
+                     and c["solver"] == main_solver)
+        / next(c["mean_step_s"] for c in cases if c["method"] == "single_rsmpc" and c["N"] == N
+               and c["solver"] == main_solver) for N in horizons}
+    if refs:
+        out["speedup_vs_reference"] = {
+            m: {str(r["N"]): r["median_step_s"] / med(m, r["N"]) for r in refs} for m in METHODS}
+    else:
+        out["speedup_vs_reference"] = {}
+        out["reference_note"] = ("skipped: " + ("--no-reference" if not reference else
+                                                "CasADi missing (pip install 'granmpc[nlp]')"))
+    if len(horizons) >= 2:
+        lx = np.log(horizons)
+        out["exponent"] = {m: float(np.polyfit(lx, np.log([med(m, N) for N in horizons]), 1)[0]) for m in METHODS}
+        if refs:
+            out["exponent"]["reference"] = float(np.polyfit(lx, np.log([r["median_step_s"] for r in refs]), 1)[0])
+    return out
+
+
+def format_bench(out: dict) -> str:
+    """Plain-text table of a bench result."""
+    lines = [f"{'method':<14}{'solver':<8}{'N':>5}{'median ms':>11}{'p95 ms':>9}{'p99 ms':>9}{'SCP it':>8}"
+             f"{'QP it':>8}{'vars':>7}{'rows':>7}"]
+    for c in out["cases"] + out["reference"]:
+        lines.append(f"{c['method']:<14}{c['solver']:<8}{c['N']:>5}{1e3 * c['median_step_s']:>11.3f}"
+                     f"{1e3 * c['p95_step_s']:>9.2f}{1e3 * c['p99_step_s']:>9.2f}{c['sqp_iterations']:>8.2f}"
+                     f"{c['qp_iterations']:>8.1f}{c['n_variables']:>7}{c['n_constraints']:>7}")
+    lines.append("ratio granularity / single R+SMPC (medians): "
+                 + ", ".join(f"N={k}: {v:.3f}" for k, v in out["ratio_granularity_vs_single"].items()))
+    if out.get("speedup_vs_reference"):
+        lines.append("speed-up vs IPOPT (granularity): "
+                     + ", ".join(f"N={k}: {v:.1f}x" for k, v in out["speedup_vs_reference"]["granularity"].items()))
+    if "exponent" in out:
+        lines.append("fitted exponent (median vs N): " + ", ".join(f"{k} {v:.2f}" for k, v in out["exponent"].items()))
+    lines.append(f"Z: {out['rpi_seconds'] * 1e3:.1f} ms; peak RSS {out['peak_rss_mb']:.0f} MB")
+    return "\n".join(lines)
+
+
+def plot_bench(results: dict[str, dict], path) -> None:
+    """Median step time against N (log-log), one line per (method, solver) and the reference.
+
+    ``results`` maps a label (e.g. ``"converged"``, ``"real-time iteration"``) to a bench result;
+    each label gets its own line style.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from .figures import COLORS, LABELS
+
+    styles = ["-", "--", ":", "-."]
+    marks = {"piqp": "o", "osqp": "s", "clarabel": "^"}
+    fig, ax = plt.subplots(figsize=(7.5, 4.5))
+    for (label, out), ls in zip(results.items(), styles):
+        main = out["solvers"][0]
+        for m in METHODS:
+            for s in out["solvers"]:
+                rows = sorted((c for c in out["cases"] if c["method"] == m and c["solver"] == s), key=lambda c: c["N"])
+                if not rows or (s != main and m != "granularity"):
+                    continue
+                ax.plot([c["N"] for c in rows], [1e3 * c["median_step_s"] for c in rows], ls=ls,
+                        marker=marks.get(s, "o"), color=COLORS[m], mfc="none" if s != main else COLORS[m],
+                        label=f"{LABELS[m]}, {s} ({label})")
+        if out["reference"]:
+            rows = sorted(out["reference"], key=lambda c: c["N"])
+            ax.plot([c["N"] for c in rows], [1e3 * c["median_step_s"] for c in rows], ls=ls, marker="x", color="k",
+                    label=f"IPOPT reference, granularity ({label})")
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_xlabel("horizon N (Ns = 7)")
+    ax.set_ylabel("median time of one controller step [ms]")
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize=6.5, ncol=2)
+    fig.tight_layout()
+    fig.savefig(path, dpi=130)
+    plt.close(fig)

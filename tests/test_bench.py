@@ -1,0 +1,45 @@
+"""`granmpc bench`: the JSON shape, the interleaved cases, the reference; no wall-clock assertions."""
+
+import json
+
+import pytest
+
+from granmpc.bench import bench, format_bench
+from granmpc.cli import main
+
+KEYS = {"method", "N", "median_step_s", "p95_step_s", "p99_step_s", "sqp_iterations", "qp_iterations",
+        "n_variables", "n_constraints"}
+
+
+def test_bench_json_shape_small():
+    pytest.importorskip("casadi", reason="the reference needs the 'nlp' extra")
+    out = bench((12, 16), steps=3, episodes=1, progress=False)
+    assert {"cases", "reference", "ratio_granularity_vs_single", "speedup_vs_reference", "rpi_seconds"} <= set(out)
+    assert len(out["cases"]) == 6 and {(c["method"], c["N"]) for c in out["cases"]} == {
+        (m, n) for m in ("granularity", "single_rsmpc", "single_rmpc") for n in (12, 16)}
+    for c in out["cases"] + out["reference"]:
+        assert KEYS <= set(c) and c["steps"] == 3
+        assert 0 < c["median_step_s"] <= c["p95_step_s"] <= c["p99_step_s"]
+    # problem sizes grow with N; the coarse tail is smaller than the detailed one
+    size = {(c["method"], c["N"]): c["n_variables"] for c in out["cases"]}
+    assert size["granularity", 16] - size["granularity", 12] == 4 * 4  # 4 coarse steps of (z, c): 2 + 2
+    assert size["single_rsmpc", 16] - size["single_rsmpc", 12] == 4 * 6  # detailed (x, nu): 4 + 2
+    assert size["granularity", 16] < size["single_rsmpc", 16]
+    assert set(out["ratio_granularity_vs_single"]) == {"12", "16"}
+    assert set(out["speedup_vs_reference"]["granularity"]) == {"12", "16"}
+    assert all(r["successes"] == 3 for r in out["reference"])
+    assert "exponent" in out and "ratio granularity" in format_bench(out)
+
+
+def test_bench_cli_json_and_errors(tmp_path, capsys):
+    f = tmp_path / "b.json"
+    assert main(["bench", "--json", "--horizons", "12", "--steps", "2", "--episodes", "1", "--no-reference",
+                 "--out", str(f)]) == 0
+    printed = json.loads(capsys.readouterr().out)
+    assert printed == json.loads(f.read_text()) and printed["reference"] == []
+    assert "skipped" in printed["reference_note"]
+    for argv, needle in ((["--horizons", "5"], "must be integers > 7"), (["--horizons", "a,b"], "comma-separated"),
+                         (["--solvers", "gurobi"], "unknown back-end"), (["--sqp-iterations", "0"], "at least 1")):
+        assert main(["bench", *argv]) == 2
+        err = capsys.readouterr().err.strip()
+        assert err.startswith("granmpc: error:") and needle in err and "\n" not in err
