@@ -213,7 +213,8 @@ def write_report(out: Path, scen, runs_by: dict, summary: dict, extra: dict, fig
     lines += [f"Tightening: `{summary['tightening']}`"
               + (f" with robust ellipse margin {margin:g} (semi-axes {1 + margin:g}; the paper publishes 2.10)"
                  if margin is not None else "")
-              + f"; {summary['runs']} runs per method; simulation time of this invocation"
+              + f"; QP back-end `{summary.get('solver', 'osqp')}`; {summary['runs']} runs per method;"
+              " simulation time of this invocation"
               f" {extra.get('wall_time_s', 0):.0f} s (runs saved by earlier invocations are reused).", ""]
     if margin is not None:
         lines += ["**Deviation from the paper.** The published robust ellipse a = b = 2.10 is replaced by"
