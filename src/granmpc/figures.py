@@ -169,9 +169,15 @@ def cost_figure(runs_by_method: dict, padded_costs: dict, path, limit: int) -> P
         M = _per_step(runs_by_method[m], padded_costs[m], limit)
         ax.plot(np.arange(limit), np.nanmean(M, axis=0), color=COLORS[m], label=LABELS[m],
                 lw=4 if m == "granularity" else 1.8, ls="--" if m == "single_rsmpc" else "-")
+    return _finish(plt, fig, ax, path, r"mean $l(x_k, u_k)$",
+                   f"Cost comparison ({len(next(iter(runs_by_method.values())))} runs per method)")
+
+
+def _finish(plt, fig, ax, path, ylabel: str, title: str) -> Path:
+    """Shared axes and saving of the per-step figures."""
     ax.set_xlabel("step k")
-    ax.set_ylabel(r"mean $l(x_k, u_k)$")
-    ax.set_title(f"Cost comparison ({len(next(iter(runs_by_method.values())))} runs per method)")
+    ax.set_ylabel(ylabel)
+    ax.set_title(title)
     ax.legend()
     ax.grid(alpha=0.3)
     fig.tight_layout()
@@ -194,15 +200,8 @@ def solve_time_figure(runs_by_method: dict, path, limit: int) -> Path:
         ax.plot(np.arange(limit)[active], mean_k / base, color=COLORS[m], label=LABELS[m], lw=1.2)
         mean = np.mean(np.concatenate([r.solve_time for r in runs_by_method[m]])) / base
         ax.axhline(mean, color=COLORS[m], ls="--", lw=1.2)
-    ax.set_xlabel("step k")
-    ax.set_ylabel("solve time / mean of single-model R+SMPC")
-    ax.set_title(f"Computational effort (base: {base * 1e3:.2f} ms per step)")
-    ax.legend()
-    ax.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path, dpi=130)
-    plt.close(fig)
-    return Path(path)
+    return _finish(plt, fig, ax, path, "solve time / mean of single-model R+SMPC",
+                   f"Computational effort (base: {base * 1e3:.2f} ms per step)")
 
 
 def margin_sweep_figure(table: list[dict], path, band: list[float], chosen: float | None, literal: float,

@@ -43,6 +43,7 @@ class PIQPBackend(QPBackend):
         l = np.asarray(l, dtype=float)
         u = np.asarray(u, dtype=float)
         self.eq = np.isfinite(l) & (l == u)
+        self._ieq, self._iin = np.flatnonzero(self.eq), np.flatnonzero(~self.eq)  # row indices, once
         # index maps from A.data into the data of the row blocks (patterns are fixed)
         ids = sp.csc_matrix((np.arange(A.nnz, dtype=float) + 1.0, A.indices, A.indptr), shape=A.shape)
         Ae, Ge = ids[self.eq].tocsc(), ids[~self.eq].tocsc()
@@ -52,12 +53,11 @@ class PIQPBackend(QPBackend):
         self._gmap = Ge.data.astype(np.int64) - 1
         self._Ae = sp.csc_matrix((A.data[self._emap], Ae.indices, Ae.indptr), shape=Ae.shape)
         self._G = sp.csc_matrix((A.data[self._gmap], Ge.indices, Ge.indptr), shape=Ge.shape)
-        self._l, self._u = l.copy(), u.copy()
         self.solver = piqp.SparseSolver()
         for k, v in self.settings.items():
             setattr(self.solver.settings, k, v)
         self.solver.setup(sp.triu(sp.csc_matrix(P), format="csc"), np.asarray(q, dtype=float), self._Ae,
-                          l[self.eq], self._G, l[~self.eq], u[~self.eq])
+                          l[self._ieq], self._G, l[self._iin], u[self._iin])
         self.n_rows = A.shape[0]
 
     def update(self, q=None, l=None, u=None, Ax=None):
@@ -65,14 +65,13 @@ class PIQPBackend(QPBackend):
         if q is not None:
             kw["c"] = np.asarray(q, dtype=float)
         if l is not None:
-            self._l = np.asarray(l, dtype=float)
-            kw["b"] = self._l[self.eq]
-            kw["h_l"] = self._l[~self.eq]
+            l = np.asarray(l, dtype=float)
+            kw["b"] = l[self._ieq]
+            kw["h_l"] = l[self._iin]
         if u is not None:
-            self._u = np.asarray(u, dtype=float)
-            kw["h_u"] = self._u[~self.eq]
+            kw["h_u"] = np.asarray(u, dtype=float)[self._iin]
         if Ax is not None:
-            self._G.data[:] = Ax[self._gmap]
+            np.take(Ax, self._gmap, out=self._G.data)  # same pattern: only the numbers change
             kw["G"] = self._G
         if kw:
             self.solver.update(**kw)
@@ -93,7 +92,7 @@ class PIQPBackend(QPBackend):
         else:
             st = QPStatus.ERROR
         y = np.zeros(self.n_rows)
-        y[self.eq] = np.asarray(res.y)
+        y[self._ieq] = np.asarray(res.y)
         if hasattr(res, "z_u") and hasattr(res, "z_l"):
-            y[~self.eq] = np.asarray(res.z_u) - np.asarray(res.z_l)
+            y[self._iin] = np.asarray(res.z_u) - np.asarray(res.z_l)
         return QPResult(np.array(res.x), y, st, int(res.info.iter), float(res.info.primal_obj), dt)
