@@ -17,7 +17,7 @@ from __future__ import annotations
 import os
 import traceback
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 
 from .errors import ValidationError
@@ -231,6 +231,3 @@ def load_runs(out_dir: str | Path, specs: list[RunSpec] | None = None):
             raise ValidationError(f"{runs_dir}: {len(missing)} runs missing (first: {missing[0]}); rerun the campaign")
     return [Run.from_frame(pd.read_parquet(f)) for f in files]
 
-
-def spec_dict(spec: RunSpec) -> dict:
-    return asdict(spec)

@@ -141,6 +141,11 @@ class Controller:
         self.sqp_max_iterations = int(sqp_max_iterations)
         self.initial_guess = initial_guess
         self.shift_warm_start = bool(shift_warm_start)
+        # basis of the steady states {(x, u): x = A x + B u} of the measured model, for the fallbacks
+        m = self.model
+        _, sv, Vt = np.linalg.svd(np.hstack([m.A - np.eye(m.nx), m.B]))
+        rank = int(np.sum(sv > 1e-10 * max(1.0, sv.max(initial=0.0))))
+        self._rest_basis = Vt[rank:].T
         self._shift_tables()
         self.reset()
 
@@ -308,11 +313,6 @@ class Controller:
         chasing the plan's final velocity.
         """
         m = self.model
-        if getattr(self, "_rest_basis", None) is None:
-            M = np.hstack([m.A - np.eye(m.nx), m.B])
-            _, sv, Vt = np.linalg.svd(M)
-            rank = int(np.sum(sv > 1e-10 * max(1.0, sv.max(initial=0.0))))
-            self._rest_basis = Vt[rank:].T  # (nx + nu, r) basis of the steady states
         Nb = self._rest_basis
         if Nb.shape[1] == 0:
             return np.zeros(m.nx), np.zeros(m.nu)

@@ -122,11 +122,6 @@ class RobustTightening:
         res = minimal_rpi(model.Phi, model.disturbance, epsilon)
         return cls(res.Z, res)
 
-    @property
-    def explicit(self) -> bool:
-        """Whether any tightened constraint is given rather than computed."""
-        return any(v is not None for v in (self.state_set, self.input_set, self.rate_set, self.obstacles))
-
 
 @dataclass
 class ObstacleRows:

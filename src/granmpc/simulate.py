@@ -219,8 +219,8 @@ def _plan_positions(info, controller: Controller, x0: np.ndarray, names=("px", "
     """Robust nominal positions, robust prediction from ``x0`` (d = 0), stochastic positions."""
     rob, pred, sto = [], [], []
     last = x0
-    for p in info.plan:
-        m = controller.horizon.segments[[s.model.name for s in controller.horizon.segments].index(p.model)].model
+    for p, seg in zip(info.plan, controller.horizon.segments):  # the plan lists the segments in order
+        m = seg.model
         if not set(names) <= set(m.state_names):
             continue
         idx = m.state_index(names)
