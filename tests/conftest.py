@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from granmpc.scenario import load_scenario
+from granmpc.study.scenario import load_scenario
 
 
 @pytest.fixture(scope="session")

@@ -4,7 +4,7 @@ import json
 
 import pytest
 
-from granmpc.bench import bench, format_bench
+from granmpc.study.bench import bench, format_bench
 from granmpc.cli import main
 
 KEYS = {"method", "N", "median_step_s", "p95_step_s", "p99_step_s", "sqp_iterations", "qp_iterations",

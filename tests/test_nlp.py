@@ -6,8 +6,8 @@ import pytest
 pytest.importorskip("casadi", reason="the reference NLP needs the 'nlp' extra: pip install 'granmpc[nlp]'")
 
 from granmpc.constraints import BoxObstacle, EllipseObstacle  # noqa: E402
-from granmpc.nlp import ReferenceNLP  # noqa: E402
-from granmpc.paper import study_controller  # noqa: E402
+from granmpc.solvers.reference import ReferenceNLP  # noqa: E402
+from granmpc.study.paper import study_controller  # noqa: E402
 
 RECORDED = (0, 6, 12, 16, 20, 24)
 

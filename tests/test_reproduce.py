@@ -7,10 +7,10 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from granmpc.campaign import campaign_specs, load_runs, run_campaign
+from granmpc.study.campaign import campaign_specs, load_runs, run_campaign
 from granmpc.cli import main
-from granmpc.paper import DEFAULT_ELLIPSE_MARGIN, literal_margin, study_controller, study_tightening
-from granmpc.reproduce import outcome, reproduce, summarize
+from granmpc.study.paper import DEFAULT_ELLIPSE_MARGIN, literal_margin, study_controller, study_tightening
+from granmpc.study.reproduce import outcome, reproduce, summarize
 from granmpc.simulate import Run, simulate, true_violations
 
 METHODS = ("granularity", "single_rsmpc", "single_rmpc")

@@ -9,7 +9,7 @@ import pytest
 
 from granmpc.cli import main
 from granmpc.errors import ScenarioError
-from granmpc.scenario import load_scenario, scenario_path
+from granmpc.study.scenario import load_scenario, scenario_path
 
 
 def test_robot_scenario_numbers(robot):

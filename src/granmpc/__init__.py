@@ -6,10 +6,11 @@ detailed model for the first ``Ns`` steps, chance-constrained stochastic MPC on 
 for the remaining ``Nl`` steps, linked by a projection.
 
 Sign convention: gains stabilise with ``u = -K x`` (``Phi = A - B K``); see :mod:`granmpc.models`.
+The paper's robot study lives in :mod:`granmpc.study`, which this package never imports.
 """
 
 from .constraints import BoxObstacle, EllipseObstacle, LinearRows, PolytopeObstacle
-from .controller import Controller, SegmentPlan, Status, StepInfo
+from .controller import FAILED_STATUSES, FEASIBLE_STATUSES, Controller, SegmentPlan, Status, StepInfo
 from .errors import (
     DimensionError,
     DisturbanceTooLargeError,
@@ -19,11 +20,13 @@ from .errors import (
     StabilityError,
     ValidationError,
 )
-from .horizon import Cost, Horizon, Segment
+from .horizon import Cost, Horizon, Segment, SegmentKind
 from .invariant import RPIResult, minimal_rpi
 from .models import GaussianModel, LinearModel, Projection, lqr_gain
-from .qp import HorizonQP, RobustTightening
+from .qp import HorizonQP
 from .sets import Box, HullSum, Polytope, Zonotope
+from .settings import EnlargementCoordinates, RobustObstacles, SolverName
+from .tightening import RobustTightening
 
 __version__ = "0.1.0"
 
@@ -31,8 +34,9 @@ __all__ = [
     "Box", "Polytope", "Zonotope", "HullSum", "minimal_rpi", "RPIResult",
     "LinearModel", "GaussianModel", "Projection", "lqr_gain",
     "EllipseObstacle", "BoxObstacle", "PolytopeObstacle", "LinearRows",
-    "Cost", "Segment", "Horizon", "HorizonQP", "RobustTightening",
-    "Controller", "StepInfo", "Status", "SegmentPlan",
+    "Cost", "Segment", "SegmentKind", "Horizon", "HorizonQP", "RobustTightening",
+    "Controller", "StepInfo", "Status", "FEASIBLE_STATUSES", "FAILED_STATUSES", "SegmentPlan",
+    "SolverName", "RobustObstacles", "EnlargementCoordinates",
     "ValidationError", "DimensionError", "NotFiniteError", "StabilityError", "DisturbanceTooLargeError",
     "ScenarioError", "SolverError",
 ]

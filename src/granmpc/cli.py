@@ -73,8 +73,8 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def _cmd_sets(args) -> int:
-    from .report_sets import format_report, tightening_report
-    from .scenario import load_scenario
+    from .study.tightening_report import format_report, tightening_report
+    from .study.scenario import load_scenario
 
     if args.epsilon is not None and not (args.epsilon > 0):
         raise ValidationError(f"--epsilon must be positive; got {args.epsilon}")
@@ -84,7 +84,7 @@ def _cmd_sets(args) -> int:
 
 
 def _cmd_step(args) -> int:
-    from .scenario import load_scenario
+    from .study.scenario import load_scenario
 
     scen = load_scenario(args.scenario)
     ctrl = scen.controller(args.method)
@@ -103,8 +103,8 @@ def _cmd_step(args) -> int:
 
 
 def _cmd_reproduce(args) -> int:
-    from .campaign import CampaignInterrupted
-    from .reproduce import reproduce
+    from .study.campaign import CampaignInterrupted
+    from .study.reproduce import reproduce
     from .simulate import DISTURBANCE_MODES
 
     if args.disturbance not in DISTURBANCE_MODES:
@@ -136,7 +136,7 @@ def _cmd_reproduce(args) -> int:
 
 
 def _cmd_bench(args) -> int:
-    from .bench import bench, format_bench
+    from .study.bench import bench, format_bench
 
     try:
         horizons = [int(h) for h in args.horizons.split(",") if h.strip()]

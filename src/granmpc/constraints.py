@@ -122,19 +122,20 @@ class EllipseObstacle(Obstacle):
         Centre velocity per second; the centre at step ``k`` is ``center + velocity * k * dt``.
     dt : float
         Sampling time of the step index.
-    coordinates : sequence of str
-        Names of the position coordinates the ellipse lives in.
     fallback_direction : (d,) array_like, optional
         Direction used when a linearisation point coincides with the centre (default: last axis).
+    name : str
+    coordinates : sequence of str (keyword, required)
+        Names of the model states the ellipse lives in (e.g. ``("px", "py")``).
     """
 
     center: np.ndarray
     semi_axes: np.ndarray
     velocity: np.ndarray | None = None
     dt: float = 1.0
-    coordinates: tuple[str, ...] = ("px", "py")
     fallback_direction: np.ndarray | None = field(default=None)
     name: str = "ellipse"
+    coordinates: tuple[str, ...] = field(kw_only=True)
 
     def __post_init__(self) -> None:
         c = as_vector(self.center, "center")
@@ -179,8 +180,8 @@ class EllipseObstacle(Obstacle):
         return np.sum(rel**2, axis=1) - 1.0
 
     def enlarged(self, radius_per_axis, radius):
-        return EllipseObstacle(self.center, self.semi_axes + radius, self.velocity, self.dt, self.coordinates,
-                               self.fallback_direction, self.name)
+        return EllipseObstacle(self.center, self.semi_axes + radius, self.velocity, self.dt, self.fallback_direction,
+                               self.name, coordinates=self.coordinates)
 
 
 @dataclass(frozen=True, eq=False)
@@ -202,8 +203,8 @@ class BoxObstacle(Obstacle):
     lower: np.ndarray
     upper: np.ndarray
     margin: float = 0.0
-    coordinates: tuple[str, ...] = ("px", "py")
     name: str = "box"
+    coordinates: tuple[str, ...] = field(kw_only=True)
 
     def __post_init__(self) -> None:
         lo = as_vector(self.lower, "lower")
@@ -254,7 +255,7 @@ class BoxObstacle(Obstacle):
 
     def enlarged(self, radius_per_axis, radius):
         r = np.asarray(radius_per_axis, dtype=float)
-        return BoxObstacle(self.lower - r, self.upper + r, 0.0, self.coordinates, self.name)
+        return BoxObstacle(self.lower - r, self.upper + r, 0.0, self.name, coordinates=self.coordinates)
 
 
 @dataclass(frozen=True, eq=False)
@@ -269,8 +270,8 @@ class PolytopeObstacle(Obstacle):
 
     H: np.ndarray
     h: np.ndarray
-    coordinates: tuple[str, ...] = ("px", "py")
     name: str = "polytope"
+    coordinates: tuple[str, ...] = field(kw_only=True)
 
     def __post_init__(self) -> None:
         H = as_matrix(self.H, "H")
@@ -294,5 +295,5 @@ class PolytopeObstacle(Obstacle):
 
     def enlarged(self, radius_per_axis, radius):
         r = np.asarray(radius_per_axis, dtype=float)
-        return PolytopeObstacle(self.H, self.h + np.abs(self.H) @ r, self.coordinates, self.name)
+        return PolytopeObstacle(self.H, self.h + np.abs(self.H) @ r, self.name, coordinates=self.coordinates)
 

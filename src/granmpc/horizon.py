@@ -21,6 +21,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from enum import StrEnum
 
 import numpy as np
 
@@ -28,11 +29,17 @@ from ._validate import as_matrix, as_vector, check_probability
 from .errors import ValidationError
 from .models import GaussianModel, LinearModel, Projection, _Model
 from .sets import Polytope
+from .settings import choice
 
-__all__ = ["Cost", "Segment", "Horizon", "ROBUST", "STOCHASTIC"]
+__all__ = ["Cost", "Segment", "SegmentKind", "Horizon"]
 
-ROBUST = "robust"
-STOCHASTIC = "stochastic"
+
+class SegmentKind(StrEnum):
+    """How a segment treats its uncertainty (paper Section 3)."""
+
+    ROBUST = "robust"  #: tube MPC on a model with bounded disturbance (Sections 3.1-3.2)
+    STOCHASTIC = "stochastic"  #: chance constraints on a model with Gaussian noise (Section 3.3)
+
 
 
 @dataclass(frozen=True, eq=False)
@@ -82,7 +89,7 @@ class Segment:
     model : LinearModel (robust) or GaussianModel (stochastic)
     steps : int
         Number of prediction steps ``N_j >= 1``.
-    kind : {"robust", "stochastic"}
+    kind : SegmentKind or {"robust", "stochastic"}
     cost : Cost
     state_set : Box or Polytope, optional
         ``X`` (robust) or ``Xi`` (stochastic, chance-constrained with the horizon's risk).
@@ -96,7 +103,7 @@ class Segment:
 
     model: _Model
     steps: int
-    kind: str
+    kind: SegmentKind
     cost: Cost
     state_set: Polytope | None = None
     input_set: Polytope | None = None
@@ -104,12 +111,11 @@ class Segment:
     risk: float | None = None
 
     def __post_init__(self) -> None:
-        if self.kind not in (ROBUST, STOCHASTIC):
-            raise ValidationError(f"kind must be 'robust' or 'stochastic'; got {self.kind!r}")
+        object.__setattr__(self, "kind", choice(SegmentKind, self.kind, "kind"))
         if not isinstance(self.steps, (int, np.integer)) or isinstance(self.steps, bool) or self.steps < 1:
             raise ValidationError(f"steps must be a positive integer; got {self.steps!r}")
         m = self.model
-        if self.kind == ROBUST:
+        if self.kind is SegmentKind.ROBUST:
             if not isinstance(m, LinearModel) or m.disturbance is None:
                 raise ValidationError(f"a robust segment needs a LinearModel with a disturbance set; model"
                                       f" '{m.name}' is a {type(m).__name__}"
@@ -161,7 +167,7 @@ class Horizon:
                 raise ValidationError(f"projections[{j}] must map model '{segs[j].model.name}' to"
                                       f" '{segs[j + 1].model.name}'; it maps '{P.source.name}' to '{P.target.name}'")
         risk = None if self.risk is None else check_probability(self.risk)
-        if any(s.kind == STOCHASTIC and s.risk is None for s in segs) and risk is None:
+        if any(s.kind is SegmentKind.STOCHASTIC and s.risk is None for s in segs) and risk is None:
             raise ValidationError("risk is required when a segment is stochastic (0.5 < risk < 1)")
         object.__setattr__(self, "segments", segs)
         object.__setattr__(self, "projections", projs)
@@ -184,7 +190,4 @@ class Horizon:
     def segment_risk(self, j: int) -> float:
         s = self.segments[j]
         return s.risk if s.risk is not None else self.risk  # type: ignore[return-value]
-
-    def describe(self) -> str:
-        return " -> ".join(f"{s.kind}({s.model.name}, {s.steps})" for s in self.segments)
 

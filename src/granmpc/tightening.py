@@ -1,8 +1,10 @@
-"""Constraint tightening of the robust and stochastic segments (paper Section 3).
+"""The one source of every constraint margin: robust tubes and chance constraints (paper Section 3).
 
-Robust (tube) segments, paper eq. ``tightcons``: a row ``n^T y <= c`` on the true quantity
-becomes ``n^T y_nom <= c - h_S(n)`` on the nominal one, where ``S`` is the set the error
-``y - y_nom`` lives in:
+Every constraint the QP sees is a row ``n^T y <= c`` on a predicted nominal quantity ``y``; each
+segment kind moves ``c`` by its own margin.
+
+Robust (tube) segments, paper eq. ``tightcons``: the row on the true quantity becomes
+``n^T y_nom <= c - h_S(n)``, with ``S`` the set the error ``y - y_nom`` lives in:
 
 * states: ``S = Z``;
 * inputs (``u = u_nom - K e`` with granmpc's ``u = -K x + nu``): ``S = -K Z``;
@@ -14,21 +16,30 @@ Stochastic segments, paper eqs. ``probeq``-``probeq_analytic``: ``Pr(n^T xi <= c
 
     n^T z <= c - Phi^{-1}(p) sqrt(n^T Sigma_k n),
 
-identical to the paper's ``sqrt(2 n^T Sigma n) erfinv(2p - 1)``.  ``Sigma_k`` follows eq.
-``propagation``.
+identical to the paper's ``sqrt(2 n^T Sigma n) erfinv(2p - 1)`` for a unit (or any) normal ``n``
+of a *linear* constraint.  ``Sigma_k`` follows eq. ``propagation``.  For an obstacle, granmpc
+applies this to the supporting halfspace at the linearisation point (the tangent's unit normal);
+the paper's eq. (7) takes the gradient of the obstacle's own function ``g`` and its value — the
+two agree for linear ``g`` and differ for the ellipse (see the README's choices).
 """
 
 from __future__ import annotations
+
+from dataclasses import dataclass
 
 import numpy as np
 from scipy.special import erfinv
 from scipy.stats import norm
 
 from ._validate import check_probability
-from .sets import ConvexSet, Zonotope
+from .constraints import LinearRows, Obstacle
+from .errors import DisturbanceTooLargeError, ValidationError
+from .invariant import RPIResult, minimal_rpi
+from .sets import Box, ConvexSet, Zonotope
+from .settings import RPI_EPSILON, EnlargementCoordinates
 
-__all__ = ["quantile", "paper_quantile", "stochastic_margin", "robust_margin", "ellipse_enlargement",
-           "error_input_set", "error_rate_set"]
+__all__ = ["quantile", "paper_quantile", "stochastic_margin", "ChanceMargin", "RobustMargin", "RobustTightening",
+           "error_input_set", "error_rate_set", "check_fit"]
 
 
 def quantile(p: float) -> float:
@@ -45,30 +56,72 @@ def stochastic_margin(p: float, Sigma: np.ndarray, normals: np.ndarray) -> np.nd
     """``Phi^{-1}(p) sqrt(n^T Sigma n)`` for each normal (rows) — or per step when ``Sigma`` is (k, d, d)."""
     n = np.atleast_2d(normals)
     S = np.asarray(Sigma, dtype=float)
-    if S.ndim == 2:
-        var = np.einsum("ij,jk,ik->i", n, S, n)
-    else:
-        var = np.einsum("ij,ijk,ik->i", n, S, n)
-    return quantile(p) * np.sqrt(np.maximum(var, 0.0))
+    return ChanceMargin(quantile(p), S if S.ndim == 3 else np.broadcast_to(S, (n.shape[0], *S.shape)))(n)
 
 
-def robust_margin(S: ConvexSet, normals: np.ndarray) -> np.ndarray:
-    """``h_S(n)`` for each normal (rows)."""
-    return np.atleast_1d(S.support(np.atleast_2d(normals)))
+@dataclass(frozen=True)
+class ChanceMargin:
+    """Chance-constraint margins of one stochastic segment (paper eq. ``probeq_analytic``).
+
+    Parameters
+    ----------
+    quantile : float
+        ``Phi^{-1}(p)`` of the segment's risk ``p``.
+    covariances : (k, d, d) ndarray
+        Error covariance of the constrained quantity at each of the segment's steps.
+    """
+
+    quantile: float
+    covariances: np.ndarray
+
+    def __call__(self, normals: np.ndarray) -> np.ndarray:
+        """Margin of one row per step: ``normals`` (k, d) -> (k,)."""
+        var = np.einsum("ij,ijk,ik->i", normals, self.covariances, normals)
+        return self.quantile * np.sqrt(np.maximum(var, 0.0))
+
+    def grid(self, normals: np.ndarray) -> np.ndarray:
+        """Margins of fixed rows at every step: ``normals`` (r, d) -> (k, r)."""
+        var = np.einsum("rj,kjl,rl->kr", normals, self.covariances, normals)
+        return self.quantile * np.sqrt(np.maximum(var, 0.0))
 
 
-def error_input_set(Z: Zonotope, K: np.ndarray):
+class RobustMargin:
+    """``h_{M Z}(n)``, the robust margin of rows on ``M y`` (paper eq. ``tightcons``).
+
+    For a zonotope ``Z`` (generators ``G``) it is ``sum |n^T M G|``, evaluated with one product.
+    """
+
+    def __init__(self, Z: ConvexSet, M: np.ndarray):
+        self.M = np.asarray(M, dtype=float)
+        self.generators = self.M @ Z.generators if isinstance(Z, Zonotope) else None
+        self.Z = Z
+        self.dim = self.M.shape[0]
+
+    def __call__(self, normals: np.ndarray) -> np.ndarray:
+        """Margin per row: ``normals`` (k, d) -> (k,)."""
+        if self.generators is not None:
+            return np.abs(normals @ self.generators).sum(axis=1)
+        return np.atleast_1d(self.Z.support(np.atleast_2d(normals) @ self.M))
+
+    def support(self, directions):
+        """The support function of ``M Z`` (so a margin can stand where a set is expected)."""
+        d = np.asarray(directions, dtype=float)
+        return self.Z.support(d @ self.M)
+
+
+def error_input_set(Z: ConvexSet, K: np.ndarray):
     """Set of the input error ``u - u_nom = -K e``, ``e in Z``."""
-    return Z.linear_map(-K)
+    return Z.linear_map(-K) if isinstance(Z, Zonotope) else RobustMargin(Z, -K)
 
 
-def error_rate_set(Z: Zonotope, D: ConvexSet, Phi: np.ndarray, K: np.ndarray):
+def error_rate_set(Z: ConvexSet, D: ConvexSet, Phi: np.ndarray, K: np.ndarray):
     """Set of the input-rate error ``-K (Phi - I) e - K d`` (``e in Z``, ``d in D``)."""
-    a = Z.linear_map(-K @ (Phi - np.eye(Phi.shape[0])))
+    M = -K @ (Phi - np.eye(Phi.shape[0]))
+    if not isinstance(Z, Zonotope):
+        return _SumSet(RobustMargin(Z, M), D, -K)
+    a = Z.linear_map(M)
     if isinstance(D, Zonotope):
         return a.minkowski_sum(D.linear_map(-K))
-    from .sets import Box
-
     if isinstance(D, Box):
         return a.minkowski_sum(D.as_zonotope().linear_map(-K)) if np.any(D.upper > D.lower) else a
     return _SumSet(a, D, -K)
@@ -87,10 +140,122 @@ class _SumSet(ConvexSet):
         return out[0] if np.ndim(directions) == 1 else out
 
 
-def ellipse_enlargement(Z, coordinates=None) -> tuple[float, bool]:
-    """The paper's simplified robust ellipse: enlarge by ``max ||z||_2`` over ``Z`` (Section 4.1).
+@dataclass(frozen=True)
+class RobustTightening:
+    """What a robust segment is tightened with: the tube set ``Z`` (and how it was obtained).
 
-    ``coordinates=None`` measures the full state (what reproduces the paper's 2.10);
-    passing the position indices measures the positional part only.
+    By default the nominal constraints are computed from ``Z`` (paper Section 3.1:
+    ``X ⊖ Z``, ``U ⊖ K Z`` and the obstacle halfspaces moved by ``h_{CZ}``).  Published or
+    hand-made tightened constraints can be given instead; ``Z`` is then still the set of the
+    initial constraint ``x_0 - x_nom_0 ∈ Z`` and of the tube feedback, and the given values
+    replace the computed ones unchanged (no further tightening).
+
+    Parameters
+    ----------
+    Z : ConvexSet
+        Tube set (robust positively invariant for ``Phi`` and the disturbance).
+    rpi : RPIResult, optional
+        How ``Z`` was computed.
+    state_set, input_set, rate_set : Box or Polytope, optional
+        Tightened nominal state set, nominal input set (on ``u_nom = -K x_nom + nu``) and input-rate set.
+    obstacles : dict {obstacle name: Obstacle}, optional
+        Geometry the nominal positions must avoid, used without further margin (e.g. the
+        paper's enlarged ellipse ``a = b = 2.10`` and box).  Obstacles not named keep the
+        computed margin.
     """
-    return Z.max_norm(coordinates)
+
+    Z: ConvexSet
+    rpi: RPIResult | None = None
+    state_set: ConvexSet | None = None
+    input_set: ConvexSet | None = None
+    rate_set: ConvexSet | None = None
+    obstacles: dict | None = None
+
+    @classmethod
+    def compute(cls, model, epsilon: float = RPI_EPSILON) -> RobustTightening:
+        """``Z`` from the model's ``Phi`` and disturbance set (:func:`~granmpc.invariant.minimal_rpi`)."""
+        res = minimal_rpi(model.Phi, model.disturbance, epsilon)
+        return cls(res.Z, res)
+
+    def state_rows(self, rows: LinearRows) -> tuple[LinearRows, np.ndarray, np.ndarray]:
+        """Rows and bounds of ``X_bar = X ⊖ Z`` (or the given tightened state set)."""
+        if self.state_set is not None:
+            R = LinearRows.from_set(self.state_set, rows.N.shape[1])
+            return R, R.lower, R.upper
+        return (rows, *rows.tightened(self.Z))
+
+    def input_rows(self, rows: LinearRows, K: np.ndarray) -> tuple[LinearRows, np.ndarray, np.ndarray]:
+        """Rows and bounds of ``U_bar = U ⊖ (-K Z)`` on ``u_nom`` (or the given tightened input set)."""
+        if self.input_set is not None:
+            R = LinearRows.from_set(self.input_set, rows.N.shape[1])
+            return R, R.lower, R.upper
+        return (rows, *rows.tightened(error_input_set(self.Z, K)))
+
+    def rate_rows(self, rows: LinearRows, model) -> tuple[LinearRows, np.ndarray, np.ndarray]:
+        """Rows and bounds of the input-rate set tightened by the rate error set (or the given one)."""
+        if self.rate_set is not None:
+            R = LinearRows.from_set(self.rate_set, rows.N.shape[1])
+            return R, R.lower, R.upper
+        if not rows.count:
+            return rows, rows.lower, rows.upper
+        return (rows, *rows.tightened(error_rate_set(self.Z, model.disturbance, model.Phi, model.gain)))
+
+    def position_margin(self, C: np.ndarray) -> RobustMargin:
+        """Margin ``h_{CZ}(n)`` of a halfspace ``n^T C x_nom <= c`` on positions ``C x``."""
+        return RobustMargin(self.Z, C)
+
+    def given_obstacle(self, obstacle: Obstacle) -> Obstacle | None:
+        """The tightened geometry given for ``obstacle`` (by name), checked, or ``None``."""
+        given = (self.obstacles or {}).get(obstacle.name)
+        if given is not None and tuple(given.coordinates) != tuple(obstacle.coordinates):
+            raise ValidationError(f"tightening.obstacles[{obstacle.name!r}] lives in {given.coordinates};"
+                                  f" the obstacle in {obstacle.coordinates}")
+        return given
+
+    def enlarged_obstacle(self, obstacle: Obstacle, index: np.ndarray,
+                          coordinates: EnlargementCoordinates) -> Obstacle:
+        """The paper's simplified robust obstacle (Section 4.1): enlarged by ``max ||z||`` over ``Z``.
+
+        ``coordinates`` says whether the norm is taken over the full state (what reproduces the
+        published 2.10) or over the obstacle's position coordinates ``index``; boxes grow by ``h_Z``
+        along each axis.
+        """
+        radius, _ = self.Z.max_norm(None if coordinates is EnlargementCoordinates.STATE else index)
+        per_axis = self.Z.support(np.eye(self.Z.dim)[index])
+        return obstacle.enlarged(per_axis, radius)
+
+
+def check_fit(rows: LinearRows, lo: np.ndarray, hi: np.ndarray, what: str, model: str, j: int) -> None:
+    """Paper Section 3.1: ``Z ⊂ int(X)`` and ``K Z ⊂ int(U)``; otherwise no nominal trajectory exists.
+
+    Checked as "the tightened set has a non-empty interior" (``Z`` fits in the interior of ``X``
+    up to a translation), which equals the paper's condition when ``X`` is centred on the origin.
+    """
+    bad = lo >= hi
+    if bad.any():
+        i = int(np.argmax(bad))
+        width = rows.upper[i] - rows.lower[i]
+        raise DisturbanceTooLargeError(
+            f"disturbance too large for the constraints: in segment {j} (model '{model}') the {what} row"
+            f" {rows.N[i].tolist()} with bounds [{rows.lower[i]}, {rows.upper[i]}] (width {width:.4g}) is"
+            f" tightened to the empty interval [{lo[i]:.4g}, {hi[i]:.4g}]; the tube set does not fit in the"
+            f" interior of the {what} set (paper: Z ⊂ int(X), K Z ⊂ int(U))")
+    if rows.count and not _has_interior(rows.N, lo, hi):
+        raise DisturbanceTooLargeError(
+            f"disturbance too large for the constraints: in segment {j} (model '{model}') the tightened {what}"
+            " set has an empty interior; the tube set does not fit in the interior of the"
+            f" {what} set (paper: Z ⊂ int(X), K Z ⊂ int(U))")
+
+
+def _has_interior(N: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> bool:
+    """Whether ``{y : lo <= N y <= hi}`` has a ball of positive radius inside (Chebyshev LP)."""
+    from scipy.optimize import linprog
+
+    norms = np.linalg.norm(N, axis=1)
+    up, dn = np.isfinite(hi), np.isfinite(lo)
+    A = np.vstack([np.hstack([N[up], norms[up, None]]), np.hstack([-N[dn], norms[dn, None]])])
+    b = np.concatenate([hi[up], -lo[dn]])
+    n = N.shape[1]
+    res = linprog(np.r_[np.zeros(n), -1.0], A_ub=A, b_ub=b, bounds=[(None, None)] * n + [(0, 1.0)],
+                  method="highs")
+    return bool(res.status == 0 and -res.fun > 1e-12)

@@ -1,18 +1,27 @@
-"""QP back-ends behind one small interface.
+"""QP back-ends behind one small interface, and their registry.
 
-A back-end is set up once with a sparse problem
-
-    minimise ½ xᵀ P x + qᵀ x   subject to   l <= A x <= u
-
-and afterwards only receives new numbers for ``q``, ``l``, ``u`` and the non-zeros of ``A`` (same
-pattern).  :class:`OSQPBackend` is the default (OSQP updates its KKT factorisation in place);
-:class:`ClarabelBackend` (extra ``granmpc[clarabel]``) re-solves from scratch and serves as an
-independent check.
+A back-end (:class:`~granmpc.solvers.base.QPBackend`) is set up once and afterwards receives only
+the numbers that changed.  :class:`PIQPBackend` is the library default
+(:data:`granmpc.settings.DEFAULT_SOLVER`); :class:`OSQPBackend` (ADMM) and :class:`ClarabelBackend`
+(extra ``granmpc[clarabel]``, re-solves from scratch, an independent check) are the others.  The
+reference NLP (:mod:`granmpc.solvers.reference`, extra ``granmpc[nlp]``) is not a QP back-end.
 """
 
 from __future__ import annotations
 
-from .base import QPBackend, QPResult, QPStatus, make_backend
-from .osqp_backend import OSQPBackend
+from ..settings import DEFAULT_SOLVER, SolverName, choice
+from .base import SOLUTION_PRESENT, QPBackend, QPResult, QPStatus
+from .clarabel import ClarabelBackend
+from .osqp import OSQPBackend
+from .piqp import PIQPBackend
 
-__all__ = ["QPBackend", "QPResult", "QPStatus", "OSQPBackend", "make_backend"]
+__all__ = ["QPBackend", "QPResult", "QPStatus", "SOLUTION_PRESENT", "BACKENDS", "make_backend", "OSQPBackend",
+           "PIQPBackend", "ClarabelBackend"]
+
+#: the registry: solver name -> back-end class
+BACKENDS: dict[SolverName, type[QPBackend]] = {b.name: b for b in (PIQPBackend, OSQPBackend, ClarabelBackend)}
+
+
+def make_backend(name: SolverName | str = DEFAULT_SOLVER, **settings) -> QPBackend:
+    """A new back-end by name (see :class:`~granmpc.settings.SolverName`)."""
+    return BACKENDS[choice(SolverName, name, "solver")](**settings)

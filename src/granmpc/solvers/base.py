@@ -1,17 +1,32 @@
-"""The back-end interface and its typed result."""
+"""The back-end interface: set up once, then receive only the numbers that changed.
+
+A back-end is set up once with a sparse problem
+
+    minimise ½ xᵀ P x + qᵀ x   subject to   l <= A x <= u
+
+whose sparsity pattern never changes.  Afterwards the QP hands it only what changed — the bounds
+of some rows (:meth:`QPBackend.update_bounds`) and some non-zeros of ``A``
+(:meth:`QPBackend.update_matrix`, addressed by their position in ``A.data`` of the set-up matrix)
+— and the back-end writes them in place into its own copies before the next :meth:`QPBackend.solve`.
+"""
 
 from __future__ import annotations
 
+from abc import ABC, abstractmethod
 from dataclasses import dataclass
+from enum import StrEnum
+from typing import ClassVar
 
 import numpy as np
 import scipy.sparse as sp
 
-__all__ = ["QPStatus", "QPResult", "QPBackend", "make_backend"]
+from ..settings import SolverName
+
+__all__ = ["QPStatus", "SOLUTION_PRESENT", "QPResult", "QPBackend"]
 
 
-class QPStatus:
-    """Named statuses of a QP solve."""
+class QPStatus(StrEnum):
+    """Outcome of one QP solve."""
 
     SOLVED = "solved"
     SOLVED_INACCURATE = "solved_inaccurate"
@@ -19,7 +34,9 @@ class QPStatus:
     MAX_ITER = "max_iter"
     ERROR = "error"
 
-    SOLUTION_PRESENT = (SOLVED, SOLVED_INACCURATE)
+
+#: statuses whose ``x`` is a usable solution
+SOLUTION_PRESENT = frozenset({QPStatus.SOLVED, QPStatus.SOLVED_INACCURATE})
 
 
 @dataclass
@@ -28,44 +45,59 @@ class QPResult:
 
     x: np.ndarray
     y: np.ndarray
-    status: str
+    status: QPStatus
     iterations: int
     objective: float
     seconds: float
 
 
-class QPBackend:
-    """Interface: ``setup`` once, then ``update`` numbers and ``solve``."""
+class QPBackend(ABC):
+    """Interface: :meth:`setup` once, then :meth:`update_bounds` / :meth:`update_matrix` and :meth:`solve`."""
 
-    name = "base"
+    name: ClassVar[SolverName]
 
+    @abstractmethod
     def setup(self, P: sp.csc_matrix, q: np.ndarray, A: sp.csc_matrix, l: np.ndarray, u: np.ndarray) -> None:
-        raise NotImplementedError  # pragma: no cover
+        """Take the problem; its pattern is fixed from now on."""
 
-    def update(self, q=None, l=None, u=None, Ax=None) -> None:
-        raise NotImplementedError  # pragma: no cover
+    @abstractmethod
+    def update_bounds(self, rows: np.ndarray, lower: np.ndarray | None = None,
+                      upper: np.ndarray | None = None) -> None:
+        """New lower and/or upper bounds of the given rows (the others keep theirs)."""
 
+    @abstractmethod
+    def update_matrix(self, ids: np.ndarray, values: np.ndarray) -> None:
+        """New values of the non-zeros ``A.data[ids]`` of the set-up matrix (same pattern)."""
+
+    @abstractmethod
     def solve(self) -> QPResult:
-        raise NotImplementedError  # pragma: no cover
+        """Solve with the current numbers."""
 
-    def warm_start(self, x=None, y=None) -> None:
-        """Optional: seed the next solve."""
+    def warm_start(self, x: np.ndarray) -> None:  # noqa: B027 - optional hook
+        """Optional: seed the next solve with a primal guess."""
 
 
-def make_backend(name: str = "osqp", **settings) -> QPBackend:
-    """Back-end by name: ``"osqp"`` (default), ``"piqp"`` or ``"clarabel"``."""
-    if name == "osqp":
-        from .osqp_backend import OSQPBackend
+class ChangeTracker:
+    """Shared bookkeeping of the back-ends: own copies of ``l``, ``u``, ``A.data`` and what changed since the
+    last solve."""
 
-        return OSQPBackend(**settings)
-    if name == "clarabel":
-        from .clarabel_backend import ClarabelBackend
+    def track(self, A: sp.csc_matrix, l: np.ndarray, u: np.ndarray) -> None:
+        self.l = np.array(l, dtype=float)
+        self.u = np.array(u, dtype=float)
+        self.Ax = np.array(A.data, dtype=float)
+        self.changed_l = self.changed_u = self.changed_A = False
 
-        return ClarabelBackend(**settings)
-    if name == "piqp":
-        from .piqp_backend import PIQPBackend
+    def update_bounds(self, rows, lower=None, upper=None) -> None:
+        if lower is not None:
+            self.l[rows] = lower
+            self.changed_l = True
+        if upper is not None:
+            self.u[rows] = upper
+            self.changed_u = True
 
-        return PIQPBackend(**settings)
-    from ..errors import ValidationError
+    def update_matrix(self, ids, values) -> None:
+        self.Ax[ids] = values
+        self.changed_A = True
 
-    raise ValidationError(f"solver must be 'osqp', 'piqp' or 'clarabel'; got {name!r}")
+    def clear(self) -> None:
+        self.changed_l = self.changed_u = self.changed_A = False

@@ -29,9 +29,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .constraints import BoxObstacle, EllipseObstacle
-from .errors import ValidationError
-from .horizon import ROBUST
+from ..constraints import BoxObstacle, EllipseObstacle
+from ..errors import ValidationError
+from ..horizon import ROBUST
 
 __all__ = ["ReferenceNLP", "NLPResult", "have_casadi"]
 

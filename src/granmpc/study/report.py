@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from .paper import METHODS, computed_margin, literal_margin
-from .report_sets import tightening_report
+from .tightening_report import tightening_report
 
 __all__ = ["write_report", "write_figures", "claims"]
 

@@ -1,28 +1,21 @@
-"""OSQP back-end: one setup per controller, in-place numeric updates afterwards."""
+"""OSQP back-end (ADMM, Stellato et al. 2020): one setup per controller, in-place numeric updates afterwards."""
 
 from __future__ import annotations
 
 import time
 
 import numpy as np
-import osqp
 import scipy.sparse as sp
 
-from .base import QPBackend, QPResult, QPStatus
+from ..settings import SolverName
+from .base import ChangeTracker, QPBackend, QPResult, QPStatus
 
 __all__ = ["OSQPBackend", "DEFAULT_SETTINGS"]
 
 #: Settings chosen for the robot problems (tight enough that plans satisfy the constraints to
 #: ~1e-6 after polishing; see docs/performance.md for the measurement).
-DEFAULT_SETTINGS = dict(
-    eps_abs=1e-6,
-    eps_rel=1e-6,
-    max_iter=10000,
-    polishing=True,
-    warm_starting=True,
-    verbose=False,
-    adaptive_rho=True,
-)
+DEFAULT_SETTINGS = dict(eps_abs=1e-6, eps_rel=1e-6, max_iter=10000, polishing=True, warm_starting=True,
+                        verbose=False, adaptive_rho=True)
 
 _STATUS = {
     "solved": QPStatus.SOLVED,
@@ -35,41 +28,42 @@ _STATUS = {
 }
 
 
-class OSQPBackend(QPBackend):
-    """OSQP (Stellato et al. 2020) with warm starts and in-place matrix updates."""
+class OSQPBackend(ChangeTracker, QPBackend):
+    """OSQP with warm starts; its factorisation is updated in place, never set up again.
 
-    name = "osqp"
+    OSQP's interface takes whole bound vectors; the matrix values are handed over whole as well
+    (from this back-end's own copy), because OSQP re-scales from its stored, scaled matrix and a
+    partial update would leave the other entries with the round-off of that round trip.
+    """
+
+    name = SolverName.OSQP
 
     def __init__(self, **settings):
+        import osqp  # noqa: F401 - a dependency; imported here so that the registry stays light
+
         self.settings = {**DEFAULT_SETTINGS, **settings}
-        self._solver: osqp.OSQP | None = None
 
     def setup(self, P, q, A, l, u):
+        import osqp
+
         self._solver = osqp.OSQP()
         self._solver.setup(P=sp.triu(P, format="csc"), q=q, A=sp.csc_matrix(A), l=l, u=u, **self.settings)
+        self.track(A, l, u)
 
-    def update(self, q=None, l=None, u=None, Ax=None):
-        kw = {}
-        if q is not None:
-            kw["q"] = q
-        if l is not None:
-            kw["l"] = l
-        if u is not None:
-            kw["u"] = u
-        if Ax is not None:
-            kw["Ax"] = Ax
-        self._solver.update(**kw)
-
-    def warm_start(self, x=None, y=None):
-        kw = {}
-        if x is not None:
-            kw["x"] = x
-        if y is not None:
-            kw["y"] = y
-        if kw:
-            self._solver.warm_start(**kw)
+    def warm_start(self, x):
+        self._solver.warm_start(x=x)
 
     def solve(self) -> QPResult:
+        kw = {}
+        if self.changed_l:
+            kw["l"] = self.l
+        if self.changed_u:
+            kw["u"] = self.u
+        if self.changed_A:
+            kw["Ax"] = self.Ax
+        if kw:
+            self._solver.update(**kw)
+        self.clear()
         t0 = time.perf_counter()
         res = self._solver.solve(raise_error=False)
         dt = time.perf_counter() - t0

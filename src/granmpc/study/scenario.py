@@ -16,11 +16,11 @@ from typing import Any
 
 import numpy as np
 
-from .constraints import BoxObstacle, EllipseObstacle, PolytopeObstacle
-from .errors import ScenarioError, ValidationError
-from .horizon import Cost, Horizon, Segment
-from .models import GaussianModel, LinearModel, Projection
-from .sets import Box, Polytope
+from ..constraints import BoxObstacle, EllipseObstacle, PolytopeObstacle
+from ..errors import ScenarioError, ValidationError
+from ..horizon import Cost, Horizon, Segment
+from ..models import GaussianModel, LinearModel, Projection
+from ..sets import Box, Polytope
 
 __all__ = ["Scenario", "load_scenario", "scenario_path"]
 
@@ -47,7 +47,7 @@ def scenario_path(name_or_path: str | Path) -> Path:
     p = Path(name_or_path)
     if p.suffix == ".toml" or p.exists():
         return p
-    bundled = resources.files("granmpc") / "scenarios" / f"{name_or_path}.toml"
+    bundled = resources.files("granmpc.study") / "scenarios" / f"{name_or_path}.toml"
     return Path(str(bundled))
 
 
@@ -114,7 +114,7 @@ class Scenario:
 
     def controller(self, method: str, steps: list[int] | None = None, **options):
         """A :class:`~granmpc.controller.Controller` for ``method`` with the scenario's tightening settings."""
-        from .controller import Controller
+        from ..controller import Controller
 
         opts = {**self.tightening, **options}
         return Controller(self.horizon(method, steps), self.obstacles, **opts)
@@ -235,12 +235,13 @@ def _build(raw: dict, src: str) -> Scenario:
         try:
             if kind == "ellipse":
                 obstacles.append(EllipseObstacle(_need(o, "center", where, src), _need(o, "semi_axes", where, src),
-                                                 o.get("velocity"), dt, coords, name=nm))
+                                                 o.get("velocity"), dt, name=nm, coordinates=coords))
             elif kind == "box":
                 obstacles.append(BoxObstacle(_need(o, "lower", where, src), _need(o, "upper", where, src),
-                                             float(o.get("margin", 0.0)), coords, nm))
+                                             float(o.get("margin", 0.0)), nm, coordinates=coords))
             else:
-                obstacles.append(PolytopeObstacle(_need(o, "H", where, src), _need(o, "h", where, src), coords, nm))
+                obstacles.append(PolytopeObstacle(_need(o, "H", where, src), _need(o, "h", where, src), nm,
+                                                  coordinates=coords))
         except (ValidationError, ValueError) as exc:
             raise ScenarioError(f"{src}: {where}: {exc}") from exc
 

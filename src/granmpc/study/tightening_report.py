@@ -9,10 +9,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from .constraints import BoxObstacle, EllipseObstacle, LinearRows
-from .invariant import minimal_rpi
+from ..constraints import BoxObstacle, EllipseObstacle, LinearRows
+from ..invariant import minimal_rpi
 from .scenario import Scenario
-from .sets import Box
+from ..sets import Box
 
 __all__ = ["tightening_report", "format_report"]
 
@@ -71,7 +71,7 @@ def tightening_report(scen: Scenario, epsilon: float | None = None) -> dict:
     eps = float(epsilon if epsilon is not None else scen.tightening.get("epsilon", 1e-4))
     name = next((n for n, m in scen.models.items() if getattr(m, "disturbance", None) is not None), None)
     if name is None:
-        from .errors import ScenarioError
+        from ..errors import ScenarioError
 
         raise ScenarioError(f"{scen.source}: no model with a disturbance set; nothing to tighten")
     main = _reading(scen, name, eps)

@@ -17,7 +17,7 @@ import tracemalloc
 
 import numpy as np
 
-from .errors import ValidationError
+from ..errors import ValidationError
 from .paper import METHODS, study_controller
 
 __all__ = ["bench", "format_bench"]
@@ -67,8 +67,8 @@ def bench(horizons=(20, 40, 80, 160), steps: int = 40, episodes: int = 2, *, sol
     """
     from tqdm.auto import tqdm
 
-    from .nlp import ReferenceNLP, have_casadi
-    from .qp import RobustTightening
+    from ..solvers.reference import ReferenceNLP, have_casadi
+    from ..qp import RobustTightening
     from .scenario import load_scenario
 
     horizons = [int(n) for n in horizons]

@@ -24,10 +24,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from .constraints import BoxObstacle, EllipseObstacle
-from .errors import ValidationError
-from .qp import RobustTightening
-from .sets import Box
+from ..constraints import BoxObstacle, EllipseObstacle
+from ..errors import ValidationError
+from ..tightening import RobustTightening
+from ..sets import Box
 
 __all__ = ["TIGHTENING_MODES", "DEFAULT_ELLIPSE_MARGIN", "METHODS", "COLD_STARTS", "study_tightening",
            "study_controller", "literal_margin", "computed_margin", "above_guess"]
@@ -61,7 +61,7 @@ def literal_margin(scenario) -> float:
 
 def computed_margin(scenario, model: str = "detailed") -> float:
     """Largest distance ``max ||C z||`` of the computed tube ``Z`` in the position plane."""
-    from .invariant import minimal_rpi
+    from ..invariant import minimal_rpi
 
     m = scenario.models[model]
     Z = minimal_rpi(m.Phi, m.disturbance, float(scenario.tightening.get("epsilon", 1e-4))).Z
@@ -111,9 +111,9 @@ def study_tightening(scenario, mode: str = "paper", ellipse_margin: float | None
         axes = ellipse.semi_axes + margin
     (bx0, by0), (bx1, by1) = P["box"]
     obstacles = {
-        ellipse.name: EllipseObstacle(ellipse.center, axes, ellipse.velocity, ellipse.dt, ellipse.coordinates,
-                                      ellipse.fallback_direction, ellipse.name),
-        box.name: BoxObstacle([bx0, by0], [bx1, by1], 0.0, box.coordinates, box.name),
+        ellipse.name: EllipseObstacle(ellipse.center, axes, ellipse.velocity, ellipse.dt, ellipse.fallback_direction,
+                                      ellipse.name, coordinates=ellipse.coordinates),
+        box.name: BoxObstacle([bx0, by0], [bx1, by1], 0.0, box.name, coordinates=box.coordinates),
     }
     return RobustTightening(base.Z, base.rpi, state_set=Box(lo, hi),
                             input_set=Box(np.full(m.nu, -umax), np.full(m.nu, umax)), obstacles=obstacles)

@@ -20,7 +20,7 @@ from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from .errors import ValidationError
+from ..errors import ValidationError
 
 __all__ = ["RunSpec", "campaign_specs", "run_campaign", "CampaignResult", "CampaignInterrupted", "load_runs",
            "execute"]
@@ -98,7 +98,7 @@ def _scenario(source: str):
 def execute(spec: RunSpec, scenario_source: str, runs_dir: str | Path) -> Path:
     """Simulate one spec and write ``runs_dir/KEY.parquet`` atomically; returns the path."""
     from .paper import study_controller, study_tightening
-    from .simulate import simulate
+    from ..simulate import simulate
 
     scen = _scenario(scenario_source)
     tkey = (scenario_source, spec.tightening, spec.ellipse_margin)
@@ -219,7 +219,7 @@ def load_runs(out_dir: str | Path, specs: list[RunSpec] | None = None):
     """
     import pandas as pd
 
-    from .simulate import Run
+    from ..simulate import Run
 
     runs_dir = Path(out_dir) / "runs"
     if specs is None:

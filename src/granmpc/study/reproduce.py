@@ -25,9 +25,9 @@ from pathlib import Path
 import numpy as np
 
 from .campaign import campaign_specs, load_runs, run_campaign
-from .constraints import BoxObstacle
-from .controller import Status
-from .errors import ValidationError
+from ..constraints import BoxObstacle
+from ..controller import Status
+from ..errors import ValidationError
 from .paper import (
     DEFAULT_ELLIPSE_MARGIN,
     METHODS,
@@ -35,7 +35,7 @@ from .paper import (
     computed_margin,
     literal_margin,
 )
-from .simulate import moving_obstacle, true_violations
+from ..simulate import moving_obstacle, true_violations
 
 __all__ = ["outcome", "summarize", "sweep_table", "band", "reproduce", "SWEEP_MARGINS", "study_specs"]
 
@@ -281,7 +281,7 @@ def reproduce(out_dir: str | Path = "granmpc-paper", *, runs: int = 100, jobs: i
         summary["cold_start_above"] = extra["cold-start-above"]
     summary["other_tightening_modes"] = {m: extra[m] for m in TIGHTENING_MODES if m in extra}
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
-    from .report_study import write_report
+    from .report import write_report
 
     write_report(out, scen, runs_by, summary, extra, figures=figures, animations=animations)
     log(f"wrote {out / 'summary.json'}, {out / 'report.md'} and {out / 'figures'} ({wall:.0f} s of simulation)")

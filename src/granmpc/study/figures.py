@@ -10,9 +10,9 @@ from pathlib import Path
 
 import numpy as np
 
-from .constraints import BoxObstacle
+from ..constraints import BoxObstacle
 from .paper import METHODS, study_tightening
-from .simulate import moving_obstacle
+from ..simulate import moving_obstacle
 
 __all__ = ["scenario_figure", "step_figure", "cost_figure", "solve_time_figure", "margin_sweep_figure",
            "animate_run", "COLORS", "LABELS"]
@@ -98,7 +98,7 @@ def _robust_geometry(scenario, tightening: str, margin):
         e = tt.obstacles[ell.name]
         b = tt.obstacles[box.name]
         return e.semi_axes, (b.lower, b.upper), (tt.state_set.lower[iy], tt.state_set.upper[iy])
-    from .invariant import minimal_rpi
+    from ..invariant import minimal_rpi
 
     Z = minimal_rpi(model.Phi, model.disturbance, float(scenario.tightening.get("epsilon", 1e-4))).Z
     idx = model.state_index(ell.coordinates)

@@ -1,4 +1,4 @@
-"""Clarabel back-end (interior point): an independent check; re-solves from scratch."""
+"""Clarabel back-end (interior point, Goulart & Chen 2024): an independent check; re-solves from scratch."""
 
 from __future__ import annotations
 
@@ -8,15 +8,16 @@ import numpy as np
 import scipy.sparse as sp
 
 from ..errors import ValidationError
-from .base import QPBackend, QPResult, QPStatus
+from ..settings import SolverName
+from .base import ChangeTracker, QPBackend, QPResult, QPStatus
 
 __all__ = ["ClarabelBackend"]
 
 
-class ClarabelBackend(QPBackend):
-    """Clarabel (Goulart & Chen 2024); rows with ``l = u`` become equalities."""
+class ClarabelBackend(ChangeTracker, QPBackend):
+    """Clarabel; rows with ``l = u`` become equalities.  Extra ``granmpc[clarabel]``."""
 
-    name = "clarabel"
+    name = SolverName.CLARABEL
 
     def __init__(self, **settings):
         try:
@@ -29,22 +30,13 @@ class ClarabelBackend(QPBackend):
         self.P = sp.triu(sp.csc_matrix(P), format="csc")
         self.q = np.array(q, dtype=float)
         self.A = sp.csc_matrix(A).copy()
-        self.l = np.array(l, dtype=float)
-        self.u = np.array(u, dtype=float)
-
-    def update(self, q=None, l=None, u=None, Ax=None):
-        if q is not None:
-            self.q = np.array(q, dtype=float)
-        if l is not None:
-            self.l = np.array(l, dtype=float)
-        if u is not None:
-            self.u = np.array(u, dtype=float)
-        if Ax is not None:
-            self.A.data[:] = Ax
+        self.track(self.A, l, u)
 
     def solve(self) -> QPResult:
         import clarabel
 
+        self.A.data[:] = self.Ax
+        self.clear()
         t0 = time.perf_counter()
         eq = np.isclose(self.l, self.u) & np.isfinite(self.l)
         up = ~eq & np.isfinite(self.u)
@@ -61,11 +53,10 @@ class ClarabelBackend(QPBackend):
         st = QPStatus.SOLVED if status == "Solved" else (
             QPStatus.SOLVED_INACCURATE if "Almost" in status else
             QPStatus.INFEASIBLE if "Infeasible" in status else QPStatus.ERROR)
-        x = np.array(sol.x)
         y = np.zeros(self.A.shape[0])
         z = np.array(sol.z)
         ne, nu_ = int(eq.sum()), int(up.sum())
         y[eq] = z[:ne]
         y[up] += z[ne:ne + nu_]
         y[lo] -= z[ne + nu_:]
-        return QPResult(x, y, st, int(sol.iterations), float(sol.obj_val), dt)
+        return QPResult(np.array(sol.x), y, st, int(sol.iterations), float(sol.obj_val), dt)

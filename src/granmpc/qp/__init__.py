@@ -1,0 +1,9 @@
+"""The QP of one horizon (paper eq. ``modifiedocp``): :mod:`.layout` (columns, shifts, plans),
+:mod:`.assemble` (cost, initial set, dynamics, projections, bounds), :mod:`.obstacles` (the
+re-linearised obstacle rows) and :mod:`.problem` (:class:`HorizonQP`, which owns its back-end)."""
+
+from .layout import Layout, SegmentPlan
+from .obstacles import ObstacleRows
+from .problem import HorizonQP
+
+__all__ = ["HorizonQP", "Layout", "SegmentPlan", "ObstacleRows"]

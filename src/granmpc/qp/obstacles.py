@@ -1,0 +1,88 @@
+"""Obstacle rows of the QP: one supporting halfspace per (segment, obstacle, step), re-linearised per iteration.
+
+At every sequential-convex iteration the non-convex constraint "position outside the obstacle"
+becomes the supporting halfspace of the obstacle at the current linearisation point
+(:meth:`~granmpc.constraints.Obstacle.supporting_halfspaces`), moved by the segment's margin:
+``h_{CZ}(n)`` for a robust segment (paper eq. ``tightcons`` applied to the halfspace) and
+``Phi^{-1}(p) sqrt(n^T C Sigma_k C^T n)`` for a stochastic one (eq. ``probeq_analytic``).  Only the
+coefficients and the upper bounds of these rows change after set-up.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..constraints import Obstacle
+from ..horizon import Horizon, SegmentKind
+from ..settings import EnlargementCoordinates, RobustObstacles
+from ..tightening import ChanceMargin, RobustTightening, quantile
+from .assemble import Rows
+from .layout import Layout
+
+__all__ = ["ObstacleRows", "obstacle_rows"]
+
+
+@dataclass
+class ObstacleRows:
+    """Rows of one (segment, obstacle) pair: one halfspace per predicted step."""
+
+    segment: int
+    kind: SegmentKind
+    geometry: Obstacle  #: what is linearised (the obstacle, or its given / enlarged robust geometry)
+    source: Obstacle  #: the user's obstacle
+    rows: np.ndarray  #: constraint row indices (k,)
+    entry_ids: np.ndarray  #: positions of the coefficients in the constraint matrix data (k, d)
+    cols: np.ndarray  #: variable columns of the positions (k, d)
+    steps: np.ndarray  #: step offsets within the horizon (k,)
+    margin: Callable[[np.ndarray], np.ndarray]  #: normals (k, d) -> margins (k,)
+
+    def halfspaces(self, points: np.ndarray, k: int, backoff: float) -> tuple[np.ndarray, np.ndarray]:
+        """Normals (k, d) and upper bounds (k,) of the rows linearised at ``points``, absolute step ``k``."""
+        normals, offsets = self.geometry.supporting_halfspaces(points, k + self.steps)
+        return normals, offsets - self.margin(normals) - backoff
+
+
+def obstacle_rows(R: Rows, horizon: Horizon, layout: Layout, obstacles, tightening: dict[int, RobustTightening],
+                  covariances: dict[int, np.ndarray], mode: RobustObstacles,
+                  coordinates: EnlargementCoordinates) -> list[ObstacleRows]:
+    """Rows (coefficients 1.0, unbounded, until the first linearisation) of every obstacle in every segment.
+
+    An obstacle applies to every segment whose model has states named like its coordinates.
+    """
+    out = []
+    for j, (s, start) in enumerate(zip(horizon.segments, horizon.starts)):
+        m = s.model
+        for o in obstacles:
+            if not set(o.coordinates) <= set(m.state_names):
+                continue
+            idx = m.state_index(o.coordinates, "obstacle coordinates")
+            cols = layout.x_cols[j][:, idx]  # (N_j + 1, d)
+            k = s.steps + 1
+            r = R.add(k, -np.inf, np.inf)
+            ids = R.entries.add(np.repeat(r, len(idx)), cols.ravel(), 1.0).reshape(k, len(idx))
+            C = np.eye(m.nx)[idx]
+            if s.kind is SegmentKind.ROBUST:
+                geometry, margin = _robust(tightening[j], o, idx, C, mode, coordinates)
+            else:
+                Sp = np.einsum("ia,kab,jb->kij", C, covariances[j], C)
+                geometry, margin = o, ChanceMargin(quantile(horizon.segment_risk(j)), Sp)
+            out.append(ObstacleRows(j, s.kind, geometry, o, r, ids, cols, start + np.arange(k), margin))
+    return out
+
+
+def _robust(tt: RobustTightening, o: Obstacle, idx: np.ndarray, C: np.ndarray, mode: RobustObstacles,
+            coordinates: EnlargementCoordinates):
+    """Geometry and margin of a robust segment's rows: given geometry, enlarged geometry, or ``h_{CZ}``."""
+    given = tt.given_obstacle(o)
+    if given is not None:
+        return given, _no_margin
+    if mode is RobustObstacles.ENLARGE:
+        return tt.enlarged_obstacle(o, idx, coordinates), _no_margin
+    return o, tt.position_margin(C)
+
+
+def _no_margin(normals: np.ndarray) -> np.ndarray:
+    return np.zeros(normals.shape[0])

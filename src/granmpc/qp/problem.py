@@ -1,0 +1,212 @@
+"""``HorizonQP``: the sparse QP of one horizon (paper eq. ``modifiedocp``), built valid, owning its back-end.
+
+The pattern of ``P`` and ``A`` is fixed at construction, where the rows that change later (the
+initial set and the obstacle halfspaces) get valid numbers for ``x0 = 0`` and a linearisation
+at the origin, so the back-end is set up once with a well-posed problem.  Afterwards
+:meth:`HorizonQP.set_initial_state` hands the back-end the bounds of the initial rows and
+:meth:`HorizonQP.linearise` the coefficients and upper bounds of the obstacle rows — nothing else.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import scipy.sparse as sp
+
+from ..constraints import Obstacle
+from ..errors import ValidationError
+from ..horizon import Horizon, SegmentKind
+from ..settings import (
+    BACKOFF,
+    DEFAULT_SOLVER,
+    RPI_EPSILON,
+    EnlargementCoordinates,
+    RobustObstacles,
+    SolverName,
+    choice,
+)
+from ..solvers import QPResult, make_backend
+from ..tightening import RobustTightening
+from . import assemble
+from .layout import Layout, SegmentPlan
+from .obstacles import ObstacleRows, obstacle_rows
+
+__all__ = ["HorizonQP"]
+
+
+class HorizonQP:
+    """Sparse QP of a horizon with fixed pattern and its QP back-end.
+
+    Parameters
+    ----------
+    horizon : Horizon
+    obstacles : sequence of Obstacle
+    tightening : dict {segment index: RobustTightening}, optional
+        Tube sets of robust segments; computed with :func:`~granmpc.invariant.minimal_rpi` when absent.
+    robust_obstacles : RobustObstacles
+        ``"support"`` (default): robust obstacle halfspaces tightened by ``h_{CZ}(n)`` (exact for the
+        halfspace); ``"enlarge"``: the paper's simplification — ellipses enlarged by ``max ||z||``
+        over ``Z``, boxes by ``h_Z`` along each axis.
+    enlargement_coordinates : EnlargementCoordinates
+        What ``max ||z||`` measures in ``"enlarge"`` mode.
+    epsilon : float
+        Accuracy of the computed invariant sets.
+    backoff : float
+        Every inequality row is tightened by this much more, so that a QP solution accurate to
+        ``backoff`` still satisfies the constraints it stands for.
+    solver : SolverName
+        QP back-end; ``solver_settings`` are passed to it.
+    """
+
+    def __init__(self, horizon: Horizon, obstacles=(), *, tightening=None,
+                 robust_obstacles: RobustObstacles | str = RobustObstacles.SUPPORT,
+                 enlargement_coordinates: EnlargementCoordinates | str = EnlargementCoordinates.STATE,
+                 epsilon: float = RPI_EPSILON, backoff: float = BACKOFF, solver: SolverName | str = DEFAULT_SOLVER,
+                 solver_settings: dict | None = None):
+        self.horizon = horizon
+        self.obstacles = tuple(obstacles)
+        for i, o in enumerate(self.obstacles):
+            if not isinstance(o, Obstacle):
+                raise ValidationError(f"obstacles[{i}] must be an Obstacle; got {type(o).__name__}")
+        mode = choice(RobustObstacles, robust_obstacles, "robust_obstacles")
+        coords = choice(EnlargementCoordinates, enlargement_coordinates, "enlargement_coordinates")
+        if not (backoff >= 0):
+            raise ValidationError(f"backoff must be non-negative; got {backoff}")
+        self.backoff = float(backoff)
+        given = dict(tightening or {})
+        self.tightening: dict[int, RobustTightening] = {
+            j: given.get(j) or RobustTightening.compute(s.model, epsilon)
+            for j, s in enumerate(horizon.segments) if s.kind is SegmentKind.ROBUST}
+        self.covariances = _covariances(horizon)
+        self.initial = assemble.initial_set(horizon, self.tightening)
+        self.layout = Layout.of(horizon, self.initial.lift_size)
+        self.P, self.q, self.cost_constant = assemble.cost(horizon, self.layout)
+        self._assemble_rows(mode, coords)
+        self.backend = make_backend(solver, **(solver_settings or {}))
+        self.backend.setup(self.P, self.q, self.A, self.l, self.u)
+        self._shift = self.layout.primal_shift()
+
+    def _assemble_rows(self, mode: RobustObstacles, coords: EnlargementCoordinates) -> None:
+        hz, lay = self.horizon, self.layout
+        R = assemble.Rows()
+        self.initial_rows = assemble.initial_rows(R, self.initial, lay, hz.segments[0].model.nx)
+        assemble.dynamics(R, hz, lay)
+        assemble.projections(R, hz, lay)
+        for j in range(len(hz.segments)):
+            assemble.bounds(R, hz, lay, assemble.segment_bounds(hz, j, self.tightening, self.covariances), j)
+        self.obstacle_rows: list[ObstacleRows] = obstacle_rows(R, hz, lay, self.obstacles, self.tightening,
+                                                               self.covariances, mode, coords)
+        self.A, position = R.entries.pattern((R.count, lay.n_variables))
+        self.l, self.u = np.array(R.lower), np.array(R.upper)
+        inequality = self.l < self.u
+        self.u[inequality & np.isfinite(self.u)] -= self.backoff
+        self.l[inequality & np.isfinite(self.l)] += self.backoff
+        for ob in self.obstacle_rows:
+            ob.entry_ids = position[ob.entry_ids]
+        self._obstacle_ids = np.concatenate([ob.entry_ids.ravel() for ob in self.obstacle_rows] or [np.zeros(0, int)])
+        self._obstacle_row_ids = np.concatenate([ob.rows for ob in self.obstacle_rows] or [np.zeros(0, int)])
+        # valid numbers for the rows that change per step: x0 = 0, obstacles linearised at the origin
+        self._write_initial(np.zeros(hz.segments[0].model.nx))
+        self._write_obstacles([np.zeros(ob.cols.shape) for ob in self.obstacle_rows], 0)
+
+    # ------------------------------------------------------------------ sizes
+    @property
+    def n_variables(self) -> int:
+        return self.layout.n_variables
+
+    @property
+    def n_constraints(self) -> int:
+        return self.A.shape[0]
+
+    @property
+    def nnz(self) -> int:
+        """Non-zeros of the constraint matrix and the cost Hessian."""
+        return int(self.A.nnz + self.P.nnz)
+
+    # ------------------------------------------------------------------ per-step updates
+    def _write_initial(self, x0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        lo, hi = self.initial.bounds(x0, self.backoff)
+        self.l[self.initial_rows] = lo
+        self.u[self.initial_rows] = hi
+        return lo, hi
+
+    def _write_obstacles(self, points: list[np.ndarray], k: int) -> tuple[np.ndarray, np.ndarray]:
+        normals, upper = [], []
+        for ob, p in zip(self.obstacle_rows, points):
+            n, c = ob.halfspaces(p, k, self.backoff)
+            normals.append(n.ravel())
+            upper.append(c)
+        values = np.concatenate(normals) if normals else np.zeros(0)
+        upper = np.concatenate(upper) if upper else np.zeros(0)
+        self.A.data[self._obstacle_ids] = values
+        self.u[self._obstacle_row_ids] = upper
+        return values, upper
+
+    def set_initial_state(self, x0: np.ndarray) -> None:
+        """Write the measured state into the bounds of the initial rows (and hand them to the back-end)."""
+        lo, hi = self._write_initial(x0)
+        self.backend.update_bounds(self.initial_rows, lower=lo, upper=hi)
+
+    def linearise(self, points: list[np.ndarray], k: int) -> None:
+        """Set every obstacle row to the supporting halfspace at ``points`` (one (N_j + 1, d) array per group).
+
+        ``k`` is the absolute time step of the horizon start (moving obstacles).
+        """
+        values, upper = self._write_obstacles(points, k)
+        if values.size:
+            self.backend.update_matrix(self._obstacle_ids, values)
+            self.backend.update_bounds(self._obstacle_row_ids, upper=upper)
+
+    def solve(self, warm_start: np.ndarray | None = None) -> QPResult:
+        """Solve with the current numbers, optionally from a primal guess."""
+        if warm_start is not None:
+            self.backend.warm_start(warm_start)
+        return self.backend.solve()
+
+    # ------------------------------------------------------------------ reading solutions
+    def positions(self, x: np.ndarray) -> list[np.ndarray]:
+        """The linearisation points of every obstacle group in ``x``."""
+        return [x[ob.cols] for ob in self.obstacle_rows]
+
+    def shift(self, x: np.ndarray) -> np.ndarray:
+        """``x`` with every segment's states and inputs moved one step earlier (primal warm start)."""
+        return x[self._shift]
+
+    def plan(self, x: np.ndarray, k: int) -> list[SegmentPlan]:
+        """The nominal trajectory of every segment in ``x`` (a step at absolute time ``k``)."""
+        return self.layout.plan(x, self.horizon, k)
+
+    def nominal_start(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(x_nom_0, nu_0)`` of ``x``."""
+        return x[self.layout.x_cols[0][0]], x[self.layout.u_cols[0][0]]
+
+    def residual(self, x: np.ndarray) -> float:
+        """Largest violation of the current rows by ``x`` (0 when all hold)."""
+        Ax = self.A @ x
+        return float(max(np.max(Ax - self.u, initial=0.0), np.max(self.l - Ax, initial=0.0)))
+
+    def objective(self, x: np.ndarray) -> float:
+        """Cost of eq. ``modifiedocp`` at ``x`` (including the constant terms)."""
+        return float(0.5 * x @ (self.P @ x) + self.q @ x + self.cost_constant)
+
+    def matrices(self) -> tuple[sp.csc_matrix, np.ndarray, sp.csc_matrix, np.ndarray, np.ndarray]:
+        """Copies of ``(P, q, A, l, u)`` as they stand (for checks and other solvers)."""
+        return self.P.copy(), self.q.copy(), self.A.copy(), self.l.copy(), self.u.copy()
+
+
+def _covariances(horizon: Horizon) -> dict[int, np.ndarray]:
+    """Error covariances of stochastic segments over their steps (paper eq. ``propagation``)."""
+    out: dict[int, np.ndarray] = {}
+    segs, starts = horizon.segments, horizon.starts
+    for j, s in enumerate(segs):
+        if s.kind is not SegmentKind.STOCHASTIC:
+            continue
+        if j == 0:
+            start = None
+        elif segs[j - 1].kind is SegmentKind.STOCHASTIC:
+            T = horizon.projections[j - 1].error_map()
+            start = T @ out[j - 1][-1] @ T.T
+        else:
+            # paper: Sigma_Ns pre-computed with the segment's own recursion from Sigma_0 = 0
+            start = s.model.covariances(starts[j])[-1]
+        out[j] = s.model.covariances(s.steps, initial=start)
+    return out

@@ -1,0 +1,61 @@
+"""Every default of the library and the names of its choices, written once (cf. cvxpy's ``settings.py``).
+
+Constructors take their defaults from here; the command line builds its ``choices`` from the enums.
+The study (:mod:`granmpc.study`) has its own defaults in :mod:`granmpc.study.config`.
+"""
+
+from __future__ import annotations
+
+from enum import StrEnum
+
+__all__ = ["SolverName", "RobustObstacles", "EnlargementCoordinates", "DEFAULT_SOLVER", "RPI_EPSILON", "BACKOFF",
+           "SQP_TOLERANCE", "SQP_MAX_ITERATIONS", "LIFT_REGULARISATION", "VIOLATION_TOLERANCE", "choice"]
+
+
+class SolverName(StrEnum):
+    """QP back-ends of :mod:`granmpc.solvers`."""
+
+    PIQP = "piqp"
+    OSQP = "osqp"
+    CLARABEL = "clarabel"
+
+
+class RobustObstacles(StrEnum):
+    """How a robust segment tightens an obstacle (:class:`granmpc.qp.HorizonQP`)."""
+
+    SUPPORT = "support"  #: supporting halfspace moved by the support function h_{CZ}(n): exact for the halfspace
+    ENLARGE = "enlarge"  #: the paper's simplification (Section 4.1): obstacle enlarged by max ||z|| over Z
+
+
+class EnlargementCoordinates(StrEnum):
+    """What ``max ||z||`` measures in :attr:`RobustObstacles.ENLARGE` mode."""
+
+    STATE = "state"  #: the full state (what reproduces the paper's published 2.10)
+    POSITION = "position"  #: the obstacle's position coordinates only
+
+
+#: QP back-end of a controller (chosen by measurement, docs/performance.md)
+DEFAULT_SOLVER = SolverName.PIQP
+#: accuracy epsilon of the outer approximation of the minimal RPI set (Raković et al. 2005)
+RPI_EPSILON = 1e-4
+#: extra tightening of every inequality row against solver inaccuracy (position units for obstacles)
+BACKOFF = 1e-4
+#: sequential-convex iterations stop when the predicted positions move less than this (inf-norm)
+SQP_TOLERANCE = 1e-3
+#: sequential-convex iterations per step (10: converged; 1: real-time iteration)
+SQP_MAX_ITERATIONS = 10
+#: regularisation of the (non-unique) lifting variables of x0 - x_nom_0 in Z
+LIFT_REGULARISATION = 1e-8
+#: constraint violations of the real system smaller than this are numerical noise, not violations
+VIOLATION_TOLERANCE = 1e-7
+
+
+def choice(enum: type[StrEnum], value, name: str):
+    """``enum(value)`` with an error that names the argument and lists the allowed values."""
+    from .errors import ValidationError
+
+    try:
+        return enum(value)
+    except ValueError:
+        allowed = ", ".join(repr(m.value) for m in enum)
+        raise ValidationError(f"{name} must be one of {allowed}; got {value!r}") from None

@@ -1,0 +1,110 @@
+"""PIQP back-end (sparse proximal interior point, Schwan et al. 2023), set up once, updated in place.
+
+Rows with ``l = u`` at set-up become the equality block ``A x = b`` (dynamics, projections, the
+initial condition); all other rows the two-sided block ``h_l <= G x <= h_u``.  The sparsity
+patterns are fixed, so a sequential-convex iteration writes the changed numbers into ``G`` and the
+bounds in place, and PIQP re-uses its symbolic factorisation.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import scipy.sparse as sp
+
+from ..errors import ValidationError
+from ..settings import SolverName
+from .base import QPBackend, QPResult, QPStatus
+
+__all__ = ["PIQPBackend", "DEFAULT_SETTINGS"]
+
+#: eps 1e-6 (absolute and relative) like the OSQP default; the constraint back-off covers it.
+#: Re-using the Ruiz preconditioner across the in-place updates saved ~10 % of the step time
+#: (docs/performance.md).
+DEFAULT_SETTINGS = dict(eps_abs=1e-6, eps_rel=1e-6, verbose=False, preconditioner_reuse_on_update=True)
+
+
+class PIQPBackend(QPBackend):
+    """PIQP sparse solver; see the module docstring."""
+
+    name = SolverName.PIQP
+
+    def __init__(self, **settings):
+        try:
+            import piqp  # noqa: F401
+        except ImportError as exc:  # pragma: no cover - depends on the environment
+            raise ValidationError("solver 'piqp' needs the package: pip install piqp") from exc
+        self.settings = {**DEFAULT_SETTINGS, **settings}
+
+    def setup(self, P, q, A, l, u):
+        import piqp
+
+        A = sp.csc_matrix(A)
+        l, u = np.asarray(l, dtype=float), np.asarray(u, dtype=float)
+        eq = np.isfinite(l) & (l == u)
+        n_rows = A.shape[0]
+        # where each row lives: in the equality block (>= 0) or the inequality block (< 0: -1 - index)
+        self._slot = np.empty(n_rows, dtype=np.int64)
+        self._slot[eq] = np.arange(int(eq.sum()))
+        self._slot[~eq] = -1 - np.arange(int((~eq).sum()))
+        self._ieq, self._iin = np.flatnonzero(eq), np.flatnonzero(~eq)
+        # index maps from A.data into the data of the row blocks (patterns are fixed)
+        ids = sp.csc_matrix((np.arange(A.nnz, dtype=float) + 1.0, A.indices, A.indptr), shape=A.shape)
+        Ae, Ge = ids[eq].tocsc(), ids[~eq].tocsc()
+        Ae.sort_indices()
+        Ge.sort_indices()
+        emap, gmap = Ae.data.astype(np.int64) - 1, Ge.data.astype(np.int64) - 1
+        self._in_G = np.full(A.nnz, -1, dtype=np.int64)  # position in G.data of each A entry (-1: in A_eq)
+        self._in_G[gmap] = np.arange(gmap.size)
+        self._Ae = sp.csc_matrix((A.data[emap], Ae.indices, Ae.indptr), shape=Ae.shape)
+        self._G = sp.csc_matrix((A.data[gmap], Ge.indices, Ge.indptr), shape=Ge.shape)
+        self._b, self._hl, self._hu = l[self._ieq].copy(), l[self._iin].copy(), u[self._iin].copy()
+        self._changed: set[str] = set()
+        self.solver = piqp.SparseSolver()
+        for k, v in self.settings.items():
+            setattr(self.solver.settings, k, v)
+        self.solver.setup(sp.triu(sp.csc_matrix(P), format="csc"), np.asarray(q, dtype=float), self._Ae,
+                          self._b, self._G, self._hl, self._hu)
+        self.n_rows = n_rows
+
+    def update_bounds(self, rows, lower=None, upper=None):
+        slot = self._slot[rows]
+        e, g = slot >= 0, slot < 0
+        if lower is not None:
+            lower = np.broadcast_to(lower, slot.shape)
+            if e.any():
+                self._b[slot[e]] = lower[e]
+                self._changed.add("b")
+            if g.any():
+                self._hl[-1 - slot[g]] = lower[g]
+                self._changed.add("h_l")
+        if upper is not None and g.any():
+            self._hu[-1 - slot[g]] = np.broadcast_to(upper, slot.shape)[g]
+            self._changed.add("h_u")
+
+    def update_matrix(self, ids, values):
+        pos = self._in_G[ids]
+        if np.any(pos < 0):
+            raise ValidationError("PIQP back-end: only inequality rows may change their coefficients")
+        self._G.data[pos] = values
+        self._changed.add("G")
+
+    def solve(self) -> QPResult:
+        import piqp
+
+        if self._changed:
+            data = {"b": self._b, "h_l": self._hl, "h_u": self._hu, "G": self._G}
+            self.solver.update(**{k: data[k] for k in ("b", "h_l", "h_u", "G") if k in self._changed})
+            self._changed.clear()
+        t0 = time.perf_counter()
+        status = self.solver.solve()
+        dt = time.perf_counter() - t0
+        res = self.solver.result
+        st = {piqp.PIQP_SOLVED: QPStatus.SOLVED, piqp.PIQP_PRIMAL_INFEASIBLE: QPStatus.INFEASIBLE,
+              piqp.PIQP_MAX_ITER_REACHED: QPStatus.MAX_ITER}.get(status, QPStatus.ERROR)
+        y = np.zeros(self.n_rows)
+        y[self._ieq] = np.asarray(res.y)
+        if hasattr(res, "z_u") and hasattr(res, "z_l"):
+            y[self._iin] = np.asarray(res.z_u) - np.asarray(res.z_l)
+        return QPResult(np.array(res.x), y, st, int(res.info.iter), float(res.info.primal_obj), dt)
