@@ -36,7 +36,7 @@ from .settings import (
     RobustObstacles,
     SolverName,
 )
-from .solvers import SOLUTION_PRESENT, QPStatus
+from .solvers import SOLUTION_PRESENT, QPBackend, QPStatus
 
 __all__ = ["Controller", "StepInfo", "Status", "SegmentPlan", "FEASIBLE_STATUSES", "FAILED_STATUSES"]
 
@@ -131,7 +131,7 @@ class Controller:
     def __init__(self, horizon: Horizon, obstacles=(), *, tightening=None,
                  robust_obstacles: RobustObstacles | str = RobustObstacles.SUPPORT,
                  enlargement_coordinates: EnlargementCoordinates | str = EnlargementCoordinates.STATE,
-                 epsilon: float = RPI_EPSILON, solver: SolverName | str = DEFAULT_SOLVER,
+                 epsilon: float = RPI_EPSILON, solver: SolverName | str | QPBackend = DEFAULT_SOLVER,
                  solver_settings: dict | None = None, sqp_tolerance: float = SQP_TOLERANCE,
                  sqp_max_iterations: int = SQP_MAX_ITERATIONS, initial_guess=None, backoff: float = BACKOFF,
                  shift_warm_start: bool = True):

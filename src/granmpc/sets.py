@@ -46,10 +46,6 @@ class ConvexSet:
         """Support function ``h_S(n) = max_{s in S} n^T s`` (vectorised over rows)."""
         raise NotImplementedError
 
-    def is_subset_of(self, other: Polytope, tol: float = 1e-9) -> bool:
-        """Whether ``self ⊆ other`` for an H-polytope ``other`` (via support functions)."""
-        return bool(np.all(self.support(other.H) <= other.h + tol))
-
     def bounding_box(self) -> Box:
         """The smallest axis-aligned box that contains the set."""
         eye = np.eye(self.dim)
@@ -123,16 +119,6 @@ class Polytope(ConvexSet):
             normals = self.H if not isinstance(other, Polytope) else np.vstack([self.H, other.H])
         N = as_matrix(normals, "normals", shape=(None, self.dim))
         return Polytope(N, self.support(N) + other.support(N))
-
-    def intersect(self, other: Polytope) -> Polytope:
-        """Intersection of two H-polytopes (rows stacked)."""
-        _same_dim(self, other)
-        return Polytope(np.vstack([self.H, other.H]), np.concatenate([self.h, other.h]))
-
-    def interior_contains(self, other: ConvexSet) -> tuple[bool, np.ndarray]:
-        """Whether ``other ⊂ int(self)``; also returns the margins ``h_i - h_other(H_i)`` per row."""
-        margins = self.h - _support_rows(other, self.H, self.h)
-        return bool(np.all(margins > 0)), margins
 
     @staticmethod
     def _from_h(template: Polytope, h: np.ndarray) -> Polytope:

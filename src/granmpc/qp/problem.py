@@ -24,7 +24,7 @@ from ..settings import (
     SolverName,
     choice,
 )
-from ..solvers import QPResult, make_backend
+from ..solvers import QPBackend, QPResult, make_backend
 from ..tightening import RobustTightening
 from . import assemble
 from .layout import Layout, SegmentPlan
@@ -53,14 +53,16 @@ class HorizonQP:
     backoff : float
         Every inequality row is tightened by this much more, so that a QP solution accurate to
         ``backoff`` still satisfies the constraints it stands for.
-    solver : SolverName
-        QP back-end; ``solver_settings`` are passed to it.
+    solver : SolverName or QPBackend
+        QP back-end by name (``solver_settings`` are passed to it), or a back-end instance of the
+        user's own (see :class:`~granmpc.solvers.base.QPBackend`), not set up yet.
     """
 
     def __init__(self, horizon: Horizon, obstacles=(), *, tightening=None,
                  robust_obstacles: RobustObstacles | str = RobustObstacles.SUPPORT,
                  enlargement_coordinates: EnlargementCoordinates | str = EnlargementCoordinates.STATE,
-                 epsilon: float = RPI_EPSILON, backoff: float = BACKOFF, solver: SolverName | str = DEFAULT_SOLVER,
+                 epsilon: float = RPI_EPSILON, backoff: float = BACKOFF,
+                 solver: SolverName | str | QPBackend = DEFAULT_SOLVER,
                  solver_settings: dict | None = None):
         self.horizon = horizon
         self.obstacles = tuple(obstacles)
@@ -81,7 +83,13 @@ class HorizonQP:
         self.layout = Layout.of(horizon, self.initial.lift_size)
         self.P, self.q, self.cost_constant = assemble.cost(horizon, self.layout)
         self._assemble_rows(mode, coords)
-        self.backend = make_backend(solver, **(solver_settings or {}))
+        if isinstance(solver, QPBackend):
+            if solver_settings:
+                raise ValidationError("solver_settings apply to a back-end given by name; configure the given"
+                                      " back-end instance itself")
+            self.backend = solver
+        else:
+            self.backend = make_backend(solver, **(solver_settings or {}))
         self.backend.setup(self.P, self.q, self.A, self.l, self.u)
         self._shift = self.layout.primal_shift()
 

@@ -1,0 +1,92 @@
+"""The QP hands its back-end only what changed, in place: checked with a recording back-end."""
+
+import numpy as np
+import pytest
+
+from granmpc import Controller
+from granmpc.solvers import OSQPBackend, PIQPBackend, make_backend
+from granmpc.solvers.base import QPBackend
+
+
+class Recording(QPBackend):
+    """Wraps a real back-end and records every call the QP makes."""
+
+    def __init__(self, inner: QPBackend):
+        self.inner = inner
+        self.name = inner.name
+        self.calls: list[tuple] = []
+
+    def setup(self, P, q, A, l, u):
+        self.calls.append(("setup", A.shape))
+        self.nnz = A.nnz
+        self.inner.setup(P, q, A, l, u)
+
+    def update_bounds(self, rows, lower=None, upper=None):
+        self.calls.append(("bounds", np.array(rows), lower is not None, upper is not None))
+        self.inner.update_bounds(rows, lower, upper)
+
+    def update_matrix(self, ids, values):
+        self.calls.append(("matrix", np.array(ids), np.array(values)))
+        self.inner.update_matrix(ids, values)
+
+    def warm_start(self, x):
+        self.calls.append(("warm",))
+        self.inner.warm_start(x)
+
+    def solve(self):
+        self.calls.append(("solve",))
+        return self.inner.solve()
+
+
+@pytest.mark.parametrize("backend", [PIQPBackend, OSQPBackend])
+def test_backend_receives_only_the_changed_rows_and_entries(robot, backend):
+    rec = Recording(backend())
+    ctrl = Controller(robot.horizon("granularity"), robot.obstacles, solver=rec)
+    qp = ctrl.qp
+    assert [c[0] for c in rec.calls] == ["setup"]  # set up once, valid at construction
+    obstacle_rows = np.sort(np.concatenate([g.rows for g in qp.obstacle_rows]))
+    obstacle_ids = np.sort(np.concatenate([g.entry_ids.ravel() for g in qp.obstacle_rows]))
+    x = robot.initial_state.copy()
+    det = robot.models["detailed"]
+    for k in range(4):
+        rec.calls.clear()
+        u, info = ctrl.step(x, k)
+        assert info.feasible
+        kinds = [c[0] for c in rec.calls]
+        assert "setup" not in kinds  # never set up again on the hot path
+        # the measured state: the bounds of the initial rows only, once per step
+        first = rec.calls[0]
+        assert first[0] == "bounds" and np.array_equal(first[1], qp.initial_rows)
+        iterations = kinds.count("solve")
+        assert iterations == info.sqp_iterations
+        # per sequential-convex iteration: the obstacle coefficients and the obstacle upper bounds
+        matrix = [c for c in rec.calls if c[0] == "matrix"]
+        bounds = [c for c in rec.calls[1:] if c[0] == "bounds"]
+        assert len(matrix) == len(bounds) == iterations
+        for m in matrix:
+            assert np.array_equal(np.sort(m[1]), obstacle_ids)
+            assert m[1].size < rec.nnz / 3  # a small part of the matrix
+        for b in bounds:
+            assert np.array_equal(np.sort(b[1]), obstacle_rows) and not b[2] and b[3]
+        assert len(obstacle_rows) < qp.n_constraints / 3
+        x = det.A @ x + det.B @ u
+
+
+def test_in_place_updates_give_the_same_solution_as_a_fresh_setup(robot):
+    """After the partial updates the back-end solves exactly the QP a fresh set-up of the same numbers gives."""
+    ctrl = Controller(robot.horizon("granularity"), robot.obstacles, solver="piqp")
+    x = np.array([4.0, 2.0, 0.6, 0.3])
+    ctrl.step(x, 5)
+    P, q, A, l, u = ctrl.qp.matrices()
+    fresh = make_backend("piqp")
+    fresh.setup(P, q, A, l, u)
+    a, b = ctrl.qp.solve(), fresh.solve()
+    assert a.status == b.status == "solved"
+    np.testing.assert_allclose(a.x, b.x, atol=1e-6)
+
+
+def test_backend_by_name_is_validated(robot):
+    from granmpc.errors import ValidationError
+
+    with pytest.raises(ValidationError, match="solver must be one of 'piqp', 'osqp', 'clarabel'; got 'gurobi'"):
+        Controller(robot.horizon("granularity"), robot.obstacles, solver="gurobi")
