@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from granmpc import Controller, Horizon, Segment, Status
+from granmpc import FEASIBLE_STATUSES, Controller, Horizon, Segment, Status
 from granmpc.errors import DimensionError, DisturbanceTooLargeError, ValidationError
 from granmpc.sets import Box
 
@@ -11,10 +11,11 @@ from granmpc.sets import Box
 def test_granularity_step_from_start_is_feasible(robot):
     ctrl = robot.controller("granularity")
     u, info = ctrl.step(robot.initial_state, 0)
-    assert info.status in Status.FEASIBLE
+    assert info.status in FEASIBLE_STATUSES
     assert info.residual <= ctrl.qp.backoff
     # control law u = -K x0 + nu0 (paper eq. control_rob in granmpc's sign convention)
-    nu0 = ctrl._x[ctrl.qp.u_cols[0][0]]
+    x_nom0, nu0 = ctrl.qp.nominal_start(ctrl.solution)
+    np.testing.assert_allclose(x_nom0, info.nominal_state)
     np.testing.assert_allclose(u, -robot.models["detailed"].gain @ robot.initial_state + nu0)
     # x0 - x_nom_0 in Z
     assert ctrl.Z.contains(robot.initial_state - info.nominal_state, tol=1e-6)
@@ -40,7 +41,7 @@ def test_three_segment_chain_builds_and_solves(robot):
     x = robot.initial_state
     for k in range(3):
         u, info = ctrl.step(x, k)
-        assert info.status in Status.FEASIBLE
+        assert info.status in FEASIBLE_STATUSES
         assert len(info.plan) == 3
         x = det.A @ x + det.B @ u
     # covariance of the third segment continues the second one through the projection
@@ -71,7 +72,7 @@ def test_fallback_applies_shifted_tail_with_tube_feedback(robot):
     assert info.status == Status.FALLBACK_EXHAUSTED
     # back on the road the controller recovers
     u, info = ctrl.step(x1, 9)
-    assert info.status in Status.FEASIBLE
+    assert info.status in FEASIBLE_STATUSES
 
 
 def test_no_plan_first_step_failure(robot):
@@ -108,16 +109,16 @@ def test_bad_state_and_options(robot):
     ctrl = robot.controller("single_rmpc")
     with pytest.raises(DimensionError, match="state has the wrong length: expected 4, got 2"):
         ctrl.step([0.0, 0.0])
-    with pytest.raises(ValidationError, match="robust_obstacles must be 'support' or 'enlarge'"):
+    with pytest.raises(ValidationError, match="robust_obstacles must be one of 'support', 'enlarge'; got 'bigger'"):
         robot.controller("granularity", robust_obstacles="bigger")
 
 
 def test_enlarge_mode_uses_paper_ellipse(robot):
     ctrl = robot.controller("granularity", robust_obstacles="enlarge")
-    rob = [g for g in ctrl.qp.obstacle_rows if g.kind == "robust" and hasattr(g.obstacle, "semi_axes")][0]
+    rob = [g for g in ctrl.qp.obstacle_rows if g.kind == "robust" and hasattr(g.geometry, "semi_axes")][0]
     r, exact = ctrl.Z.max_norm()
     assert exact
-    np.testing.assert_allclose(rob.obstacle.semi_axes, 1.0 + r)
+    np.testing.assert_allclose(rob.geometry.semi_axes, 1.0 + r)
     u, info = ctrl.step(robot.initial_state, 0)
     assert info.feasible
 

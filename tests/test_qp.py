@@ -7,14 +7,13 @@ from scipy.optimize import linprog
 from scipy.stats import norm
 
 from granmpc.constraints import BoxObstacle, EllipseObstacle
-from granmpc.controller import Status
 
 
 def _independent_granularity_qp(robot, ctrl, x0, points, k=0):
     """Paper eq. (modifiedocp) for the robot written directly in CVXPY (u_nom as variables)."""
     det, coarse = robot.models["detailed"], robot.models["coarse"]
     Ns, Nl = 7, 13
-    Z = ctrl.qp.tightening[0].Z
+    Z = ctrl.tightening[0].Z
     G = Z.generators
     hz = np.abs(G).sum(axis=1)  # support along the axes (symmetric)
     hkz = np.abs(det.gain @ G).sum(axis=1)
@@ -72,12 +71,11 @@ def _independent_granularity_qp(robot, ctrl, x0, points, k=0):
 def test_qp_matches_independent_cvxpy_solution(robot, x0):
     ctrl = robot.controller("granularity", backoff=0.0)
     ctrl.step(x0, 5)
-    sol = ctrl._x
-    # re-linearise at the converged iterate and solve once more with OSQP
+    sol = ctrl.solution
+    # re-linearise at the converged iterate and solve once more
     qp = ctrl.qp
-    qp.linearise(sol, 5)
-    ctrl.backend.update(l=qp.l, u=qp.u, Ax=qp.Adata)
-    res = ctrl.backend.solve()
+    qp.linearise(qp.positions(sol), 5)
+    res = qp.solve()
     assert res.status == "solved"
     points = []
     for o in robot.obstacles:
@@ -86,10 +84,10 @@ def test_qp_matches_independent_cvxpy_solution(robot, x0):
     val, xr, ur, zr = _independent_granularity_qp(robot, ctrl, x0, points, k=5)
     # stated tolerance: relative 1e-5 on the objective, 2e-3 on the trajectories (OSQP eps 1e-6)
     assert qp.objective(res.x) == pytest.approx(val, rel=1e-5)
-    np.testing.assert_allclose(res.x[qp.x_cols[0]], xr, atol=2e-3)
-    np.testing.assert_allclose(res.x[qp.x_cols[1]], zr, atol=2e-3)
-    ubar = res.x[qp.u_cols[0]] - res.x[qp.x_cols[0][:-1]] @ robot.models["detailed"].gain.T
-    np.testing.assert_allclose(ubar, ur, atol=2e-3)
+    plan = qp.plan(res.x, 5)
+    np.testing.assert_allclose(plan[0].states, xr, atol=2e-3)
+    np.testing.assert_allclose(plan[1].states, zr, atol=2e-3)
+    np.testing.assert_allclose(plan[0].inputs, ur, atol=2e-3)
 
 
 def _polygon_distance(point, verts):
@@ -132,7 +130,7 @@ def test_closed_loop_plans_and_real_robot_satisfy_true_constraints(robot, method
     tol = 1e-6
     for k in range(35):
         u, info = ctrl.step(x, k)
-        assert info.status in Status.FEASIBLE, info.message
+        assert info.feasible, info.message
         assert info.residual <= ctrl.qp.backoff
         assert np.all(np.abs(u) <= 3 + 1e-9)
         for seg in info.plan:

@@ -154,7 +154,6 @@ class Controller:
         _, sv, Vt = np.linalg.svd(np.hstack([m.A - np.eye(m.nx), m.B]))
         rank = int(np.sum(sv > 1e-10 * max(1.0, sv.max(initial=0.0))))
         self._rest_basis = Vt[rank:].T
-        self._shifts = _ShiftTables(self.qp)
         self.reset()
 
     # ------------------------------------------------------------------ properties
@@ -203,7 +202,7 @@ class Controller:
         self.qp.set_initial_state(x0)
         warm = None
         if self._x is not None:
-            points = self._shifts.points(self._x, self._since_plan + 1)
+            points = self.qp.shifted_positions(self._x, self._since_plan + 1)
             if self.shift_warm_start and self._since_plan == 0:
                 # the one-step shift matches only a plan made at the previous step (not after a fallback)
                 warm = self.qp.shift(self._x)
@@ -262,18 +261,7 @@ class Controller:
 
     def _cold_points(self, x0: np.ndarray, k: int, use_guess: bool = True) -> list[np.ndarray]:
         guess = self.initial_guess(k, x0, self.horizon.length) if self.initial_guess and use_guess else None
-        m0 = self.model
-        pts = []
-        for ob in self.qp.obstacle_rows:
-            coords = ob.source.coordinates
-            if guess is not None and coords in guess:
-                traj = np.asarray(guess[coords], dtype=float)
-                pts.append(traj[np.minimum(ob.steps, traj.shape[0] - 1)])
-            elif set(coords) <= set(m0.state_names):
-                pts.append(np.tile(x0[m0.state_index(coords)], (ob.steps.size, 1)))
-            else:
-                pts.append(np.zeros((ob.steps.size, len(coords))))
-        return pts
+        return self.qp.cold_positions(x0, guess)
 
     # ------------------------------------------------------------------ fallbacks
     def rest_point(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -313,37 +301,3 @@ class Controller:
         info = StepInfo(status, u, time.perf_counter() - t0, res.sqp_iterations, res.qp_iterations, qs,
                         plan=self._plan or [], fallback_steps=self._since_plan if self._plan else 1, message=msg)
         return u, info
-
-
-class _ShiftTables:
-    """Per obstacle group: the position columns at each absolute horizon step, for shifted linearisations.
-
-    ``points(x, shift)`` gives each group's positions ``shift`` steps later in the plan ``x`` (the last
-    planned position repeated), the index tables computed once per shift.
-    """
-
-    def __init__(self, qp: HorizonQP):
-        self.qp = qp
-        by_obstacle: dict[int, dict[int, np.ndarray]] = {}
-        for ob in qp.obstacle_rows:
-            table = by_obstacle.setdefault(id(ob.source), {})
-            for t, cols in zip(ob.steps, ob.cols):
-                table[int(t)] = cols  # later segments overwrite the shared boundary step
-        self.tables = [by_obstacle[id(ob.source)] for ob in qp.obstacle_rows]
-        self.columns: dict[int, list[np.ndarray]] = {}
-
-    def points(self, x: np.ndarray, shift: int) -> list[np.ndarray]:
-        if shift not in self.columns:
-            self.columns[shift] = [self._columns(ob, table, shift) for ob, table in
-                                   zip(self.qp.obstacle_rows, self.tables)]
-        return [x[cols] for cols in self.columns[shift]]
-
-    def _columns(self, ob, table: dict[int, np.ndarray], shift: int) -> np.ndarray:
-        N = self.qp.horizon.length
-        rows = []
-        for t, own in zip(ob.steps, ob.cols):
-            tt = min(int(t) + shift, N)
-            while tt >= 0 and tt not in table:
-                tt -= 1
-            rows.append(table[tt] if tt >= 0 else own)
-        return np.array(rows, dtype=int).reshape(ob.cols.shape)

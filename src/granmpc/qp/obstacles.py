@@ -22,7 +22,7 @@ from ..tightening import ChanceMargin, RobustTightening, quantile
 from .assemble import Rows
 from .layout import Layout
 
-__all__ = ["ObstacleRows", "obstacle_rows"]
+__all__ = ["ObstacleRows", "obstacle_rows", "ShiftTables"]
 
 
 @dataclass
@@ -86,3 +86,37 @@ def _robust(tt: RobustTightening, o: Obstacle, idx: np.ndarray, C: np.ndarray, m
 
 def _no_margin(normals: np.ndarray) -> np.ndarray:
     return np.zeros(normals.shape[0])
+
+
+class ShiftTables:
+    """Per obstacle group: the position columns at each absolute horizon step, for shifted linearisations.
+
+    ``points(x, shift)`` gives each group's positions ``shift`` steps later in the plan ``x`` (the last
+    planned position repeated), the index tables computed once per shift.
+    """
+
+    def __init__(self, groups: list[ObstacleRows], length: int):
+        self.groups, self.length = groups, length
+        by_obstacle: dict[int, dict[int, np.ndarray]] = {}
+        for ob in groups:
+            table = by_obstacle.setdefault(id(ob.source), {})
+            for t, cols in zip(ob.steps, ob.cols):
+                table[int(t)] = cols  # later segments overwrite the shared boundary step
+        self.tables = [by_obstacle[id(ob.source)] for ob in groups]
+        self.columns: dict[int, list[np.ndarray]] = {}
+
+    def points(self, x: np.ndarray, shift: int) -> list[np.ndarray]:
+        if shift not in self.columns:
+            self.columns[shift] = [self._columns(ob, table, shift) for ob, table in
+                                   zip(self.groups, self.tables)]
+        return [x[cols] for cols in self.columns[shift]]
+
+    def _columns(self, ob, table: dict[int, np.ndarray], shift: int) -> np.ndarray:
+        N = self.length
+        rows = []
+        for t, own in zip(ob.steps, ob.cols):
+            tt = min(int(t) + shift, N)
+            while tt >= 0 and tt not in table:
+                tt -= 1
+            rows.append(table[tt] if tt >= 0 else own)
+        return np.array(rows, dtype=int).reshape(ob.cols.shape)

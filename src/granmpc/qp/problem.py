@@ -28,7 +28,7 @@ from ..solvers import QPBackend, QPResult, make_backend
 from ..tightening import RobustTightening
 from . import assemble
 from .layout import Layout, SegmentPlan
-from .obstacles import ObstacleRows, obstacle_rows
+from .obstacles import ObstacleRows, ShiftTables, obstacle_rows
 
 __all__ = ["HorizonQP"]
 
@@ -92,6 +92,7 @@ class HorizonQP:
             self.backend = make_backend(solver, **(solver_settings or {}))
         self.backend.setup(self.P, self.q, self.A, self.l, self.u)
         self._shift = self.layout.primal_shift()
+        self._shifted = ShiftTables(self.obstacle_rows, horizon.length)
 
     def _assemble_rows(self, mode: RobustObstacles, coords: EnlargementCoordinates) -> None:
         hz, lay = self.horizon, self.layout
@@ -174,6 +175,26 @@ class HorizonQP:
     def positions(self, x: np.ndarray) -> list[np.ndarray]:
         """The linearisation points of every obstacle group in ``x``."""
         return [x[ob.cols] for ob in self.obstacle_rows]
+
+    def shifted_positions(self, x: np.ndarray, shift: int) -> list[np.ndarray]:
+        """Every group's positions ``shift`` steps later in the plan ``x`` (the last planned position repeated)."""
+        return self._shifted.points(x, shift)
+
+    def cold_positions(self, x0: np.ndarray, guess: dict | None = None) -> list[np.ndarray]:
+        """Linearisation points without a previous plan: ``guess[coordinates]`` (a (k, d) trajectory over the
+        horizon's steps) where given, else every predicted position at the measured one."""
+        m0 = self.horizon.segments[0].model
+        pts = []
+        for ob in self.obstacle_rows:
+            coords = ob.source.coordinates
+            if guess is not None and coords in guess:
+                traj = np.asarray(guess[coords], dtype=float)
+                pts.append(traj[np.minimum(ob.steps, traj.shape[0] - 1)])
+            elif set(coords) <= set(m0.state_names):
+                pts.append(np.tile(x0[m0.state_index(coords)], (ob.steps.size, 1)))
+            else:
+                pts.append(np.zeros((ob.steps.size, len(coords))))
+        return pts
 
     def shift(self, x: np.ndarray) -> np.ndarray:
         """``x`` with every segment's states and inputs moved one step earlier (primal warm start)."""
