@@ -1,0 +1,84 @@
+#!/usr/bin/env python3
+"""``granmpc bench`` of an earlier commit beside the working tree's, in one command, on one machine.
+
+    python benchmarks/compare_commits.py 289e61b [--horizons 20,40] [--steps 40] [--episodes 2] [--rounds 2]
+
+The earlier commit's ``src/`` is exported with ``git archive`` into a temporary folder and its own
+``granmpc bench`` runs from there (``PYTHONPATH``), alternating with the current code round by round
+(old, new, new, old, ...) so that a drift of the machine's speed hits both alike.  Prints the median
+step time per (method, N, solver) of both — the median over the rounds of each round's median — and
+their ratio; ``--out`` writes the JSON.  Run from the project root.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tarfile
+import tempfile
+from io import BytesIO
+from pathlib import Path
+
+import numpy as np
+
+
+def _export(rev: str, dest: Path) -> Path:
+    data = subprocess.run(["git", "archive", rev, "src"], check=True, capture_output=True).stdout
+    with tarfile.open(fileobj=BytesIO(data)) as tar:
+        tar.extractall(dest, filter="data")
+    return dest / "src"
+
+
+def _bench(src: Path, args, out: Path) -> dict:
+    env = {**os.environ, "PYTHONPATH": str(src), "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"}
+    cmd = [sys.executable, "-m", "granmpc.cli", "bench", "--json", "--quiet", "--no-reference",
+           "--horizons", args.horizons, "--steps", str(args.steps), "--episodes", str(args.episodes),
+           "--solvers", args.solvers, "--out", str(out)]
+    subprocess.run(cmd, check=True, env=env, stdout=subprocess.DEVNULL)
+    return json.loads(out.read_text())
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("rev", help="the earlier commit (e.g. 289e61b)")
+    p.add_argument("--horizons", default="20,40")
+    p.add_argument("--steps", type=int, default=40)
+    p.add_argument("--episodes", type=int, default=2)
+    p.add_argument("--solvers", default="piqp")
+    p.add_argument("--rounds", type=int, default=2)
+    p.add_argument("--out", default=None)
+    args = p.parse_args()
+    here = Path("src").resolve()
+    runs: dict[str, list[dict]] = {"old": [], "new": []}
+    with tempfile.TemporaryDirectory() as tmp:
+        old = _export(args.rev, Path(tmp))
+        for r in range(args.rounds):
+            order = [("old", old), ("new", here)] if r % 2 == 0 else [("new", here), ("old", old)]
+            for label, src in order:
+                runs[label].append(_bench(src, args, Path(tmp) / f"{label}{r}.json"))
+                print(f"round {r + 1}/{args.rounds}: {label} done", file=sys.stderr)
+    rows = []
+    for case in runs["new"][0]["cases"]:
+        key = (case["method"], case["N"], case["solver"])
+
+        def med(label):
+            return float(np.median([c["median_step_s"] for res in runs[label] for c in res["cases"]
+                                    if (c["method"], c["N"], c["solver"]) == key]))
+
+        rows.append({"method": key[0], "N": key[1], "solver": key[2], "old_median_s": med("old"),
+                     "new_median_s": med("new"), "ratio_new_over_old": med("new") / med("old")})
+    print(f"{'method':<14}{'N':>5}{'solver':>8}{'old ms':>10}{'new ms':>10}{'new/old':>9}")
+    for r in rows:
+        print(f"{r['method']:<14}{r['N']:>5}{r['solver']:>8}{1e3 * r['old_median_s']:>10.3f}"
+              f"{1e3 * r['new_median_s']:>10.3f}{r['ratio_new_over_old']:>9.3f}")
+    if args.out:
+        Path(args.out).write_text(json.dumps({"rev": args.rev, "rounds": args.rounds, "steps": args.steps,
+                                              "episodes": args.episodes, "rows": rows}, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
