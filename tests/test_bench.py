@@ -4,8 +4,8 @@ import json
 
 import pytest
 
-from granmpc.study.bench import bench, format_bench
 from granmpc.cli import main
+from granmpc.study.bench import REFERENCE_START, bench, format_bench
 
 KEYS = {"method", "N", "median_step_s", "p95_step_s", "p99_step_s", "sqp_iterations", "qp_iterations",
         "n_variables", "n_constraints"}
@@ -28,6 +28,10 @@ def test_bench_json_shape_small():
     assert set(out["ratio_granularity_vs_single"]) == {"12", "16"}
     assert set(out["speedup_vs_reference"]["granularity"]) == {"12", "16"}
     assert all(r["successes"] == 3 for r in out["reference"])
+    # the reference's pinned settings and starting-point rule are part of the result
+    assert out["reference_settings"] == {"solver": "ipopt", "ipopt": {"tol": 1e-8, "max_iter": 1000, "print_level": 0},
+                                         "start": REFERENCE_START}
+    assert all(r["qp_iterations"] > 0 and r["n_variables"] > 0 and r["nnz"] > 0 for r in out["reference"])
     assert "exponent" in out and "ratio granularity" in format_bench(out)
 
 
@@ -39,7 +43,7 @@ def test_bench_cli_json_and_errors(tmp_path, capsys):
     assert printed == json.loads(f.read_text()) and printed["reference"] == []
     assert "skipped" in printed["reference_note"]
     for argv, needle in ((["--horizons", "5"], "must be integers > 7"), (["--horizons", "a,b"], "comma-separated"),
-                         (["--solvers", "gurobi"], "unknown back-end"), (["--sqp-iterations", "0"], "at least 1")):
+                         (["--solvers", "gurobi"], "gurobi"), (["--sqp-iterations", "0"], "at least 1")):
         assert main(["bench", *argv]) == 2
         err = capsys.readouterr().err.strip()
         assert err.startswith("granmpc: error:") and needle in err and "\n" not in err

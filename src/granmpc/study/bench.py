@@ -4,9 +4,10 @@ For each horizon ``N`` (``Ns = 7`` fixed, ``Nl = N - 7``; single-model RMPC: ``N
 the three methods run closed-loop robot episodes *interleaved*: at every step ``k`` each method
 steps once on its own trajectory (A B C A B C ...), so a drift of the machine's speed hits all
 alike.  The time is the wall time of the whole ``Controller.step`` (linearisation, QP updates, all
-sequential-convex iterations).  The reference (:class:`~granmpc.nlp.ReferenceNLP`, IPOPT via
-CasADi) solves the granularity OCP at the states the granularity controller visited, in the same
-run, warm-started like the controller (previous solution shifted by one step).
+sequential-convex iterations).  The reference (:class:`~granmpc.solvers.reference.ReferenceNLP`,
+IPOPT via CasADi, written from the same horizon declaration, obstacles and tightening as the
+granularity controller) solves the granularity OCP at the states the granularity controller
+visited, in the same run, warm-started from its own previous solution shifted by one step.
 """
 
 from __future__ import annotations
@@ -18,9 +19,16 @@ import tracemalloc
 import numpy as np
 
 from ..errors import ValidationError
-from .paper import METHODS, study_controller
+from ..horizon import SegmentKind
+from ..tightening import RobustTightening
+from .config import METHODS
+from .paper import study_controller, study_tightening
 
-__all__ = ["bench", "format_bench"]
+__all__ = ["bench", "format_bench", "REFERENCE_START"]
+
+#: how the bench starts IPOPT at each visited state
+REFERENCE_START = ("first state: every state held at x0 (ReferenceNLP's default); then the reference's own"
+                   " previous solution shifted one step (last state and input repeated)")
 
 
 def _steps(method: str, N: int, Ns: int = 7) -> list[int]:
@@ -31,13 +39,105 @@ def _steps(method: str, N: int, Ns: int = 7) -> list[int]:
     return [Ns, N - Ns]
 
 
-def _stats(times, sqp, qpi, ctrl) -> dict:
+def _check_arguments(horizons, steps: int, episodes: int) -> list[int]:
+    horizons = [int(n) for n in horizons]
+    if not horizons or min(horizons) < 8:
+        raise ValidationError(f"--horizons must be integers > 7; got {horizons}")
+    if steps < 1 or episodes < 1:
+        raise ValidationError(f"--steps and episodes must be positive; got {steps}, {episodes}")
+    return horizons
+
+
+def _stats(times, sqp, qpi, sizes: dict) -> dict:
     t = np.asarray(times)
     return {"median_step_s": float(np.median(t)), "p95_step_s": float(np.percentile(t, 95)),
             "p99_step_s": float(np.percentile(t, 99)), "mean_step_s": float(t.mean()),
-            "sqp_iterations": float(np.mean(sqp)), "qp_iterations": float(np.mean(qpi)),
-            "n_variables": int(ctrl.qp.n_variables), "n_constraints": int(ctrl.qp.n_constraints),
-            "nnz": int(ctrl.qp.A.nnz + ctrl.qp.P.nnz), "steps": int(t.size)}
+            "sqp_iterations": float(np.mean(sqp)), "qp_iterations": float(np.mean(qpi)), **sizes,
+            "steps": int(t.size)}
+
+
+def _sizes(problem) -> dict:
+    """Problem size of a controller's QP (``ctrl.qp``) or of the reference NLP (Jacobian non-zeros)."""
+    return {"n_variables": int(problem.n_variables), "n_constraints": int(problem.n_constraints),
+            "nnz": int(problem.nnz)}
+
+
+def _controllers(scen, N: int, names, mode: str, tt, sqp_max_iterations: int):
+    """The controllers of every (method, solver) case at horizon ``N`` and their set-up peak memory."""
+    ctrls, peak = {}, {}
+    for c in names:
+        tracemalloc.start()
+        ctrls[c] = study_controller(scen, c[0], mode, tightening=tt, solver=c[1], steps=_steps(c[0], N),
+                                    sqp_max_iterations=sqp_max_iterations)
+        peak[c] = tracemalloc.get_traced_memory()[1]
+        tracemalloc.stop()
+    return ctrls, peak
+
+
+def _episodes(scen, ctrls: dict, steps: int, episodes: int, recorded, bar):
+    """Interleaved closed loops; returns per case the step times and iterations, and the states ``recorded`` saw."""
+    det = scen.models["detailed"]
+    data = {c: {"t": [], "sqp": [], "qp": []} for c in ctrls}
+    visited = []
+    for ep in range(episodes):
+        xs = {c: scen.initial_state.copy() for c in ctrls}
+        rng = {c: np.random.default_rng(ep) for c in ctrls}
+        for ctrl in ctrls.values():
+            ctrl.reset()
+        for k in range(steps):
+            for c, ctrl in ctrls.items():
+                if ep == 0 and c == recorded:
+                    visited.append((k, xs[c].copy()))
+                s0 = time.perf_counter()
+                u, info = ctrl.step(xs[c], k)
+                data[c]["t"].append(time.perf_counter() - s0)
+                data[c]["sqp"].append(info.sqp_iterations)
+                data[c]["qp"].append(info.qp_iterations)
+                xs[c] = det.A @ xs[c] + det.B @ u + rng[c].uniform(det.disturbance.lower, det.disturbance.upper)
+            bar.update(1)
+    return data, visited
+
+
+def _reference_row(scen, N: int, tt, visited) -> dict:
+    """IPOPT on the granularity OCP at the visited states, warm-started by :data:`REFERENCE_START`."""
+    from ..solvers.reference import ReferenceNLP
+
+    h = scen.horizon("granularity", _steps("granularity", N))
+    # the controllers' tube: the published tightening, or the scenario's computed Z (its epsilon)
+    robust = {j: tt or scen.tube(s.model.name) for j, s in enumerate(h.segments) if s.kind is SegmentKind.ROBUST}
+    nlp = ReferenceNLP(h, scen.obstacles, tightening=robust)
+    times, iters, ok, prev = [], [], 0, None
+    for k, x in visited:
+        prev = nlp.solve(x, k, prev)
+        times.append(prev.seconds)
+        iters.append(prev.iterations)
+        ok += int(prev.success)
+    return {"method": "granularity", "N": N, "solver": "ipopt", **_stats(times, [1] * len(times), iters, _sizes(nlp)),
+            "successes": ok}
+
+
+def _summary(out: dict, horizons: list[int], reference: bool) -> None:
+    """Ratios between methods, speed-ups against the reference and fitted exponents (added to ``out``)."""
+    cases, refs, main = out["cases"], out["reference"], out["solvers"][0]
+
+    def pick(method, N, key="median_step_s"):
+        return next(c[key] for c in cases if c["method"] == method and c["N"] == N and c["solver"] == main)
+
+    out["ratio_granularity_vs_single"] = {str(N): pick("granularity", N) / pick("single_rsmpc", N) for N in horizons}
+    out["ratio_granularity_vs_single_mean"] = {
+        str(N): pick("granularity", N, "mean_step_s") / pick("single_rsmpc", N, "mean_step_s") for N in horizons}
+    if refs:
+        out["speedup_vs_reference"] = {
+            str(m): {str(r["N"]): r["median_step_s"] / pick(m, r["N"]) for r in refs} for m in METHODS}
+    else:
+        out["speedup_vs_reference"] = {}
+        out["reference_note"] = ("skipped: " + ("--no-reference" if not reference else
+                                                "CasADi missing (pip install 'granmpc[nlp]')"))
+    if len(horizons) >= 2:
+        lx = np.log(horizons)
+        out["exponent"] = {str(m): float(np.polyfit(lx, np.log([pick(m, N) for N in horizons]), 1)[0]) for m in METHODS}
+        if refs:
+            out["exponent"]["reference"] = float(np.polyfit(lx, np.log([r["median_step_s"] for r in refs]), 1)[0])
 
 
 def bench(horizons=(20, 40, 80, 160), steps: int = 40, episodes: int = 2, *, solvers=("piqp",),
@@ -67,106 +167,36 @@ def bench(horizons=(20, 40, 80, 160), steps: int = 40, episodes: int = 2, *, sol
     """
     from tqdm.auto import tqdm
 
-    from ..solvers.reference import ReferenceNLP, have_casadi
-    from ..qp import RobustTightening
+    from ..solvers.reference import IPOPT_SETTINGS, have_casadi
     from .scenario import load_scenario
 
-    horizons = [int(n) for n in horizons]
-    if not horizons or min(horizons) < 8:
-        raise ValidationError(f"--horizons must be integers > 7; got {horizons}")
-    if steps < 1 or episodes < 1:
-        raise ValidationError(f"--steps and episodes must be positive; got {steps}, {episodes}")
+    horizons = _check_arguments(horizons, steps, episodes)
     scen = load_scenario(scenario)
-    det = scen.models["detailed"]
     t0 = time.perf_counter()
-    RobustTightening.compute(det, float(scen.tightening.get("epsilon", 1e-4)))
+    RobustTightening.compute(scen.models["detailed"], float(scen.tightening.get("epsilon", 1e-4)))
     rpi_seconds = time.perf_counter() - t0
-    from .paper import study_tightening
-
     tt = study_tightening(scen, tightening)
     do_ref = reference and have_casadi()
+    names = [(str(m), s) for s in solvers for m in METHODS]
     cases, refs = [], []
-    total = len(horizons) * episodes * steps
-    bar = tqdm(total=total, desc="bench", unit="step", disable=not progress, dynamic_ncols=True)
+    bar = tqdm(total=len(horizons) * episodes * steps, desc="bench", unit="step", disable=not progress,
+               dynamic_ncols=True)
     for N in horizons:
-        names = [(m, s) for s in solvers for m in METHODS]
-        data = {c: {"t": [], "sqp": [], "qp": []} for c in names}
-        ctrls, peak = {}, {}
-        for c in names:
-            tracemalloc.start()
-            ctrls[c] = study_controller(scen, c[0], tightening, tightening=tt, solver=c[1],
-                                        steps=_steps(c[0], N), sqp_max_iterations=sqp_max_iterations)
-            peak[c] = tracemalloc.get_traced_memory()[1]
-            tracemalloc.stop()
-        ref_states = []
-        for ep in range(episodes):
-            xs = {c: scen.initial_state.copy() for c in names}
-            rng = {c: np.random.default_rng(ep) for c in names}
-            for c in names:
-                ctrls[c].reset()
-            for k in range(steps):
-                for c in names:
-                    ctrl = ctrls[c]
-                    if ep == 0 and c == ("granularity", solvers[0]):
-                        guess = ctrl._x[ctrl._primal_shift] if ctrl._x is not None else None
-                        ref_states.append((k, xs[c].copy(), guess))
-                    s0 = time.perf_counter()
-                    u, info = ctrl.step(xs[c], k)
-                    data[c]["t"].append(time.perf_counter() - s0)
-                    data[c]["sqp"].append(info.sqp_iterations)
-                    data[c]["qp"].append(info.qp_iterations)
-                    xs[c] = det.A @ xs[c] + det.B @ u + rng[c].uniform(det.disturbance.lower, det.disturbance.upper)
-                bar.update(1)
-        for c in names:
-            row = {"method": c[0], "N": N, "solver": c[1], **_stats(data[c]["t"], data[c]["sqp"], data[c]["qp"],
-                                                                     ctrls[c])}
-            row["setup_peak_memory_mb"] = peak[c] / 2**20
-            cases.append(row)
+        ctrls, peak = _controllers(scen, N, names, tightening, tt, sqp_max_iterations)
+        data, visited = _episodes(scen, ctrls, steps, episodes, ("granularity", solvers[0]), bar)
+        for c, d in data.items():
+            cases.append({"method": c[0], "N": N, "solver": c[1], **_stats(d["t"], d["sqp"], d["qp"],
+                                                                           _sizes(ctrls[c].qp)),
+                          "setup_peak_memory_mb": peak[c] / 2**20})
         if do_ref:
-            base = ctrls[("granularity", solvers[0])]
-            nlp = ReferenceNLP(study_controller(scen, "granularity", tightening, tightening=tt, solver=solvers[0],
-                                                steps=_steps("granularity", N)))
-            times, iters, ok = [], [], 0
-            prev = None
-            for k, x, _ in ref_states[: reference_steps or len(ref_states)]:
-                guess = np.zeros(base.qp.n_variables) if prev is None else prev[base._primal_shift]
-                r = nlp.solve(x, k, guess)
-                times.append(r.seconds)
-                iters.append(r.iterations)
-                ok += int(r.success)
-                prev = r.x
-            row = {"method": "granularity", "N": N, "solver": "ipopt", **_stats(times, [1] * len(times), iters, base),
-                   "successes": ok}
-            refs.append(row)
+            refs.append(_reference_row(scen, N, tt, visited[: reference_steps or len(visited)]))
     bar.close()
     out = {"cases": cases, "reference": refs, "rpi_seconds": rpi_seconds,
            "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
            "solvers": list(solvers), "tightening": tightening, "steps": steps, "episodes": episodes,
-           "sqp_max_iterations": sqp_max_iterations}
-    main_solver = solvers[0]
-
-    def med(method, N, solver=main_solver):
-        return next(c["median_step_s"] for c in cases if c["method"] == method and c["N"] == N
-                    and c["solver"] == solver)
-
-    out["ratio_granularity_vs_single"] = {str(N): med("granularity", N) / med("single_rsmpc", N) for N in horizons}
-    out["ratio_granularity_vs_single_mean"] = {
-        str(N): next(c["mean_step_s"] for c in cases if c["method"] == "granularity" and c["N"] == N
-                     and c["solver"] == main_solver)
-        / next(c["mean_step_s"] for c in cases if c["method"] == "single_rsmpc" and c["N"] == N
-               and c["solver"] == main_solver) for N in horizons}
-    if refs:
-        out["speedup_vs_reference"] = {
-            m: {str(r["N"]): r["median_step_s"] / med(m, r["N"]) for r in refs} for m in METHODS}
-    else:
-        out["speedup_vs_reference"] = {}
-        out["reference_note"] = ("skipped: " + ("--no-reference" if not reference else
-                                                "CasADi missing (pip install 'granmpc[nlp]')"))
-    if len(horizons) >= 2:
-        lx = np.log(horizons)
-        out["exponent"] = {m: float(np.polyfit(lx, np.log([med(m, N) for N in horizons]), 1)[0]) for m in METHODS}
-        if refs:
-            out["exponent"]["reference"] = float(np.polyfit(lx, np.log([r["median_step_s"] for r in refs]), 1)[0])
+           "sqp_max_iterations": sqp_max_iterations,
+           "reference_settings": {"solver": "ipopt", "ipopt": dict(IPOPT_SETTINGS), "start": REFERENCE_START}}
+    _summary(out, horizons, reference)
     return out
 
 
