@@ -64,7 +64,7 @@ def main() -> int:
     for case in runs["new"][0]["cases"]:
         key = (case["method"], case["N"], case["solver"])
 
-        def med(label):
+        def med(label, key=key):
             return float(np.median([c["median_step_s"] for res in runs[label] for c in res["cases"]
                                     if (c["method"], c["N"], c["solver"]) == key]))
 

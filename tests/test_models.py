@@ -89,7 +89,7 @@ def test_segment_kind_checks():
     c = Cost(np.eye(2), np.eye(1))
     with pytest.raises(ValidationError, match="robust segment needs a LinearModel with a disturbance"):
         Segment(det, 3, "robust", c)
-    with pytest.raises(ValidationError, match="kind must be 'robust' or 'stochastic'"):
+    with pytest.raises(ValidationError, match="kind must be one of 'robust', 'stochastic'; got 'tube'"):
         Segment(det, 3, "tube", c)
     with pytest.raises(ValidationError, match="steps must be a positive integer"):
         Segment(det, 0, "stochastic", c)

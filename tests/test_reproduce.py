@@ -1,17 +1,22 @@
 """Closed-loop simulation, campaigns (atomic files, resume), summary from Parquet, figures, reproduce CLI."""
 
 import json
+import re
 import struct
 
 import numpy as np
 import pandas as pd
 import pytest
 
-from granmpc.study.campaign import campaign_specs, load_runs, run_campaign
 from granmpc.cli import main
-from granmpc.study.paper import DEFAULT_ELLIPSE_MARGIN, literal_margin, study_controller, study_tightening
-from granmpc.study.reproduce import outcome, reproduce, summarize
-from granmpc.simulate import Run, simulate, true_violations
+from granmpc.constraints import LinearRows
+from granmpc.simulate import DisturbanceMode, simulate, true_violations
+from granmpc.study.campaign import RunSpec, campaign_specs, code_version, load_runs, run_campaign
+from granmpc.study.config import DEFAULT_ELLIPSE_MARGIN, StudyConfig, TighteningMode
+from granmpc.study.outcomes import outcome
+from granmpc.study.paper import literal_margin, study_controller, study_tightening
+from granmpc.study.reproduce import reproduce, summarize
+from granmpc.study.results import Run, simulate_run
 
 METHODS = ("granularity", "single_rsmpc", "single_rmpc")
 
@@ -19,8 +24,8 @@ METHODS = ("granularity", "single_rsmpc", "single_rmpc")
 @pytest.fixture(scope="module")
 def short_run(robot):
     ctrl = study_controller(robot, "granularity", "paper")
-    return simulate(robot, ctrl, method="granularity", seed=3, max_steps=12, labels={"tightening": "paper",
-                                                                                   "ellipse_margin": 0.3})
+    return simulate_run(robot, ctrl, method="granularity", seed=3, max_steps=12,
+                        labels={"tightening": "paper", "ellipse_margin": 0.3})
 
 
 def test_simulate_follows_the_real_system(robot, short_run):
@@ -47,11 +52,11 @@ def test_simulate_follows_the_real_system(robot, short_run):
 
 
 def test_seeded_runs_are_reproducible(robot, short_run):
-    again = simulate(robot, study_controller(robot, "granularity", "paper"), method="granularity", seed=3,
-                     max_steps=12)
+    again = simulate_run(robot, study_controller(robot, "granularity", "paper"), method="granularity", seed=3,
+                         max_steps=12)
     np.testing.assert_array_equal(again.disturbances, short_run.disturbances)
     np.testing.assert_allclose(again.states, short_run.states, atol=1e-9)
-    other = simulate(robot, study_controller(robot, "granularity", "paper"), seed=4, max_steps=3)
+    other = simulate_run(robot, study_controller(robot, "granularity", "paper"), seed=4, max_steps=3)
     assert not np.allclose(other.disturbances, short_run.disturbances[:3])
 
 
@@ -69,12 +74,29 @@ def test_parquet_round_trip(tmp_path, short_run):
 
 def test_worst_case_disturbance_is_a_vertex_towards_the_obstacle(robot):
     ctrl = study_controller(robot, "granularity", "paper")
-    r = simulate(robot, ctrl, seed=0, disturbance="worst-case", max_steps=6)
+    r = simulate_run(robot, ctrl, seed=0, disturbance="worst-case", max_steps=6)
     assert np.all(np.abs(r.disturbances[:, [1, 3]]) == 0.1)
     # at the start the nearest true constraint is the road's lower bound p_y >= -0.5: push down
     assert np.all(r.disturbances[:2, 3] == -0.1)
     with pytest.raises(ValueError, match="disturbance must be one of"):
-        simulate(robot, ctrl, disturbance="gaussian", max_steps=2)
+        simulate_run(robot, ctrl, disturbance="gaussian", max_steps=2)
+
+
+def test_generic_closed_loop_record(robot):
+    """The core loop knows no scenario: start state, step limit, stop rule and record are the caller's."""
+    ctrl = study_controller(robot, "granularity", "paper")
+    loop = simulate(ctrl, robot.initial_state, 4, seed=3, disturbance=DisturbanceMode.UNIFORM)
+    assert loop.steps == 4 and not loop.stopped and len(loop.plans) == 4
+    assert loop.disturbance_mode is DisturbanceMode.UNIFORM and loop.state_names == ("px", "vx", "py", "vy")
+    # the same draws as the study's run of seed 3: one rng.uniform(D.lower, D.upper) per step
+    D = robot.models["detailed"].disturbance
+    rng = np.random.default_rng(3)
+    np.testing.assert_array_equal(loop.disturbances, [rng.uniform(D.lower, D.upper) for _ in range(4)])
+    assert [p.kind for p in loop.plans[0]] == ["robust", "stochastic"]
+    stopped = simulate(ctrl, robot.initial_state, 10, stop=lambda x, k: k == 2, record_plans=False)
+    assert stopped.stopped and stopped.steps == 2 and stopped.states.shape == (3, 4) and stopped.plans == []
+    with pytest.raises(ValueError, match="steps must be a positive integer"):
+        simulate(ctrl, robot.initial_state, 0)
 
 
 def test_true_violations_of_known_points(robot):
@@ -83,7 +105,8 @@ def test_true_violations_of_known_points(robot):
     X[1, [0, 2]] = [12.0, 1.6]  # inside the box enlarged by the robot radius (11-0.5 .. 15+0.5, 1.5 ..)
     X[2, [0, 2]] = [0.0, 2.7]   # above the road bound 2.5
     X[3, [0, 1, 2]] = [0.0, 3.5, 0.0]  # too fast, but not a collision
-    v = true_violations(X, robot)
+    det = robot.models["detailed"]
+    v = true_violations(X, det, robot.obstacles, robot.sets["detailed"][0])
     assert v["moving obstacle"][0] == pytest.approx(1 - 0.25) and v["moving obstacle"][1:].max() == 0
     assert v["static box"][1] == pytest.approx(0.1) and v["static box"][[0, 2, 3]].max() == 0
     assert v["position bounds"][2] == pytest.approx(0.2) and v["other state bounds"][3] == pytest.approx(0.5)
@@ -91,7 +114,7 @@ def test_true_violations_of_known_points(robot):
 
 def test_steady_state_fallback_brakes_at_the_last_planned_position(robot):
     ctrl = robot.controller("granularity")
-    xs, us = ctrl._rest_point(np.array([4.0, 2.0, 1.0, -1.0]))
+    xs, us = ctrl.rest_point(np.array([4.0, 2.0, 1.0, -1.0]))
     np.testing.assert_allclose(xs, [4.0, 0.0, 1.0, 0.0], atol=1e-12)
     np.testing.assert_allclose(us, [0.0, 0.0], atol=1e-12)
 
@@ -110,16 +133,17 @@ def test_paper_tightening_uses_published_values(robot):
         study_tightening(robot, "exact")
     # the controller's robust rows are the published ones, not X - Z
     ctrl = study_controller(robot, "single_rmpc", "paper-literal")
-    rows, X, lo, hi = ctrl.qp.state_rows[0]
-    np.testing.assert_allclose(hi[0], [2.26, 2.22, 2.26])
+    rows, lo, hi = ctrl.tightening[0].state_rows(LinearRows.from_set(robot.sets["detailed"][0], 4))
+    np.testing.assert_allclose(hi, [2.26, 2.22, 2.26])
 
 
+@pytest.mark.slow
 def test_published_ellipse_blocks_and_default_margin_separates_the_methods(robot):
     """Issue 3, item 6, on one seed: literal 2.10 -> no R+SMPC pass; default margin -> both pass, RMPC not."""
     res = {}
     for mode in ("paper-literal", "paper"):
         for m in METHODS:
-            run = simulate(robot, study_controller(robot, m, mode), method=m, seed=0)
+            run = simulate_run(robot, study_controller(robot, m, mode), method=m, seed=0)
             res[mode, m] = outcome(run, robot)
     assert not res["paper-literal", "granularity"]["passed"]
     assert not res["paper-literal", "single_rsmpc"]["passed"]
@@ -129,11 +153,25 @@ def test_published_ellipse_blocks_and_default_margin_separates_the_methods(robot
 
 
 def _campaign(tmp, specs):
-    return run_campaign(specs, tmp, "robot_paper", jobs=1, progress=False)
+    return run_campaign(specs, tmp, jobs=1, progress=False)
+
+
+def test_run_keys_spell_out_every_setting_and_identity(robot):
+    spec = campaign_specs(("granularity",), 1, StudyConfig(max_steps=6), code="0.1.0+abc")[0]
+    assert spec.key.startswith("main__granularity__paper__m0.3000__uniform__cs-hold__osqp__steps-6__seed0__"
+                               "robot_paper__run0000__")
+    assert spec.scenario_hash == robot.content_hash and re.fullmatch(r"[0-9a-f]{12}", spec.key.rsplit("__")[-1])
+    fields = {f: getattr(spec, f) for f in RunSpec.__dataclass_fields__}
+    # any other value of any field, the code version and the scenario hash included, gives another file
+    for name, other in (("code", "0.1.0+abd"), ("scenario_hash", "0" * 64), ("solver", "piqp"),
+                        ("ellipse_margin", 0.35), ("max_steps", 7), ("cold_start", "above"), ("seed", 1)):
+        assert RunSpec(**{**fields, name: other}).key != spec.key
+    assert RunSpec(**fields).key == spec.key
+    assert re.fullmatch(r"\d+\.\d+\.\d+\+[0-9a-f]{12}", code_version())
 
 
 def test_resume_completes_only_missing_runs_and_equals_uninterrupted(tmp_path):
-    specs = campaign_specs(METHODS, 2, tightening="paper", max_steps=6)
+    specs = campaign_specs(METHODS, 2, StudyConfig(max_steps=6))
     full = tmp_path / "full"
     _campaign(full, specs)
     part = tmp_path / "part"
@@ -154,15 +192,16 @@ def test_resume_completes_only_missing_runs_and_equals_uninterrupted(tmp_path):
 
 
 def test_parallel_campaign_equals_serial(tmp_path):
-    specs = campaign_specs(("granularity", "single_rmpc"), 2, max_steps=5)
+    specs = campaign_specs(("granularity", "single_rmpc"), 2, StudyConfig(max_steps=5))
     _campaign(tmp_path / "serial", specs)
-    run_campaign(specs, tmp_path / "parallel", "robot_paper", jobs=2, progress=False)
+    run_campaign(specs, tmp_path / "parallel", jobs=2, progress=False)
     for x, y in zip(load_runs(tmp_path / "serial", specs), load_runs(tmp_path / "parallel", specs)):
         np.testing.assert_array_equal(x.states, y.states)
 
 
 def test_failed_run_is_reported_and_others_saved(tmp_path):
-    specs = campaign_specs(("granularity",), 1, max_steps=3) + campaign_specs(("no_such_method",), 1, max_steps=3)
+    config = StudyConfig(max_steps=3)
+    specs = campaign_specs(("granularity",), 1, config) + campaign_specs(("no_such_method",), 1, config)
     res = _campaign(tmp_path, specs)
     assert len(res.done) == 1 and len(res.failed) == 1
     key = next(iter(res.failed))
@@ -173,11 +212,12 @@ def test_failed_run_is_reported_and_others_saved(tmp_path):
 @pytest.fixture(scope="module")
 def small_study(tmp_path_factory):
     out = tmp_path_factory.mktemp("study")
-    summary = reproduce(out, runs=2, jobs=2, sweep_runs=1, side_runs=1, max_steps=24, sweep_margins=(0.3,),
-                        progress=False, log=lambda *a: None)
+    config = StudyConfig(runs=2, jobs=2, sweep_runs=1, side_runs=1, max_steps=24, sweep_margins=(0.3,))
+    summary = reproduce(out, config, progress=False, log=lambda *a: None)
     return out, summary
 
 
+@pytest.mark.slow
 def test_summary_is_recomputed_from_the_parquet_files(small_study):
     out, summary = small_study
     assert json.loads((out / "summary.json").read_text()) == json.loads(json.dumps(summary))
@@ -197,7 +237,14 @@ def test_summary_is_recomputed_from_the_parquet_files(small_study):
     s = steps.loc[steps["method"] == "single_rsmpc", "solve_time_s"].mean()
     assert summary["solve_time_ratio"] == pytest.approx(g / s, rel=1e-12)
     report = (out / "report.md").read_text()
-    assert "| claim | paper | measured | holds | explanation |" in report and "73 %" in report
+    assert "| claim | paper | measured | holds | explanation |" in report
+    # the measured ratio printed in the claim table is the summary's, beside the paper's 73 %
+    row = next(line for line in report.splitlines() if "of the single-model R+SMPC computation time" in line)
+    cells = [c.strip() for c in row.strip("|").split("|")]
+    assert cells[1] == "73 %" and cells[2].startswith(f"{100 * summary['solve_time_ratio']:.0f} % (means")
+    assert f"{1e3 * summary['methods']['granularity']['mean_solve_time_s']:.2f} ms" in cells[2]
+    assert cells[3] == ("yes" if summary["solve_time_ratio"] <= 0.73 else "**no**")
+    assert f"(granmpc, {summary['solver']})" in report and summary["solver"] == "osqp"
 
 
 def _png_size(path):
@@ -206,6 +253,7 @@ def _png_size(path):
     return struct.unpack(">II", head[16:24])
 
 
+@pytest.mark.slow
 def test_figures_are_built_from_a_small_run(small_study):
     out, _ = small_study
     names = ["scenario", "granularity_k08", "granularity_k16", "granularity_k23", "single_rmpc_k08", "cost",
@@ -219,26 +267,32 @@ def test_figures_are_built_from_a_small_run(small_study):
         assert gif[:6] in (b"GIF89a", b"GIF87a") and len(gif) > 10_000
 
 
+@pytest.mark.slow
 def test_rerun_of_a_finished_study_reuses_every_run(small_study):
     out, summary = small_study
     msgs = []
-    again = reproduce(out, runs=2, jobs=1, sweep_runs=1, side_runs=1, max_steps=24, sweep_margins=(0.3,),
-                      progress=False, figures=False, log=msgs.append)
+    config = StudyConfig(runs=2, jobs=1, sweep_runs=1, side_runs=1, max_steps=24, sweep_margins=(0.3,),
+                         figures=False)
+    again = reproduce(out, config, progress=False, log=msgs.append)
     assert all(" 0 runs done" in m for m in msgs if "runs done" in m)
     assert again["methods"] == summary["methods"]
 
 
 def test_summarize_counts_passed_runs(robot, short_run):
-    s = summarize([short_run], robot, "paper")
+    s = summarize([short_run], [outcome(short_run, robot)], TighteningMode.PAPER)
     assert s["methods"]["granularity"]["runs"] == 1 and s["methods"]["granularity"]["passed"] == 0
     assert s["methods"]["single_rmpc"]["runs"] == 0
 
 
 def test_reproduce_cli_errors_are_one_line(tmp_path, capsys):
-    for argv, needle in ((["--runs", "0"], "--runs must be at least 1"),
-                         (["--tightening", "exact"], "--tightening must be one of"),
+    for argv, needle in ((["--runs", "0"], "runs (--runs) must be at least 1"),
+                         (["--tightening", "exact"], "--tightening must be one of 'paper', 'paper-literal',"
+                                                     " 'computed'; got 'exact'"),
                          (["--disturbance", "gauss"], "--disturbance must be one of"),
-                         (["--jobs", "0"], "--jobs must be at least 1")):
+                         (["--solver", "cplex"], "--solver must be one of"),
+                         (["--runs", "x"], "--runs: invalid int value"),
+                         (["--ellipse-margin", "-1"], "ellipse_margin (--ellipse-margin) must be a non-negative"),
+                         (["--jobs", "0"], "jobs (--jobs) must be at least 1")):
         assert main(["reproduce", "--out", str(tmp_path / "x"), *argv]) == 2
         err = capsys.readouterr().err.strip()
         assert err.startswith("granmpc: error:") and needle in err and "\n" not in err
@@ -248,13 +302,14 @@ def test_reproduce_cli_errors_are_one_line(tmp_path, capsys):
     assert "holds a study with tightening = 'computed'" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_cold_start_above_separates_local_optima_from_infeasibility(robot):
     """RMPC's failure at the default margin is the solver's local optimum; the literal 2.10 blocks for real."""
-    rmpc = simulate(robot, study_controller(robot, "single_rmpc", "paper", cold_start="above"), method="single_rmpc",
-                    seed=0)
+    rmpc = simulate_run(robot, study_controller(robot, "single_rmpc", "paper", cold_start="above"),
+                        method="single_rmpc", seed=0)
     assert outcome(rmpc, robot)["passed"]
-    lit = simulate(robot, study_controller(robot, "granularity", "paper-literal", cold_start="above"),
-                   method="granularity", seed=0)
+    lit = simulate_run(robot, study_controller(robot, "granularity", "paper-literal", cold_start="above"),
+                       method="granularity", seed=0)
     assert not outcome(lit, robot)["passed"] and lit.infeasible_steps > 0
     with pytest.raises(ValueError, match="cold_start must be one of"):
         study_controller(robot, "granularity", cold_start="below")
@@ -263,10 +318,50 @@ def test_cold_start_above_separates_local_optima_from_infeasibility(robot):
 @pytest.mark.parametrize("method", METHODS)
 def test_tube_holds_under_the_worst_case_adversary(robot, method):
     """Vertex disturbances towards the nearest constraint: x - x_nom stays in Z, no true constraint is hit."""
-    run = simulate(robot, study_controller(robot, method, "paper"), method=method, seed=0, disturbance="worst-case",
-                   max_steps=40)
+    run = simulate_run(robot, study_controller(robot, method, "paper"), method=method, seed=0,
+                       disturbance="worst-case", max_steps=40)
     Zp = study_tightening(robot, "paper").Z.to_polytope()
     ok = np.isin(run.status, ("optimal", "max_iterations", "stalled"))
     err = (run.states[:-1] - run.nominal)[ok]
     assert ok.sum() >= 35 and np.all(Zp.H @ err.T <= Zp.h[:, None] + 1e-6)
     assert not outcome(run, robot)["collision"]
+
+
+def test_study_config_defaults_and_errors_name_the_option():
+    c = StudyConfig()
+    assert c.solver == "osqp" and c.ellipse_margin == DEFAULT_ELLIPSE_MARGIN == 0.3 and c.runs == 100
+    assert c.tightening is TighteningMode.PAPER and c.disturbance is DisturbanceMode.UNIFORM
+    assert StudyConfig(disturbance="worst-case").disturbance is DisturbanceMode.WORST_CASE
+    for kw, needle in (({"runs": 0}, r"runs \(--runs\) must be at least 1"),
+                       ({"side_runs": -1}, r"side_runs \(--side-runs\) must be at least 0"),
+                       ({"tightening": "exact"}, r"tightening \(--tightening\) must be one of"),
+                       ({"solver": "cplex"}, r"solver \(--solver\) must be one of 'piqp', 'osqp', 'clarabel'"),
+                       ({"sweep_margins": (0.3, float("nan"))}, r"sweep_margins \(--sweep-margins\)")):
+        with pytest.raises(ValueError, match=needle):
+            StudyConfig(**kw)
+    with pytest.raises(AttributeError):
+        c.runs = 3  # frozen
+
+
+def test_step_figure_draws_the_enforced_robust_regions(robot):
+    """computed: O ⊕ (-C Z) from support functions; paper: the published box and the 1 + margin ellipse."""
+    from granmpc.study.figures import robust_geometry
+
+    Z = robot.tube("detailed").Z
+    hx, hy = Z.support(np.eye(4)[[0, 2]])
+    ell, box = robot.obstacles
+    for k in (0, 10):
+        (e, b), (ylo, yhi) = robust_geometry(robot, "computed", float("nan"), "granularity", k)
+        c = ell.centers([k])[0]
+        assert e[:, 0].max() == pytest.approx(c[0] + 1 + hx, abs=1e-9)
+        assert e[:, 1].max() == pytest.approx(c[1] + 1 + hy, abs=1e-9)
+        assert b[:, 0].min() == pytest.approx(box.lower[0] - hx, abs=1e-9)
+        assert (ylo, yhi) == pytest.approx((-0.5 + hy, 2.5 - hy))
+        # the outline is the polygon of tangent lines of O ⊕ (-C Z): h(θ) = θ·c + ||θ|| + h_Z(-C^T θ)
+        t = np.linspace(0, 2 * np.pi, len(e), endpoint=False)
+        th = np.column_stack([np.cos(t), np.sin(t)])
+        h = th @ c + 1.0 + Z.support(-th @ np.eye(4)[[0, 2]])
+        np.testing.assert_allclose((e @ th.T).max(axis=0), h, atol=1e-9)
+    (e, b), (ylo, yhi) = robust_geometry(robot, "paper", 0.3, "granularity", 0)
+    assert e[:, 0].max() == pytest.approx(ell.center[0] + 1.3) and b[:, 0].min() == pytest.approx(10.2)
+    assert (ylo, yhi) == pytest.approx((-0.22, 2.22))

@@ -93,3 +93,45 @@ def test_cli_step(capsys):
     assert main(["step", "--json"]) == 0
     out = json.loads(capsys.readouterr().out)
     assert out["status"] in ("optimal", "max_iterations") and out["n_variables"] > 0
+
+
+def test_obstacles_get_their_coordinates_and_position_coordinates_are_checked(tmp_path, robot):
+    assert robot.positions == ("px", "py") and all(o.coordinates == ("px", "py") for o in robot.obstacles)
+    p = _write(tmp_path, lambda s: s.replace("target_radius = 0.5",
+                                             'target_radius = 0.5\nposition_coordinates = ["px", "pz"]'))
+    with pytest.raises(ScenarioError, match=r"'scenario.position_coordinates' names 'pz', not a state of model"):
+        load_scenario(p)
+    p = _write(tmp_path, lambda s: s.replace('target = [19.0, 0.0]', 'target = [19.0, 0.0, 1.0]'))
+    with pytest.raises(ScenarioError, match=r"'scenario.target' has 3 entries"):
+        load_scenario(p)
+    p = _write(tmp_path, lambda s: s.replace('kind = "box"', 'kind = "boxy"'))
+    with pytest.raises(ScenarioError, match=r"'obstacles\[1\].kind' must be one of \['box', 'ellipse', 'polytope'\]"):
+        load_scenario(p)
+
+
+def test_tube_set_is_computed_once_per_scenario(robot):
+    from granmpc.study.paper import computed_margin, study_tightening
+
+    tube = robot.tube("detailed")
+    assert robot.tube("detailed") is tube and study_tightening(robot, "paper").Z is tube.Z
+    assert computed_margin(robot) == pytest.approx(tube.Z.max_norm([0, 2])[0])
+    assert robot.tube("detailed", 1e-3) is not tube  # another accuracy is another set
+    with pytest.raises(ScenarioError, match="unknown model 'nope'"):
+        robot.tube("nope")
+
+
+def test_content_hash_identifies_the_file(tmp_path, robot):
+    import hashlib
+
+    assert robot.content_hash == hashlib.sha256(scenario_path("robot_paper").read_bytes()).hexdigest()
+    p = _write(tmp_path, lambda s: s.replace("max_steps = 100", "max_steps = 99"))
+    assert load_scenario(p).content_hash != robot.content_hash
+    assert robot.with_disturbance([0.1] * 4).content_hash not in ("", robot.content_hash)
+
+
+def test_cli_choices_come_from_the_registries(capsys):
+    assert main(["step", "--method", "nope"]) == 2
+    assert "unknown method 'nope'" in capsys.readouterr().err
+    assert main(["bench", "--solvers", "piqp,cplex", "--no-reference"]) == 2
+    err = capsys.readouterr().err
+    assert "--solvers must be one of 'piqp', 'osqp', 'clarabel'; got 'cplex'" in err and err.count("\n") == 1

@@ -16,19 +16,86 @@ from __future__ import annotations
 
 import argparse
 import json
+import re
 import sys
 
 import numpy as np
 
 from . import __version__
 from .errors import ValidationError
+from .settings import SolverName, choice
+from .simulate import DisturbanceMode
 
 __all__ = ["main"]
 
+_INVALID_CHOICE = re.compile(r"argument (?P<opt>[^:]+): invalid choice: (?P<got>.+?) \(choose from (?P<allowed>.*)\)$")
+
+
+class _Parser(argparse.ArgumentParser):
+    """An argument parser whose errors are :class:`ValidationError` (one line on stderr, exit code 2)."""
+
+    def error(self, message: str):
+        m = _INVALID_CHOICE.match(message)
+        if m:
+            opt = m["opt"].split("/")[-1]
+            allowed = ", ".join(repr(v.strip(" '\"")) for v in m["allowed"].split(","))
+            message = f"{opt} must be one of {allowed}; got {m['got']}"
+        raise ValidationError(message)
+
+
+def _values(enum) -> list[str]:
+    return [str(m) for m in enum]
+
+
+def _reproduce_parser(sub) -> None:
+    from .study.config import StudyConfig, TighteningMode
+
+    d = StudyConfig()  # the study's defaults, written once in granmpc.study.config
+    r = sub.add_parser("reproduce", help="the paper's simulation study: campaign, sweep, report and figures")
+    r.add_argument("--runs", type=int, help=f"Monte Carlo runs per method (default {d.runs})")
+    r.add_argument("--out", default="granmpc-paper", help="study folder (default ./granmpc-paper)")
+    r.add_argument("--jobs", type=int, help="worker processes (default: all cores)")
+    r.add_argument("--tightening", choices=_values(TighteningMode), help=f"robust tightening (default {d.tightening})")
+    r.add_argument("--ellipse-margin", type=float,
+                   help=f"robust ellipse margin of --tightening paper (default {d.ellipse_margin:g})")
+    r.add_argument("--sweep-runs", type=int,
+                   help=f"runs per margin and method of the sweep (default {d.sweep_runs}; 0: skip)")
+    r.add_argument("--sweep-margins", help="margins of the sweep, comma-separated (default "
+                   f"{','.join(f'{m:g}' for m in d.sweep_margins)})")
+    r.add_argument("--side-runs", type=int, help="runs per method of the other two tightening modes and of the"
+                   f" cold start above the obstacle (default {d.side_runs}; 0: skip)")
+    r.add_argument("--disturbance", choices=_values(DisturbanceMode), help=f"default {d.disturbance}")
+    r.add_argument("--solver", choices=_values(SolverName),
+                   help=f"QP back-end of the study (default {d.solver}, the solver its margin band was measured with)")
+    r.add_argument("--max-steps", type=int, help="step limit per run (default: the scenario's)")
+    r.add_argument("--scenario", help=f"scenario file or bundled name (default {d.scenario})")
+    r.add_argument("--no-figures", action="store_true", help="skip figures and animations")
+    r.add_argument("--no-animations", action="store_true", help="skip the GIF animations")
+    r.add_argument("--quiet", action="store_true", help="no progress bars")
+
+
+def _bench_parser(sub) -> None:
+    b = sub.add_parser("bench", help="time of one controller step by method and horizon, vs an IPOPT reference")
+    b.add_argument("--json", action="store_true", help="print the JSON object")
+    b.add_argument("--horizons", default="20,40,80,160", help="total horizons N (Ns = 7), comma-separated")
+    b.add_argument("--steps", type=int, default=40, help="closed-loop steps per episode (default 40)")
+    b.add_argument("--episodes", type=int, default=2, help="episodes per case (default 2)")
+    b.add_argument("--solvers", default=str(SolverName.PIQP),
+                   help=f"QP back-ends ({', '.join(_values(SolverName))}), comma-separated (first: the main one)")
+    b.add_argument("--no-reference", action="store_true", help="skip the IPOPT reference")
+    b.add_argument("--reference-steps", type=int, default=None, help="reference solves per horizon (default: all"
+                   " steps of episode 0)")
+    b.add_argument("--sqp-iterations", type=int, default=10,
+                   help="sequential-convex iterations per step (default 10 = converged; 1 = real-time iteration)")
+    b.add_argument("--out", default=None, help="also write the JSON object to this file")
+    b.add_argument("--quiet", action="store_true", help="no progress bar")
+
 
 def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="granmpc", description="Combined robust and stochastic MPC for models"
-                                " of different granularity (Brüdigam et al., IFAC 2020)")
+    from .study.config import Method
+
+    p = _Parser(prog="granmpc", description="Combined robust and stochastic MPC for models"
+                " of different granularity (Brüdigam et al., IFAC 2020)")
     p.add_argument("--version", action="version", version=f"granmpc {__version__}")
     sub = p.add_subparsers(dest="command", required=True)
     s = sub.add_parser("sets", help="invariant set Z and tightened constraints vs the paper")
@@ -37,44 +104,18 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument("--epsilon", type=float, default=None, help="accuracy of the minimal RPI approximation")
     st = sub.add_parser("step", help="one controller step from the scenario's start state")
     st.add_argument("scenario", nargs="?", default="robot_paper")
-    st.add_argument("--method", default="granularity")
+    # a user's scenario may define other methods: checked against the loaded scenario, not a fixed list
+    st.add_argument("--method", default=str(Method.GRANULARITY),
+                    help=f"a method of the scenario (the paper's: {', '.join(_values(Method))})")
     st.add_argument("--json", action="store_true")
-    r = sub.add_parser("reproduce", help="the paper's simulation study: campaign, sweep, report and figures")
-    r.add_argument("--runs", type=int, default=100, help="Monte Carlo runs per method (default 100)")
-    r.add_argument("--out", default="granmpc-paper", help="study folder (default ./granmpc-paper)")
-    r.add_argument("--jobs", type=int, default=None, help="worker processes (default: all cores)")
-    r.add_argument("--tightening", default="paper", help="paper (default), paper-literal or computed")
-    r.add_argument("--ellipse-margin", type=float, default=None,
-                   help="robust ellipse margin of --tightening paper (default: granmpc.paper.DEFAULT_ELLIPSE_MARGIN)")
-    r.add_argument("--sweep-runs", type=int, default=10, help="runs per margin and method of the sweep (0: skip)")
-    r.add_argument("--side-runs", type=int, default=10,
-                   help="runs per method of the other two tightening modes (0: skip)")
-    r.add_argument("--disturbance", default="uniform", help="uniform (default) or worst-case")
-    r.add_argument("--solver", default="osqp",
-                   help="QP back-end of the study (default osqp, the solver the study's margin band was measured with)")
-    r.add_argument("--max-steps", type=int, default=None, help="step limit per run (default: scenario, 100)")
-    r.add_argument("--no-figures", action="store_true", help="skip figures and animations")
-    r.add_argument("--no-animations", action="store_true", help="skip the GIF animations")
-    r.add_argument("--quiet", action="store_true", help="no progress bars")
-    b = sub.add_parser("bench", help="time of one controller step by method and horizon, vs an IPOPT reference")
-    b.add_argument("--json", action="store_true", help="print the JSON object")
-    b.add_argument("--horizons", default="20,40,80,160", help="total horizons N (Ns = 7), comma-separated")
-    b.add_argument("--steps", type=int, default=40, help="closed-loop steps per episode (default 40)")
-    b.add_argument("--episodes", type=int, default=2, help="episodes per case (default 2)")
-    b.add_argument("--solvers", default="piqp", help="QP back-ends, comma-separated (first: the main one)")
-    b.add_argument("--no-reference", action="store_true", help="skip the IPOPT reference")
-    b.add_argument("--reference-steps", type=int, default=None, help="reference solves per horizon (default: all"
-                   " steps of episode 0)")
-    b.add_argument("--sqp-iterations", type=int, default=10,
-                   help="sequential-convex iterations per step (default 10 = converged; 1 = real-time iteration)")
-    b.add_argument("--out", default=None, help="also write the JSON object to this file")
-    b.add_argument("--quiet", action="store_true", help="no progress bar")
+    _reproduce_parser(sub)
+    _bench_parser(sub)
     return p
 
 
 def _cmd_sets(args) -> int:
-    from .study.tightening_report import format_report, tightening_report
     from .study.scenario import load_scenario
+    from .study.tightening_report import format_report, tightening_report
 
     if args.epsilon is not None and not (args.epsilon > 0):
         raise ValidationError(f"--epsilon must be positive; got {args.epsilon}")
@@ -102,25 +143,33 @@ def _cmd_step(args) -> int:
     return 0 if info.feasible else 1
 
 
+def _floats(text: str, name: str) -> tuple[float, ...]:
+    try:
+        return tuple(float(v) for v in text.split(",") if v.strip())
+    except ValueError:
+        raise ValidationError(f"{name} must be comma-separated numbers; got {text!r}") from None
+
+
+def _study_config(args):
+    """The :class:`~granmpc.study.config.StudyConfig` of the given options (the others keep its defaults)."""
+    from .study.config import StudyConfig
+
+    given = {name: getattr(args, name) for name in ("runs", "jobs", "tightening", "ellipse_margin", "sweep_runs",
+                                                     "side_runs", "disturbance", "max_steps", "scenario", "solver")
+             if getattr(args, name) is not None}
+    if args.sweep_margins is not None:
+        given["sweep_margins"] = _floats(args.sweep_margins, "--sweep-margins")
+    return StudyConfig(**given, figures=not args.no_figures, animations=not args.no_animations)
+
+
 def _cmd_reproduce(args) -> int:
     from .study.campaign import CampaignInterrupted
     from .study.reproduce import reproduce
-    from .simulate import DISTURBANCE_MODES
 
-    if args.disturbance not in DISTURBANCE_MODES:
-        raise ValidationError(f"--disturbance must be one of {DISTURBANCE_MODES}; got {args.disturbance!r}")
-    if args.jobs is not None and args.jobs < 1:
-        raise ValidationError(f"--jobs must be at least 1; got {args.jobs}")
-    if args.max_steps is not None and args.max_steps < 1:
-        raise ValidationError(f"--max-steps must be at least 1; got {args.max_steps}")
+    config = _study_config(args)
     log = (lambda *a: None) if args.quiet else (lambda *a: print(*a, file=sys.stderr))
     try:
-        summary = reproduce(args.out, runs=args.runs, jobs=args.jobs, tightening=args.tightening,
-                            ellipse_margin=args.ellipse_margin, sweep_runs=args.sweep_runs, side_runs=args.side_runs,
-                            disturbance=args.disturbance, max_steps=args.max_steps, progress=not args.quiet,
-                            figures=not args.no_figures, solver=args.solver,
-                            animations=not (args.no_figures or args.no_animations),
-                            log=log)
+        summary = reproduce(args.out, config, progress=not args.quiet, log=log)
     except CampaignInterrupted as exc:
         print(f"granmpc: {exc}", file=sys.stderr)
         return 130
@@ -149,9 +198,7 @@ def _cmd_bench(args) -> int:
         raise ValidationError(f"--steps must be at least 1; got {args.steps}")
     if not solvers:
         raise ValidationError("--solvers must name at least one back-end")
-    for s in solvers:
-        if s not in ("piqp", "osqp", "clarabel"):
-            raise ValidationError(f"--solvers: unknown back-end {s!r} (piqp, osqp, clarabel)")
+    solvers = tuple(str(choice(SolverName, s, "--solvers")) for s in solvers)
     out = bench(horizons, args.steps, args.episodes, solvers=solvers, reference=not args.no_reference,
                 reference_steps=args.reference_steps, sqp_max_iterations=args.sqp_iterations,
                 progress=not (args.quiet or args.json))
@@ -165,8 +212,8 @@ def _cmd_bench(args) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = _parser().parse_args(argv)
     try:
+        args = _parser().parse_args(argv)
         return {"sets": _cmd_sets, "step": _cmd_step, "reproduce": _cmd_reproduce,
                 "bench": _cmd_bench}[args.command](args)
     except (ValidationError, OSError) as exc:

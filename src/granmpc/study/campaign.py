@@ -1,68 +1,133 @@
 """Monte Carlo campaigns: many closed-loop runs in parallel, one Parquet file per finished run.
 
-A campaign is a list of :class:`RunSpec` (method, run index, seed, tightening mode, robust
-ellipse margin, disturbance mode).  :func:`run_campaign` executes the specs that have no file
-yet in ``DIR/runs/`` — so rerunning an interrupted campaign completes only the missing runs —
-in local worker processes, with a progress bar.  Each run is written atomically (temporary file,
-then ``os.replace``): a file in ``runs/`` is always complete.  A run that raises is reported in
-``DIR/failed/KEY.txt`` (with its traceback) and does not stop the others.
+A campaign is a list of :class:`RunSpec`, each carrying every setting of its run (method, run
+index, seed, tightening mode, robust ellipse margin, disturbance mode, step limit, cold start,
+QP back-end, scenario) and the identity of what it runs on: the scenario file's content hash and
+the code version (:func:`code_version`).  Its :attr:`RunSpec.key`, the file stem, spells out every
+setting and ends with a digest of all fields, so a saved run is reused only by a spec equal in
+every field: after a default, the scenario file or the code changes, no run of another
+configuration is silently taken for this one.
+
+:func:`run_campaign` executes the specs that have no file yet in ``DIR/runs/`` — so rerunning an
+interrupted campaign completes only the missing runs — in local worker processes, with a
+progress bar.  Each run is written atomically (temporary file, then ``os.replace``): a file in
+``runs/`` is always complete.  A run that raises is reported in ``DIR/failed/KEY.txt`` (with its
+traceback) and does not stop the others.
 
 Seeds: run ``i`` of every method uses the same disturbance seed ``base_seed + i`` (common random
-numbers), so the methods are compared on the same disturbance sequences.  Each run builds a
-fresh controller, so its result does not depend on which worker ran it or on the runs before it.
+numbers), so the methods are compared on the same disturbance sequences.  Each run loads its
+scenario and builds a fresh controller (both cheap against the run), so its result does not
+depend on which worker ran it or on the runs before it.
 """
 
 from __future__ import annotations
 
+import hashlib
 import os
 import traceback
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 from ..errors import ValidationError
+from ..settings import SolverName, choice
+from ..simulate import DisturbanceMode
+from .config import ColdStart, StudyConfig, TighteningMode
 
 __all__ = ["RunSpec", "campaign_specs", "run_campaign", "CampaignResult", "CampaignInterrupted", "load_runs",
-           "execute"]
+           "execute", "code_version"]
+
+_DEFAULTS = StudyConfig()
+
+
+def code_version() -> str:
+    """``VERSION+HASH``: the package version and a hash of the package's source files (``*.py``, ``*.toml``).
+
+    Compute it once per campaign (it reads every source file) and store it in the specs.
+    """
+    from .. import __version__
+
+    root = Path(__file__).resolve().parent.parent
+    h = hashlib.sha256()
+    for f in sorted(p for ext in ("*.py", "*.toml") for p in root.rglob(ext)):
+        h.update(f.relative_to(root).as_posix().encode())
+        h.update(b"\0")
+        h.update(f.read_bytes())
+    return f"{__version__}+{h.hexdigest()[:12]}"
 
 
 @dataclass(frozen=True)
 class RunSpec:
-    """One closed-loop run of a campaign."""
+    """One closed-loop run of a campaign: every setting, and the identity of scenario and code."""
 
-    method: str
+    method: str  #: a method of the scenario (the paper's: :class:`~granmpc.study.config.Method`)
     run: int
     seed: int
-    tightening: str = "paper"
-    ellipse_margin: float | None = None
-    disturbance: str = "uniform"
-    max_steps: int | None = None
-    group: str = "main"  #: campaign part (``main``, ``sweep``, ...), part of the file name
-    cold_start: str = "hold"  #: see :data:`granmpc.paper.COLD_STARTS`
-    solver: str = "osqp"  #: QP back-end of the controller
+    tightening: TighteningMode
+    ellipse_margin: float | None  #: robust ellipse margin of a ``paper`` run (``None``: not a paper run)
+    disturbance: DisturbanceMode
+    max_steps: int | None  #: step limit (``None``: the scenario's)
+    group: str  #: campaign part (``main``, ``sweep``, ...), part of the file name
+    cold_start: ColdStart
+    solver: SolverName  #: QP back-end of the controller
+    scenario: str  #: scenario file or bundled name
+    scenario_hash: str  #: sha256 of the scenario file (:attr:`Scenario.content_hash`)
+    code: str  #: :func:`code_version` of the code that makes the run
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "tightening", choice(TighteningMode, self.tightening, "tightening"))
+        object.__setattr__(self, "disturbance", choice(DisturbanceMode, self.disturbance, "disturbance"))
+        object.__setattr__(self, "cold_start", choice(ColdStart, self.cold_start, "cold_start"))
+        object.__setattr__(self, "solver", choice(SolverName, self.solver, "solver"))
+
+    @property
+    def digest(self) -> str:
+        """Short hash of every field (scenario hash and code version included)."""
+        text = repr(sorted((k, str(v)) for k, v in asdict(self).items()))
+        return hashlib.sha256(text.encode()).hexdigest()[:12]
 
     @property
     def key(self) -> str:
-        """File stem, unique per spec."""
-        m = "default" if self.ellipse_margin is None else f"{self.ellipse_margin:.4f}"
-        cs = "" if self.cold_start == "hold" else f"__cs-{self.cold_start}"
-        cs += "" if self.solver == "osqp" else f"__{self.solver}"
-        return f"{self.group}__{self.method}__{self.tightening}__m{m}__{self.disturbance}{cs}__run{self.run:04d}"
+        """File stem, unique per spec: every setting spelled out, then :attr:`digest`."""
+        m = "none" if self.ellipse_margin is None else f"{self.ellipse_margin:.4f}"
+        steps = "scenario" if self.max_steps is None else str(self.max_steps)
+        return (f"{self.group}__{self.method}__{self.tightening}__m{m}__{self.disturbance}__cs-{self.cold_start}"
+                f"__{self.solver}__steps-{steps}__seed{self.seed}__{Path(self.scenario).stem}__run{self.run:04d}"
+                f"__{self.digest}")
 
     def labels(self) -> dict:
-        return {"run": self.run, "tightening": self.tightening,
+        """The labels stored in the run's file (the Parquet columns of a run)."""
+        return {"run": self.run, "tightening": str(self.tightening),
                 "ellipse_margin": float("nan") if self.ellipse_margin is None else float(self.ellipse_margin),
-                "group": self.group, "cold_start": self.cold_start, "solver": self.solver}
+                "group": self.group, "cold_start": str(self.cold_start), "solver": str(self.solver)}
 
 
-def campaign_specs(methods, runs: int, *, tightening: str = "paper", ellipse_margin: float | None = None,
-                   disturbance: str = "uniform", base_seed: int = 0, max_steps: int | None = None,
-                   group: str = "main", cold_start: str = "hold", solver: str = "osqp") -> list[RunSpec]:
-    """Specs of ``runs`` runs per method (run-major order, so partial campaigns cover all methods)."""
-    if int(runs) < 0:
-        raise ValidationError(f"runs must be non-negative; got {runs}")
-    return [RunSpec(m, i, base_seed + i, tightening, ellipse_margin, disturbance, max_steps, group, cold_start,
-                    solver)
+def campaign_specs(methods, runs: int, config: StudyConfig = _DEFAULTS, *, scenario_hash: str | None = None,
+                   code: str | None = None,
+                   group: str = "main", tightening: TighteningMode | str | None = None,
+                   ellipse_margin: float | None = None, cold_start: ColdStart | str = ColdStart.HOLD,
+                   base_seed: int | None = None) -> list[RunSpec]:
+    """Specs of ``runs`` runs per method (run-major order, so partial campaigns cover all methods).
+
+    Settings come from ``config``; ``tightening``, ``ellipse_margin`` and ``base_seed`` override
+    its ``tightening``, ``ellipse_margin`` and ``base_seed``.  A ``paper`` run carries the
+    margin, the other modes none.  ``scenario_hash`` and ``code`` identify the scenario file and
+    the code (default: computed here; a caller that plans several campaigns computes them once).
+    """
+    if isinstance(runs, bool) or int(runs) != runs or int(runs) < 0:
+        raise ValidationError(f"runs must be a non-negative integer; got {runs!r}")
+    mode = choice(TighteningMode, config.tightening if tightening is None else tightening, "tightening")
+    margin = config.ellipse_margin if ellipse_margin is None else float(ellipse_margin)
+    seed0 = config.base_seed if base_seed is None else int(base_seed)
+    if scenario_hash is None:
+        from .scenario import load_scenario
+
+        scenario_hash = load_scenario(config.scenario).content_hash
+    code = code_version() if code is None else code
+    return [RunSpec(method=m, run=i, seed=seed0 + i, tightening=mode,
+                    ellipse_margin=margin if mode is TighteningMode.PAPER else None, disturbance=config.disturbance,
+                    max_steps=config.max_steps, group=group, cold_start=cold_start, solver=config.solver,
+                    scenario=config.scenario, scenario_hash=scenario_hash, code=code)
             for i in range(int(runs)) for m in methods]
 
 
@@ -84,30 +149,20 @@ class CampaignInterrupted(Exception):
                          " rerun the same command to finish the rest")
 
 
-_CACHE: dict = {}
-
-
-def _scenario(source: str):
+def execute(spec: RunSpec, runs_dir: str | Path) -> Path:
+    """Simulate one spec and write ``runs_dir/KEY.parquet`` atomically; returns the path."""
+    from .paper import study_controller
+    from .results import simulate_run
     from .scenario import load_scenario
 
-    if source not in _CACHE:
-        _CACHE[source] = load_scenario(source)
-    return _CACHE[source]
-
-
-def execute(spec: RunSpec, scenario_source: str, runs_dir: str | Path) -> Path:
-    """Simulate one spec and write ``runs_dir/KEY.parquet`` atomically; returns the path."""
-    from .paper import study_controller, study_tightening
-    from ..simulate import simulate
-
-    scen = _scenario(scenario_source)
-    tkey = (scenario_source, spec.tightening, spec.ellipse_margin)
-    if tkey not in _CACHE:
-        _CACHE[tkey] = study_tightening(scen, spec.tightening, spec.ellipse_margin)
-    ctrl = study_controller(scen, spec.method, spec.tightening, spec.ellipse_margin, tightening=_CACHE[tkey],
-                            cold_start=spec.cold_start, solver=spec.solver)
-    run = simulate(scen, ctrl, method=spec.method, seed=spec.seed, disturbance=spec.disturbance,
-                   max_steps=spec.max_steps, labels=spec.labels())
+    scen = load_scenario(spec.scenario)
+    if scen.content_hash != spec.scenario_hash:
+        raise ValidationError(f"{scen.source} changed since the campaign was planned (content hash"
+                              f" {scen.content_hash[:12]}, spec {spec.scenario_hash[:12]}); plan it again")
+    ctrl = study_controller(scen, spec.method, spec.tightening, spec.ellipse_margin, cold_start=spec.cold_start,
+                            solver=spec.solver)
+    run = simulate_run(scen, ctrl, method=spec.method, seed=spec.seed, disturbance=spec.disturbance,
+                       max_steps=spec.max_steps, labels=spec.labels())
     out = Path(runs_dir) / f"{spec.key}.parquet"
     tmp = out.with_name(f".{spec.key}.{os.getpid()}.tmp")
     run.to_frame().to_parquet(tmp, index=False)
@@ -130,25 +185,24 @@ def _ignore_sigint() -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
-def _execute_safe(spec: RunSpec, scenario_source: str, runs_dir: str):
+def _execute_safe(spec: RunSpec, runs_dir: str):
     try:
-        execute(spec, scenario_source, runs_dir)
+        execute(spec, runs_dir)
         return spec, None
     except Exception as exc:  # reported per run, the campaign goes on
         return spec, (f"{type(exc).__name__}: {exc}", traceback.format_exc())
 
 
-def run_campaign(specs: list[RunSpec], out_dir: str | Path, scenario_source: str = "robot_paper", *,
-                 jobs: int | None = None, progress: bool = True, description: str = "runs") -> CampaignResult:
+def run_campaign(specs: list[RunSpec], out_dir: str | Path, *, jobs: int | None = None, progress: bool = True,
+                 description: str = "runs") -> CampaignResult:
     """Run every spec without a file in ``out_dir/runs`` (see module docstring).
 
     Parameters
     ----------
     specs : list of RunSpec
+        Each names its scenario (loaded by the run itself).
     out_dir : path
         Campaign folder; ``runs/`` and ``failed/`` are created inside.
-    scenario_source : str
-        Scenario name or path (loaded once per worker).
     jobs : int, optional
         Worker processes (default: all cores); ``1`` runs in this process.
     progress : bool
@@ -163,7 +217,6 @@ def run_campaign(specs: list[RunSpec], out_dir: str | Path, scenario_source: str
     if len(set(keys)) != len(keys):
         raise ValidationError("campaign specs must be unique")
     runs_dir = Path(out_dir) / "runs"
-    failed_dir = Path(out_dir) / "failed"
     runs_dir.mkdir(parents=True, exist_ok=True)
     for stale in runs_dir.glob(".*.tmp"):  # left by a killed worker: never a finished run
         stale.unlink(missing_ok=True)
@@ -173,35 +226,9 @@ def run_campaign(specs: list[RunSpec], out_dir: str | Path, scenario_source: str
         (res.skipped if (runs_dir / f"{s.key}.parquet").exists() else todo).append(s)
     bar = tqdm(total=len(specs), initial=len(res.skipped), desc=description, unit="run", disable=not progress,
                dynamic_ncols=True)
-
-    def record(spec, err):
-        if err is None:
-            res.done.append(spec)
-            (failed_dir / f"{spec.key}.txt").unlink(missing_ok=True)
-        else:
-            res.failed[spec.key] = err[0]
-            failed_dir.mkdir(parents=True, exist_ok=True)
-            (failed_dir / f"{spec.key}.txt").write_text(err[1])
-        bar.update(1)
-
+    recorder = _Recorder(res, Path(out_dir) / "failed", bar)
     try:
-        if jobs == 1 or len(todo) <= 1:
-            for s in todo:
-                record(*_execute_safe(s, scenario_source, str(runs_dir)))
-        else:
-            with ProcessPoolExecutor(max_workers=min(jobs, len(todo)), initializer=_ignore_sigint) as pool:
-                pending = {pool.submit(_execute_safe, s, scenario_source, str(runs_dir)) for s in todo}
-                try:
-                    while pending:
-                        finished, pending = wait(pending, return_when=FIRST_COMPLETED)
-                        for f in finished:
-                            record(*f.result())
-                except KeyboardInterrupt:
-                    # drop the queued runs, let the running ones finish and be saved
-                    for f in pending:
-                        f.cancel()
-                    pool.shutdown(wait=True, cancel_futures=True)
-                    raise
+        _run_all(todo, jobs, str(runs_dir), recorder)
     except KeyboardInterrupt:
         bar.close()
         # what is on disk counts (runs finished while the pool shut down included)
@@ -212,14 +239,52 @@ def run_campaign(specs: list[RunSpec], out_dir: str | Path, scenario_source: str
     return res
 
 
+class _Recorder:
+    """Books each finished run into the result (and ``failed/``) and advances the progress bar."""
+
+    def __init__(self, res: CampaignResult, failed_dir: Path, bar):
+        self.res, self.failed_dir, self.bar = res, failed_dir, bar
+
+    def __call__(self, spec: RunSpec, err) -> None:
+        if err is None:
+            self.res.done.append(spec)
+            (self.failed_dir / f"{spec.key}.txt").unlink(missing_ok=True)
+        else:
+            self.res.failed[spec.key] = err[0]
+            self.failed_dir.mkdir(parents=True, exist_ok=True)
+            (self.failed_dir / f"{spec.key}.txt").write_text(err[1])
+        self.bar.update(1)
+
+
+def _run_all(todo: list[RunSpec], jobs: int, runs_dir: str, record: _Recorder) -> None:
+    """Execute ``todo`` here (one job or one run) or in a pool of worker processes."""
+    if jobs == 1 or len(todo) <= 1:
+        for s in todo:
+            record(*_execute_safe(s, runs_dir))
+        return
+    with ProcessPoolExecutor(max_workers=min(jobs, len(todo)), initializer=_ignore_sigint) as pool:
+        pending = {pool.submit(_execute_safe, s, runs_dir) for s in todo}
+        try:
+            while pending:
+                finished, pending = wait(pending, return_when=FIRST_COMPLETED)
+                for f in finished:
+                    record(*f.result())
+        except KeyboardInterrupt:
+            # drop the queued runs, let the running ones finish and be saved
+            for f in pending:
+                f.cancel()
+            pool.shutdown(wait=True, cancel_futures=True)
+            raise
+
+
 def load_runs(out_dir: str | Path, specs: list[RunSpec] | None = None):
-    """The recorded runs of a campaign folder (``results``), as :class:`~granmpc.simulate.Run` objects.
+    """The recorded runs of a campaign folder, as :class:`~granmpc.study.results.Run` objects.
 
     With ``specs``, exactly those runs, in that order (missing files raise); otherwise every file.
     """
     import pandas as pd
 
-    from ..simulate import Run
+    from .results import Run
 
     runs_dir = Path(out_dir) / "runs"
     if specs is None:

@@ -145,7 +145,8 @@ class StudyConfig:
                                   f" got {self.sweep_margins!r}") from None
         put("sweep_margins", tuple(_margin(m, "sweep_margins") for m in grid))
         if not isinstance(self.scenario, str) or not self.scenario:
-            raise ValidationError(f"{option('scenario')} must be a scenario file or bundled name; got {self.scenario!r}")
+            raise ValidationError(f"{option('scenario')} must be a scenario file or bundled name;"
+                                  f" got {self.scenario!r}")
         for name in ("figures", "animations"):
             if not isinstance(getattr(self, name), bool):
                 raise ValidationError(f"{option(name)} must be true or false; got {getattr(self, name)!r}")

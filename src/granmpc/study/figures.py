@@ -1,7 +1,9 @@
 """Figures of the paper's study (its Figures 2-6, whose files are missing from the paper) and animations.
 
-All figures are drawn from recorded runs (:class:`~granmpc.simulate.Run`), never from a live
-controller, so they can be rebuilt from the Parquet files of a campaign.
+All figures are drawn from recorded runs (:class:`~granmpc.study.results.Run`), never from a live
+controller, so they can be rebuilt from the Parquet files of a campaign.  The robust constraints
+drawn in a step figure are the ones the controller enforces, built from the same tightening
+object (:func:`robust_geometry`).
 """
 
 from __future__ import annotations
@@ -10,12 +12,14 @@ from pathlib import Path
 
 import numpy as np
 
-from ..constraints import BoxObstacle
-from .paper import METHODS, study_tightening
-from ..simulate import moving_obstacle
+from ..constraints import BoxObstacle, EllipseObstacle, LinearRows, PolytopeObstacle
+from ..settings import EnlargementCoordinates, RobustObstacles, choice
+from .config import METHODS
+from .outcomes import first_box, measured_model, moving_obstacle
+from .paper import study_tightening
 
-__all__ = ["scenario_figure", "step_figure", "cost_figure", "solve_time_figure", "margin_sweep_figure",
-           "animate_run", "COLORS", "LABELS"]
+__all__ = ["scenario_figure", "step_figure", "robust_geometry", "cost_figure", "solve_time_figure",
+           "margin_sweep_figure", "animate_run", "COLORS", "LABELS"]
 
 COLORS = {"granularity": "tab:orange", "single_rsmpc": "tab:purple", "single_rmpc": "tab:red"}
 LABELS = {"granularity": "granularity R+SMPC", "single_rsmpc": "single-model R+SMPC",
@@ -35,7 +39,7 @@ def _landscape(ax, scenario, k: int | None = None, show_obstacle: bool = True):
     """Road, static box (true and robot-radius enlarged), target; the obstacle at step ``k``."""
     import matplotlib.patches as mp
 
-    model = scenario.models[scenario.methods[next(iter(scenario.methods))][0]["model"]]
+    model = measured_model(scenario)
     X = scenario.sets[model.name][0]
     iy = model.state_names.index("py")
     r = scenario.robot_radius
@@ -70,43 +74,104 @@ def scenario_figure(scenario, path: str | Path) -> Path:
     plt = _plt()
     fig, ax = plt.subplots(figsize=(10, 3.2))
     _landscape(ax, scenario, 0)
-    ax.add_patch(mp.Circle(scenario.initial_state[[0, 2]], scenario.robot_radius, color="tab:orange", zorder=3))
+    start = scenario.initial_state[measured_model(scenario).state_index(scenario.positions)]
+    ax.add_patch(mp.Circle(start, scenario.robot_radius, color="tab:orange", zorder=3))
     ob = moving_obstacle(scenario)
     if ob is not None:
         c = ob.center
         ax.annotate("", c + 2.0 * ob.velocity / np.linalg.norm(ob.velocity), c,
                     arrowprops={"arrowstyle": "->", "color": "tab:blue", "lw": 2})
         ax.text(c[0], c[1] - 0.85, f"moving obstacle, $v_x$ = {ob.velocity[0]:g} m/s", ha="center", fontsize=8)
-    ax.text(scenario.initial_state[0], -0.85, "robot (start)", ha="center", fontsize=8)
+    ax.text(start[0], start[1] - 0.85, "robot (start)", ha="center", fontsize=8)
     ax.text(*(scenario.target + [0, 0.35]), "target", ha="center", fontsize=8, color="tab:green")
-    ax.text(13, 2.5, "static box", ha="center", va="center", color="w", fontsize=8, zorder=5)
-    ax.set_title("Simulation scenario (paper Section 4.1); dashed: safety ellipse a = b = 1")
+    box = first_box(scenario)
+    if box is not None:
+        ax.text(*((box.lower + box.upper) / 2), "static box", ha="center", va="center", color="w", fontsize=8,
+                zorder=5)
+    axes = f"a = b = {ob.semi_axes[0]:g}" if ob is not None and np.ptp(ob.semi_axes) == 0 else "semi-axes"
+    ax.set_title(f"Simulation scenario (paper Section 4.1); dashed: safety ellipse {axes}")
     fig.tight_layout()
     fig.savefig(path, dpi=130)
     plt.close(fig)
     return Path(path)
 
 
-def _robust_geometry(scenario, tightening: str, margin):
-    """Robust ellipse semi-axes, robust box corners and tightened p_y bounds of a tightening mode."""
-    tt = study_tightening(scenario, tightening, None if np.isnan(margin) else margin)
-    ell = moving_obstacle(scenario)
-    box = next(o for o in scenario.obstacles if isinstance(o, BoxObstacle))
-    model = scenario.models["detailed"]
-    iy = model.state_names.index("py")
-    if tt is not None:
-        e = tt.obstacles[ell.name]
-        b = tt.obstacles[box.name]
-        return e.semi_axes, (b.lower, b.upper), (tt.state_set.lower[iy], tt.state_set.upper[iy])
-    from ..invariant import minimal_rpi
+#: directions of the tangent lines that outline a robust obstacle region
+OUTLINE_DIRECTIONS = 180
 
-    Z = minimal_rpi(model.Phi, model.disturbance, float(scenario.tightening.get("epsilon", 1e-4))).Z
-    idx = model.state_index(ell.coordinates)
-    C = np.eye(model.nx)[idx]
-    h = Z.support(np.vstack([C, -C]))
-    X = scenario.sets["detailed"][0]
-    return (ell.semi_axes + Z.max_norm(idx)[0], (box.lower - h[2:], box.upper + h[:2]),
-            (X.lower[iy] + h[3], X.upper[iy] - h[1]))
+
+def _support_outline(support, n: int = OUTLINE_DIRECTIONS) -> np.ndarray:
+    """Vertices ``(n, 2)`` of ``∩_i {p : θ_i·p <= h(θ_i)}`` for ``n`` unit directions ``θ_i``.
+
+    Consecutive tangent lines ``θ_i·p = h(θ_i)`` and ``θ_{i+1}·p = h(θ_{i+1})`` meet at a vertex of
+    the polygon that circumscribes the convex set with support function ``h``.
+    """
+    t = np.linspace(0.0, 2 * np.pi, n, endpoint=False)
+    th = np.column_stack([np.cos(t), np.sin(t)])
+    h = np.asarray(support(th), dtype=float)
+    th2, h2 = np.roll(th, -1, axis=0), np.roll(h, -1)
+    det = th[:, 0] * th2[:, 1] - th[:, 1] * th2[:, 0]  # sin of the angle step
+    return np.column_stack([(h * th2[:, 1] - h2 * th[:, 1]) / det, (th[:, 0] * h2 - th2[:, 0] * h) / det])
+
+
+def _obstacle_support(ob, k: int):
+    """Support function ``h_O(θ)`` of an obstacle's region at step ``k`` (directions (m, d) -> (m,))."""
+    if isinstance(ob, EllipseObstacle):
+        c = ob.centers([k])[0]
+        return lambda th: th @ c + np.linalg.norm(th * ob.semi_axes, axis=1)
+    if isinstance(ob, BoxObstacle):
+        mid, half = (ob.lower + ob.upper) / 2, (ob.upper - ob.lower) / 2
+        return lambda th: th @ mid + np.abs(th) @ half
+    if isinstance(ob, PolytopeObstacle):
+        from scipy.optimize import linprog
+
+        def h(th):
+            return np.array([-linprog(-d, A_ub=ob.H, b_ub=ob.h, bounds=[(None, None)] * ob.dim,
+                                      method="highs").fun for d in th])
+
+        return h
+    raise TypeError(f"no support function for a {type(ob).__name__}")  # pragma: no cover
+
+
+def _robust_region(ob, tt, model, mode: RobustObstacles, enlarge: EnlargementCoordinates, k: int) -> np.ndarray:
+    """Outline of the region the nominal position must avoid, as the controller tightens ``ob``.
+
+    A given tightened obstacle (the paper's modes) is used as it is; in ``enlarge`` mode the
+    obstacle enlarged by ``max ||z||``; otherwise (``support``) ``O ⊕ (-C Z)``, whose support
+    function is ``h_O(θ) + h_{CZ}(-θ)``: the halfspace ``n·p <= c`` of ``O`` is tightened by ``h_{CZ}(n)``.
+    """
+    given = (tt.obstacles or {}).get(ob.name)
+    if given is not None:
+        return _support_outline(_obstacle_support(given, k))
+    idx = model.state_index(ob.coordinates)
+    if mode is RobustObstacles.ENLARGE:
+        return _support_outline(_obstacle_support(tt.enlarged_obstacle(ob, idx, enlarge), k))
+    h_O, margin = _obstacle_support(ob, k), tt.position_margin(np.eye(model.nx)[idx])
+    return _support_outline(lambda th: h_O(th) + margin(-th))
+
+
+def robust_geometry(scenario, tightening: str, margin: float, method: str, k: int):
+    """Robust obstacle regions (outlines) at step ``k`` and tightened ``p_y`` bounds of a tightening mode.
+
+    Drawn from the tightening object the controller of ``method`` uses: the mode's
+    (:func:`~granmpc.study.paper.study_tightening`) or, for ``computed``, the scenario's tube set.
+    """
+    model = measured_model(scenario, method)
+    tt = study_tightening(scenario, tightening, None if np.isnan(margin) else margin, model=model.name)
+    if tt is None:
+        tt = scenario.tube(model.name)
+    mode = choice(RobustObstacles, scenario.tightening.get("robust_obstacles", RobustObstacles.SUPPORT),
+                  "robust_obstacles")
+    enlarge = choice(EnlargementCoordinates,
+                     scenario.tightening.get("enlargement_coordinates", EnlargementCoordinates.STATE),
+                     "enlargement_coordinates")
+    regions = [_robust_region(ob, tt, model, mode, enlarge, k) for ob in scenario.obstacles
+               if set(ob.coordinates) <= set(model.state_names)]
+    rows, lo, hi = tt.state_rows(LinearRows.from_set(scenario.sets[model.name][0], model.nx))
+    e_py = np.eye(model.nx)[model.state_names.index("py")]
+    on_py = [i for i in range(rows.count) if np.array_equal(rows.N[i], e_py)]
+    bounds = [float(v) for i in on_py for v in (lo[i], hi[i]) if np.isfinite(v)]
+    return regions, bounds
 
 
 def step_figure(run, scenario, k: int, path: str | Path | None = None, ax=None, title: str | None = None):
@@ -124,12 +189,11 @@ def step_figure(run, scenario, k: int, path: str | Path | None = None, ax=None, 
         fig, ax = plt.subplots(figsize=(10, 3.4))
     k = int(min(k, run.steps - 1))
     _landscape(ax, scenario, k)
-    axes, (blo, bhi), (ylo, yhi) = _robust_geometry(scenario, str(run.labels.get("tightening", "computed")),
-                                                   float(run.labels.get("ellipse_margin", np.nan)))
-    c = moving_obstacle(scenario).centers([k])[0]
-    ax.add_patch(mp.Ellipse(c, *(2 * np.asarray(axes)), fill=False, ec="tab:red", ls=":", lw=1.5, zorder=3))
-    ax.add_patch(mp.Rectangle(blo, *(np.asarray(bhi) - blo), fill=False, ec="tab:red", ls=":", lw=1.5, zorder=3))
-    for y in (ylo, yhi):
+    regions, bounds = robust_geometry(scenario, str(run.labels.get("tightening", "computed")),
+                                       float(run.labels.get("ellipse_margin", np.nan)), run.method, k)
+    for poly in regions:
+        ax.add_patch(mp.Polygon(poly, closed=True, fill=False, ec="tab:red", ls=":", lw=1.5, zorder=3))
+    for y in bounds:
         ax.axhline(y, color="tab:red", ls=":", lw=1.2)
     p = run.positions()
     ax.plot(p[: k + 1, 0], p[: k + 1, 1], "o-", color="tab:orange", ms=3, lw=1, zorder=4, label="past steps")

@@ -13,12 +13,15 @@ import numpy as np
 from ..constraints import BoxObstacle, EllipseObstacle
 from ..simulate import true_violations
 
-__all__ = ["outcome", "outcomes", "moving_obstacle", "violations", "measured_model"]
+__all__ = ["outcome", "outcomes", "moving_obstacle", "violations", "measured_model", "first_box",
+           "STANDING_SPEED", "BOX_APPROACH", "WAITING_STEPS"]
 
 #: a robot slower than this (m/s) is standing
 STANDING_SPEED = 0.1
 #: "in front of the box": at most this far (m) left of its left edge
 BOX_APPROACH = 2.0
+#: a run "waits before the box" when it stands in front of it for at least this many steps
+WAITING_STEPS = 5
 
 
 def moving_obstacle(scenario) -> EllipseObstacle | None:
@@ -27,6 +30,11 @@ def moving_obstacle(scenario) -> EllipseObstacle | None:
         if isinstance(ob, EllipseObstacle) and np.any(ob.velocity != 0):
             return ob
     return None
+
+
+def first_box(scenario) -> BoxObstacle | None:
+    """The first box obstacle of the scenario (the paper's static box)."""
+    return next((o for o in scenario.obstacles if isinstance(o, BoxObstacle)), None)
 
 
 def measured_model(scenario, method: str | None = None):
@@ -83,7 +91,7 @@ def outcome(run, scenario) -> dict:
     overtook = bool(p[-1, 0] > ob_x)
     viol = violations(run.states, scenario, run.method)
     hit = sorted(name for name, v in viol.items() if name != "other state bounds" and np.any(v > 0))
-    box = next((o for o in scenario.obstacles if isinstance(o, BoxObstacle)), None)
+    box = first_box(scenario)
     left_of_box = bool(p[-1, 0] < box.lower[0]) if box is not None else False
     return {
         "reached_target": bool(run.reached_target), "overtook": overtook,

@@ -11,8 +11,9 @@ Three tightening modes for the robust segments:
 * ``"paper"`` (default of the reproduction): the published values with one documented
   deviation, the robust ellipse margin (semi-axis minus the true semi-axis 1): read literally,
   the published 2.10 leaves the robot no way past the obstacle (issue 3, item 6), so the default
-  uses :data:`DEFAULT_ELLIPSE_MARGIN`, a margin inside the band in which both R+SMPC methods pass
-  and single-model RMPC does not (measured by the margin sweep of ``granmpc reproduce``).
+  uses :data:`~granmpc.study.config.DEFAULT_ELLIPSE_MARGIN`, a margin inside the band in which
+  both R+SMPC methods pass and single-model RMPC does not (measured by the margin sweep of
+  ``granmpc reproduce``).
 
 In the two ``paper`` modes the tube set ``Z`` of the initial constraint ``x_0 - x_nom_0 ∈ Z`` is
 still computed from ``D`` (the paper does not publish ``Z``).  Every published value is at least
@@ -26,23 +27,18 @@ import numpy as np
 
 from ..constraints import BoxObstacle, EllipseObstacle
 from ..errors import ValidationError
-from ..tightening import RobustTightening
+from ..horizon import SegmentKind
 from ..sets import Box
+from ..settings import choice
+from ..tightening import RobustTightening
+from .config import DEFAULT_ELLIPSE_MARGIN, METHODS, STUDY_SOLVER, ColdStart, TighteningMode
+from .outcomes import measured_model
 
-__all__ = ["TIGHTENING_MODES", "DEFAULT_ELLIPSE_MARGIN", "METHODS", "COLD_STARTS", "study_tightening",
-           "study_controller", "literal_margin", "computed_margin", "above_guess"]
+# METHODS is re-exported for the modules that import it from here (granmpc.study.bench)
+__all__ = ["study_tightening", "study_controller", "literal_margin", "computed_margin", "above_guess", "METHODS"]
 
-TIGHTENING_MODES = ("paper", "paper-literal", "computed")
-#: QP back-end of the study unless told otherwise (its margin band was measured with it)
-STUDY_SOLVER = "osqp"
-#: cold-start linearisation of the sequential-convex solver at step 0: ``hold`` (the controller's
-#: default: every predicted position at the current one) or ``above`` (:func:`above_guess`)
-COLD_STARTS = ("hold", "above")
-METHODS = ("granularity", "single_rsmpc", "single_rmpc")
-
-#: Robust ellipse margin (semi-axis - 1) of ``--tightening paper``; chosen inside the band measured
-#: by ``granmpc reproduce``'s margin sweep (README, "Where the paper's numbers lead").
-DEFAULT_ELLIPSE_MARGIN = 0.3
+#: keys of the scenario's ``[paper]`` table the two paper modes need
+_PAPER_KEYS = {"input_max", "velocity_max", "py_bounds", "ellipse_axes", "box"}
 
 
 def _paper_obstacles(scenario):
@@ -59,50 +55,31 @@ def literal_margin(scenario) -> float:
     return float(np.max(np.asarray(scenario.paper["ellipse_axes"], float) - ellipse.semi_axes))
 
 
-def computed_margin(scenario, model: str = "detailed") -> float:
-    """Largest distance ``max ||C z||`` of the computed tube ``Z`` in the position plane."""
-    from ..invariant import minimal_rpi
+def computed_margin(scenario, model: str | None = None) -> float:
+    """Largest distance ``max ||C z||`` of the computed tube ``Z`` in the position plane.
 
-    m = scenario.models[model]
-    Z = minimal_rpi(m.Phi, m.disturbance, float(scenario.tightening.get("epsilon", 1e-4))).Z
-    ellipse, _ = _paper_obstacles(scenario)
-    return float(Z.max_norm(m.state_index(ellipse.coordinates))[0])
-
-
-def study_tightening(scenario, mode: str = "paper", ellipse_margin: float | None = None,
-                     model: str = "detailed") -> RobustTightening | None:
-    """The robust-segment tightening of a tightening mode (``None`` for ``"computed"``).
-
-    Parameters
-    ----------
-    scenario : Scenario
-        Must have the ``[paper]`` table (``input_max``, ``velocity_max``, ``py_bounds``,
-        ``ellipse_axes``, ``box``).
-    mode : {"paper", "paper-literal", "computed"}
-    ellipse_margin : float, optional
-        Robust ellipse margin for ``"paper"`` (default :data:`DEFAULT_ELLIPSE_MARGIN`); ignored by
-        the other modes.
+    ``model`` defaults to the measured (first) model of the scenario's first method.
     """
-    if mode not in TIGHTENING_MODES:
-        raise ValidationError(f"tightening must be one of {TIGHTENING_MODES}; got {mode!r}")
-    if mode == "computed":
-        return None
-    need = {"input_max", "velocity_max", "py_bounds", "ellipse_axes", "box"}
-    missing = sorted(need - set(scenario.paper))
-    if missing:
-        raise ValidationError(f"{scenario.source}: tightening {mode!r} needs [paper] keys {missing}")
-    m = scenario.models[model]
-    eps = float(scenario.tightening.get("epsilon", 1e-4))
-    base = RobustTightening.compute(m, eps)
-    P = scenario.paper
-    names = list(m.state_names)
-    lo, hi = np.full(m.nx, -np.inf), np.full(m.nx, np.inf)
+    m = scenario.models[model] if model is not None else measured_model(scenario)
+    ellipse, _ = _paper_obstacles(scenario)
+    return float(scenario.tube(m.name).Z.max_norm(m.state_index(ellipse.coordinates))[0])
+
+
+def _paper_state_set(model, P: dict) -> Box:
+    """The published tightened state bounds: ``|v| <= velocity_max``, ``p_y`` in ``py_bounds``."""
+    names = list(model.state_names)
+    lo, hi = np.full(model.nx, -np.inf), np.full(model.nx, np.inf)
     for v in ("vx", "vy"):
         lo[names.index(v)], hi[names.index(v)] = -P["velocity_max"], P["velocity_max"]
     lo[names.index("py")], hi[names.index("py")] = P["py_bounds"]
-    umax = float(P["input_max"])
+    return Box(lo, hi)
+
+
+def _paper_robust_obstacles(scenario, mode: TighteningMode, ellipse_margin: float | None) -> dict:
+    """The published robust box and the robust ellipse of ``mode`` (published, or 1 + margin)."""
+    P = scenario.paper
     ellipse, box = _paper_obstacles(scenario)
-    if mode == "paper-literal":
+    if mode is TighteningMode.PAPER_LITERAL:
         axes = np.asarray(P["ellipse_axes"], float)
     else:
         margin = DEFAULT_ELLIPSE_MARGIN if ellipse_margin is None else float(ellipse_margin)
@@ -110,13 +87,44 @@ def study_tightening(scenario, mode: str = "paper", ellipse_margin: float | None
             raise ValidationError(f"ellipse_margin must be a non-negative number; got {ellipse_margin!r}")
         axes = ellipse.semi_axes + margin
     (bx0, by0), (bx1, by1) = P["box"]
-    obstacles = {
-        ellipse.name: EllipseObstacle(ellipse.center, axes, ellipse.velocity, ellipse.dt, ellipse.fallback_direction,
-                                      ellipse.name, coordinates=ellipse.coordinates),
-        box.name: BoxObstacle([bx0, by0], [bx1, by1], 0.0, box.name, coordinates=box.coordinates),
+    return {
+        ellipse.name: EllipseObstacle(center=ellipse.center, semi_axes=axes, velocity=ellipse.velocity,
+                                      dt=ellipse.dt, coordinates=ellipse.coordinates,
+                                      fallback_direction=ellipse.fallback_direction, name=ellipse.name),
+        box.name: BoxObstacle(lower=[bx0, by0], upper=[bx1, by1], margin=0.0, coordinates=box.coordinates,
+                              name=box.name),
     }
-    return RobustTightening(base.Z, base.rpi, state_set=Box(lo, hi),
-                            input_set=Box(np.full(m.nu, -umax), np.full(m.nu, umax)), obstacles=obstacles)
+
+
+def study_tightening(scenario, mode: TighteningMode | str = TighteningMode.PAPER, ellipse_margin: float | None = None,
+                     model: str | None = None) -> RobustTightening | None:
+    """The robust-segment tightening of a tightening mode (``None`` for ``"computed"``).
+
+    Parameters
+    ----------
+    scenario : Scenario
+        Must have the ``[paper]`` table (``input_max``, ``velocity_max``, ``py_bounds``,
+        ``ellipse_axes``, ``box``).
+    mode : TighteningMode or {"paper", "paper-literal", "computed"}
+    ellipse_margin : float, optional
+        Robust ellipse margin for ``"paper"`` (default
+        :data:`~granmpc.study.config.DEFAULT_ELLIPSE_MARGIN`); ignored by the other modes.
+    model : str, optional
+        The robust model (default: the measured model of the scenario's first method); its tube
+        set ``Z`` is the scenario's (:meth:`Scenario.tube`).
+    """
+    mode = choice(TighteningMode, mode, "tightening")
+    if mode is TighteningMode.COMPUTED:
+        return None
+    missing = sorted(_PAPER_KEYS - set(scenario.paper))
+    if missing:
+        raise ValidationError(f"{scenario.source}: tightening {str(mode)!r} needs [paper] keys {missing}")
+    m = scenario.models[model] if model is not None else measured_model(scenario)
+    base = scenario.tube(m.name)
+    umax = float(scenario.paper["input_max"])
+    return RobustTightening(base.Z, base.rpi, state_set=_paper_state_set(m, scenario.paper),
+                            input_set=Box(np.full(m.nu, -umax), np.full(m.nu, umax)),
+                            obstacles=_paper_robust_obstacles(scenario, mode, ellipse_margin))
 
 
 def above_guess(height: float = 2.0, length: float = 10.0):
@@ -130,20 +138,19 @@ def above_guess(height: float = 2.0, length: float = 10.0):
     return guess
 
 
-def study_controller(scenario, method: str, mode: str = "paper", ellipse_margin: float | None = None,
-                     tightening: RobustTightening | None = None, cold_start: str = "hold",
-                     steps: list[int] | None = None, **options):
+def study_controller(scenario, method: str, mode: TighteningMode | str = TighteningMode.PAPER,
+                     ellipse_margin: float | None = None, tightening: RobustTightening | None = None,
+                     cold_start: ColdStart | str = ColdStart.HOLD, steps: list[int] | None = None, **options):
     """Controller of one of the paper's methods under a tightening mode.
 
     ``tightening`` may pass a pre-computed :func:`study_tightening` (shared between controllers).
     Every robust segment of the method uses it; ``steps`` overrides the segment lengths.
     ``cold_start="above"`` starts the sequential-convex iterations of the first step from
-    :func:`above_guess`.  The QP back-end
-    is :data:`STUDY_SOLVER` unless ``solver=`` is given.
+    :func:`above_guess`.  The QP back-end is :data:`~granmpc.study.config.STUDY_SOLVER` unless
+    ``solver=`` is given.
     """
-    if cold_start not in COLD_STARTS:
-        raise ValidationError(f"cold_start must be one of {COLD_STARTS}; got {cold_start!r}")
-    if cold_start == "above":
+    cold_start = choice(ColdStart, cold_start, "cold_start")
+    if cold_start is ColdStart.ABOVE:
         options.setdefault("initial_guess", above_guess())
     # the study's band of margins was measured with OSQP (README); the library default is PIQP
     options.setdefault("solver", STUDY_SOLVER)
@@ -151,5 +158,5 @@ def study_controller(scenario, method: str, mode: str = "paper", ellipse_margin:
     if tt is None:
         return scenario.controller(method, steps, **options)
     h = scenario.horizon(method, steps)
-    robust = {j: tt for j, s in enumerate(h.segments) if s.kind == "robust"}
+    robust = {j: tt for j, s in enumerate(h.segments) if s.kind is SegmentKind.ROBUST}
     return scenario.controller(method, steps, tightening=robust, **options)

@@ -1,6 +1,6 @@
 """``granmpc reproduce``: the paper's simulation study (Section 4) from one command.
 
-Parts, each a campaign of :mod:`granmpc.campaign` in its own folder ``DIR/<part>/runs``:
+Parts, each a campaign of :mod:`granmpc.study.campaign` in its own folder ``DIR/<part>/runs``:
 
 * ``main``: every method ``runs`` times under the chosen tightening mode (default ``paper``);
 * ``sweep``: the robust ellipse margin swept over a grid (``sweep_runs`` runs per margin and
@@ -18,143 +18,119 @@ Everything in ``summary.json`` and ``report.md`` is computed from the Parquet fi
 from __future__ import annotations
 
 import json
-import math
 import time
 from pathlib import Path
 
 import numpy as np
 
-from .campaign import campaign_specs, load_runs, run_campaign
-from ..constraints import BoxObstacle
-from ..controller import Status
+from ..controller import FAILED_STATUSES
 from ..errors import ValidationError
-from .paper import (
-    DEFAULT_ELLIPSE_MARGIN,
-    METHODS,
-    TIGHTENING_MODES,
-    computed_margin,
-    literal_margin,
-)
-from ..simulate import moving_obstacle, true_violations
+from .campaign import RunSpec, campaign_specs, code_version, load_runs, run_campaign
+from .config import METHODS, ColdStart, StudyConfig, TighteningMode
+from .outcomes import WAITING_STEPS, outcomes
+from .paper import computed_margin, literal_margin
 
-__all__ = ["outcome", "summarize", "sweep_table", "band", "reproduce", "SWEEP_MARGINS", "study_specs"]
+__all__ = ["summarize", "similarity", "sweep_table", "band", "reproduce", "study_specs"]
 
-#: Robust ellipse margins of the sweep (the published 1.10 is appended; the computed one prepended).
-SWEEP_MARGINS = (0.15, 0.2, 0.25, 0.3, 0.35, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0)
-
-#: a method "passes" at a margin of the sweep when at least this share of its runs passes
-PASS_SHARE = 0.9
-
-
-# ---------------------------------------------------------------------------------------------- per run
-def outcome(run, scenario) -> dict:
-    """Outcome of one run: passed, collisions, stopped before the box, failures, timing, cost.
-
-    * ``overtook``: at the last step the robot is ahead of the moving obstacle (``p_x`` larger);
-    * ``passed``: overtook and reached the target region (``target_radius`` around the target);
-    * ``collision``: the real robot violated a true constraint at some step: the obstacle ellipse
-      with its true semi-axes (a = b = 1), the box enlarged by the robot radius, the position
-      (road) bounds; ``collision_with`` names them;
-    * ``stopped_before_box``: the run ended with the robot behind the obstacle and left of the box;
-    * ``padded_cost``: stage costs over the full step limit; a run that stopped at the target
-      rests there, contributing ``l(x_T, 0)`` per remaining step.
-    """
-    p = run.positions()
-    ob = moving_obstacle(scenario)
-    T = run.steps
-    ob_x = float(ob.centers([T])[0, 0]) if ob is not None else -math.inf
-    overtook = bool(p[-1, 0] > ob_x)
-    viol = true_violations(run.states, scenario)
-    hit = sorted(name for name, v in viol.items() if name != "other state bounds" and np.any(v > 0))
-    box = next((o for o in scenario.obstacles if isinstance(o, BoxObstacle)), None)
-    left_of_box = bool(p[-1, 0] < box.lower[0]) if box is not None else False
-    # steps spent standing (speed < 0.1) within 2 m in front of the box
-    names = run.state_names
-    speed = np.linalg.norm(run.states[:, [names.index("vx"), names.index("vy")]], axis=1) if {"vx", "vy"} <= set(
-        names) else np.zeros(len(p))
-    waiting = int(np.sum((speed < 0.1) & (p[:, 0] < box.lower[0]) & (p[:, 0] > box.lower[0] - 2.0))
-                  ) if box is not None else 0
-    model = scenario.models[scenario.methods[run.method][0]["model"]] if run.method in scenario.methods else None
-    cost = scenario.costs[model.name] if model is not None else None
-    limit = int(scenario.max_steps)
-    padded = np.full(max(limit, T), np.nan)
-    padded[:T] = run.stage_cost
-    if T < limit and cost is not None:
-        e = run.states[-1] - cost.reference
-        padded[T:] = float(e @ cost.Q @ e)
-    return {
-        "reached_target": bool(run.reached_target), "overtook": overtook,
-        "passed": bool(run.reached_target and overtook), "collision": bool(hit), "collision_with": hit,
-        "other_state_violation": bool(np.any(viol["other state bounds"] > 0)),
-        "stopped_before_box": bool(not overtook and left_of_box), "final_position": p[-1].tolist(),
-        "steps_waiting_before_box": waiting,
-        "infeasible_steps": run.infeasible_steps, "fallback_steps": run.fallback_steps, "steps": T,
-        "padded_cost": padded,
-    }
+_FAILED = [str(s) for s in FAILED_STATUSES]
 
 
 # ---------------------------------------------------------------------------------------------- summary
+def _counts(values) -> dict[str, int]:
+    values = np.asarray(values, dtype=str)
+    return {str(k): int(v) for k, v in zip(*np.unique(values, return_counts=True))}
+
+
+def _fallback_summary(runs) -> dict:
+    """How the fallback steps of a method's runs went: statuses, last QP statuses, longest streak."""
+    failed = [np.isin(r.status, _FAILED) for r in runs]
+    streak = 0
+    for f in failed:
+        run_len = 0
+        for bad in f:
+            run_len = run_len + 1 if bad else 0
+            streak = max(streak, run_len)
+    return {
+        "fallback_qp_status": _counts(np.concatenate([r.qp_status[f] for r, f in zip(runs, failed)] or [[]])),
+        "fallback_status": _counts(np.concatenate([r.status[f] for r, f in zip(runs, failed)] or [[]])),
+        "max_fallback_streak": int(streak),
+        "runs_ending_in_fallback": int(sum(bool(f.size and f[-1]) for f in failed)),
+    }
+
+
 def _method_summary(runs, outs) -> dict:
     times = np.concatenate([r.solve_time for r in runs]) if runs else np.zeros(0)
     costs = np.concatenate([o["padded_cost"] for o in outs]) if outs else np.zeros(0)
+    qp_its = np.concatenate([r.qp_iterations for r in runs]) if runs else np.zeros(0)
     return {
         "runs": len(runs),
         "passed": int(sum(o["passed"] for o in outs)),
         "overtook": int(sum(o["overtook"] for o in outs)),
         "collisions": int(sum(o["collision"] for o in outs)),
         "infeasible_steps": int(sum(o["infeasible_steps"] for o in outs)),
+        "runs_with_infeasible": int(sum(o["infeasible_steps"] > 0 for o in outs)),
         "fallback_steps": int(sum(o["fallback_steps"] for o in outs)),
         "mean_solve_time_s": float(times.mean()) if times.size else float("nan"),
         "median_solve_time_s": float(np.median(times)) if times.size else float("nan"),
         "mean_stage_cost": float(np.nanmean(costs)) if costs.size else float("nan"),
         "stopped_before_box": int(sum(o["stopped_before_box"] for o in outs)),
-        "runs_waiting_before_box": int(sum(o["steps_waiting_before_box"] >= 5 for o in outs)),
+        "runs_waiting_before_box": int(sum(o["steps_waiting_before_box"] >= WAITING_STEPS for o in outs)),
         "reached_target": int(sum(o["reached_target"] for o in outs)),
         "runs_with_fallback": int(sum(o["fallback_steps"] > 0 for o in outs)),
         "collision_with": sorted({n for o in outs for n in o["collision_with"]}),
-        "fallback_qp_status": {str(k): int(v) for k, v in zip(*np.unique(
-            np.concatenate([r.qp_status[np.isin(r.status, Status.FAILED)] for r in runs] or [np.zeros(0, str)]),
-            return_counts=True))},
+        **_fallback_summary(runs),
         "mean_final_position": (np.mean([o["final_position"] for o in outs], axis=0).round(3).tolist()
                                 if outs else None),
         "p95_solve_time_s": float(np.percentile(times, 95)) if times.size else float("nan"),
+        "mean_qp_iterations": float(qp_its.mean()) if qp_its.size else float("nan"),
         "steps": int(times.size),
     }
 
 
-def summarize(runs, scenario, tightening: str) -> dict:
-    """``summary.json`` of a set of runs (issue 3, item 5), computed from the records alone."""
-    by = {m: [r for r in runs if r.method == m] for m in METHODS}
-    outs = {m: [outcome(r, scenario) for r in by[m]] for m in METHODS}
-    methods = {m: _method_summary(by[m], outs[m]) for m in METHODS}
+def _paired(runs, outs) -> list:
+    runs, outs = list(runs), list(outs)
+    if len(runs) != len(outs):
+        raise ValidationError(f"expected one outcome per run; got {len(runs)} runs and {len(outs)} outcomes")
+    return list(zip(runs, outs))
+
+
+def summarize(runs, outs, tightening: TighteningMode | str) -> dict:
+    """``summary.json`` of a set of runs (issue 3, item 5), from the records and their outcomes alone.
+
+    ``outs`` holds the :func:`~granmpc.study.outcomes.outcome` of each run, in the same order.
+    """
+    pairs = _paired(runs, outs)
+    by = {m: [(r, o) for r, o in pairs if r.method == m] for m in METHODS}
+    methods = {str(m): _method_summary([r for r, _ in by[m]], [o for _, o in by[m]]) for m in METHODS}
     g, s = methods["granularity"]["mean_solve_time_s"], methods["single_rsmpc"]["mean_solve_time_s"]
-    counts = {m: methods[m]["runs"] for m in METHODS}
-    return {"runs": max(counts.values()) if counts else 0, "tightening": tightening, "methods": methods,
+    counts = [x["runs"] for x in methods.values()]
+    return {"runs": max(counts) if counts else 0, "tightening": str(tightening), "methods": methods,
             "solve_time_ratio": float(g / s) if s and np.isfinite(s) else float("nan")}
 
 
-def similarity(runs, scenario) -> dict:
+def similarity(runs, outs) -> dict:
     """Granularity vs single-model R+SMPC on the same seeds: trajectory distance and cost difference."""
-    g = {r.seed: r for r in runs if r.method == "granularity"}
-    s = {r.seed: r for r in runs if r.method == "single_rsmpc"}
+    pairs = _paired(runs, outs)
+    g = {r.seed: (r, o) for r, o in pairs if r.method == "granularity"}
+    s = {r.seed: (r, o) for r, o in pairs if r.method == "single_rsmpc"}
     dists, rel = [], []
     for seed in sorted(set(g) & set(s)):
-        a, b = g[seed].positions(), s[seed].positions()
+        (ra, oa), (rb, ob) = g[seed], s[seed]
+        a, b = ra.positions(), rb.positions()
         n = min(len(a), len(b))
         dists.append(float(np.max(np.linalg.norm(a[:n] - b[:n], axis=1))))
-        ca, cb = outcome(g[seed], scenario)["padded_cost"], outcome(s[seed], scenario)["padded_cost"]
+        ca, cb = oa["padded_cost"], ob["padded_cost"]
         rel.append(float(abs(np.nanmean(ca) - np.nanmean(cb)) / max(np.nanmean(cb), 1e-12)))
     return {"pairs": len(dists), "max_position_gap": float(np.max(dists)) if dists else float("nan"),
             "median_position_gap": float(np.median(dists)) if dists else float("nan"),
             "max_relative_cost_difference": float(np.max(rel)) if rel else float("nan")}
 
 
-def sweep_table(runs, scenario) -> list[dict]:
+def sweep_table(runs, outs) -> list[dict]:
     """Per (margin, method): runs, passed, pass rate, runs with fallback steps."""
     rows = {}
-    for r in runs:
+    for r, o in _paired(runs, outs):
         m = float(r.labels["ellipse_margin"])
-        o = outcome(r, scenario)
         row = rows.setdefault((m, r.method), {"margin": m, "method": r.method, "runs": 0, "passed": 0,
                                               "runs_with_fallback": 0, "stopped_before_box": 0})
         row["runs"] += 1
@@ -167,7 +143,7 @@ def sweep_table(runs, scenario) -> list[dict]:
     return out
 
 
-def band(table: list[dict], share: float = PASS_SHARE) -> list[float]:
+def band(table: list[dict], share: float) -> list[float]:
     """Margins at which both R+SMPC methods pass in ``share`` of the runs and RMPC in none."""
     by = {}
     for d in table:
@@ -177,112 +153,120 @@ def band(table: list[dict], share: float = PASS_SHARE) -> list[float]:
 
 
 # ---------------------------------------------------------------------------------------------- study
-def study_specs(scenario, *, runs: int, tightening: str, ellipse_margin: float | None, sweep_runs: int,
-                side_runs: int, disturbance: str = "uniform", max_steps: int | None = None,
-                sweep_margins=None, solver: str = "osqp") -> dict:
+def _cold_start_modes(config: StudyConfig) -> tuple[TighteningMode, ...]:
+    """Tightening modes of the cold-start part: the main one and the literal one."""
+    return tuple(dict.fromkeys((config.tightening, TighteningMode.PAPER_LITERAL)))
+
+
+def study_specs(scenario, config: StudyConfig, *, code: str | None = None) -> dict[str, list[RunSpec]]:
     """The campaign specs of every part of the study, by part name.
 
-    The sweep covers ``sweep_margins`` (default :data:`SWEEP_MARGINS`) plus the margin computed
-    from ``D`` and the published one.
+    The sweep covers ``config.sweep_margins`` plus the margin computed from ``D`` and the
+    published one.  ``code`` is the :func:`~granmpc.study.campaign.code_version` (computed here
+    when not given).
     """
-    parts = {"main": campaign_specs(METHODS, runs, tightening=tightening,
-                                    ellipse_margin=ellipse_margin if tightening == "paper" else None,
-                                    disturbance=disturbance, max_steps=max_steps, solver=solver, group="main")}
-    if sweep_runs:
-        grid = SWEEP_MARGINS if sweep_margins is None else tuple(float(m) for m in sweep_margins)
-        margins = sorted({round(computed_margin(scenario), 4), *grid, round(literal_margin(scenario), 4)})
+    ident = {"scenario_hash": scenario.content_hash, "code": code_version() if code is None else code}
+    parts = {"main": campaign_specs(METHODS, config.runs, config, group="main", **ident)}
+    if config.sweep_runs:
+        margins = sorted({round(computed_margin(scenario), 4), *config.sweep_margins,
+                          round(literal_margin(scenario), 4)})
         parts["sweep"] = [s for m in margins for s in campaign_specs(
-            METHODS, sweep_runs, tightening="paper", ellipse_margin=m, disturbance=disturbance,
-            max_steps=max_steps, solver=solver, group="sweep", base_seed=1000)]
-    if side_runs:
-        for mode in TIGHTENING_MODES:
-            if mode != tightening:
-                parts[mode] = campaign_specs(METHODS, side_runs, tightening=mode, disturbance=disturbance,
-                                             max_steps=max_steps, solver=solver, group=mode)
-        above = []
-        for mode in dict.fromkeys((tightening, "paper-literal")):
-            above += campaign_specs(METHODS, side_runs, tightening=mode,
-                                    ellipse_margin=ellipse_margin if mode == "paper" else None,
-                                    disturbance=disturbance, max_steps=max_steps, solver=solver,
-                                    group="cold-start-above", cold_start="above")
-        parts["cold-start-above"] = above
+            METHODS, config.sweep_runs, config, tightening=TighteningMode.PAPER, ellipse_margin=m, group="sweep",
+            base_seed=config.sweep_seed, **ident)]
+    if config.side_runs:
+        for mode in TighteningMode:
+            if mode is not config.tightening:
+                parts[str(mode)] = campaign_specs(METHODS, config.side_runs, config, tightening=mode, group=str(mode),
+                                                  **ident)
+        parts["cold-start-above"] = [s for mode in _cold_start_modes(config) for s in campaign_specs(
+            METHODS, config.side_runs, config, tightening=mode, group="cold-start-above", cold_start=ColdStart.ABOVE,
+            **ident)]
     return parts
 
 
-def reproduce(out_dir: str | Path = "granmpc-paper", *, runs: int = 100, jobs: int | None = None,
-              tightening: str = "paper", ellipse_margin: float | None = None, sweep_runs: int = 10,
-              side_runs: int = 10, disturbance: str = "uniform", max_steps: int | None = None,
-              scenario: str = "robot_paper", progress: bool = True, figures: bool = True,
-              animations: bool = True, sweep_margins=None, solver: str = "osqp", log=print) -> dict:
-    """Run (or resume) the whole study and write ``summary.json``, ``report.md`` and ``figures/``.
-
-    Returns the summary dictionary.  Finished runs are never recomputed: rerunning the same call
-    after an interruption completes only the missing runs.
-    """
-    from .scenario import load_scenario
-
-    if tightening not in TIGHTENING_MODES:
-        raise ValidationError(f"--tightening must be one of {TIGHTENING_MODES}; got {tightening!r}")
-    for name, v in (("--runs", runs), ("--sweep-runs", sweep_runs), ("--side-runs", side_runs)):
-        if int(v) < 0:
-            raise ValidationError(f"{name} must be non-negative; got {v}")
-    if runs < 1:
-        raise ValidationError(f"--runs must be at least 1; got {runs}")
-    if solver not in ("osqp", "piqp", "clarabel"):
-        raise ValidationError(f"--solver must be 'osqp', 'piqp' or 'clarabel'; got {solver!r}")
-    scen = load_scenario(scenario)
-    if ellipse_margin is None:
-        ellipse_margin = DEFAULT_ELLIPSE_MARGIN
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    config = {"scenario": scen.source if scenario != "robot_paper" else "robot_paper", "tightening": tightening,
-              "ellipse_margin": ellipse_margin, "disturbance": disturbance, "max_steps": max_steps,
-              "solver": solver}
+def _check_folder(out: Path, config: StudyConfig, scenario_source: str) -> None:
+    """``config.json`` of the folder: a folder holds one study; refuse another configuration."""
+    stored = config.stored(scenario_source)
     cfg_file = out / "config.json"
     if cfg_file.exists():
         old = json.loads(cfg_file.read_text())
-        diff = {k: (old.get(k), v) for k, v in config.items() if old.get(k) != v}
+        diff = {k: (old.get(k), v) for k, v in stored.items() if old.get(k) != v}
         if diff:
             k, (a, b) = next(iter(diff.items()))
             raise ValidationError(f"{out}: holds a study with {k} = {a!r}, not {b!r}; use another --out")
-    cfg_file.write_text(json.dumps(config, indent=2))
-    parts = study_specs(scen, runs=runs, tightening=tightening, ellipse_margin=ellipse_margin,
-                        sweep_runs=sweep_runs, side_runs=side_runs, disturbance=disturbance, max_steps=max_steps,
-                        sweep_margins=sweep_margins, solver=solver)
+    cfg_file.write_text(json.dumps(stored, indent=2))
+
+
+def _run_parts(out: Path, parts: dict, config: StudyConfig, progress: bool, log) -> float:
+    """Run every part's campaign; returns the wall time.  Raises after all parts if runs failed."""
     t0 = time.perf_counter()
     failed = {}
     for part, specs in parts.items():
-        res = run_campaign(specs, out / part, scenario, jobs=jobs, progress=progress, description=part)
+        res = run_campaign(specs, out / part, jobs=config.jobs, progress=progress, description=part)
         failed.update(res.failed)
         log(f"{part}: {len(res.done)} runs done, {len(res.skipped)} already saved, {len(res.failed)} failed")
-    wall = time.perf_counter() - t0
     if failed:
         key, msg = next(iter(failed.items()))
         raise ValidationError(f"{len(failed)} runs failed (first: {key}: {msg}); tracebacks in {out}/*/failed/;"
                               " the finished runs are saved, rerun to retry the failed ones")
-    runs_by = {part: load_runs(out / part, specs) for part, specs in parts.items()}
-    summary = summarize(runs_by["main"], scen, tightening)
-    summary["ellipse_margin"] = ellipse_margin if tightening == "paper" else None
-    summary["solver"] = solver
-    summary["similarity"] = similarity(runs_by["main"], scen)
-    extra = {"summary": summary, "wall_time_s": wall}
-    if "sweep" in runs_by:
-        table = sweep_table(runs_by["sweep"], scen)
-        extra["sweep"] = table
-        extra["band"] = band(table)
-        summary["band"] = extra["band"]
-    for mode in TIGHTENING_MODES:
-        if mode in runs_by:
-            extra[mode] = summarize(runs_by[mode], scen, mode)
-    if "cold-start-above" in runs_by:
-        extra["cold-start-above"] = {mode: summarize([r for r in runs_by["cold-start-above"]
-                                                      if r.labels["tightening"] == mode], scen, mode)
-                                     for mode in dict.fromkeys((tightening, "paper-literal"))}
-        summary["cold_start_above"] = extra["cold-start-above"]
-    summary["other_tightening_modes"] = {m: extra[m] for m in TIGHTENING_MODES if m in extra}
-    (out / "summary.json").write_text(json.dumps(summary, indent=2))
-    from .report import write_report
+    return time.perf_counter() - t0
 
-    write_report(out, scen, runs_by, summary, extra, figures=figures, animations=animations)
+
+def _summaries(runs_by: dict, outs_by: dict, config: StudyConfig) -> tuple[dict, dict]:
+    """``summary.json`` and the extra tables of the report, from the runs and their outcomes."""
+    summary = summarize(runs_by["main"], outs_by["main"], config.tightening)
+    summary["ellipse_margin"] = config.ellipse_margin if config.tightening is TighteningMode.PAPER else None
+    summary["solver"] = str(config.solver)
+    summary["similarity"] = similarity(runs_by["main"], outs_by["main"])
+    extra: dict = {"summary": summary}
+    if "sweep" in runs_by:
+        table = sweep_table(runs_by["sweep"], outs_by["sweep"])
+        extra["sweep"] = table
+        extra["band"] = band(table, config.pass_share)
+        extra["pass_share"] = config.pass_share
+        summary["band"] = extra["band"]
+    for mode in TighteningMode:
+        if str(mode) in runs_by:
+            extra[str(mode)] = summarize(runs_by[str(mode)], outs_by[str(mode)], mode)
+    if "cold-start-above" in runs_by:
+        pairs = list(zip(runs_by["cold-start-above"], outs_by["cold-start-above"]))
+        extra["cold-start-above"] = {str(mode): summarize(*_unzip([p for p in pairs
+                                                                   if p[0].labels["tightening"] == mode]), mode)
+                                     for mode in _cold_start_modes(config)}
+        summary["cold_start_above"] = extra["cold-start-above"]
+    summary["other_tightening_modes"] = {str(m): extra[str(m)] for m in TighteningMode if str(m) in extra}
+    return summary, extra
+
+
+def _unzip(pairs: list) -> tuple[list, list]:
+    return [r for r, _ in pairs], [o for _, o in pairs]
+
+
+def reproduce(out_dir: str | Path, config: StudyConfig | None = None, *, progress: bool = True, log=print) -> dict:
+    """Run (or resume) the whole study and write ``summary.json``, ``report.md`` and ``figures/``.
+
+    Returns the summary dictionary.  Finished runs are never recomputed: rerunning the same call
+    after an interruption completes only the missing runs.  Each run's outcome is computed once
+    and handed to the summary, the sweep table and the figures.
+    """
+    from .report import write_report
+    from .scenario import load_scenario
+
+    config = StudyConfig() if config is None else config
+    if not isinstance(config, StudyConfig):
+        raise ValidationError(f"config must be a StudyConfig; got {type(config).__name__}")
+    scen = load_scenario(config.scenario)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    _check_folder(out, config, scen.source)
+    parts = study_specs(scen, config)
+    wall = _run_parts(out, parts, config, progress, log)
+    runs_by = {part: load_runs(out / part, specs) for part, specs in parts.items()}
+    outs_by = {part: outcomes(runs, scen) for part, runs in runs_by.items()}
+    summary, extra = _summaries(runs_by, outs_by, config)
+    extra["wall_time_s"] = wall
+    extra["max_steps"] = config.max_steps if config.max_steps is not None else scen.max_steps
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    write_report(out, scen, runs_by, outs_by, summary, extra, config)
     log(f"wrote {out / 'summary.json'}, {out / 'report.md'} and {out / 'figures'} ({wall:.0f} s of simulation)")
     return summary

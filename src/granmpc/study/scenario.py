@@ -1,13 +1,17 @@
 """Scenario files (TOML): models, constraints, costs, obstacles and methods in one place.
 
+``[scenario] position_coordinates`` (default ``["px", "py"]``) names the states the target, the
+recorded plans and obstacles without their own ``coordinates`` are in.
+
 A scenario file is strict: an unknown key is rejected by its full name (``models.detailed.foo``)
 with the list of keys that are allowed there, and every value error names its key.  The paper's
-robot study ships as ``robot_paper`` (``src/granmpc/scenarios/robot_paper.toml``).
+robot study ships as ``robot_paper`` (``src/granmpc/study/scenarios/robot_paper.toml``).
 """
 
 from __future__ import annotations
 
 import copy
+import hashlib
 import tomllib
 from dataclasses import dataclass, field
 from importlib import resources
@@ -21,12 +25,16 @@ from ..errors import ScenarioError, ValidationError
 from ..horizon import Cost, Horizon, Segment
 from ..models import GaussianModel, LinearModel, Projection
 from ..sets import Box, Polytope
+from ..settings import RPI_EPSILON
+from ..tightening import RobustTightening
 
 __all__ = ["Scenario", "load_scenario", "scenario_path"]
 
 _TOP = {"scenario", "models", "projections", "obstacles", "methods", "tightening", "paper"}
 _SCENARIO = {"name", "description", "dt", "initial_state", "max_steps", "risk", "robot_radius", "target",
-             "target_radius"}
+             "target_radius", "position_coordinates"}
+#: the file format's position coordinates (of the target, the plans and obstacles without ``coordinates``)
+DEFAULT_POSITIONS = ("px", "py")
 _MODEL_COMMON = {"kind", "state_names", "input_names", "A", "B", "gain", "state_lower", "state_upper",
                  "input_lower", "input_upper", "input_rate_lower", "input_rate_upper", "Q", "R", "reference",
                  "terminal", "project_constraints_from"}
@@ -90,6 +98,35 @@ class Scenario:
     paper: dict = field(default_factory=dict)
     source: str = ""
     raw: dict = field(default_factory=dict, repr=False)
+    positions: tuple[str, ...] = DEFAULT_POSITIONS  #: position coordinates (target, plans)
+    content_hash: str = ""  #: sha256 of the scenario file's bytes (of the derivation for a copy)
+    _tubes: dict = field(default_factory=dict, init=False, repr=False, compare=False)
+
+    def tube(self, model: str, epsilon: float | None = None) -> RobustTightening:
+        """The computed tube set ``Z`` of ``model`` (minimal RPI approximation), computed once per scenario.
+
+        ``epsilon`` defaults to ``[tightening] epsilon`` of the scenario.
+        """
+        eps = float(self.tightening.get("epsilon", RPI_EPSILON) if epsilon is None else epsilon)
+        if model not in self.models:
+            raise ScenarioError(f"unknown model {model!r}; the scenario defines {sorted(self.models)}")
+        key = (model, eps)
+        if key not in self._tubes:
+            self._tubes[key] = RobustTightening.compute(self.models[model], eps)
+        return self._tubes[key]
+
+    def stop_at_target(self, model):
+        """``stop(x, k)`` for :func:`granmpc.simulate.simulate`: the position of ``model``'s state ``x``
+        is within ``target_radius`` of ``target`` (``None`` without a target)."""
+        if not self.target.size:
+            return None
+        idx = model.state_index(self.positions)
+        target, radius = self.target.copy(), float(self.target_radius)
+
+        def stop(x: np.ndarray, k: int) -> bool:
+            return bool(np.linalg.norm(x[idx] - target) <= radius)
+
+        return stop
 
     def horizon(self, method: str, steps: list[int] | None = None) -> Horizon:
         """The horizon chain of ``method`` (optionally with other segment lengths)."""
@@ -125,7 +162,8 @@ class Scenario:
         for m in raw["models"].values():
             if m.get("kind") == "linear" and "disturbance" in m:
                 m["disturbance"] = {"half_widths": list(map(float, half_widths))}
-        return _build(raw, self.source)
+        derived = hashlib.sha256(f"{self.content_hash}:disturbance={list(map(float, half_widths))}".encode())
+        return _build(raw, self.source, derived.hexdigest())
 
 
 def load_scenario(name_or_path: str | Path = "robot_paper") -> Scenario:
@@ -133,36 +171,69 @@ def load_scenario(name_or_path: str | Path = "robot_paper") -> Scenario:
     path = scenario_path(name_or_path)
     if not path.exists():
         raise ScenarioError(f"scenario file not found: {path}")
+    data = path.read_bytes()
     try:
-        with open(path, "rb") as fh:
-            raw = tomllib.load(fh)
-    except tomllib.TOMLDecodeError as exc:
+        raw = tomllib.loads(data.decode("utf-8"))
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
         raise ScenarioError(f"{path}: not valid TOML: {exc}") from exc
-    return _build(raw, str(path))
+    return _build(raw, str(path), hashlib.sha256(data).hexdigest())
 
 
-def _build(raw: dict, src: str) -> Scenario:
+def _build(raw: dict, src: str, content_hash: str = "") -> Scenario:
+    """Validate the tables of a scenario file in order and assemble the :class:`Scenario`."""
     _keys(raw, _TOP, "", src)
-    sc = _keys(_need(raw, "scenario", "", src) if "scenario" in raw else {}, _SCENARIO, "scenario", src)
     if "scenario" not in raw:
         raise ScenarioError(f"{src}: missing table [scenario]")
-
-    def get(key, default=None, where="scenario", table=sc):
-        if key not in table and default is None:
-            raise ScenarioError(f"{src}: missing key '{where}.{key}'")
-        return table.get(key, default)
-
+    sc = _keys(raw["scenario"], _SCENARIO, "scenario", src)
+    dt = _dt(sc, src)
+    positions = tuple(sc.get("position_coordinates", DEFAULT_POSITIONS))
+    mtables = _keys(_need(raw, "models", "", src), set(raw["models"]), "models", src)
+    models, costs = _models(mtables, src)
+    projections = _projections(raw.get("projections", []), models, src)
+    sets = {name: _constraint_sets(name, t, mtables, models, projections, src) for name, t in mtables.items()}
+    obstacles = [_obstacle(i, o, dt, positions, src) for i, o in enumerate(raw.get("obstacles", []))]
+    methods = _methods(_keys(_need(raw, "methods", "", src), set(raw["methods"]), "methods", src), models, src)
+    tightening = dict(_keys(raw.get("tightening", {}), _TIGHTENING, "tightening", src))
+    paper = dict(_keys(raw.get("paper", {}), _PAPER, "paper", src))
     try:
-        dt = float(get("dt"))
+        scen = Scenario(
+            name=str(sc.get("name", Path(src).stem)), description=str(sc.get("description", "")), dt=dt,
+            initial_state=np.array(_scenario_key(sc, "initial_state", src), dtype=float),
+            max_steps=int(sc.get("max_steps", 100)), risk=float(_scenario_key(sc, "risk", src)),
+            robot_radius=float(sc.get("robot_radius", 0.0)), target=np.array(sc.get("target", []), dtype=float),
+            target_radius=float(sc.get("target_radius", 0.5)), models=models, sets=sets, costs=costs,
+            projections=projections, obstacles=obstacles, methods=methods, tightening=tightening, paper=paper,
+            source=src, raw=raw, positions=positions, content_hash=content_hash)
+        for name in methods:  # every method must build
+            scen.horizon(name)
+    except ScenarioError:
+        raise
+    except (ValidationError, ValueError, TypeError) as exc:
+        raise ScenarioError(f"{src}: {exc}") from exc
+    _check_positions(scen)
+    return scen
+
+
+def _scenario_key(sc: dict, key: str, src: str):
+    if key not in sc:
+        raise ScenarioError(f"{src}: missing key 'scenario.{key}'")
+    return sc[key]
+
+
+def _dt(sc: dict, src: str) -> float:
+    try:
+        dt = float(_scenario_key(sc, "dt", src))
         if dt <= 0:
             raise ValueError
     except (TypeError, ValueError):
         raise ScenarioError(f"{src}: 'scenario.dt' must be a positive number; got {sc.get('dt')!r}") from None
+    return dt
 
+
+def _models(mtables: dict, src: str) -> tuple[dict[str, Any], dict[str, Cost]]:
+    """``[models.*]``: the models and their costs (constraint sets come after the projections)."""
     models: dict[str, Any] = {}
-    sets: dict[str, Any] = {}
     costs: dict[str, Cost] = {}
-    mtables = _keys(_need(raw, "models", "", src), set(raw["models"]), "models", src)
     for name, t in mtables.items():
         where = f"models.{name}"
         kind = t.get("kind") if isinstance(t, dict) else None
@@ -176,17 +247,19 @@ def _build(raw: dict, src: str) -> Scenario:
                 models[name] = LinearModel(**common, disturbance=_disturbance(t.get("disturbance"), where, src))
             else:
                 models[name] = GaussianModel(**common, G=t.get("G"), noise_cov=_need(t, "noise_cov", where, src))
-            m = models[name]
             costs[name] = Cost(_need(t, "Q", where, src), _need(t, "R", where, src), t.get("reference"),
                                t.get("terminal"))
         except ScenarioError:
             raise
         except (ValidationError, ValueError, TypeError) as exc:
             raise ScenarioError(f"{src}: {where}: {exc}") from exc
-        sets[name] = None  # filled below (projection of constraints needs the projections)
+    return models, costs
 
+
+def _projections(tables: list, models: dict, src: str) -> dict[tuple[str, str], Projection]:
+    """``[[projections]]``: one projection per (source, target) pair of models."""
     projections: dict[tuple[str, str], Projection] = {}
-    for i, p in enumerate(raw.get("projections", [])):
+    for i, p in enumerate(tables):
         where = f"projections[{i}]"
         _keys(p, _PROJECTION, where, src)
         s, g = _need(p, "source", where, src), _need(p, "target", where, src)
@@ -197,91 +270,94 @@ def _build(raw: dict, src: str) -> Scenario:
             projections[(s, g)] = Projection(_need(p, "matrix", where, src), models[s], models[g])
         except (ValidationError, ValueError) as exc:
             raise ScenarioError(f"{src}: {where}: {exc}") from exc
+    return projections
 
-    for name, t in mtables.items():
-        where = f"models.{name}"
-        m = models[name]
-        try:
-            base = t.get("project_constraints_from")
-            if base is not None:
-                if (base, name) not in projections:
-                    raise ScenarioError(f"{src}: '{where}.project_constraints_from' = {base!r} needs a projection"
-                                        f" from '{base}' to '{name}'")
-                bt = mtables[base]
-                X0, U0 = _box(bt, "state", models[base].nx, f"models.{base}"), _box(bt, "input", models[base].nu,
-                                                                                    f"models.{base}")
-                X, U = projections[(base, name)].project_sets(
-                    X0 or Box(np.full(models[base].nx, -np.inf), np.full(models[base].nx, np.inf)),
-                    U0 or Box(np.full(models[base].nu, -np.inf), np.full(models[base].nu, np.inf)))
-                if "state_lower" in t or "input_lower" in t:
-                    raise ScenarioError(f"{src}: '{where}' gives both project_constraints_from and explicit bounds")
-            else:
-                X, U = _box(t, "state", m.nx, where), _box(t, "input", m.nu, where)
-            sets[name] = (X, U, _box(t, "input_rate", m.nu, where))
-        except ScenarioError:
-            raise
-        except (ValidationError, ValueError) as exc:
-            raise ScenarioError(f"{src}: {where}: {exc}") from exc
 
-    obstacles = []
-    for i, o in enumerate(raw.get("obstacles", [])):
-        where = f"obstacles[{i}]"
-        kind = o.get("kind") if isinstance(o, dict) else None
-        if kind not in _OBSTACLE:
-            raise ScenarioError(f"{src}: '{where}.kind' must be one of {sorted(_OBSTACLE)}; got {kind!r}")
-        _keys(o, _OBSTACLE[kind], where, src)
-        coords = tuple(o.get("coordinates", ("px", "py")))
-        nm = o.get("name", kind)
-        try:
-            if kind == "ellipse":
-                obstacles.append(EllipseObstacle(_need(o, "center", where, src), _need(o, "semi_axes", where, src),
-                                                 o.get("velocity"), dt, name=nm, coordinates=coords))
-            elif kind == "box":
-                obstacles.append(BoxObstacle(_need(o, "lower", where, src), _need(o, "upper", where, src),
-                                             float(o.get("margin", 0.0)), nm, coordinates=coords))
-            else:
-                obstacles.append(PolytopeObstacle(_need(o, "H", where, src), _need(o, "h", where, src), nm,
-                                                  coordinates=coords))
-        except (ValidationError, ValueError) as exc:
-            raise ScenarioError(f"{src}: {where}: {exc}") from exc
+def _unbounded(dim: int) -> Box:
+    return Box(np.full(dim, -np.inf), np.full(dim, np.inf))
 
+
+def _constraint_sets(name: str, t: dict, mtables: dict, models: dict, projections: dict, src: str):
+    """State, input and input-rate sets of model ``name`` (explicit bounds, or projected from another model)."""
+    where = f"models.{name}"
+    m = models[name]
+    try:
+        base = t.get("project_constraints_from")
+        if base is not None:
+            if (base, name) not in projections:
+                raise ScenarioError(f"{src}: '{where}.project_constraints_from' = {base!r} needs a projection"
+                                    f" from '{base}' to '{name}'")
+            bt, bm = mtables[base], models[base]
+            X0, U0 = _box(bt, "state", bm.nx, f"models.{base}"), _box(bt, "input", bm.nu, f"models.{base}")
+            X, U = projections[(base, name)].project_sets(X0 or _unbounded(bm.nx), U0 or _unbounded(bm.nu))
+            if "state_lower" in t or "input_lower" in t:
+                raise ScenarioError(f"{src}: '{where}' gives both project_constraints_from and explicit bounds")
+        else:
+            X, U = _box(t, "state", m.nx, where), _box(t, "input", m.nu, where)
+        return X, U, _box(t, "input_rate", m.nu, where)
+    except ScenarioError:
+        raise
+    except (ValidationError, ValueError) as exc:
+        raise ScenarioError(f"{src}: {where}: {exc}") from exc
+
+
+def _obstacle(i: int, o: Any, dt: float, positions: tuple[str, ...], src: str):
+    """``[[obstacles]]`` entry ``i``: an ellipse, box or polytope in its ``coordinates``."""
+    where = f"obstacles[{i}]"
+    kind = o.get("kind") if isinstance(o, dict) else None
+    if kind not in _OBSTACLE:
+        raise ScenarioError(f"{src}: '{where}.kind' must be one of {sorted(_OBSTACLE)}; got {kind!r}")
+    _keys(o, _OBSTACLE[kind], where, src)
+    common = {"coordinates": tuple(o.get("coordinates", positions)), "name": o.get("name", kind)}
+    try:
+        if kind == "ellipse":
+            return EllipseObstacle(center=_need(o, "center", where, src), semi_axes=_need(o, "semi_axes", where, src),
+                                   velocity=o.get("velocity"), dt=dt, **common)
+        if kind == "box":
+            return BoxObstacle(lower=_need(o, "lower", where, src), upper=_need(o, "upper", where, src),
+                               margin=float(o.get("margin", 0.0)), **common)
+        return PolytopeObstacle(H=_need(o, "H", where, src), h=_need(o, "h", where, src), **common)
+    except (ValidationError, ValueError) as exc:
+        raise ScenarioError(f"{src}: {where}: {exc}") from exc
+
+
+def _methods(tables: dict, models: dict, src: str) -> dict[str, list[dict]]:
+    """``[methods.*]``: each method's list of segments (model, steps, kind, optional risk)."""
     methods: dict[str, list[dict]] = {}
-    for name, mt in _keys(_need(raw, "methods", "", src), set(raw["methods"]), "methods", src).items():
+    for name, mt in tables.items():
         where = f"methods.{name}"
         _keys(mt, _METHOD, where, src)
         specs = _need(mt, "segments", where, src)
         if not isinstance(specs, list) or not specs:
             raise ScenarioError(f"{src}: '{where}.segments' must be a non-empty list")
         for i, spec in enumerate(specs):
-            w = f"{where}.segments[{i}]"
-            _keys(spec, _SEGMENT, w, src)
-            if _need(spec, "model", w, src) not in models:
-                raise ScenarioError(f"{src}: '{w}.model' names unknown model {spec['model']!r}; models:"
-                                    f" {sorted(models)}")
-            if spec.get("kind") not in ("robust", "stochastic"):
-                raise ScenarioError(f"{src}: '{w}.kind' must be 'robust' or 'stochastic'; got {spec.get('kind')!r}")
-            if not isinstance(spec.get("steps"), int) or spec["steps"] < 1:
-                raise ScenarioError(f"{src}: '{w}.steps' must be a positive integer; got {spec.get('steps')!r}")
+            _segment(spec, f"{where}.segments[{i}]", models, src)
         methods[name] = specs
+    return methods
 
-    tightening = dict(_keys(raw.get("tightening", {}), _TIGHTENING, "tightening", src))
-    paper = dict(_keys(raw.get("paper", {}), _PAPER, "paper", src))
-    try:
-        scen = Scenario(
-            name=str(sc.get("name", Path(src).stem)), description=str(sc.get("description", "")), dt=dt,
-            initial_state=np.array(get("initial_state"), dtype=float), max_steps=int(sc.get("max_steps", 100)),
-            risk=float(get("risk")), robot_radius=float(sc.get("robot_radius", 0.0)),
-            target=np.array(sc.get("target", []), dtype=float),
-            target_radius=float(sc.get("target_radius", 0.5)), models=models, sets=sets, costs=costs,
-            projections=projections, obstacles=obstacles, methods=methods, tightening=tightening, paper=paper,
-            source=src, raw=raw)
-        for name in methods:  # every method must build
-            scen.horizon(name)
-    except ScenarioError:
-        raise
-    except (ValidationError, ValueError, TypeError) as exc:
-        raise ScenarioError(f"{src}: {exc}") from exc
-    return scen
+
+def _segment(spec: Any, w: str, models: dict, src: str) -> None:
+    _keys(spec, _SEGMENT, w, src)
+    if _need(spec, "model", w, src) not in models:
+        raise ScenarioError(f"{src}: '{w}.model' names unknown model {spec['model']!r}; models: {sorted(models)}")
+    if spec.get("kind") not in ("robust", "stochastic"):
+        raise ScenarioError(f"{src}: '{w}.kind' must be 'robust' or 'stochastic'; got {spec.get('kind')!r}")
+    if not isinstance(spec.get("steps"), int) or spec["steps"] < 1:
+        raise ScenarioError(f"{src}: '{w}.steps' must be a positive integer; got {spec.get('steps')!r}")
+
+
+def _check_positions(scen: Scenario) -> None:
+    """The position coordinates name states of every measured model, one per target coordinate."""
+    where = f"{scen.source}: 'scenario.position_coordinates'"
+    for method, specs in scen.methods.items():
+        m = scen.models[specs[0]["model"]]
+        bad = [c for c in scen.positions if c not in m.state_names]
+        if bad:
+            raise ScenarioError(f"{where} names {bad[0]!r}, not a state of model '{m.name}' (method {method!r});"
+                                f" states: {list(m.state_names)}")
+    if scen.target.size and scen.target.size != len(scen.positions):
+        raise ScenarioError(f"{scen.source}: 'scenario.target' has {scen.target.size} entries; the position"
+                            f" coordinates {list(scen.positions)} need {len(scen.positions)}")
 
 
 def _disturbance(spec, where: str, src: str):

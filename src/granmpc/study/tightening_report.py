@@ -10,17 +10,17 @@ from __future__ import annotations
 import numpy as np
 
 from ..constraints import BoxObstacle, EllipseObstacle, LinearRows
-from ..invariant import minimal_rpi
-from .scenario import Scenario
 from ..sets import Box
+from ..settings import RPI_EPSILON
+from .scenario import Scenario
 
 __all__ = ["tightening_report", "format_report"]
 
 
 def _reading(scen: Scenario, model_name: str, epsilon: float) -> dict:
     m = scen.models[model_name]
-    res = minimal_rpi(m.Phi, m.disturbance, epsilon)
-    Z = res.Z
+    tube = scen.tube(model_name, epsilon)
+    res, Z = tube.rpi, tube.Z
     eye = np.eye(m.nx)
     hZ = dict(zip(m.state_names, np.round(Z.support(eye), 6).tolist()))
     X, U, _ = scen.sets[model_name]
@@ -68,7 +68,7 @@ def _reading(scen: Scenario, model_name: str, epsilon: float) -> dict:
 
 def tightening_report(scen: Scenario, epsilon: float | None = None) -> dict:
     """The ``granmpc sets`` JSON object for the first robust model of the scenario."""
-    eps = float(epsilon if epsilon is not None else scen.tightening.get("epsilon", 1e-4))
+    eps = float(epsilon if epsilon is not None else scen.tightening.get("epsilon", RPI_EPSILON))
     name = next((n for n, m in scen.models.items() if getattr(m, "disturbance", None) is not None), None)
     if name is None:
         from ..errors import ScenarioError
