@@ -34,6 +34,7 @@ import numpy as np
 from ._validate import as_matrix
 from .errors import StabilityError, ValidationError
 from .sets import Box, ConvexSet, HullSum, Polytope, Zonotope, polytope_vertices
+from .settings import RPI_EPSILON
 
 __all__ = ["RPIResult", "minimal_rpi"]
 
@@ -69,7 +70,7 @@ class RPIResult:
     seconds: float
 
 
-def minimal_rpi(Phi, disturbance: ConvexSet, epsilon: float = 1e-4, max_terms: int = 2000) -> RPIResult:
+def minimal_rpi(Phi, disturbance: ConvexSet, epsilon: float = RPI_EPSILON, max_terms: int = 2000) -> RPIResult:
     """Outer ε-approximation of the minimal RPI set of ``x+ = Phi x + d``, ``d in D``.
 
     Parameters

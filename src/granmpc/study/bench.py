@@ -20,6 +20,7 @@ import numpy as np
 
 from ..errors import ValidationError
 from ..horizon import SegmentKind
+from ..settings import RPI_EPSILON
 from ..tightening import RobustTightening
 from .config import METHODS
 from .paper import study_controller, study_tightening
@@ -173,7 +174,7 @@ def bench(horizons=(20, 40, 80, 160), steps: int = 40, episodes: int = 2, *, sol
     horizons = _check_arguments(horizons, steps, episodes)
     scen = load_scenario(scenario)
     t0 = time.perf_counter()
-    RobustTightening.compute(scen.models["detailed"], float(scen.tightening.get("epsilon", 1e-4)))
+    RobustTightening.compute(scen.models["detailed"], float(scen.tightening.get("epsilon", RPI_EPSILON)))
     rpi_seconds = time.perf_counter() - t0
     tt = study_tightening(scen, tightening)
     do_ref = reference and have_casadi()

@@ -31,11 +31,10 @@ from ..horizon import SegmentKind
 from ..sets import Box
 from ..settings import choice
 from ..tightening import RobustTightening
-from .config import DEFAULT_ELLIPSE_MARGIN, METHODS, STUDY_SOLVER, ColdStart, TighteningMode
+from .config import DEFAULT_ELLIPSE_MARGIN, STUDY_SOLVER, ColdStart, TighteningMode
 from .outcomes import measured_model
 
-# METHODS is re-exported for the modules that import it from here (granmpc.study.bench)
-__all__ = ["study_tightening", "study_controller", "literal_margin", "computed_margin", "above_guess", "METHODS"]
+__all__ = ["study_tightening", "study_controller", "literal_margin", "computed_margin", "above_guess"]
 
 #: keys of the scenario's ``[paper]`` table the two paper modes need
 _PAPER_KEYS = {"input_max", "velocity_max", "py_bounds", "ellipse_axes", "box"}
