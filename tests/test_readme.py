@@ -14,3 +14,13 @@ def test_readme_api_example_runs():
     assert info.feasible and info.status == "optimal"
     assert [p.kind for p in info.plan] == ["robust", "stochastic"]
     assert ns["u"][0] > 1.0  # heads for the target
+
+
+def test_readme_closed_loop_example_runs(tmp_path, monkeypatch):
+    text = README.read_text()
+    code = re.search(r"```python\n(.*?)```", text[text.index("In code — the generic"):], re.S).group(1)
+    monkeypatch.chdir(tmp_path)
+    ns: dict = {}
+    exec(compile(code, "README.md", "exec"), ns)  # noqa: S102 - the README's own example
+    assert ns["loop"].steps == 100 and ns["run"].reached_target
+    assert (tmp_path / "run.parquet").stat().st_size > 1000
