@@ -215,6 +215,9 @@ class Controller:
             # the shifted plan (or the user's guess) gave an infeasible linearisation: retry once from
             # the plain cold start (every predicted position at the current one)
             retried = True
+            # a fresh attempt: the measured state is handed to the back-end again, as at the start of the
+            # step (OSQP's iterates after an infeasible solve depend on it; same numbers, same as a new step)
+            self.qp.set_initial_state(x0)
             again = self._iterate(self._cold_points(x0, k, use_guess=False), k, None)
             again.sqp_iterations += res.sqp_iterations
             again.qp_iterations += res.qp_iterations
