@@ -24,8 +24,8 @@ import numpy as np
 
 from ._validate import as_vector
 from .errors import ValidationError
-from .horizon import Horizon, SegmentKind
-from .qp import HorizonQP, SegmentPlan
+from .horizon import Horizon, SegmentKind, SegmentPlan
+from .qp import HorizonQP
 from .settings import (
     BACKOFF,
     DEFAULT_SOLVER,

@@ -31,7 +31,7 @@ from .models import GaussianModel, LinearModel, Projection, _Model
 from .sets import Polytope
 from .settings import choice
 
-__all__ = ["Cost", "Segment", "SegmentKind", "Horizon"]
+__all__ = ["Cost", "Segment", "SegmentKind", "SegmentPlan", "Horizon"]
 
 
 class SegmentKind(StrEnum):
@@ -40,6 +40,16 @@ class SegmentKind(StrEnum):
     ROBUST = "robust"  #: tube MPC on a model with bounded disturbance (Sections 3.1-3.2)
     STOCHASTIC = "stochastic"  #: chance constraints on a model with Gaussian noise (Section 3.3)
 
+
+@dataclass
+class SegmentPlan:
+    """Planned nominal trajectory of one segment."""
+
+    kind: SegmentKind
+    model: str
+    steps: np.ndarray  #: absolute time steps of the states
+    states: np.ndarray  #: (N_j + 1, n_x) nominal states (x_nom or z)
+    inputs: np.ndarray  #: (N_j, n_u) nominal inputs (u_nom = -K x_nom + nu, or v = -K_c z + c)
 
 
 @dataclass(frozen=True, eq=False)

@@ -34,7 +34,7 @@ from .sets import Box
 from .settings import VIOLATION_TOLERANCE, choice
 from .solvers import QPStatus
 
-__all__ = ["ClosedLoop", "DisturbanceMode", "simulate", "true_violations"]
+__all__ = ["ClosedLoop", "StepCounts", "DisturbanceMode", "simulate", "true_violations"]
 
 
 class DisturbanceMode(StrEnum):
@@ -47,8 +47,25 @@ class DisturbanceMode(StrEnum):
 _FAILED = [str(s) for s in FAILED_STATUSES]  # np.isin needs a sequence, not a set
 
 
+class StepCounts:
+    """Counts over a record's per-step ``status`` and ``qp_status`` arrays (shared by the study's records)."""
+
+    status: np.ndarray
+    qp_status: np.ndarray
+
+    @property
+    def fallback_steps(self) -> int:
+        """Steps without a feasible plan: the controller applied its fallback input."""
+        return int(np.isin(self.status, _FAILED).sum())
+
+    @property
+    def infeasible_steps(self) -> int:
+        """Steps whose last QP was reported infeasible (the linearised OCP had no solution)."""
+        return int(np.sum(self.qp_status == str(QPStatus.INFEASIBLE)))
+
+
 @dataclass
-class ClosedLoop:
+class ClosedLoop(StepCounts):
     """Record of one closed-loop simulation (arrays indexed by step ``k = 0 .. T-1``)."""
 
     seed: int
@@ -73,15 +90,6 @@ class ClosedLoop:
     def steps(self) -> int:
         return int(self.inputs.shape[0])
 
-    @property
-    def fallback_steps(self) -> int:
-        """Steps without a feasible plan: the controller applied its fallback input."""
-        return int(np.isin(self.status, _FAILED).sum())
-
-    @property
-    def infeasible_steps(self) -> int:
-        """Steps whose last QP was reported infeasible (the linearised OCP had no solution)."""
-        return int(np.sum(self.qp_status == str(QPStatus.INFEASIBLE)))
 
 
 def _bound_violation(states: np.ndarray, rows: LinearRows, tolerance: float) -> np.ndarray:

@@ -2,7 +2,8 @@
 :mod:`.assemble` (cost, initial set, dynamics, projections, bounds), :mod:`.obstacles` (the
 re-linearised obstacle rows) and :mod:`.problem` (:class:`HorizonQP`, which owns its back-end)."""
 
-from .layout import Layout, SegmentPlan
+from ..horizon import SegmentPlan
+from .layout import Layout
 from .obstacles import ObstacleRows
 from .problem import HorizonQP
 

@@ -17,20 +17,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..horizon import Horizon, SegmentKind
+from ..horizon import Horizon, SegmentPlan
 
-__all__ = ["Layout", "SegmentPlan"]
-
-
-@dataclass
-class SegmentPlan:
-    """Planned nominal trajectory of one segment."""
-
-    kind: SegmentKind
-    model: str
-    steps: np.ndarray  #: absolute time steps of the states
-    states: np.ndarray  #: (N_j + 1, n_x) nominal states (x_nom or z)
-    inputs: np.ndarray  #: (N_j, n_u) nominal inputs (u_nom = -K x_nom + nu, or v = -K_c z + c)
+__all__ = ["Layout"]
 
 
 @dataclass(frozen=True)

@@ -14,7 +14,7 @@ import scipy.sparse as sp
 
 from ..constraints import Obstacle
 from ..errors import ValidationError
-from ..horizon import Horizon, SegmentKind
+from ..horizon import Horizon, SegmentKind, SegmentPlan
 from ..settings import (
     BACKOFF,
     DEFAULT_SOLVER,
@@ -27,7 +27,7 @@ from ..settings import (
 from ..solvers import QPBackend, QPResult, make_backend
 from ..tightening import RobustTightening
 from . import assemble
-from .layout import Layout, SegmentPlan
+from .layout import Layout
 from .obstacles import ObstacleRows, ShiftTables, obstacle_rows
 
 __all__ = ["HorizonQP"]

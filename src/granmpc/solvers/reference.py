@@ -45,7 +45,7 @@ from scipy.special import erfinv
 
 from ..constraints import BoxObstacle, EllipseObstacle, Obstacle
 from ..errors import ValidationError
-from ..horizon import Horizon, SegmentKind
+from ..horizon import Horizon, SegmentKind, SegmentPlan
 from ..invariant import minimal_rpi
 from ..sets import ConvexSet, HullSum, Polytope, Zonotope
 from ..settings import RPI_EPSILON
@@ -53,7 +53,7 @@ from ..settings import RPI_EPSILON
 if TYPE_CHECKING:  # the type only; none of its methods is called
     from ..tightening import RobustTightening
 
-__all__ = ["IPOPT_SETTINGS", "WARM_START_RULE", "ReferenceNLP", "ReferenceResult", "ReferenceSegment", "Comparison",
+__all__ = ["IPOPT_SETTINGS", "WARM_START_RULE", "ReferenceNLP", "ReferenceResult", "Comparison",
            "compare", "have_casadi"]
 
 #: pinned IPOPT settings of the reference (reported by :attr:`ReferenceNLP.settings`)
@@ -75,34 +75,23 @@ def have_casadi() -> bool:
 
 
 @dataclass
-class ReferenceSegment:
-    """Planned nominal trajectory of one segment (same meaning as the controller's ``SegmentPlan``)."""
-
-    kind: str
-    model: str
-    steps: np.ndarray  #: absolute time steps of the states
-    states: np.ndarray  #: (N_j + 1, n_x) nominal states (x_nom or z)
-    inputs: np.ndarray  #: (N_j, n_u) nominal inputs (u_nom = -K x_nom + nu, or v = -K_c z + c)
-
-
-@dataclass
 class ReferenceResult:
     """Outcome of :meth:`ReferenceNLP.solve`."""
 
     objective: float
-    plan: list[ReferenceSegment]
+    plan: list[SegmentPlan]
     nominal_state: np.ndarray
     success: bool
     status: str
     iterations: int
     seconds: float
 
-    def shifted(self) -> list[ReferenceSegment]:
+    def shifted(self) -> list[SegmentPlan]:
         """The plan moved one step earlier per segment, last state and input repeated (a warm start)."""
         def sh(a):
             return np.vstack([a[1:], a[-1:]]) if a.shape[0] > 1 else a.copy()
 
-        return [ReferenceSegment(p.kind, p.model, p.steps + 1, sh(p.states), sh(p.inputs)) for p in self.plan]
+        return [SegmentPlan(p.kind, p.model, p.steps + 1, sh(p.states), sh(p.inputs)) for p in self.plan]
 
 
 @dataclass(frozen=True)
@@ -625,13 +614,13 @@ class ReferenceNLP:
         return ReferenceResult(float(sol["f"]), plan, plan[0].states[0].copy(), bool(st.get("success")),
                                str(st.get("return_status")), int(st.get("iter_count", -1)), seconds)
 
-    def _hold(self, x0: np.ndarray, k: int) -> list[ReferenceSegment]:
+    def _hold(self, x0: np.ndarray, k: int) -> list[SegmentPlan]:
         """Every state at ``x0`` (mapped by the projections with zero input), inputs zero."""
         out, x = [], x0
         for j, (s, k0) in enumerate(zip(self.horizon.segments, self.horizon.starts)):
             if j:
                 x, _ = self.horizon.projections[j - 1](x)
-            out.append(ReferenceSegment(str(s.kind), s.model.name, k + k0 + np.arange(s.steps + 1),
+            out.append(SegmentPlan(s.kind, s.model.name, k + k0 + np.arange(s.steps + 1),
                                         np.tile(x, (s.steps + 1, 1)), np.zeros((s.steps, s.model.nu))))
         return out
 
@@ -656,12 +645,12 @@ class ReferenceNLP:
             y[a:b] = np.concatenate([np.full(p.shape[1], 1.0 / p.shape[1]) for p in data.points])
         return y
 
-    def _unpack(self, y: np.ndarray, k: int) -> list[ReferenceSegment]:
+    def _unpack(self, y: np.ndarray, k: int) -> list[SegmentPlan]:
         out = []
         for sd, s, (xs, vs, _) in zip(self._segs, self.horizon.segments, self._cols):
             X = y[xs[0]:xs[1]].reshape(sd.N + 1, s.model.nx)
             V = y[vs[0]:vs[1]].reshape(sd.N, s.model.nu)
-            out.append(ReferenceSegment(str(s.kind), s.model.name, k + sd.start + np.arange(sd.N + 1), X,
+            out.append(SegmentPlan(s.kind, s.model.name, k + sd.start + np.arange(sd.N + 1), X,
                                         V - X[:-1] @ sd.K.T))
         return out
 

@@ -13,23 +13,20 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..controller import FAILED_STATUSES
 from ..horizon import SegmentKind
-from ..simulate import ClosedLoop, DisturbanceMode, simulate
-from ..solvers import QPStatus
+from ..simulate import ClosedLoop, DisturbanceMode, StepCounts, simulate
 
 __all__ = ["Run", "simulate_run", "plan_positions", "PLAN_KINDS"]
 
 #: the three plan columns of a run file, in this order
 PLAN_KINDS = ("robust_plan", "robust_prediction", "stochastic_plan")
-_FAILED = [str(s) for s in FAILED_STATUSES]
 _STEP_COLUMNS = ("k", "stage_cost", "solve_time_s", "sqp_iterations", "qp_iterations", "status", "qp_status",
                  "residual")
 _META_COLUMNS = ("method", "seed", "disturbance_mode", "reached_target")
 
 
 @dataclass
-class Run:
+class Run(StepCounts):
     """Record of one closed-loop run of a study (arrays indexed by step ``k = 0 .. T-1``)."""
 
     method: str
@@ -64,15 +61,6 @@ class Run:
         idx = [self.state_names.index(n) for n in (names or self.coordinates)]
         return self.states[:, idx]
 
-    @property
-    def fallback_steps(self) -> int:
-        """Steps without a feasible plan: the controller applied its fallback input."""
-        return int(np.isin(self.status, _FAILED).sum())
-
-    @property
-    def infeasible_steps(self) -> int:
-        """Steps whose last QP was reported infeasible (the linearised OCP had no solution)."""
-        return int(np.sum(self.qp_status == str(QPStatus.INFEASIBLE)))
 
     # ------------------------------------------------------------ from a closed loop
     @classmethod
