@@ -23,7 +23,7 @@ import numpy as np
 
 from . import __version__
 from .errors import ValidationError
-from .settings import SolverName, choice
+from .settings import DEFAULT_SOLVER, SQP_MAX_ITERATIONS, SolverName, choice
 from .simulate import DisturbanceMode
 
 __all__ = ["main"]
@@ -80,13 +80,14 @@ def _bench_parser(sub) -> None:
     b.add_argument("--horizons", default="20,40,80,160", help="total horizons N (Ns = 7), comma-separated")
     b.add_argument("--steps", type=int, default=40, help="closed-loop steps per episode (default 40)")
     b.add_argument("--episodes", type=int, default=2, help="episodes per case (default 2)")
-    b.add_argument("--solvers", default=str(SolverName.PIQP),
+    b.add_argument("--solvers", default=str(DEFAULT_SOLVER),
                    help=f"QP back-ends ({', '.join(_values(SolverName))}), comma-separated (first: the main one)")
     b.add_argument("--no-reference", action="store_true", help="skip the IPOPT reference")
     b.add_argument("--reference-steps", type=int, default=None, help="reference solves per horizon (default: all"
                    " steps of episode 0)")
-    b.add_argument("--sqp-iterations", type=int, default=10,
-                   help="sequential-convex iterations per step (default 10 = converged; 1 = real-time iteration)")
+    b.add_argument("--sqp-iterations", type=int, default=SQP_MAX_ITERATIONS,
+                   help=f"sequential-convex iterations per step (default {SQP_MAX_ITERATIONS} = converged;"
+                   " 1 = real-time iteration)")
     b.add_argument("--out", default=None, help="also write the JSON object to this file")
     b.add_argument("--quiet", action="store_true", help="no progress bar")
 

@@ -20,9 +20,9 @@ import numpy as np
 
 from ..errors import ValidationError
 from ..horizon import SegmentKind
-from ..settings import RPI_EPSILON
+from ..settings import DEFAULT_SOLVER, RPI_EPSILON, SQP_MAX_ITERATIONS
 from ..tightening import RobustTightening
-from .config import METHODS
+from .config import DEFAULT_SCENARIO, METHODS, TighteningMode
 from .paper import study_controller, study_tightening
 
 __all__ = ["bench", "format_bench", "REFERENCE_START"]
@@ -141,9 +141,10 @@ def _summary(out: dict, horizons: list[int], reference: bool) -> None:
             out["exponent"]["reference"] = float(np.polyfit(lx, np.log([r["median_step_s"] for r in refs]), 1)[0])
 
 
-def bench(horizons=(20, 40, 80, 160), steps: int = 40, episodes: int = 2, *, solvers=("piqp",),
-          tightening: str = "paper", reference: bool = True, reference_steps: int | None = None,
-          scenario: str = "robot_paper", sqp_max_iterations: int = 10, progress: bool = True) -> dict:
+def bench(horizons=(20, 40, 80, 160), steps: int = 40, episodes: int = 2, *, solvers=(DEFAULT_SOLVER,),
+          tightening: str = TighteningMode.PAPER, reference: bool = True, reference_steps: int | None = None,
+          scenario: str = DEFAULT_SCENARIO, sqp_max_iterations: int = SQP_MAX_ITERATIONS,
+          progress: bool = True) -> dict:
     """Run the benchmark; returns the JSON object of ``granmpc bench --json``.
 
     Parameters
