@@ -113,6 +113,10 @@ class HorizonQP:
             ob.entry_ids = position[ob.entry_ids]
         self._obstacle_ids = np.concatenate([ob.entry_ids.ravel() for ob in self.obstacle_rows] or [np.zeros(0, int)])
         self._obstacle_row_ids = np.concatenate([ob.rows for ob in self.obstacle_rows] or [np.zeros(0, int)])
+        self._obstacle_values = np.zeros(self._obstacle_ids.size)
+        self._obstacle_upper = np.zeros(self._obstacle_row_ids.size)
+        self._value_slices = _slices([ob.entry_ids.size for ob in self.obstacle_rows])
+        self._upper_slices = _slices([ob.rows.size for ob in self.obstacle_rows])
         # valid numbers for the rows that change per step: x0 = 0, obstacles linearised at the origin
         self._write_initial(np.zeros(hz.segments[0].model.nx))
         self._write_obstacles([np.zeros(ob.cols.shape) for ob in self.obstacle_rows], 0)
@@ -139,13 +143,11 @@ class HorizonQP:
         return lo, hi
 
     def _write_obstacles(self, points: list[np.ndarray], k: int) -> tuple[np.ndarray, np.ndarray]:
-        normals, upper = [], []
-        for ob, p in zip(self.obstacle_rows, points):
+        values, upper = self._obstacle_values, self._obstacle_upper  # written in place, group by group
+        for ob, p, vs, us in zip(self.obstacle_rows, points, self._value_slices, self._upper_slices):
             n, c = ob.halfspaces(p, k, self.backoff)
-            normals.append(n.ravel())
-            upper.append(c)
-        values = np.concatenate(normals) if normals else np.zeros(0)
-        upper = np.concatenate(upper) if upper else np.zeros(0)
+            values[vs] = n.ravel()
+            upper[us] = c
         self.A.data[self._obstacle_ids] = values
         self.u[self._obstacle_row_ids] = upper
         return values, upper
@@ -220,6 +222,11 @@ class HorizonQP:
     def matrices(self) -> tuple[sp.csc_matrix, np.ndarray, sp.csc_matrix, np.ndarray, np.ndarray]:
         """Copies of ``(P, q, A, l, u)`` as they stand (for checks and other solvers)."""
         return self.P.copy(), self.q.copy(), self.A.copy(), self.l.copy(), self.u.copy()
+
+
+def _slices(sizes: list[int]) -> list[slice]:
+    ends = np.cumsum([0, *sizes])
+    return [slice(int(a), int(b)) for a, b in zip(ends[:-1], ends[1:])]
 
 
 def _covariances(horizon: Horizon) -> dict[int, np.ndarray]:

@@ -61,6 +61,8 @@ class PIQPBackend(QPBackend):
         self._G = sp.csc_matrix((A.data[gmap], Ge.indices, Ge.indptr), shape=Ge.shape)
         self._b, self._hl, self._hu = l[self._ieq].copy(), l[self._iin].copy(), u[self._iin].copy()
         self._changed: set[str] = set()
+        self._splits: dict = {}  # id(rows) -> (rows, split), for the row arrays the QP hands over every step
+        self._positions: dict = {}  # id(ids) -> (ids, positions in G.data)
         self.solver = piqp.SparseSolver()
         for k, v in self.settings.items():
             setattr(self.solver.settings, k, v)
@@ -68,25 +70,43 @@ class PIQPBackend(QPBackend):
                           self._b, self._G, self._hl, self._hu)
         self.n_rows = n_rows
 
-    def update_bounds(self, rows, lower=None, upper=None):
+    def _split(self, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Where the given rows live: (positions among ``rows`` and slots) in the equality and inequality blocks.
+
+        The QP hands over the same row arrays at every step, so the split is computed once per array.
+        """
+        hit = self._splits.get(id(rows))
+        if hit is not None and hit[0] is rows:
+            return hit[1]
         slot = self._slot[rows]
-        e, g = slot >= 0, slot < 0
+        e, g = np.flatnonzero(slot >= 0), np.flatnonzero(slot < 0)
+        split = (e, slot[e], g, -1 - slot[g])
+        self._splits[id(rows)] = (rows, split)
+        return split
+
+    def update_bounds(self, rows, lower=None, upper=None):
+        e, be, g, bg = self._split(rows)
         if lower is not None:
-            lower = np.broadcast_to(lower, slot.shape)
-            if e.any():
-                self._b[slot[e]] = lower[e]
+            lower = lower if np.ndim(lower) else np.full(len(rows), lower)
+            if e.size:
+                self._b[be] = lower[e]
                 self._changed.add("b")
-            if g.any():
-                self._hl[-1 - slot[g]] = lower[g]
+            if g.size:
+                self._hl[bg] = lower[g]
                 self._changed.add("h_l")
-        if upper is not None and g.any():
-            self._hu[-1 - slot[g]] = np.broadcast_to(upper, slot.shape)[g]
+        if upper is not None and g.size:
+            self._hu[bg] = (upper if np.ndim(upper) else np.full(len(rows), upper))[g]
             self._changed.add("h_u")
 
     def update_matrix(self, ids, values):
-        pos = self._in_G[ids]
-        if np.any(pos < 0):
-            raise ValidationError("PIQP back-end: only inequality rows may change their coefficients")
+        hit = self._positions.get(id(ids))
+        if hit is not None and hit[0] is ids:
+            pos = hit[1]
+        else:
+            pos = self._in_G[ids]
+            if np.any(pos < 0):
+                raise ValidationError("PIQP back-end: only inequality rows may change their coefficients")
+            self._positions[id(ids)] = (ids, pos)
         self._G.data[pos] = values
         self._changed.add("G")
 
