@@ -93,18 +93,18 @@ def _bench_parser(sub) -> None:
 
 
 def _parser() -> argparse.ArgumentParser:
-    from .study.config import Method
+    from .study.config import DEFAULT_SCENARIO, Method
 
     p = _Parser(prog="granmpc", description="Combined robust and stochastic MPC for models"
                 " of different granularity (Brüdigam et al., IFAC 2020)")
     p.add_argument("--version", action="version", version=f"granmpc {__version__}")
     sub = p.add_subparsers(dest="command", required=True)
     s = sub.add_parser("sets", help="invariant set Z and tightened constraints vs the paper")
-    s.add_argument("scenario", nargs="?", default="robot_paper", help="scenario file or bundled name")
+    s.add_argument("scenario", nargs="?", default=DEFAULT_SCENARIO, help="scenario file or bundled name")
     s.add_argument("--json", action="store_true", help="print one JSON object")
     s.add_argument("--epsilon", type=float, default=None, help="accuracy of the minimal RPI approximation")
     st = sub.add_parser("step", help="one controller step from the scenario's start state")
-    st.add_argument("scenario", nargs="?", default="robot_paper")
+    st.add_argument("scenario", nargs="?", default=DEFAULT_SCENARIO)
     # a user's scenario may define other methods: checked against the loaded scenario, not a fixed list
     st.add_argument("--method", default=str(Method.GRANULARITY),
                     help=f"a method of the scenario (the paper's: {', '.join(_values(Method))})")

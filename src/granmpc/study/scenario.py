@@ -27,6 +27,7 @@ from ..models import GaussianModel, LinearModel, Projection
 from ..sets import Box, Polytope
 from ..settings import RPI_EPSILON
 from ..tightening import RobustTightening
+from .config import DEFAULT_SCENARIO
 
 __all__ = ["Scenario", "load_scenario", "scenario_path"]
 
@@ -166,7 +167,7 @@ class Scenario:
         return _build(raw, self.source, derived.hexdigest())
 
 
-def load_scenario(name_or_path: str | Path = "robot_paper") -> Scenario:
+def load_scenario(name_or_path: str | Path = DEFAULT_SCENARIO) -> Scenario:
     """Load and validate a scenario file (a path, or the name of a bundled scenario)."""
     path = scenario_path(name_or_path)
     if not path.exists():
