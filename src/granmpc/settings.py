@@ -8,6 +8,8 @@ from __future__ import annotations
 
 from enum import StrEnum
 
+from .errors import ValidationError
+
 __all__ = ["SolverName", "RobustObstacles", "EnlargementCoordinates", "DEFAULT_SOLVER", "RPI_EPSILON", "BACKOFF",
            "SQP_TOLERANCE", "SQP_MAX_ITERATIONS", "LIFT_REGULARISATION", "VIOLATION_TOLERANCE", "choice"]
 
@@ -52,8 +54,6 @@ VIOLATION_TOLERANCE = 1e-7
 
 def choice(enum: type[StrEnum], value, name: str):
     """``enum(value)`` with an error that names the argument and lists the allowed values."""
-    from .errors import ValidationError
-
     try:
         return enum(value)
     except ValueError:
