@@ -64,7 +64,9 @@ def test_fallback_applies_shifted_tail_with_tube_feedback(robot):
     u, info = ctrl.step(bad, 1)
     assert info.status == Status.FALLBACK and not info.feasible
     seg = info0.plan[0]
-    np.testing.assert_allclose(u, seg.inputs[1] - det.gain @ (bad - seg.states[1]))
+    # the tube feedback of the plan's step 1, projected onto U = [-3, 3]^2 (it asks for a_y = -18.85)
+    np.testing.assert_allclose(u, np.clip(seg.inputs[1] - det.gain @ (bad - seg.states[1]), -3, 3))
+    assert info.saturated and "outside U" in info.message
     assert info.fallback_steps == 1 and "plan made at k=0" in info.message
     # once the robust part of the plan is used up, the status says so
     for k in range(2, 9):
@@ -84,7 +86,11 @@ def test_no_plan_first_step_failure(robot):
     x = np.array([1.0, 2.0, 5.0, -1.0])
     u, info = ctrl.step(x, 1)
     assert info.status == Status.NO_PLAN and "brake" in info.message
-    np.testing.assert_allclose(u, -robot.models["detailed"].gain @ np.array([0.0, 2.0, 0.0, -1.0]), atol=1e-9)
+    # -K (0, 2, 0, -1) = (-9.34, 4.67) lies outside U = [-3, 3]^2: the applied input is its projection
+    brake = -robot.models["detailed"].gain @ np.array([0.0, 2.0, 0.0, -1.0])
+    np.testing.assert_allclose(brake, [-9.34, 4.67], atol=1e-9)
+    np.testing.assert_allclose(u, [-3.0, 3.0], atol=1e-9)
+    assert info.saturated
 
 
 def test_infeasible_linearisation_is_retried_from_the_cold_start(robot):

@@ -233,6 +233,8 @@ def test_summary_is_recomputed_from_the_parquet_files(small_study):
         assert summary["methods"][m]["median_solve_time_s"] == pytest.approx(t.median(), rel=1e-12)
         fb = steps.loc[steps["method"] == m, "status"].isin(["fallback", "fallback_exhausted", "no_plan"]).sum()
         assert summary["methods"][m]["fallback_steps"] == fb
+        outside = (steps.loc[steps["method"] == m, ["ax", "ay"]].abs() > 3 + 1e-9).any(axis=1).sum()
+        assert summary["methods"][m]["input_violation_steps"] == outside == 0
     g = steps.loc[steps["method"] == "granularity", "solve_time_s"].mean()
     s = steps.loc[steps["method"] == "single_rsmpc", "solve_time_s"].mean()
     assert summary["solve_time_ratio"] == pytest.approx(g / s, rel=1e-12)

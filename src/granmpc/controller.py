@@ -78,6 +78,7 @@ class StepInfo:
     fallback_steps: int = 0  #: consecutive failed steps so far (0 on success)
     residual: float = float("nan")  #: largest QP row violation of the plan (constraints hold if <= backoff)
     message: str = ""
+    saturated: bool = False  #: the input left U and was projected onto it (last resort; never on a planned step)
 
     @property
     def feasible(self) -> bool:
@@ -105,6 +106,7 @@ class SCPResult:
     qp_status: QPStatus
     sqp_iterations: int
     qp_iterations: int
+    message: str = ""  #: what the last failed QP reported
 
 
 class Controller:
@@ -199,6 +201,7 @@ class Controller:
         """
         t0 = time.perf_counter()
         x0 = as_vector(state, "state", size=self.model.nx)
+        k = _step_index(k)
         self.qp.set_initial_state(x0)
         warm = None
         if self._x is not None:
@@ -222,18 +225,32 @@ class Controller:
             again.sqp_iterations += res.sqp_iterations
             again.qp_iterations += res.qp_iterations
             res = again
-        if res.solution is None:
-            return self._fallback(x0, k, t0, res)
-        return self._accept(x0, k, t0, res, retried)
+        u, info = self._fallback(x0, k, res) if res.solution is None else self._accept(x0, k, res, retried)
+        u = self._admissible(u, info)
+        info.input, info.solve_time = u, time.perf_counter() - t0
+        return u, info
 
-    def _accept(self, x0, k, t0, res: SCPResult, retried: bool) -> tuple[np.ndarray, StepInfo]:
+    def _admissible(self, u: np.ndarray, info: StepInfo) -> np.ndarray:
+        """``u`` itself when it lies in the measured model's input set ``U``, else its projection onto ``U``
+        (reported in ``info``).  A planned input lies in ``U`` by the tube (``u - u_nom = -K e``, ``e in Z``);
+        the fallbacks' feedback can leave it."""
+        U = self.horizon.segments[0].input_set
+        if U is None or bool(U.contains(u, tol=1e-9)):
+            return u
+        v = _project(U, u)
+        info.saturated = True
+        info.message = (info.message + "; " if info.message else "") + (
+            f"input {np.round(u, 4).tolist()} outside U: projected onto U, {np.round(v, 4).tolist()}")
+        return v
+
+    def _accept(self, x0, k, res: SCPResult, retried: bool) -> tuple[np.ndarray, StepInfo]:
         best = res.solution
         self._x = best
         self._plan = self.qp.plan(best, k)
         self._since_plan = 0
         x_nom0, nu0 = self.qp.nominal_start(best)
         u = -self.model.gain @ x0 + nu0
-        info = StepInfo(res.status, u, time.perf_counter() - t0, res.sqp_iterations, res.qp_iterations,
+        info = StepInfo(res.status, u, 0.0, res.sqp_iterations, res.qp_iterations,
                         res.qp_status, cost=self.qp.objective(best), nominal_state=x_nom0, plan=self._plan,
                         residual=self.qp.residual(best),
                         message="re-linearised from the cold start after an infeasible first attempt" if retried
@@ -253,6 +270,7 @@ class Controller:
             out.qp_status = res.status
             if res.status not in SOLUTION_PRESENT:
                 out.status = Status.STALLED if out.solution is not None else None
+                out.message = res.message
                 break
             new = qp.positions(res.x)
             moved = max((float(np.max(np.abs(a - b))) for a, b in zip(new, points)), default=0.0)
@@ -281,9 +299,9 @@ class Controller:
         y = Nb @ coef
         return y[: m.nx], y[m.nx:]
 
-    def _fallback(self, x0, k, t0, res: SCPResult) -> tuple[np.ndarray, StepInfo]:
+    def _fallback(self, x0, k, res: SCPResult) -> tuple[np.ndarray, StepInfo]:
         K = self.model.gain
-        qs = res.qp_status
+        qs = f"{res.qp_status} ({res.message})" if res.message else str(res.qp_status)
         if self._plan is None:
             xs, us = self.rest_point(x0)
             u = us - K @ (x0 - xs)
@@ -301,6 +319,28 @@ class Controller:
                 u = us - K @ (x0 - xs)
                 status, msg = (Status.FALLBACK_EXHAUSTED, f"QP {qs}: plan of k={k - i} used up; tube feedback to"
                                " the steady state nearest its last nominal state")
-        info = StepInfo(status, u, time.perf_counter() - t0, res.sqp_iterations, res.qp_iterations, qs,
+        info = StepInfo(status, u, 0.0, res.sqp_iterations, res.qp_iterations, res.qp_status,
                         plan=self._plan or [], fallback_steps=self._since_plan if self._plan else 1, message=msg)
         return u, info
+
+
+def _step_index(k) -> int:
+    """The absolute step ``k``: a non-negative integer (moving obstacles are placed by it)."""
+    if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k < 0:
+        raise ValidationError(f"k must be a non-negative integer (the absolute time step); got {k!r}")
+    return int(k)
+
+
+def _project(U, u: np.ndarray) -> np.ndarray:
+    """The point of the input set nearest ``u`` (a box: clipping; a polytope: a small least-squares problem)."""
+    from .sets import Box
+
+    if isinstance(U, Box):
+        return np.clip(u, U.lower, U.upper)
+    from scipy.optimize import minimize
+
+    fin = np.isfinite(U.h)
+    H, h = U.H[fin], U.h[fin]
+    res = minimize(lambda v: float((v - u) @ (v - u)), np.zeros_like(u), jac=lambda v: 2 * (v - u),
+                   constraints=[{"type": "ineq", "fun": lambda v: h - H @ v, "jac": lambda v: -H}], method="SLSQP")
+    return res.x

@@ -11,7 +11,8 @@ from enum import StrEnum
 from .errors import ValidationError
 
 __all__ = ["SolverName", "RobustObstacles", "EnlargementCoordinates", "DEFAULT_SOLVER", "RPI_EPSILON", "BACKOFF",
-           "SQP_TOLERANCE", "SQP_MAX_ITERATIONS", "LIFT_REGULARISATION", "VIOLATION_TOLERANCE", "choice"]
+           "SQP_TOLERANCE", "SQP_MAX_ITERATIONS", "RESIDUAL_TOLERANCE", "LIFT_REGULARISATION", "VIOLATION_TOLERANCE",
+           "choice"]
 
 
 class SolverName(StrEnum):
@@ -42,6 +43,8 @@ DEFAULT_SOLVER = SolverName.PIQP
 RPI_EPSILON = 1e-4
 #: extra tightening of every inequality row against solver inaccuracy (position units for obstacles)
 BACKOFF = 1e-4
+#: a QP solution counts only if its largest row violation is at most back-off + this (round-off of A x)
+RESIDUAL_TOLERANCE = 1e-7
 #: sequential-convex iterations stop when the predicted positions move less than this (inf-norm)
 SQP_TOLERANCE = 1e-3
 #: sequential-convex iterations per step (10: converged; 1: real-time iteration)

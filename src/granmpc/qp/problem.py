@@ -18,13 +18,14 @@ from ..horizon import Horizon, SegmentKind, SegmentPlan
 from ..settings import (
     BACKOFF,
     DEFAULT_SOLVER,
+    RESIDUAL_TOLERANCE,
     RPI_EPSILON,
     EnlargementCoordinates,
     RobustObstacles,
     SolverName,
     choice,
 )
-from ..solvers import QPBackend, QPResult, make_backend
+from ..solvers import SOLUTION_PRESENT, QPBackend, QPResult, QPStatus, make_backend
 from ..tightening import RobustTightening
 from . import assemble
 from .layout import Layout
@@ -104,6 +105,12 @@ class HorizonQP:
             assemble.bounds(R, hz, lay, assemble.segment_bounds(hz, j, self.tightening, self.covariances), j)
         self.obstacle_rows: list[ObstacleRows] = obstacle_rows(R, hz, lay, self.obstacles, self.tightening,
                                                                self.covariances, mode, coords)
+        placed = {id(ob.source) for ob in self.obstacle_rows}
+        for o in self.obstacles:
+            if id(o) not in placed:
+                models = {s.model.name: list(s.model.state_names) for s in hz.segments}
+                raise ValidationError(f"obstacle {o.name!r} lives in the coordinates {list(o.coordinates)}, which no"
+                                      f" segment's model has (states: {models})")
         self.A, position = R.entries.pattern((R.count, lay.n_variables))
         self.l, self.u = np.array(R.lower), np.array(R.upper)
         inequality = self.l < self.u
@@ -168,10 +175,30 @@ class HorizonQP:
             self.backend.update_bounds(self._obstacle_row_ids, upper=upper)
 
     def solve(self, warm_start: np.ndarray | None = None) -> QPResult:
-        """Solve with the current numbers, optionally from a primal guess."""
-        if warm_start is not None:
-            self.backend.warm_start(warm_start)
-        return self.backend.solve()
+        """Solve with the current numbers, optionally from a primal guess.
+
+        Never raises for a fault of the back-end: an exception, a non-finite solution or one that
+        violates the rows by more than the back-off (+ :data:`~granmpc.settings.RESIDUAL_TOLERANCE`)
+        comes back as a failed result (:attr:`QPStatus.ERROR`, :attr:`QPStatus.VIOLATED`) that says why.
+        """
+        try:
+            if warm_start is not None:
+                self.backend.warm_start(warm_start)
+            res = self.backend.solve()
+        except Exception as exc:  # a back-end fault is a failed QP; KeyboardInterrupt still propagates
+            return QPResult(np.full(self.n_variables, np.nan), np.zeros(0), QPStatus.ERROR, 0, float("nan"), 0.0,
+                            message=f"back-end {self.backend.name} raised {type(exc).__name__}: {exc}")
+        if res.status not in SOLUTION_PRESENT:
+            return res
+        if res.x.shape != (self.n_variables,) or not np.all(np.isfinite(res.x)):
+            res.status, res.message = QPStatus.ERROR, f"back-end {self.backend.name} returned a non-finite solution"
+            return res
+        res.residual = self.residual(res.x)
+        if res.residual > self.backoff + RESIDUAL_TOLERANCE:
+            res.status = QPStatus.VIOLATED
+            res.message = (f"back-end {self.backend.name} returned a solution that violates its rows by"
+                           f" {res.residual:.3g} (back-off {self.backoff:g})")
+        return res
 
     # ------------------------------------------------------------------ reading solutions
     def positions(self, x: np.ndarray) -> list[np.ndarray]:

@@ -32,7 +32,8 @@ class QPStatus(StrEnum):
     SOLVED_INACCURATE = "solved_inaccurate"
     INFEASIBLE = "infeasible"
     MAX_ITER = "max_iter"
-    ERROR = "error"
+    ERROR = "error"  #: the back-end failed (raised, or returned a non-finite solution)
+    VIOLATED = "violated"  #: a returned solution violates its rows by more than the back-off
 
 
 #: statuses whose ``x`` is a usable solution
@@ -49,6 +50,8 @@ class QPResult:
     iterations: int
     objective: float
     seconds: float
+    message: str = ""  #: what went wrong, when something did
+    residual: float = float("nan")  #: largest row violation of ``x`` (set by the QP that solved it)
 
 
 class QPBackend(ABC):

@@ -62,6 +62,15 @@ def _padded_cost(run, scenario) -> np.ndarray:
     return padded
 
 
+def input_violations(run, scenario) -> int:
+    """Steps whose applied input lies outside the measured model's input set ``U`` (beyond 1e-9)."""
+    name = measured_model(scenario, run.method).name
+    U = scenario.sets[name][1]
+    if U is None or run.steps == 0:
+        return 0
+    return int(np.sum(~np.asarray(U.contains(run.inputs, tol=1e-9))))
+
+
 def _steps_waiting(run, p: np.ndarray, box) -> int:
     """Steps spent standing within :data:`BOX_APPROACH` in front of the box."""
     if box is None:
@@ -80,6 +89,7 @@ def outcome(run, scenario) -> dict:
     * ``collision``: the real robot violated a true constraint at some step: the obstacle ellipse
       with its true semi-axes (a = b = 1), the box enlarged by the robot radius, the position
       (road) bounds; ``collision_with`` names them;
+    * ``input_violations``: steps whose applied input lies outside ``U`` (the actuator limits);
     * ``stopped_before_box``: the run ended with the robot behind the obstacle and left of the box;
     * ``padded_cost``: stage costs over the full step limit; a run that stopped at the target
       rests there, contributing ``l(x_T, 0)`` per remaining step.
@@ -96,6 +106,7 @@ def outcome(run, scenario) -> dict:
     return {
         "reached_target": bool(run.reached_target), "overtook": overtook,
         "passed": bool(run.reached_target and overtook), "collision": bool(hit), "collision_with": hit,
+        "input_violations": input_violations(run, scenario),
         "other_state_violation": bool(np.any(viol["other state bounds"] > 0)),
         "stopped_before_box": bool(not overtook and left_of_box), "final_position": p[-1].tolist(),
         "steps_waiting_before_box": _steps_waiting(run, p, box),

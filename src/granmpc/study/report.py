@@ -406,9 +406,10 @@ def _header(summary: dict, scen, extra: dict, config: StudyConfig) -> list[str]:
 
 def _summary_section(summary: dict) -> list[str]:
     M = summary["methods"]
-    head = ["method", "runs", "passed", "collisions", "infeasible QPs", "fallback steps", "stopped before box",
-            "mean solve [ms]", "median solve [ms]", "mean stage cost"]
-    rows = [[m, M[m]["runs"], M[m]["passed"], M[m]["collisions"], M[m]["infeasible_steps"], M[m]["fallback_steps"],
+    head = ["method", "runs", "passed", "collisions", "inputs outside U", "infeasible QPs", "fallback steps",
+            "stopped before box", "mean solve [ms]", "median solve [ms]", "mean stage cost"]
+    rows = [[m, M[m]["runs"], M[m]["passed"], M[m]["collisions"], M[m]["input_violation_steps"],
+             M[m]["infeasible_steps"], M[m]["fallback_steps"],
              M[m]["stopped_before_box"], f"{1e3 * M[m]['mean_solve_time_s']:.2f}",
              f"{1e3 * M[m]['median_solve_time_s']:.2f}", f"{M[m]['mean_stage_cost']:.2f}"] for m in METHODS]
     return ["## Summary (`summary.json`)", "", _table(head, rows), "",
@@ -425,11 +426,17 @@ def _other_modes_section(summary: dict, extra: dict) -> list[str]:
     for mode, S in others.items():
         for m in METHODS:
             x = S["methods"][m]
-            rows.append([mode, m, x["runs"], x["passed"], x["collisions"], x["fallback_steps"],
-                         x["stopped_before_box"], f"{x['mean_stage_cost']:.2f}"])
+            rows.append([mode, m, x["runs"], x["passed"], x["collisions"], x["input_violation_steps"],
+                         x["fallback_steps"], x["stopped_before_box"], f"{x['mean_stage_cost']:.2f}"])
     return ["## Other tightening modes and the cold start above the obstacle", "",
-            _table(["tightening", "method", "runs", "passed", "collisions", "fallback steps",
+            _table(["tightening", "method", "runs", "passed", "collisions", "inputs outside U", "fallback steps",
                     "stopped before box", "mean stage cost"], rows), ""]
+
+
+def _sweep_cell(d: dict) -> str:
+    notes = [f"{d[k]} {label}" for k, label in (("runs_with_fallback", "fb"), ("collisions", "coll"),
+                                                  ("input_violation_steps", "u∉U")) if d.get(k)]
+    return f"{d['passed']}/{d['runs']}" + (f" ({', '.join(notes)})" if notes else "")
 
 
 def _sweep_section(summary: dict, extra: dict) -> list[str]:
@@ -439,14 +446,12 @@ def _sweep_section(summary: dict, extra: dict) -> list[str]:
     rows = []
     for mg in sorted({d["margin"] for d in table}):
         cells = {d["method"]: d for d in table if d["margin"] == mg}
-        rows.append([f"{mg:.3g}"] + [f"{cells[m]['passed']}/{cells[m]['runs']}"
-                                      + (f" ({cells[m]['runs_with_fallback']} fb)"
-                                         if cells[m]["runs_with_fallback"] else "") for m in METHODS]
-                    + ["yes" if mg in extra["band"] else ""])
+        rows.append([f"{mg:.3g}"] + [_sweep_cell(cells[m]) for m in METHODS] + ["yes" if mg in extra["band"] else ""])
     where = ("" if margin is None else " (inside the band)" if margin in extra["band"]
              else " (**not inside the measured band**)")
     return ["## Where the paper's numbers lead: sweep of the robust ellipse margin", "",
-            "Pass counts per margin (other values as published; `fb`: runs with fallback steps). The band"
+            "Pass counts per margin (other values as published; `fb`: runs with fallback steps, `coll`: runs with"
+            " a collision, `u∉U`: steps whose input left the actuator limits). The band"
             f" is where both R+SMPC methods pass in at least {100 * extra['pass_share']:g} % of the runs and RMPC"
             " in none.", "", _table(["margin", *METHODS, "in band"], rows), "",
             f"Band: {', '.join(f'{b:g}' for b in extra['band']) or 'empty'}; default margin {margin}{where}", "",

@@ -67,6 +67,7 @@ def _method_summary(runs, outs) -> dict:
         "passed": int(sum(o["passed"] for o in outs)),
         "overtook": int(sum(o["overtook"] for o in outs)),
         "collisions": int(sum(o["collision"] for o in outs)),
+        "input_violation_steps": int(sum(o["input_violations"] for o in outs)),
         "infeasible_steps": int(sum(o["infeasible_steps"] for o in outs)),
         "runs_with_infeasible": int(sum(o["infeasible_steps"] > 0 for o in outs)),
         "fallback_steps": int(sum(o["fallback_steps"] for o in outs)),
@@ -127,14 +128,17 @@ def similarity(runs, outs) -> dict:
 
 
 def sweep_table(runs, outs) -> list[dict]:
-    """Per (margin, method): runs, passed, pass rate, runs with fallback steps."""
+    """Per (margin, method): runs, passed, pass rate, collisions, input-limit violations, runs with fallback steps."""
     rows = {}
     for r, o in _paired(runs, outs):
         m = float(r.labels["ellipse_margin"])
         row = rows.setdefault((m, r.method), {"margin": m, "method": r.method, "runs": 0, "passed": 0,
+                                              "collisions": 0, "input_violation_steps": 0,
                                               "runs_with_fallback": 0, "stopped_before_box": 0})
         row["runs"] += 1
         row["passed"] += int(o["passed"])
+        row["collisions"] += int(o["collision"])
+        row["input_violation_steps"] += int(o["input_violations"])
         row["runs_with_fallback"] += int(o["fallback_steps"] > 0)
         row["stopped_before_box"] += int(o["stopped_before_box"])
     out = sorted(rows.values(), key=lambda d: (d["margin"], METHODS.index(d["method"])))

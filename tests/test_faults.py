@@ -1,0 +1,116 @@
+"""Promises off the happy path: back-end faults are failed QPs, inputs stay in U, bad arguments are refused."""
+
+import numpy as np
+import pytest
+
+from granmpc import FAILED_STATUSES, Controller, EllipseObstacle
+from granmpc.errors import ValidationError
+from granmpc.solvers import PIQPBackend, QPStatus
+from granmpc.solvers.base import QPBackend
+from granmpc.study.paper import study_controller
+
+
+class Faulty(QPBackend):
+    """PIQP with injected faults: ``mode`` 'raise', 'nan', 'violate' or 'flaky' (every fifth solve raises)."""
+
+    def __init__(self, mode: str):
+        self.inner, self.mode, self.solves = PIQPBackend(), mode, 0
+        self.name = self.inner.name
+
+    def setup(self, P, q, A, l, u):
+        self.inner.setup(P, q, A, l, u)
+
+    def update_bounds(self, rows, lower=None, upper=None):
+        self.inner.update_bounds(rows, lower, upper)
+
+    def update_matrix(self, ids, values):
+        self.inner.update_matrix(ids, values)
+
+    def solve(self):
+        self.solves += 1
+        if self.mode == "raise" or (self.mode == "flaky" and self.solves % 5 == 0):
+            raise RuntimeError("injected fault")
+        res = self.inner.solve()
+        if self.mode == "nan":
+            res.x = np.full_like(res.x, np.nan)
+        elif self.mode == "violate":
+            res.x = res.x + 0.05  # every row off by up to ~0.1: far beyond the back-off of 1e-4
+        return res
+
+
+def _recorded_pass(robot, steps=14):
+    """The state of a healthy granularity closed loop in the middle of the pass (robot and obstacle moving)."""
+    ctrl = study_controller(robot, "granularity", "paper", solver="piqp")
+    det, x = robot.models["detailed"], robot.initial_state.copy()
+    rng = np.random.default_rng(3)
+    for k in range(steps):
+        u, info = ctrl.step(x, k)
+        x = det.A @ x + det.B @ u + rng.uniform(det.disturbance.lower, det.disturbance.upper)
+    return x, steps
+
+
+def _loop(robot, ctrl, x, k0, steps, seed=4):
+    det = robot.models["detailed"]
+    rng = np.random.default_rng(seed)
+    infos, states = [], [x]
+    for k in range(k0, k0 + steps):
+        u, info = ctrl.step(x, k)
+        infos.append(info)
+        assert np.all(np.abs(u) <= 3 + 1e-9), (k, info.status, u)  # every applied input in U
+        x = det.A @ x + det.B @ u + rng.uniform(det.disturbance.lower, det.disturbance.upper)
+        states.append(x)
+    return infos, np.array(states)
+
+
+@pytest.mark.parametrize("mode, status, text", [("raise", QPStatus.ERROR, "raised RuntimeError: injected fault"),
+                                                ("nan", QPStatus.ERROR, "non-finite solution"),
+                                                ("violate", QPStatus.VIOLATED, "violates its rows")])
+def test_back_end_faults_are_failed_qps(robot, mode, status, text):
+    """A back-end that raises, returns NaN or a solution off its rows: the loop goes on, on the fallback path."""
+    x, k0 = _recorded_pass(robot)
+    healthy = study_controller(robot, "granularity", "paper", solver="piqp")
+    healthy.step(x, k0)  # a plan exists: the faults hit a controller mid-pass
+    ctrl = study_controller(robot, "granularity", "paper", solver=Faulty(mode))
+    infos, states = _loop(robot, ctrl, x, k0, 6)
+    for info in infos:
+        assert info.status in FAILED_STATUSES and not info.feasible
+        assert info.qp_status == status and text in info.message
+        assert np.all(np.isfinite(info.input))
+
+
+def test_flaky_back_end_keeps_the_loop_safe(robot):
+    """Every fifth solve raises: steps that lose their QP fall back; every input in U, no collision."""
+    x, k0 = _recorded_pass(robot)
+    ctrl = study_controller(robot, "granularity", "paper", solver=Faulty("flaky"))
+    infos, states = _loop(robot, ctrl, x, k0, 40)
+    assert any(i.feasible for i in infos)
+    ell = next(o for o in robot.obstacles if isinstance(o, EllipseObstacle))
+    g = ell.distance_function(states[:, [0, 2]], k0 + np.arange(len(states)))
+    assert g.min() >= 0  # the true ellipse a = b = 1 is never entered
+    assert np.all((-0.5 <= states[:, 2]) & (states[:, 2] <= 2.5))
+
+
+def test_step_index_must_be_a_non_negative_integer(robot):
+    ctrl = robot.controller("single_rmpc")
+    for bad in (-1, 2.5, float("nan"), "3", True):
+        with pytest.raises(ValidationError, match="k must be a non-negative integer"):
+            ctrl.step(robot.initial_state, bad)
+    u, info = ctrl.step(robot.initial_state, np.int64(0))
+    assert info.feasible
+
+
+def test_obstacle_on_coordinates_no_model_has_is_refused(robot):
+    stray = EllipseObstacle([6, 0], [1, 1], coordinates=("x", "y"), name="stray")
+    with pytest.raises(ValidationError, match="obstacle 'stray' lives in the coordinates \\['x', 'y'\\]"):
+        Controller(robot.horizon("granularity"), [*robot.obstacles, stray])
+
+
+def test_outcome_counts_inputs_outside_u(robot):
+    """The study counts steps whose applied input left U (a record from before saturation, or a user's loop)."""
+    from granmpc.study.outcomes import outcome
+    from granmpc.study.results import simulate_run
+
+    run = simulate_run(robot, robot.controller("single_rmpc"), method="single_rmpc", seed=0, max_steps=5)
+    assert outcome(run, robot)["input_violations"] == 0
+    run.inputs[1:3, 0] = [-13.0, 3.5]  # what the fallback applied before inputs were kept in U
+    assert outcome(run, robot)["input_violations"] == 2
