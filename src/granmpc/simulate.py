@@ -1,7 +1,7 @@
 """Closed-loop simulation: the real system ``x_{k+1} = A x_k + B u_k + d_k`` under a controller.
 
 The real system is the first segment's model (the detailed model of the paper, eq.
-``detailed_sim``) with the bounded disturbance ``d_k ∈ D`` of that model.  Two disturbance
+``detailed_sim``) with the bounded disturbance ``d_k ∈ D`` of that model.  The disturbance
 modes (:class:`DisturbanceMode`):
 
 * ``uniform`` (default): ``d_k`` uniform on the box ``D``, one draw
@@ -10,7 +10,11 @@ modes (:class:`DisturbanceMode`):
   constrained position fastest towards the nearest true constraint (obstacle or a bound of the
   first segment's state set on the position coordinates); components that do not move a position
   within two steps are set to grow the tube error ``x - x_nom`` (a heuristic adversary: the true
-  worst case of a closed loop is a hard problem).
+  worst case of a closed loop is a hard problem);
+* ``vertex-held``, ``random-vertex``, ``bang-bang``: vertices of ``D`` — one held, one drawn per
+  step, or one and its opposite alternating — seeded;
+* ``out-of-z``: the vertex that pushes the next tube error ``Phi (x - x_nom) + d`` furthest across a
+  facet of ``Z`` (the adversary of the tube's own invariance).
 
 Nothing here knows a particular system: the position coordinates are those of the controller's
 obstacles, the state set is the first segment's.  Per step, :class:`ClosedLoop` records the real
@@ -42,6 +46,14 @@ class DisturbanceMode(StrEnum):
 
     UNIFORM = "uniform"  #: uniform on the box D, seeded
     WORST_CASE = "worst-case"  #: vertex of D towards the nearest true constraint (:class:`_WorstCase`)
+    VERTEX_HELD = "vertex-held"  #: one vertex of D, drawn once (seeded) and held for the whole run
+    RANDOM_VERTEX = "random-vertex"  #: a vertex of D drawn afresh at every step (seeded)
+    BANG_BANG = "bang-bang"  #: a vertex and its opposite, switching every :data:`BANG_BANG_PERIOD` steps
+    OUT_OF_Z = "out-of-z"  #: the vertex that pushes the tube error x - x_nom furthest out of Z (a facet of Z)
+
+
+#: steps between the switches of the bang-bang adversary
+BANG_BANG_PERIOD = 5
 
 
 _FAILED = [str(s) for s in FAILED_STATUSES]  # np.isin needs a sequence, not a set
@@ -168,6 +180,53 @@ class _WorstCase:
         return np.where(w >= 0, D.upper, D.lower)
 
 
+class _Vertices:
+    """The seeded vertex adversaries: held, random per step, bang-bang."""
+
+    def __init__(self, mode: DisturbanceMode, rng: np.random.Generator, nx: int):
+        self.mode, self.rng = mode, rng
+        self.signs = rng.choice([-1.0, 1.0], size=nx)
+
+    def __call__(self, x, x_nom, k: int, D: Box) -> np.ndarray:
+        if self.mode is DisturbanceMode.RANDOM_VERTEX:
+            signs = self.rng.choice([-1.0, 1.0], size=x.size)
+        elif self.mode is DisturbanceMode.BANG_BANG:
+            signs = self.signs if (k // BANG_BANG_PERIOD) % 2 == 0 else -self.signs
+        else:
+            signs = self.signs
+        return np.where(signs > 0, D.upper, D.lower)
+
+
+class _OutOfZ:
+    """The vertex of ``D`` that pushes the next tube error ``Phi (x - x_nom) + d`` furthest across a facet of Z."""
+
+    def __init__(self, controller: Controller):
+        Z = controller.Z
+        P = Z.to_polytope() if Z is not None and hasattr(Z, "to_polytope") else None
+        self.H, self.h = (P.H, P.h) if P is not None else (None, None)
+        self.Phi = controller.model.Phi
+
+    def __call__(self, x, x_nom, k: int, D: Box) -> np.ndarray:
+        e = self.Phi @ (x - x_nom) if x_nom is not None and np.all(np.isfinite(x_nom)) else np.zeros_like(x)
+        if self.H is None:
+            direction = np.where(np.abs(e) > 0, e, 1.0)
+        else:
+            push = self.H @ e + D.support(self.H) - self.h  # how far each facet can be crossed
+            direction = self.H[int(np.argmax(push))]
+        return np.where(direction >= 0, D.upper, D.lower)
+
+
+def _adversary(mode: DisturbanceMode, controller: Controller, rng: np.random.Generator):
+    """The disturbance rule of ``mode`` (``None``: uniform draws)."""
+    if mode is DisturbanceMode.UNIFORM:
+        return None
+    if mode is DisturbanceMode.WORST_CASE:
+        return _WorstCase(controller.model, controller.obstacles, controller.horizon.segments[0].state_set)
+    if mode is DisturbanceMode.OUT_OF_Z:
+        return _OutOfZ(controller)
+    return _Vertices(mode, rng, controller.model.nx)
+
+
 def _disturbance_box(model) -> Box:
     D = getattr(model, "disturbance", None)
     if D is None:
@@ -245,8 +304,7 @@ def simulate(controller: Controller, initial_state, steps: int, *, seed: int = 0
     first = controller.horizon.segments[0]
     cost = first.cost
     rng = np.random.default_rng(seed)
-    adversary = _WorstCase(model, controller.obstacles, first.state_set) if mode is DisturbanceMode.WORST_CASE \
-        else None
+    adversary = _adversary(mode, controller, rng)
     controller.reset()
     rec = _Recorder(T, model.nx, model.nu, record_plans)
     rec.X[0] = x
