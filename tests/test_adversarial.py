@@ -48,7 +48,7 @@ def loops(robot):
 def test_no_true_constraint_input_or_tube_violation(robot, loops):
     total, counts = 0, Counter()
     X = robot.sets["detailed"][0]
-    for method, mode, ctrl, loop in loops:
+    for _method, _mode, ctrl, loop in loops:
         total += loop.steps
         for name, v in true_violations(loop.states, ctrl.model, ctrl.obstacles, X).items():
             counts[name] += int(np.sum(v > 0))  # road, |v|, ellipse a = b = 1, box + robot radius
@@ -70,6 +70,6 @@ def test_no_true_constraint_input_or_tube_violation(robot, loops):
     " with the back-off removed from those rows)"))
 def test_no_fallback_under_the_adversaries(loops):
     fallbacks = Counter()
-    for method, mode, ctrl, loop in loops:
+    for method, mode, _ctrl, loop in loops:
         fallbacks[method, str(mode)] += loop.fallback_steps
     assert sum(fallbacks.values()) == 0, dict(fallbacks)
