@@ -139,7 +139,7 @@ def test_paper_tightening_uses_published_values(robot):
 
 @pytest.mark.slow
 def test_published_ellipse_blocks_and_default_margin_separates_the_methods(robot):
-    """Issue 3, item 6, on one seed: literal 2.10 -> no R+SMPC pass; default margin -> both pass, RMPC not."""
+    """The literal values block, on one seed: literal 2.10 -> no R+SMPC pass; default margin -> both pass, RMPC not."""
     res = {}
     for mode in ("paper-literal", "paper"):
         for m in METHODS:

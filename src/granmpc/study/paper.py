@@ -10,7 +10,8 @@ Three tightening modes for the robust segments:
   robust box ``(10.2, 1.2)-(15.8, 3.8)``);
 * ``"paper"`` (default of the reproduction): the published values with one documented
   deviation, the robust ellipse margin (semi-axis minus the true semi-axis 1): read literally,
-  the published 2.10 leaves the robot no way past the obstacle (issue 3, item 6), so the default
+  the published 2.10 leaves the robot no way past the obstacle (README, "Where the paper's numbers
+  lead"), so the default
   uses :data:`~granmpc.study.config.DEFAULT_ELLIPSE_MARGIN`, a margin inside the band in which
   both R+SMPC methods pass and single-model RMPC does not (measured by the margin sweep of
   ``granmpc reproduce``).

@@ -315,7 +315,7 @@ def _published_value_rows(scen) -> list[tuple]:
 
 
 def _literal_deadline(scen) -> tuple[float, float, float]:
-    """Issue 3 item 6: (x where the robust box starts, latest time to be there, earliest arrival).
+    """Why the literal values block: (x where the robust box starts, latest time to be there, earliest arrival).
 
     To pass between the robust ellipse (published semi-axes ``(a, b)``, centre ``c0 + v t`` on
     ``y = c_y``) and the robust box (lower-left corner ``(x_b, y_b)``), the robot at ``(x_b, y_b)``
@@ -350,7 +350,7 @@ def _literal_row(summary: dict, scen, extra: dict) -> list[tuple]:
     horizon_s = limit * scen.dt
     fpl = lg.get("mean_final_position") or [float("nan")] * 2
     why = _join([
-        f"Issue 3 item 6: to be ahead of the obstacle where the robust box starts (x = {xb:g}) the robot would"
+        f"To be ahead of the obstacle where the robust box starts (x = {xb:g}) the robot would"
         f" have to get there by t = {deadline:.1f} s; from rest with |a| <= {P['input_max']:g} and |v| <="
         f" {P['velocity_max']:g} it needs {needed:.1f} s.",
         f"Measured for granularity R+SMPC: {lg.get('runs_waiting_before_box', 0)} of {lg['runs']} runs stand"

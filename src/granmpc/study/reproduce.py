@@ -5,7 +5,7 @@ Parts, each a campaign of :mod:`granmpc.study.campaign` in its own folder ``DIR/
 * ``main``: every method ``runs`` times under the chosen tightening mode (default ``paper``);
 * ``sweep``: the robust ellipse margin swept over a grid (``sweep_runs`` runs per margin and
   method, paper values otherwise), to find the band of margins in which both R+SMPC methods pass
-  and single-model RMPC does not (issue 3, item 6); its largest margin is the published one;
+  and single-model RMPC does not; its largest margin is the published one;
 * ``paper-literal`` and ``computed``: the other two tightening modes with ``side_runs`` runs each;
 * ``cold-start-above``: the main tightening and the literal one with the sequential-convex
   solver's first step started from a path above the obstacle (``side_runs`` runs each), which
@@ -96,7 +96,7 @@ def _paired(runs, outs) -> list:
 
 
 def summarize(runs, outs, tightening: TighteningMode | str) -> dict:
-    """``summary.json`` of a set of runs (issue 3, item 5), from the records and their outcomes alone.
+    """``summary.json`` of a set of runs, from the records and their outcomes alone.
 
     ``outs`` holds the :func:`~granmpc.study.outcomes.outcome` of each run, in the same order.
     """
