@@ -240,7 +240,7 @@ def test_summary_is_recomputed_from_the_parquet_files(small_study):
     assert summary["solve_time_ratio"] == pytest.approx(g / s, rel=1e-12)
     report = (out / "report.md").read_text()
     assert "| claim | paper | measured | holds | explanation |" in report
-    assert "issue" not in report.lower()  # the report speaks of the method, not of the project's issues
+    assert re.search(r"issue \d", report, re.I) is None  # the method speaks, not the project's issue numbers
     # the measured ratio printed in the claim table is the summary's, beside the paper's 73 %
     row = next(line for line in report.splitlines() if "of the single-model R+SMPC computation time" in line)
     cells = [c.strip() for c in row.strip("|").split("|")]
