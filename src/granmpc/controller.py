@@ -107,6 +107,7 @@ class SCPResult:
     sqp_iterations: int
     qp_iterations: int
     message: str = ""  #: what the last failed QP reported
+    residual: float = float("nan")  #: largest row violation of ``solution`` (computed by the QP's solve)
 
 
 class Controller:
@@ -252,7 +253,7 @@ class Controller:
         u = -self.model.gain @ x0 + nu0
         info = StepInfo(res.status, u, 0.0, res.sqp_iterations, res.qp_iterations,
                         res.qp_status, cost=self.qp.objective(best), nominal_state=x_nom0, plan=self._plan,
-                        residual=self.qp.residual(best),
+                        residual=res.residual,
                         message="re-linearised from the cold start after an infeasible first attempt" if retried
                         else "")
         return u, info
@@ -274,7 +275,7 @@ class Controller:
                 break
             new = qp.positions(res.x)
             moved = max((float(np.max(np.abs(a - b))) for a, b in zip(new, points)), default=0.0)
-            out.solution, points = res.x, new
+            out.solution, out.residual, points = res.x, res.residual, new
             if moved <= self.sqp_tolerance:
                 out.status = Status.OPTIMAL
                 break
