@@ -9,7 +9,7 @@ was measured with it) while the library's default is PIQP (:data:`granmpc.settin
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from enum import StrEnum
 
 from ..errors import ValidationError
@@ -163,8 +163,3 @@ class StudyConfig:
         return {"scenario": self.scenario if self.scenario == DEFAULT_SCENARIO else scenario_source,
                 "tightening": str(self.tightening), "ellipse_margin": self.ellipse_margin,
                 "disturbance": str(self.disturbance), "max_steps": self.max_steps, "solver": str(self.solver)}
-
-    def as_dict(self) -> dict:
-        """Every field, JSON-ready."""
-        return {f.name: (list(v) if isinstance(v := getattr(self, f.name), tuple) else
-                         str(v) if isinstance(v, StrEnum) else v) for f in fields(self)}
