@@ -63,12 +63,9 @@ def test_no_true_constraint_input_or_tube_violation(robot, loops):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason=(
-    "the 1e-4 back-off is applied to the rows of x0 - x_nom_0 in Z as well; under the adversaries the error"
-    " reaches Z's boundary and the QP fails (measured on these loops: 485 fallback steps in 10 847 steps, in 235"
-    " of 270 runs; from the scenario start alone 61 in 1 320, all with PIQP at its iteration limit, and none"
-    " with the back-off removed from those rows)"))
 def test_no_fallback_under_the_adversaries(loops):
+    """The initial set is not backed off: an error on Z's boundary still has a nominal start (before, 485
+    fallback steps in these 10 847, in 235 of the 270 runs)."""
     fallbacks = Counter()
     for method, mode, _ctrl, loop in loops:
         fallbacks[method, str(mode)] += loop.fallback_steps

@@ -73,16 +73,19 @@ def test_backend_receives_only_the_changed_rows_and_entries(robot, backend):
 
 
 def test_in_place_updates_give_the_same_solution_as_a_fresh_setup(robot):
-    """After the partial updates the back-end solves exactly the QP a fresh set-up of the same numbers gives."""
-    ctrl = Controller(robot.horizon("granularity"), robot.obstacles, solver="piqp")
+    """After the partial updates the back-end solves exactly the QP a fresh set-up of the same numbers gives
+    (both solved to 1e-10: at PIQP's default accuracy the plan has a weakly curved direction along which two
+    accurate solutions differ by ~3e-4 at the same cost to 2e-12)."""
+    tight = dict(eps_abs=1e-10, eps_rel=1e-10)
+    ctrl = Controller(robot.horizon("granularity"), robot.obstacles, solver="piqp", solver_settings=tight)
     x = np.array([4.0, 2.0, 0.6, 0.3])
     ctrl.step(x, 5)
     P, q, A, l, u = ctrl.qp.matrices()
-    fresh = make_backend("piqp")
+    fresh = make_backend("piqp", **tight)
     fresh.setup(P, q, A, l, u)
     a, b = ctrl.qp.solve(), fresh.solve()
     assert a.status == b.status == "solved"
-    np.testing.assert_allclose(a.x, b.x, atol=1e-6)
+    np.testing.assert_allclose(a.x, b.x, atol=1e-8)
 
 
 def test_backend_by_name_is_validated(robot):

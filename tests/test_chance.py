@@ -10,7 +10,9 @@ eq. ``probeq_analytic`` promises, per row and per step:
 * a road row of Xi (``-0.5 <= p_y <= 2.5``) that is active in the plan: its violation rate lies in the
   two-sided 3-sigma binomial band of ``1 - p`` (too few violations is over-tightening); an inactive one:
   at most the band's upper end;
-* an obstacle row: the rate of entering the obstacle itself (ellipse ``a = b = 1`` of the moving obstacle
+* an obstacle row (the ellipse in the paper's form, eq. (7): the first-order cut of
+  ``g = |p - m|^2 - 1`` at the planned position, whose crossing has probability ``1 - p`` where
+  ``g(z) = gamma``; the box: its supporting halfspace): the rate of entering the obstacle itself (ellipse ``a = b = 1`` of the moving obstacle
   at that step, box enlarged by the robot radius) is at most the band's upper end, and no sample enters
   without crossing the supporting halfspace at the planned position (the obstacle lies beyond it); the
   mean crossing rate of the active halfspaces lies in the two-sided band (the margin is neither too
@@ -95,10 +97,15 @@ def ellipse_centres(steps: np.ndarray) -> np.ndarray:
     return ELLIPSE_START + np.outer(np.asarray(steps) * DT, ELLIPSE_VELOCITY)
 
 
-def ellipse_halfspaces(z: np.ndarray, steps: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Tangent of the unit circle at the radial projection of ``z``: unit normal ``n``, ``n^T p <= c`` outside."""
+def ellipse_halfspaces(z: np.ndarray, steps: np.ndarray, form: str = "gradient") -> tuple[np.ndarray, np.ndarray]:
+    """``n^T p <= c`` (unit ``n``) outside the unit circle: the paper's first-order cut of ``g = |p - m|^2 - 1`` at ``z``,
+    ``g(z) + grad g^T (p - z) >= 0`` with ``grad g = 2 (z - m)`` (``form="gradient"``), or the tangent at the radial
+    projection of ``z`` (``"tangent"``)."""
     m = ellipse_centres(steps)
-    u = (z - m) / np.linalg.norm(z - m, axis=1, keepdims=True)
+    r = np.linalg.norm(z - m, axis=1)
+    u = (z - m) / r[:, None]
+    if form == "gradient":  # divided by |grad g| = 2 r:  -u^T p <= -u^T z + (r^2 - 1) / (2 r)
+        return -u, np.einsum("ij,ij->i", -u, z) + (r**2 - 1) / (2 * r)
     return -u, np.einsum("ij,ij->i", -u, m + u)
 
 
@@ -180,11 +187,11 @@ class Measurement:
         return np.concatenate([(r.enter if enter else r.rate)[r.active == active] for r in rs] or [np.zeros(0)])
 
 
-def controller(robot, p: float) -> Controller:
-    """The study's granularity controller (paper tightening, PIQP) with the risk ``p``."""
+def controller(robot, p: float, form: str = "gradient") -> Controller:
+    """The study's granularity controller (paper tightening, PIQP) with the risk ``p`` and the ellipse's form."""
     h = dataclasses.replace(robot.horizon("granularity"), risk=p)
     return Controller(h, robot.obstacles, tightening={0: study_tightening(robot, "paper")}, solver="piqp",
-                      **robot.tightening)
+                      chance_obstacles=form, **robot.tightening)
 
 
 def closed_loop(ctrl: Controller, x0, k0: int, steps: int, seed: int):
@@ -214,7 +221,7 @@ def check_plan(info, k: int):
     return z, v, stoch.steps
 
 
-def measure_plan(robot, label: str, info, k: int, p: float, rng, samples: int) -> PlanResult:
+def measure_plan(robot, label: str, info, k: int, p: float, rng, samples: int, form: str) -> PlanResult:
     """Rows, sampled rates, joint rate and eq. (7)'s comparison of one plan."""
     z, v, steps = check_plan(info, k)
     Sigma = reference_covariances()
@@ -235,12 +242,12 @@ def measure_plan(robot, label: str, info, k: int, p: float, rng, samples: int) -
     k1 = np.ones(z.shape[0])
     lo, hit_lo = rows("road lower", np.tile([0.0, -1.0], (z.shape[0], 1)), -ROAD[0] * k1)
     hi, hit_hi = rows("road upper", np.tile([0.0, 1.0], (z.shape[0], 1)), ROAD[1] * k1)
-    ne, ce = ellipse_halfspaces(z, steps)
+    ne, ce = ellipse_halfspaces(z, steps, form)
     nb, cb = box_halfspaces(z)
     # the library's geometry agrees with the reference
     ell, box = robot.obstacles
     for (n, c), ob in (((ne, ce), ell), ((nb, cb), box)):
-        n2, c2 = ob.supporting_halfspaces(z, steps)
+        n2, c2 = ob.first_order_cuts(z, steps) if form == "gradient" else ob.supporting_halfspaces(z, steps)
         np.testing.assert_allclose(n2, n, atol=1e-10)
         np.testing.assert_allclose(c2, c, atol=1e-10)
     in_e, in_b = inside_ellipse(xi, steps), inside_box(xi)
@@ -266,8 +273,8 @@ def measure_plan(robot, label: str, info, k: int, p: float, rng, samples: int) -
     return PlanResult(f"{label}, k = {k}", [lo, hi, el, bx], joint, paper_enter, r_qp, r7, over[on_bound])
 
 
-def measure(robot, p: float, samples: int = SAMPLES) -> Measurement:
-    ctrl = controller(robot, p)
+def measure(robot, p: float, samples: int = SAMPLES, form: str = "gradient") -> Measurement:
+    ctrl = controller(robot, p, form)
     # the QP's covariances are the paper's recursion (Sigma_Ns from Sigma_0 = 0 over Ns steps)
     np.testing.assert_allclose(ctrl.qp.covariances[1], reference_covariances(), rtol=1e-12, atol=0)
     rng = np.random.default_rng([SEED, int(round(p * 1000))])
@@ -278,17 +285,17 @@ def measure(robot, p: float, samples: int = SAMPLES) -> Measurement:
         for i in SAMPLED_STEPS:
             k, _, info = next(s for s in loop[i:] if s[2].status is Status.OPTIMAL and s[0] not in used)
             used.add(k)
-            out.plans.append(measure_plan(robot, label, info, k, p, rng, samples))
+            out.plans.append(measure_plan(robot, label, info, k, p, rng, samples, form))
     return out
 
 
-_MEASURED: dict[float, Measurement] = {}
+_MEASURED: dict[tuple[float, str], Measurement] = {}
 
 
-def measured(robot, p: float) -> Measurement:
-    if p not in _MEASURED:
-        _MEASURED[p] = measure(robot, p)
-    return _MEASURED[p]
+def measured(robot, p: float, form: str = "gradient") -> Measurement:
+    if (p, form) not in _MEASURED:
+        _MEASURED[p, form] = measure(robot, p, form=form)
+    return _MEASURED[p, form]
 
 
 def report(meas: Measurement) -> str:
@@ -394,9 +401,11 @@ def check_calibrated(meas: Measurement) -> None:
     assert lo <= crossing.mean() <= hi, f"p = {p}: active obstacle halfspaces crossed at {crossing.mean():.4f} on mean"
 
 
+@pytest.mark.parametrize("form", ["gradient", "tangent"])
 @pytest.mark.parametrize("p", RISKS)
-def test_chance_rows_are_calibrated(robot, p):
-    meas = measured(robot, p)
+def test_chance_rows_are_calibrated(robot, p, form):
+    """Both forms of the ellipse row (the paper's default and the tangent option) are calibrated as rows."""
+    meas = measured(robot, p, form)
     print("\n" + report(meas))
     check_calibrated(meas)
 
@@ -419,16 +428,23 @@ def test_joint_rate_exceeds_the_per_row_bound(robot, p):
 
 
 @pytest.mark.parametrize("p", RISKS)
-def test_papers_ellipse_form_is_more_conservative(robot, p):
-    """Eq. (7) linearises g = |p - m|^2 - 1 (convex) at z: its first-order cut lies outside the tangent the QP
-    uses, so it asks for a larger radius and its sampled entering rate is lower (both at most 1 - p)."""
-    meas = measured(robot, p)
-    _, hi = band(p, meas.samples)
-    for pl in meas.plans:
-        el = pl.rows[2]
-        assert np.all(pl.paper_radius > pl.qp_radius - ACTIVE_TOL)
-        assert np.all(pl.paper_enter <= el.enter[el.active] + 1e-12)
-        assert np.all(pl.paper_enter <= hi)
+def test_papers_ellipse_form_is_the_default_and_the_more_conservative(robot, p):
+    """Eq. (7) linearises g = |p - m|^2 - 1 (convex) at z: its first-order cut lies outside the tangent, so it asks
+    for a larger radius (at sigma^2 = 0.103, p = 0.8: 1.306 against 1.270) and its sampled entering rate is lower;
+    both are at most 1 - p.  The default controller keeps eq. (7)'s radius at its active rows; the tangent option
+    keeps the smaller one."""
+    for form in ("gradient", "tangent"):
+        meas = measured(robot, p, form)
+        _, hi = band(p, meas.samples)
+        assert sum(pl.qp_radius.size for pl in meas.plans) >= 1
+        for pl in meas.plans:
+            el = pl.rows[2]
+            if form == "gradient":
+                np.testing.assert_allclose(pl.qp_radius, pl.paper_radius, atol=ACTIVE_TOL)
+            else:
+                assert np.all(pl.paper_radius > pl.qp_radius + 0.01)
+                assert np.all(pl.paper_enter <= el.enter[el.active] + 1e-12)
+            assert np.all(pl.paper_enter <= hi)
 
 
 def test_stochastic_inputs_are_bounded_on_the_nominal_only(robot):

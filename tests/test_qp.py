@@ -52,7 +52,14 @@ def _independent_granularity_qp(robot, ctrl, x0, points, k=0):
         n, c = o.supporting_halfspaces(rob, k + np.arange(Ns + 1))
         for i in range(Ns + 1):
             cons += [n[i] @ x[i, [0, 2]] <= c[i] - np.abs(n[i] @ Cp).sum()]
-        n, c = o.supporting_halfspaces(sto, k + Ns + np.arange(Nl + 1))
+        if isinstance(o, EllipseObstacle):  # paper eq. (7): g linearised at the point, gamma from its gradient
+            m = o.centers(k + Ns + np.arange(Nl + 1))
+            for i in range(Nl + 1):
+                rel = (sto[i] - m[i]) / o.semi_axes
+                g, grad = rel @ rel - 1, 2 * rel / o.semi_axes
+                cons += [g + grad @ (z[i] - sto[i]) >= q * np.sqrt(grad @ covs[i] @ grad)]
+            continue
+        n, c = o.supporting_halfspaces(sto, k + Ns + np.arange(Nl + 1))  # a box: g is linear on each face
         for i in range(Nl + 1):
             cons += [n[i] @ z[i] <= c[i] - q * np.sqrt(n[i] @ covs[i] @ n[i])]
     cost = 0

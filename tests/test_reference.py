@@ -150,11 +150,6 @@ def test_reference_matches_qp_on_convex_chains(disturbance, kind):
 
 
 # ---------------------------------------------------------------------------- 2. where today's QP deviates
-@pytest.mark.xfail(strict=True, raises=AssertionError, reason=(
-    "single-model R+SMPC: the QP counts the input cost of u at the switching step Ns twice (extra-input block and"
-    " first stochastic stage; paper eq. modifiedocp: once, in l_c). Measured at recorded k = 6 (tightening"
-    " 'paper'): QP objective 3475.8634, the paper's cost of the same plan 3475.5406 (+0.3229 = ||u_nom_Ns||_R^2,"
-    " u_nom_Ns = (1.7299, 0.4858))"))
 def test_rsmpc_switching_input_cost_counted_once(robot):
     ctrl = study_controller(robot, "single_rsmpc", "paper", solver="piqp")
     nlp = _reference(robot, ctrl.horizon, "paper")
@@ -175,11 +170,6 @@ def test_switching_input_wants_more_than_robust_bound(robot):
     assert ref.plan[1].inputs[0, 0] == pytest.approx(3.0, abs=1e-6)  # v_Ns = u_Ns at the bound of V
 
 
-@pytest.mark.xfail(strict=True, raises=AssertionError, reason=(
-    "single-model R+SMPC: the QP bounds u at the switching step Ns by the robust tightened input set (paper:"
-    " k <= Ns - 1 only; v_Ns = u_Ns is bounded by V). Measured at x0 = (0, -2, 0, 0), k = 0 (tightening 'paper'):"
-    " QP u_Ns = 1.7299 (robust bound 1.73 - back-off) vs reference 3.0 (bound of V); objective 6964.8158 vs"
-    " 6906.2303 (+0.85 %), stochastic-segment states 0.254 apart"))
 def test_rsmpc_switching_input_not_robustly_bounded(robot):
     ctrl = study_controller(robot, "single_rsmpc", "paper", solver="piqp")
     nlp = _reference(robot, ctrl.horizon, "paper")
@@ -197,12 +187,6 @@ def test_stochastic_ellipse_active_at_recorded_state(robot):
     assert abs(nlp.constraint_values(ref.plan, k, x)["obstacle[1] moving obstacle"]) <= 1e-6
 
 
-@pytest.mark.xfail(strict=True, raises=AssertionError, reason=(
-    "granularity R+SMPC: the QP's stochastic ellipse chance constraint uses the tangent halfspace's unit normal;"
-    " the paper's eq. (7) the gradient of g itself (at sigma^2 = 0.103 the required radius is 1.306 with the"
-    " paper's form vs 1.270 with the QP's). Measured at recorded k = 6 (tightening 'paper'): the QP plan keeps"
-    " radius 1.2755 / 1.2704 at stochastic steps 5 / 6 where the paper requires 1.3126 / 1.3062 (g - gamma ="
-    " -0.0757); plans 0.045 apart, objective -0.015 % (within tolerance)"))
 def test_granularity_stochastic_ellipse_follows_paper(robot):
     ctrl = study_controller(robot, "granularity", "paper", solver="piqp")
     nlp = _reference(robot, ctrl.horizon, "paper")

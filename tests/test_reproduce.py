@@ -10,6 +10,7 @@ import pytest
 
 from granmpc.cli import main
 from granmpc.constraints import LinearRows
+from granmpc.settings import BACKOFF, RESIDUAL_TOLERANCE
 from granmpc.simulate import DisturbanceMode, simulate, true_violations
 from granmpc.study.campaign import RunSpec, campaign_specs, code_version, load_runs, run_campaign
 from granmpc.study.config import DEFAULT_ELLIPSE_MARGIN, StudyConfig, TighteningMode
@@ -17,6 +18,10 @@ from granmpc.study.outcomes import outcome
 from granmpc.study.paper import literal_margin, study_controller, study_tightening
 from granmpc.study.reproduce import reproduce, summarize
 from granmpc.study.results import Run, simulate_run
+
+#: x0 - x_nom_0 in Z holds to the accuracy a QP solution is accepted with (the rows of Z carry no back-off; the
+#: back-off of the other rows absorbs this much, see docs/guarantees.md)
+TUBE_TOL = BACKOFF + RESIDUAL_TOLERANCE
 
 METHODS = ("granularity", "single_rsmpc", "single_rmpc")
 
@@ -44,7 +49,7 @@ def test_simulate_follows_the_real_system(robot, short_run):
     # tube: the real state stays in x_nom + Z at every step (Z from D)
     Z = study_tightening(robot, "paper").Z
     err = r.states[:-1] - r.nominal
-    assert np.all(Z.to_polytope().H @ err.T <= Z.to_polytope().h[:, None] + 1e-6)
+    assert np.all(Z.to_polytope().H @ err.T <= Z.to_polytope().h[:, None] + TUBE_TOL)
     assert len(r.robust_plans) == 12 and r.robust_plans[0].shape == (8, 2)
     assert r.stochastic_plans[0].shape == (14, 2)
     # the robust prediction starts at the measured position and ends on the nominal plan (Phi stable)
@@ -326,7 +331,7 @@ def test_tube_holds_under_the_worst_case_adversary(robot, method):
     Zp = study_tightening(robot, "paper").Z.to_polytope()
     ok = np.isin(run.status, ("optimal", "max_iterations", "stalled"))
     err = (run.states[:-1] - run.nominal)[ok]
-    assert ok.sum() >= 35 and np.all(Zp.H @ err.T <= Zp.h[:, None] + 1e-6)
+    assert ok.sum() >= 35 and np.all(Zp.H @ err.T <= Zp.h[:, None] + TUBE_TOL)
     assert not outcome(run, robot)["collision"]
 
 

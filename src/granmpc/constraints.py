@@ -92,6 +92,16 @@ class Obstacle:
         """
         raise NotImplementedError  # pragma: no cover
 
+    def first_order_cuts(self, points: np.ndarray, steps: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Unit normals and offsets of the first-order cuts ``g(p_hat) + grad g(p_hat)^T (p - p_hat) >= 0`` of
+        the obstacle's constraint function ``g`` (paper eq. ``probeq``), written ``n^T p <= c`` with
+        ``n = -grad g / ||grad g||``.
+
+        For a convex ``g`` the cut never meets the obstacle.  For an obstacle whose ``g`` is linear on
+        each face (box, polytope) the cut is the supporting halfspace; curved obstacles override this.
+        """
+        return self.supporting_halfspaces(points, steps)
+
     def distance_function(self, points: np.ndarray, steps: np.ndarray) -> np.ndarray:
         """A function that is ``>= 0`` exactly outside the open obstacle (for checks)."""
         raise NotImplementedError  # pragma: no cover
@@ -174,6 +184,24 @@ class EllipseObstacle(Obstacle):
         # outside: g^T (p - q) >= 0  <=>  (-g)^T p <= -g^T q
         n = -g
         return n, np.einsum("ij,ij->i", n, q)
+
+    def first_order_cuts(self, points, steps):
+        """Cuts of ``g = sum_j ((p_j - m_j) / a_j)^2 - 1`` (paper eq. ``ell_con``) at ``points``.
+
+        The cut at ``p_hat`` lies beyond the tangent at the ellipse point on the same ray (for a circle at
+        distance ``r``: ``(r^2 + 1) / (2 r) >= 1``); it is the tangent itself on the boundary.  At the centre,
+        where ``grad g = 0``, the supporting halfspace is used.
+        """
+        p = np.asarray(points, dtype=float)
+        rel = (p - self.centers(steps)) / self.semi_axes
+        g = np.sum(rel**2, axis=1) - 1.0
+        grad = 2 * rel / self.semi_axes
+        norm = np.linalg.norm(grad, axis=1)
+        n, c = self.supporting_halfspaces(p, steps)
+        ok = norm > 1e-9
+        n[ok] = -grad[ok] / norm[ok, None]
+        c[ok] = np.einsum("ij,ij->i", n[ok], p[ok]) + g[ok] / norm[ok]
+        return n, c
 
     def distance_function(self, points, steps):
         rel = (np.asarray(points, dtype=float) - self.centers(steps)) / self.semi_axes

@@ -32,6 +32,7 @@ from .settings import (
     RPI_EPSILON,
     SQP_MAX_ITERATIONS,
     SQP_TOLERANCE,
+    ChanceObstacles,
     EnlargementCoordinates,
     RobustObstacles,
     SolverName,
@@ -119,7 +120,7 @@ class Controller:
     obstacles : sequence of Obstacle
     tightening : dict {segment index: RobustTightening}, optional
         Override of the tube sets (default: computed from each robust model's disturbance).
-    robust_obstacles, enlargement_coordinates, epsilon, backoff, solver, solver_settings
+    robust_obstacles, enlargement_coordinates, chance_obstacles, epsilon, backoff, solver, solver_settings
         See :class:`~granmpc.qp.HorizonQP`; defaults in :mod:`granmpc.settings`.
     sqp_tolerance : float
         Stop when the predicted positions move less than this (∞-norm, in position units).
@@ -134,6 +135,7 @@ class Controller:
     def __init__(self, horizon: Horizon, obstacles=(), *, tightening=None,
                  robust_obstacles: RobustObstacles | str = RobustObstacles.SUPPORT,
                  enlargement_coordinates: EnlargementCoordinates | str = EnlargementCoordinates.STATE,
+                 chance_obstacles: ChanceObstacles | str = ChanceObstacles.GRADIENT,
                  epsilon: float = RPI_EPSILON, solver: SolverName | str | QPBackend = DEFAULT_SOLVER,
                  solver_settings: dict | None = None, sqp_tolerance: float = SQP_TOLERANCE,
                  sqp_max_iterations: int = SQP_MAX_ITERATIONS, initial_guess=None, backoff: float = BACKOFF,
@@ -146,7 +148,8 @@ class Controller:
             raise ValidationError(f"sqp_max_iterations must be at least 1; got {sqp_max_iterations}")
         self.horizon = horizon
         self.qp = HorizonQP(horizon, obstacles, tightening=tightening, robust_obstacles=robust_obstacles,
-                            enlargement_coordinates=enlargement_coordinates, epsilon=epsilon, backoff=backoff,
+                            enlargement_coordinates=enlargement_coordinates, chance_obstacles=chance_obstacles,
+                            epsilon=epsilon, backoff=backoff,
                             solver=solver, solver_settings=solver_settings)
         self.sqp_tolerance = float(sqp_tolerance)
         self.sqp_max_iterations = int(sqp_max_iterations)

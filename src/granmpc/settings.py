@@ -10,7 +10,7 @@ from enum import StrEnum
 
 from .errors import ValidationError
 
-__all__ = ["SolverName", "RobustObstacles", "EnlargementCoordinates", "DEFAULT_SOLVER", "RPI_EPSILON", "BACKOFF",
+__all__ = ["SolverName", "RobustObstacles", "ChanceObstacles", "EnlargementCoordinates", "DEFAULT_SOLVER", "RPI_EPSILON", "BACKOFF",
            "SQP_TOLERANCE", "SQP_MAX_ITERATIONS", "RESIDUAL_TOLERANCE", "LIFT_REGULARISATION", "VIOLATION_TOLERANCE",
            "choice"]
 
@@ -28,6 +28,17 @@ class RobustObstacles(StrEnum):
 
     SUPPORT = "support"  #: supporting halfspace moved by the support function h_{CZ}(n): exact for the halfspace
     ENLARGE = "enlarge"  #: the paper's simplification (Section 4.1): obstacle enlarged by max ||z|| over Z
+
+
+class ChanceObstacles(StrEnum):
+    """How a stochastic segment writes an obstacle's chance constraint (:class:`granmpc.qp.HorizonQP`).
+
+    Both bound the probability of entering the obstacle by ``1 - p`` (the constraint function ``g``
+    of an ellipse or a box is convex); they differ for curved obstacles only.
+    """
+
+    GRADIENT = "gradient"  #: the paper's eq. (7): g(z) >= Phi^-1(p) sqrt(grad g^T Sigma grad g), linearised g
+    TANGENT = "tangent"  #: the tangent halfspace at the obstacle, tightened along its unit normal (less conservative)
 
 
 class EnlargementCoordinates(StrEnum):
@@ -49,7 +60,7 @@ RESIDUAL_TOLERANCE = 1e-7
 SQP_TOLERANCE = 1e-3
 #: sequential-convex iterations per step (10: converged; 1: real-time iteration)
 SQP_MAX_ITERATIONS = 10
-#: regularisation of the (non-unique) lifting variables of x0 - x_nom_0 in Z
+#: regularisation of variables the cost leaves free: the lifting of x0 - x_nom_0 in Z, the extra nu_Ns
 LIFT_REGULARISATION = 1e-8
 #: constraint violations of the real system smaller than this are numerical noise, not violations
 VIOLATION_TOLERANCE = 1e-7

@@ -137,13 +137,17 @@ class InitialSet:
             return self.Z.order
         return sum(p.shape[1] for p in self.Z.points)
 
-    def bounds(self, x0: np.ndarray, backoff: float) -> tuple[np.ndarray, np.ndarray]:
-        """Bounds ``(l, u)`` of the initial rows for the measured state ``x0``."""
+    def bounds(self, x0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Bounds ``(l, u)`` of the initial rows for the measured state ``x0``.
+
+        No back-off: the tube needs ``x0 - x_nom_0 in Z`` itself, and an adversary can drive the
+        error onto ``Z``'s boundary, where a tightened ``Z`` would leave no nominal start at all.
+        """
         if self.form is InitialForm.EQUAL:
             return x0, x0
         if self.form is InitialForm.LIFTED:
             return x0 - self.offset, x0 - self.offset
-        return self.H @ x0 - self.h + backoff, np.full(self.h.size, np.inf)
+        return self.H @ x0 - self.h, np.full(self.h.size, np.inf)
 
 
 def initial_set(horizon: Horizon, tightening: dict[int, RobustTightening]) -> InitialSet:
@@ -206,7 +210,12 @@ def cost(horizon: Horizon, layout: Layout) -> tuple[sp.csc_matrix, np.ndarray, f
             q[xc] += -2 * c.Q @ c.reference
             const += float(c.reference @ c.Q @ c.reference)
         if layout.u_end_cols[j] is not None:
-            _stage(Pb, layout.x_cols[j][-1], layout.u_end_cols[j], 2 * K.T @ c.R @ K, 2 * Qxu, 2 * c.R)
+            # nu_Ns only feeds the projection: its input is costed once, by the next segment's first stage
+            # (paper eq. modifiedocp); components the projection ignores get a regularisation (else free)
+            Mu = horizon.projections[j].matrix[:, s.model.nx:]
+            free = layout.u_end_cols[j][~np.any(Mu != 0, axis=0)]
+            if free.size:
+                Pb.add(free, free, 2 * LIFT_REGULARISATION)
     last = segs[-1].cost
     xN = layout.x_cols[-1][-1]
     Pb.quad(xN, xN, 2 * last.terminal)
@@ -299,13 +308,18 @@ def segment_bounds(horizon: Horizon, j: int, tightening: dict[int, RobustTighten
 
 
 def bounds(R: Rows, horizon: Horizon, layout: Layout, b: SegmentBounds, j: int) -> None:
-    """The rows of :func:`segment_bounds` at every step of segment ``j``."""
+    """The rows of :func:`segment_bounds` at every step of segment ``j``.
+
+    Inputs and rates at the segment's own steps ``k_j .. k_j + N_j - 1`` only: the extra ``nu_Ns`` at its
+    end is bounded, as the next segment's first input, by that segment's rows (the paper's robust
+    bounds hold for ``k <= Ns - 1``).
+    """
     K = horizon.segments[j].model.gain
     if b.X.count:
         for i, xc in enumerate(layout.x_cols[j]):
             r = R.add(b.X.count, b.x_lower[i], b.x_upper[i])
             R.block(r[0], xc, b.X.N)
-    steps = layout.input_steps(j)
+    steps = list(zip(layout.x_cols[j][:-1], layout.u_cols[j]))
     if b.U.count:
         for xc, uc in steps:
             r = R.add(b.U.count, b.u_lower, b.u_upper)

@@ -51,13 +51,6 @@ class Layout:
         lift = np.arange(col, col + lift_size)
         return cls(tuple(x_cols), tuple(u_cols), tuple(u_end), lift, col + lift_size)
 
-    def input_steps(self, j: int) -> list[tuple[np.ndarray, np.ndarray]]:
-        """``(state columns, input columns)`` of every input of segment ``j``, the extra one included."""
-        steps = list(zip(self.x_cols[j][:-1], self.u_cols[j]))
-        if self.u_end_cols[j] is not None:
-            steps.append((self.x_cols[j][-1], self.u_end_cols[j]))
-        return steps
-
     def primal_shift(self) -> np.ndarray:
         """Permutation that moves every segment's states and inputs one step earlier (last repeated)."""
         perm = np.arange(self.n_variables)

@@ -4,8 +4,12 @@ At every sequential-convex iteration the non-convex constraint "position outside
 becomes the supporting halfspace of the obstacle at the current linearisation point
 (:meth:`~granmpc.constraints.Obstacle.supporting_halfspaces`), moved by the segment's margin:
 ``h_{CZ}(n)`` for a robust segment (paper eq. ``tightcons`` applied to the halfspace) and
-``Phi^{-1}(p) sqrt(n^T C Sigma_k C^T n)`` for a stochastic one (eq. ``probeq_analytic``).  Only the
-coefficients and the upper bounds of these rows change after set-up.
+``Phi^{-1}(p) sqrt(n^T C Sigma_k C^T n)`` for a stochastic one (eq. ``probeq_analytic``).  A
+stochastic segment in the paper's form (:attr:`ChanceObstacles.GRADIENT`, the default) linearises
+the obstacle's own function ``g`` instead of taking the tangent (eq. ``probeq``: the cut
+``g(z_hat) + grad g^T (z - z_hat) >= gamma``, divided by ``||grad g||``, so the margin is the same
+expression in the cut's unit normal).  Only the coefficients and the upper bounds of these rows
+change after set-up.
 """
 
 from __future__ import annotations
@@ -17,7 +21,7 @@ import numpy as np
 
 from ..constraints import Obstacle
 from ..horizon import Horizon, SegmentKind
-from ..settings import EnlargementCoordinates, RobustObstacles
+from ..settings import ChanceObstacles, EnlargementCoordinates, RobustObstacles
 from ..tightening import ChanceMargin, RobustTightening, quantile
 from .assemble import Rows
 from .layout import Layout
@@ -38,16 +42,22 @@ class ObstacleRows:
     cols: np.ndarray  #: variable columns of the positions (k, d)
     steps: np.ndarray  #: step offsets within the horizon (k,)
     margin: Callable[[np.ndarray], np.ndarray]  #: normals (k, d) -> margins (k,)
+    first_order: bool = False  #: linearise the obstacle's function g (paper eq. probeq), not its tangent
 
     def halfspaces(self, points: np.ndarray, k: int, backoff: float) -> tuple[np.ndarray, np.ndarray]:
         """Normals (k, d) and upper bounds (k,) of the rows linearised at ``points``, absolute step ``k``."""
-        normals, offsets = self.geometry.supporting_halfspaces(points, k + self.steps)
+        steps = k + self.steps
+        if self.first_order:
+            normals, offsets = self.geometry.first_order_cuts(points, steps)
+        else:
+            normals, offsets = self.geometry.supporting_halfspaces(points, steps)
         return normals, offsets - self.margin(normals) - backoff
 
 
 def obstacle_rows(R: Rows, horizon: Horizon, layout: Layout, obstacles, tightening: dict[int, RobustTightening],
                   covariances: dict[int, np.ndarray], mode: RobustObstacles,
-                  coordinates: EnlargementCoordinates) -> list[ObstacleRows]:
+                  coordinates: EnlargementCoordinates,
+                  chance: ChanceObstacles = ChanceObstacles.GRADIENT) -> list[ObstacleRows]:
     """Rows (coefficients 1.0, unbounded, until the first linearisation) of every obstacle in every segment.
 
     An obstacle applies to every segment whose model has states named like its coordinates.
@@ -64,12 +74,14 @@ def obstacle_rows(R: Rows, horizon: Horizon, layout: Layout, obstacles, tighteni
             r = R.add(k, -np.inf, np.inf)
             ids = R.entries.add(np.repeat(r, len(idx)), cols.ravel(), 1.0).reshape(k, len(idx))
             C = np.eye(m.nx)[idx]
+            first_order = False
             if s.kind is SegmentKind.ROBUST:
                 geometry, margin = _robust(tightening[j], o, idx, C, mode, coordinates)
             else:
                 Sp = np.einsum("ia,kab,jb->kij", C, covariances[j], C)
                 geometry, margin = o, ChanceMargin(quantile(horizon.segment_risk(j)), Sp)
-            out.append(ObstacleRows(j, s.kind, geometry, o, r, ids, cols, start + np.arange(k), margin))
+                first_order = chance is ChanceObstacles.GRADIENT
+            out.append(ObstacleRows(j, s.kind, geometry, o, r, ids, cols, start + np.arange(k), margin, first_order))
     return out
 
 

@@ -20,6 +20,7 @@ from ..settings import (
     DEFAULT_SOLVER,
     RESIDUAL_TOLERANCE,
     RPI_EPSILON,
+    ChanceObstacles,
     EnlargementCoordinates,
     RobustObstacles,
     SolverName,
@@ -49,11 +50,19 @@ class HorizonQP:
         over ``Z``, boxes by ``h_Z`` along each axis.
     enlargement_coordinates : EnlargementCoordinates
         What ``max ||z||`` measures in ``"enlarge"`` mode.
+    chance_obstacles : ChanceObstacles
+        ``"gradient"`` (default, the paper's eq. ``probeq``): a stochastic obstacle row is the
+        first-order cut of the obstacle's function ``g``, tightened by
+        ``Phi^{-1}(p) sqrt(grad g^T Sigma grad g) / ||grad g||``; ``"tangent"``: the tangent halfspace
+        at the obstacle, tightened along its unit normal.  For an ellipse the paper's form asks for
+        a larger distance (measured in ``docs/guarantees.md``); for a box both are the same.
     epsilon : float
         Accuracy of the computed invariant sets.
     backoff : float
-        Every inequality row is tightened by this much more, so that a QP solution accurate to
-        ``backoff`` still satisfies the constraints it stands for.
+        Every inequality row except those of the initial set ``x0 - x_nom_0 in Z`` is tightened by
+        this much more, so that a QP solution accurate to ``backoff`` still satisfies the
+        constraints it stands for.  The initial set is exact: under an adversary the error reaches
+        ``Z``'s boundary, and a backed-off ``Z`` would leave no feasible nominal start.
     solver : SolverName or QPBackend
         QP back-end by name (``solver_settings`` are passed to it), or a back-end instance of the
         user's own (see :class:`~granmpc.solvers.base.QPBackend`), not set up yet.
@@ -62,6 +71,7 @@ class HorizonQP:
     def __init__(self, horizon: Horizon, obstacles=(), *, tightening=None,
                  robust_obstacles: RobustObstacles | str = RobustObstacles.SUPPORT,
                  enlargement_coordinates: EnlargementCoordinates | str = EnlargementCoordinates.STATE,
+                 chance_obstacles: ChanceObstacles | str = ChanceObstacles.GRADIENT,
                  epsilon: float = RPI_EPSILON, backoff: float = BACKOFF,
                  solver: SolverName | str | QPBackend = DEFAULT_SOLVER,
                  solver_settings: dict | None = None):
@@ -72,6 +82,7 @@ class HorizonQP:
                 raise ValidationError(f"obstacles[{i}] must be an Obstacle; got {type(o).__name__}")
         mode = choice(RobustObstacles, robust_obstacles, "robust_obstacles")
         coords = choice(EnlargementCoordinates, enlargement_coordinates, "enlargement_coordinates")
+        self.chance_obstacles = choice(ChanceObstacles, chance_obstacles, "chance_obstacles")
         if not (backoff >= 0):
             raise ValidationError(f"backoff must be non-negative; got {backoff}")
         self.backoff = float(backoff)
@@ -99,12 +110,14 @@ class HorizonQP:
         hz, lay = self.horizon, self.layout
         R = assemble.Rows()
         self.initial_rows = assemble.initial_rows(R, self.initial, lay, hz.segments[0].model.nx)
+        tube_rows = R.count  # the initial set and its lifting weights: exact, never backed off
         assemble.dynamics(R, hz, lay)
         assemble.projections(R, hz, lay)
         for j in range(len(hz.segments)):
             assemble.bounds(R, hz, lay, assemble.segment_bounds(hz, j, self.tightening, self.covariances), j)
         self.obstacle_rows: list[ObstacleRows] = obstacle_rows(R, hz, lay, self.obstacles, self.tightening,
-                                                               self.covariances, mode, coords)
+                                                               self.covariances, mode, coords,
+                                                               self.chance_obstacles)
         placed = {id(ob.source) for ob in self.obstacle_rows}
         for o in self.obstacles:
             if id(o) not in placed:
@@ -114,6 +127,7 @@ class HorizonQP:
         self.A, position = R.entries.pattern((R.count, lay.n_variables))
         self.l, self.u = np.array(R.lower), np.array(R.upper)
         inequality = self.l < self.u
+        inequality[:tube_rows] = False
         self.u[inequality & np.isfinite(self.u)] -= self.backoff
         self.l[inequality & np.isfinite(self.l)] += self.backoff
         for ob in self.obstacle_rows:
@@ -144,7 +158,7 @@ class HorizonQP:
 
     # ------------------------------------------------------------------ per-step updates
     def _write_initial(self, x0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        lo, hi = self.initial.bounds(x0, self.backoff)
+        lo, hi = self.initial.bounds(x0)
         self.l[self.initial_rows] = lo
         self.u[self.initial_rows] = hi
         return lo, hi
