@@ -12,9 +12,10 @@ eq. ``probeq_analytic`` promises, per row and per step:
   at most the band's upper end;
 * an obstacle row (the ellipse in the paper's form, eq. (7): the first-order cut of
   ``g = |p - m|^2 - 1`` at the planned position, whose crossing has probability ``1 - p`` where
-  ``g(z) = gamma``; the box: its supporting halfspace): the rate of entering the obstacle itself (ellipse ``a = b = 1`` of the moving obstacle
-  at that step, box enlarged by the robot radius) is at most the band's upper end, and no sample enters
-  without crossing the supporting halfspace at the planned position (the obstacle lies beyond it); the
+  ``g(z) = gamma``; the box: its supporting halfspace): the rate of entering the obstacle itself
+  (ellipse ``a = b = 1`` of the moving obstacle at that step, box enlarged by the robot radius) is at
+  most the band's upper end, and no sample enters without crossing the row's halfspace at the planned
+  position (the obstacle lies beyond it); the
   mean crossing rate of the active halfspaces lies in the two-sided band (the margin is neither too
   small nor too large), each row's below ``1 - p + 5 sigma``;
 * the joint rate (any row of any step violated) is measured and reported; nothing bounds it by ``1 - p``.
@@ -98,9 +99,9 @@ def ellipse_centres(steps: np.ndarray) -> np.ndarray:
 
 
 def ellipse_halfspaces(z: np.ndarray, steps: np.ndarray, form: str = "gradient") -> tuple[np.ndarray, np.ndarray]:
-    """``n^T p <= c`` (unit ``n``) outside the unit circle: the paper's first-order cut of ``g = |p - m|^2 - 1`` at ``z``,
-    ``g(z) + grad g^T (p - z) >= 0`` with ``grad g = 2 (z - m)`` (``form="gradient"``), or the tangent at the radial
-    projection of ``z`` (``"tangent"``)."""
+    """``n^T p <= c`` (unit ``n``) outside the unit circle: the paper's first-order cut of ``g = |p - m|^2 - 1`` at
+    ``z``, ``g(z) + grad g^T (p - z) >= 0`` with ``grad g = 2 (z - m)`` (``form="gradient"``), or the tangent at the
+    radial projection of ``z`` (``"tangent"``)."""
     m = ellipse_centres(steps)
     r = np.linalg.norm(z - m, axis=1)
     u = (z - m) / r[:, None]

@@ -10,9 +10,9 @@ from enum import StrEnum
 
 from .errors import ValidationError
 
-__all__ = ["SolverName", "RobustObstacles", "ChanceObstacles", "EnlargementCoordinates", "DEFAULT_SOLVER", "RPI_EPSILON", "BACKOFF",
-           "SQP_TOLERANCE", "SQP_MAX_ITERATIONS", "RESIDUAL_TOLERANCE", "LIFT_REGULARISATION", "VIOLATION_TOLERANCE",
-           "choice"]
+__all__ = ["SolverName", "RobustObstacles", "ChanceObstacles", "EnlargementCoordinates", "DEFAULT_SOLVER",
+           "RPI_EPSILON", "BACKOFF", "SQP_TOLERANCE", "SQP_MAX_ITERATIONS", "RESIDUAL_TOLERANCE",
+           "LIFT_REGULARISATION", "VIOLATION_TOLERANCE", "choice"]
 
 
 class SolverName(StrEnum):
