@@ -25,7 +25,8 @@ from .invariant import RPIResult, minimal_rpi
 from .models import GaussianModel, LinearModel, Projection, lqr_gain
 from .qp import HorizonQP
 from .sets import Box, HullSum, Polytope, Zonotope
-from .settings import EnlargementCoordinates, RobustObstacles, SolverName
+from .settings import ChanceObstacles, EnlargementCoordinates, RobustObstacles, SolverName
+from .sides import SideChoice
 from .tightening import RobustTightening
 
 __version__ = "0.1.0"
@@ -36,7 +37,7 @@ __all__ = [
     "EllipseObstacle", "BoxObstacle", "PolytopeObstacle", "LinearRows",
     "Cost", "Segment", "SegmentKind", "Horizon", "HorizonQP", "RobustTightening",
     "Controller", "StepInfo", "Status", "FEASIBLE_STATUSES", "FAILED_STATUSES", "SegmentPlan",
-    "SolverName", "RobustObstacles", "EnlargementCoordinates",
+    "SolverName", "RobustObstacles", "ChanceObstacles", "EnlargementCoordinates", "SideChoice",
     "ValidationError", "DimensionError", "NotFiniteError", "StabilityError", "DisturbanceTooLargeError",
     "ScenarioError", "SolverError",
 ]

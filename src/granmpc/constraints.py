@@ -110,6 +110,13 @@ class Obstacle:
         """The obstacle enlarged for the paper's simplified robust constraint (Section 4.1)."""
         raise NotImplementedError  # pragma: no cover
 
+    def frame(self, steps: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Centre (k, d) at the given absolute steps and half-extent (d,) of the axis-aligned box around the obstacle.
+
+        The side choice (:mod:`granmpc.sides`) names and builds the ways past an obstacle in this frame.
+        """
+        raise NotImplementedError  # pragma: no cover
+
 
 def _coords(coordinates: Sequence[str], d: int) -> tuple[str, ...]:
     c = tuple(str(s) for s in coordinates)
@@ -207,6 +214,9 @@ class EllipseObstacle(Obstacle):
         rel = (np.asarray(points, dtype=float) - self.centers(steps)) / self.semi_axes
         return np.sum(rel**2, axis=1) - 1.0
 
+    def frame(self, steps):
+        return self.centers(steps), self.semi_axes.copy()
+
     def enlarged(self, radius_per_axis, radius):
         return EllipseObstacle(self.center, self.semi_axes + radius, self.velocity, self.dt, self.fallback_direction,
                                self.name, coordinates=self.coordinates)
@@ -281,6 +291,10 @@ class BoxObstacle(Obstacle):
         inside_depth = np.min(np.hstack([self.upper - p, p - self.lower]), axis=1)
         return np.where(out > 0, out, -np.maximum(inside_depth, 0.0))
 
+    def frame(self, steps):
+        k = np.asarray(steps).size
+        return np.tile((self.lower + self.upper) / 2, (k, 1)), (self.upper - self.lower) / 2
+
     def enlarged(self, radius_per_axis, radius):
         r = np.asarray(radius_per_axis, dtype=float)
         return BoxObstacle(self.lower - r, self.upper + r, 0.0, self.name, coordinates=self.coordinates)
@@ -320,6 +334,25 @@ class PolytopeObstacle(Obstacle):
     def distance_function(self, points, steps):
         p = np.asarray(points, dtype=float)
         return np.max(p @ self.H.T - self.h, axis=1)
+
+    def frame(self, steps):
+        if getattr(self, "_bounding_box", None) is None:
+            object.__setattr__(self, "_bounding_box", self._bounds())
+        lo, hi = self._bounding_box
+        return np.tile((lo + hi) / 2, (np.asarray(steps).size, 1)), (hi - lo) / 2
+
+    def _bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """The bounding box, one linear program per side (computed once)."""
+        from scipy.optimize import linprog
+
+        d = self.H.shape[1]
+        ends = []
+        for c in np.vstack([np.eye(d), -np.eye(d)]):
+            res = linprog(c, A_ub=self.H, b_ub=self.h, bounds=[(None, None)] * d, method="highs")
+            if res.status != 0:
+                raise ValidationError(f"polytope obstacle {self.name!r} is empty or unbounded (linprog: {res.message})")
+            ends.append(res.x @ c)
+        return np.array(ends[:d]), -np.array(ends[d:])
 
     def enlarged(self, radius_per_axis, radius):
         r = np.asarray(radius_per_axis, dtype=float)

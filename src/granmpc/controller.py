@@ -37,6 +37,7 @@ from .settings import (
     RobustObstacles,
     SolverName,
 )
+from .sides import SideChoice, closeness, pushed, side_label
 from .solvers import SOLUTION_PRESENT, QPBackend, QPStatus
 
 __all__ = ["Controller", "StepInfo", "Status", "SegmentPlan", "FEASIBLE_STATUSES", "FAILED_STATUSES"]
@@ -80,6 +81,8 @@ class StepInfo:
     residual: float = float("nan")  #: largest QP row violation of the plan (constraints hold if <= backoff)
     message: str = ""
     saturated: bool = False  #: the input left U and was projected onto it (last resort; never on a planned step)
+    sides: dict[str, str] = field(default_factory=dict)  #: obstacle name -> side the plan passes it on ("+py", ...)
+    side_candidates: int = 0  #: side-choice starts tried in this step (0: side choice off or nothing near)
 
     @property
     def feasible(self) -> bool:
@@ -109,6 +112,11 @@ class SCPResult:
     qp_iterations: int
     message: str = ""  #: what the last failed QP reported
     residual: float = float("nan")  #: largest row violation of ``solution`` (computed by the QP's solve)
+    candidates: int = 0  #: side-choice starts tried
+
+    def add_effort(self, other: SCPResult) -> None:
+        self.sqp_iterations += other.sqp_iterations
+        self.qp_iterations += other.qp_iterations
 
 
 class Controller:
@@ -130,6 +138,11 @@ class Controller:
     shift_warm_start : bool
         Seed the QP with the previous solution shifted one step (else: the back-end's own warm
         start).  The obstacle linearisation is always shifted.
+    side_choice : bool, dict or SideChoice
+        Choose each obstacle's side globally (:mod:`granmpc.sides`): besides the usual start, run the
+        iterations from starts that pass each nearby obstacle on each side and keep the cheapest
+        feasible plan (with hysteresis).  ``True``: the default settings; a dict: settings of
+        :class:`~granmpc.sides.SideChoice`; ``False``: a single start.
     """
 
     def __init__(self, horizon: Horizon, obstacles=(), *, tightening=None,
@@ -139,7 +152,7 @@ class Controller:
                  epsilon: float = RPI_EPSILON, solver: SolverName | str | QPBackend = DEFAULT_SOLVER,
                  solver_settings: dict | None = None, sqp_tolerance: float = SQP_TOLERANCE,
                  sqp_max_iterations: int = SQP_MAX_ITERATIONS, initial_guess=None, backoff: float = BACKOFF,
-                 shift_warm_start: bool = True):
+                 shift_warm_start: bool = True, side_choice: bool | dict | SideChoice = True):
         if not isinstance(horizon, Horizon):
             raise ValidationError(f"horizon must be a Horizon; got {type(horizon).__name__}")
         if not (sqp_tolerance > 0):
@@ -155,6 +168,7 @@ class Controller:
         self.sqp_max_iterations = int(sqp_max_iterations)
         self.initial_guess = initial_guess
         self.shift_warm_start = bool(shift_warm_start)
+        self.side_choice = SideChoice.of(side_choice)
         # basis of the steady states {(x, u): x = A x + B u} of the measured model, for the fallbacks
         m = self.model
         _, sv, Vt = np.linalg.svd(np.hstack([m.A - np.eye(m.nx), m.B]))
@@ -226,9 +240,10 @@ class Controller:
             # step (OSQP's iterates after an infeasible solve depend on it; same numbers, same as a new step)
             self.qp.set_initial_state(x0)
             again = self._iterate(self._cold_points(x0, k, use_guess=False), k, None)
-            again.sqp_iterations += res.sqp_iterations
-            again.qp_iterations += res.qp_iterations
+            again.add_effort(res)
             res = again
+        if self.side_choice is not None and self.qp.obstacle_rows:
+            res = self._choose_side(x0, k, res, points)
         u, info = self._fallback(x0, k, res) if res.solution is None else self._accept(x0, k, res, retried)
         u = self._admissible(u, info)
         info.input, info.solve_time = u, time.perf_counter() - t0
@@ -258,8 +273,56 @@ class Controller:
                         res.qp_status, cost=self.qp.objective(best), nominal_state=x_nom0, plan=self._plan,
                         residual=res.residual,
                         message="re-linearised from the cold start after an infeasible first attempt" if retried
-                        else "")
+                        else "", sides=self.sides(best, k), side_candidates=res.candidates)
         return u, info
+
+    # ------------------------------------------------------------------ the side choice
+    def sides(self, x: np.ndarray, k: int) -> dict[str, str]:
+        """The side of every obstacle the plan in the QP solution ``x`` (a step at ``k``) passes on."""
+        by_obstacle: dict[int, list] = {}
+        for ob, p in zip(self.qp.obstacle_rows, self.qp.positions(x)):
+            by_obstacle.setdefault(id(ob.source), [ob.source, [], []])
+            by_obstacle[id(ob.source)][1].append(p)
+            by_obstacle[id(ob.source)][2].append(k + ob.steps)
+        return {o.name: side_label(o, np.vstack(ps), np.concatenate(ks)) for o, ps, ks in by_obstacle.values()}
+
+    def _near_obstacles(self, points: list[np.ndarray], k: int) -> list:
+        """The obstacles within reach of the positions, nearest first, at most ``max_obstacles``."""
+        sc, near, by_id = self.side_choice, {}, {}
+        for ob, p in zip(self.qp.obstacle_rows, points):
+            c = float(np.min(closeness(ob.source, p, k + ob.steps)))
+            near[id(ob.source)] = min(near.get(id(ob.source), np.inf), c)
+            by_id[id(ob.source)] = ob.source
+        ranked = sorted((c, i) for i, c in near.items() if c <= sc.reach)
+        return [by_id[i] for _, i in ranked[: sc.max_obstacles]]
+
+    def _choose_side(self, x0, k: int, res: SCPResult, start: list[np.ndarray]) -> SCPResult:
+        """Run the iterations from a start on each side of each nearby obstacle; keep the cheapest plan.
+
+        The incumbent (``res``, from the shifted plan or the cold start) is replaced only by a plan cheaper
+        by more than the hysteresis; the effort of every run is counted in the result.
+        """
+        qp, sc = self.qp, self.side_choice
+        base = qp.positions(res.solution) if res.solution is not None else start
+        best, best_cost, tried = None, np.inf, 0
+        for o in self._near_obstacles(base, k):
+            for axis in range(o.dim):
+                for sign in (1, -1):
+                    pts = [pushed(o, p, k + ob.steps, axis, sign, sc.clearance) if ob.source is o else p
+                           for ob, p in zip(qp.obstacle_rows, base)]
+                    qp.set_initial_state(x0)  # a fresh attempt, as at the start of the step
+                    r = self._iterate(pts, k, None)
+                    tried += 1
+                    res.add_effort(r)
+                    if r.solution is not None and (cost := qp.objective(r.solution)) < best_cost:
+                        best, best_cost = r, cost
+        incumbent = qp.objective(res.solution) if res.solution is not None else np.inf
+        chosen = res
+        if best is not None and best_cost < incumbent - sc.hysteresis * abs(incumbent):
+            best.sqp_iterations, best.qp_iterations = res.sqp_iterations, res.qp_iterations
+            chosen = best
+        chosen.candidates = tried
+        return chosen
 
     def _iterate(self, points: list[np.ndarray], k: int, warm: np.ndarray | None) -> SCPResult:
         """Sequential-convex iterations from the linearisation ``points``."""

@@ -1,0 +1,132 @@
+"""The global choice of each obstacle's side (homotopy class) for the sequential-convex iterations.
+
+Sequential convex programming replaces every obstacle by a supporting halfspace at the current
+iterate (:mod:`granmpc.constraints`), so it converges to a local optimum of the homotopy class its
+first linearisation lies in: a plan that starts straight behind an obstacle stays behind it, one
+that starts below stays below.  Which class a single start lands in is an accident of the start
+(and, where the start is symmetric, of rounding).  The side choice makes it a decision: besides the
+usual start, the controller runs the iterations from starts that pass each reachable obstacle on
+each side and keeps the cheapest feasible plan.
+
+**Sides.**  An obstacle in ``d`` position coordinates has ``2 d`` sides, the half-axes of its frame
+(:meth:`~granmpc.constraints.Obstacle.frame`, centre and half-extent): for the robot's
+``("px", "py")`` they are ``+py`` (pass above), ``-py`` (below), ``-px`` (stay behind, wait) and
+``+px`` (ahead).  A start for side ``(axis, sign)`` moves the obstacle's linearisation points to
+that side, ``r_axis <- sign * max(sign * r_axis, clearance * extent_axis)`` with ``r`` the point
+relative to the centre, and leaves the other obstacles' points as they are.
+
+**Which obstacles.**  Those the incumbent plan comes near: within :data:`SIDE_REACH` frame
+half-extents (box norm) at some step, nearest first, at most ``max_obstacles`` of them.  At most
+``1 + 2 d * max_obstacles`` iteration runs per step.
+
+**Which plan.**  The cheapest feasible candidate replaces the incumbent (the plan from the shifted
+previous solution) only if it is cheaper by more than the relative hysteresis, so two plans of
+equal cost do not alternate.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .constraints import Obstacle
+from .errors import ValidationError
+
+__all__ = ["SideChoice", "side_label", "closeness", "pushed", "SIDE_REACH", "SIDE_MAX_OBSTACLES",
+           "SIDE_HYSTERESIS", "SIDE_CLEARANCE"]
+
+#: an obstacle is a candidate when a planned position comes within this many frame half-extents of it
+SIDE_REACH = 3.0
+#: at most this many obstacles get side candidates per step (the nearest)
+SIDE_MAX_OBSTACLES = 3
+#: a candidate replaces the incumbent plan only if cheaper by more than this fraction of its cost
+SIDE_HYSTERESIS = 1e-4
+#: a start for a side puts the linearisation points this many half-extents out on that side
+SIDE_CLEARANCE = 1.1
+
+
+@dataclass(frozen=True)
+class SideChoice:
+    """Settings of the side choice (``Controller(side_choice=...)``).
+
+    Parameters
+    ----------
+    max_obstacles : int
+        Obstacles that get candidates per step (the nearest within ``reach``).
+    reach : float
+        Frame half-extents (box norm) within which a planned position makes an obstacle a candidate.
+    hysteresis : float
+        Relative cost improvement a candidate needs to replace the incumbent plan.
+    clearance : float
+        How far out (in half-extents) a side's start puts the linearisation points.
+    """
+
+    max_obstacles: int = SIDE_MAX_OBSTACLES
+    reach: float = SIDE_REACH
+    hysteresis: float = SIDE_HYSTERESIS
+    clearance: float = SIDE_CLEARANCE
+
+    def __post_init__(self) -> None:
+        if isinstance(self.max_obstacles, bool) or int(self.max_obstacles) != self.max_obstacles \
+                or self.max_obstacles < 1:
+            raise ValidationError(f"side_choice.max_obstacles must be a positive integer; got {self.max_obstacles!r}")
+        for name in ("reach", "clearance"):
+            if not (getattr(self, name) > 0 and np.isfinite(getattr(self, name))):
+                raise ValidationError(f"side_choice.{name} must be positive; got {getattr(self, name)!r}")
+        if not (0 <= self.hysteresis < 1):
+            raise ValidationError(f"side_choice.hysteresis must lie in [0, 1); got {self.hysteresis!r}")
+
+    @classmethod
+    def of(cls, value) -> SideChoice | None:
+        """``True``/``None``-like values to settings: ``True`` the defaults, ``False``/``None`` off."""
+        if value is None or value is False:
+            return None
+        if value is True:
+            return cls()
+        if isinstance(value, cls):
+            return value
+        if isinstance(value, dict):
+            return cls(**value)
+        raise ValidationError(f"side_choice must be True, False, a dict of settings or a SideChoice; got {value!r}")
+
+
+def closeness(obstacle: Obstacle, points: np.ndarray, steps: np.ndarray) -> np.ndarray:
+    """Per point, its distance from the obstacle's centre in frame half-extents (box norm; < 1 inside the frame)."""
+    m, ext = obstacle.frame(steps)
+    return np.max(np.abs((np.asarray(points, dtype=float) - m) / ext), axis=1)
+
+
+def side_label(obstacle: Obstacle, points: np.ndarray, steps: np.ndarray) -> str:
+    """The homotopy class of the positions around the obstacle: the frame's faces they pass, in order.
+
+    A position lies beside face ``(axis, sign)`` when it is beyond the frame on that axis only
+    (within the half-extent on every other one).  Passing above a moving obstacle from behind
+    reads ``"-px +py"`` (or ``"-px +py +px"`` once past it), waiting behind ``"-px"``, passing below
+    a box ``"-py"``.  Positions that are never beside a face are named by the half-axis of their
+    closest approach.
+    """
+    m, ext = obstacle.frame(steps)
+    r = (np.asarray(points, dtype=float) - m) / ext
+    beyond = np.abs(r) > 1.0
+    faces: list[str] = []
+    for ri, bi in zip(r, beyond):
+        if bi.sum() == 1:
+            axis = int(np.argmax(bi))
+            name = ("+" if ri[axis] > 0 else "-") + obstacle.coordinates[axis]
+            if not faces or faces[-1] != name:
+                faces.append(name)
+    if faces:
+        return " ".join(faces)
+    i = int(np.argmin(np.max(np.abs(r), axis=1)))
+    axis = int(np.argmax(np.abs(r[i])))
+    return ("+" if r[i, axis] >= 0 else "-") + obstacle.coordinates[axis]
+
+
+def pushed(obstacle: Obstacle, points: np.ndarray, steps: np.ndarray, axis: int, sign: int,
+           clearance: float = SIDE_CLEARANCE) -> np.ndarray:
+    """The points moved to the side ``(axis, sign)`` of the obstacle (a start in that homotopy class)."""
+    m, ext = obstacle.frame(steps)
+    r = np.asarray(points, dtype=float) - m
+    r[:, axis] = sign * np.maximum(sign * r[:, axis], clearance * ext[axis])
+    return m + r
