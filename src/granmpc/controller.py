@@ -311,7 +311,7 @@ class Controller:
                     pts = [pushed(o, p, k + ob.steps, axis, sign, sc.clearance) if ob.source is o else p
                            for ob, p in zip(qp.obstacle_rows, base)]
                     qp.set_initial_state(x0)  # a fresh attempt, as at the start of the step
-                    r = self._iterate(pts, k, None)
+                    r = self._iterate(pts, k, res.solution)  # the incumbent as primal guess
                     tried += 1
                     res.add_effort(r)
                     if r.solution is not None and (cost := qp.objective(r.solution)) < best_cost:

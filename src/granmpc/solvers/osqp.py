@@ -47,11 +47,17 @@ class OSQPBackend(ChangeTracker, QPBackend):
         import osqp
 
         self._solver = osqp.OSQP()
+        self.P_size = P.shape[0]
         self._solver.setup(P=sp.triu(P, format="csc"), q=q, A=sp.csc_matrix(A), l=l, u=u, **self.settings)
         self.track(A, l, u)
+        self._failed = False  #: the last solve failed: its iterates are no warm start for the next
 
     def warm_start(self, x):
-        self._solver.warm_start(x=x)
+        if self._failed:  # the duals of a failed solve are an infeasibility certificate, not a guess
+            self._solver.warm_start(x=x, y=np.zeros(self.l.size))
+            self._failed = False
+        else:
+            self._solver.warm_start(x=x)
 
     def solve(self) -> QPResult:
         kw = {}
@@ -64,6 +70,9 @@ class OSQPBackend(ChangeTracker, QPBackend):
         if kw:
             self._solver.update(**kw)
         self.clear()
+        if self._failed:  # start afresh after a failed solve (its iterates diverge along a certificate)
+            self._solver.warm_start(x=np.zeros(self.P_size), y=np.zeros(self.l.size))
+            self._failed = False
         t0 = time.perf_counter()
         res = self._solver.solve(raise_error=False)
         dt = time.perf_counter() - t0
@@ -72,4 +81,5 @@ class OSQPBackend(ChangeTracker, QPBackend):
         if "interrupted" in name:  # OSQP caught Ctrl-C: never report it as a failed QP
             raise KeyboardInterrupt("OSQP solve interrupted")
         status = _STATUS.get(name, QPStatus.ERROR)
+        self._failed = status not in (QPStatus.SOLVED, QPStatus.SOLVED_INACCURATE)
         return QPResult(np.array(res.x), np.array(res.y), status, int(info.iter), float(info.obj_val), dt)
