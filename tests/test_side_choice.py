@@ -1,0 +1,91 @@
+"""The global choice of each obstacle's side: labels, starts, the choice itself, and the multi-start check."""
+
+import re
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from granmpc import BoxObstacle, Controller, EllipseObstacle, SideChoice
+from granmpc.errors import ValidationError
+from granmpc.sides import closeness, pushed, side_label
+
+README = Path(__file__).resolve().parents[1] / "README.md"
+ELL = EllipseObstacle([0.0, 0.0], [1.0, 2.0], velocity=[1.0, 0.0], dt=1.0, coordinates=("a", "b"))
+BOX = BoxObstacle([2.0, -1.0], [4.0, 1.0], coordinates=("a", "b"))
+
+
+def test_side_labels_name_the_faces_passed_in_order():
+    steps = np.zeros(5)
+    above = np.array([[-3, 0.5], [-1.5, 1], [0, 2.5], [1.5, 1], [3, 0.2]])  # behind, over the top, ahead
+    assert side_label(ELL, above, steps) == "-a +b +a"
+    assert side_label(ELL, np.array([[-3, 0.0], [-2, 0.0]]), np.zeros(2)) == "-a"  # waits behind
+    assert side_label(BOX, np.array([[1.0, -3.0], [3.0, -1.5], [5.0, -3.0]]), np.zeros(3)) == "-b"  # below
+    # never beside a face (diagonal only): the half-axis of the closest approach
+    assert side_label(BOX, np.array([[0.0, 3.0], [1.5, 2.0]]), np.zeros(2)) == "+b"
+    # the obstacle moves: the same point is behind it later
+    assert side_label(ELL, np.array([[0.0, 0.0]]), np.array([3])) == "-a"
+
+
+def test_pushed_points_lie_on_the_side_and_keep_the_other_axis():
+    pts = np.array([[0.2, 0.1], [-3.0, 0.0], [1.5, 5.0]])
+    up = pushed(ELL, pts, np.zeros(3), axis=1, sign=1, clearance=1.1)
+    np.testing.assert_allclose(up, [[0.2, 2.2], [-3.0, 2.2], [1.5, 5.0]])  # 1.1 * b = 2.2; beyond stays
+    back = pushed(ELL, pts, np.array([0, 0, 2]), axis=0, sign=-1, clearance=1.1)
+    np.testing.assert_allclose(back, [[-1.1, 0.1], [-3.0, 0.0], [0.9, 5.0]])  # centre at a = 2 on step 2
+    np.testing.assert_allclose(closeness(BOX, np.array([[3.0, 0.0], [7.0, 0.5]]), np.zeros(2)), [0.0, 4.0])
+
+
+def test_side_choice_settings_are_validated():
+    assert SideChoice.of(True) == SideChoice() and SideChoice.of(False) is None
+    assert SideChoice.of({"max_obstacles": 1}).max_obstacles == 1
+    for bad, match in (({"max_obstacles": 0}, "max_obstacles"), ({"reach": -1.0}, "reach"),
+                       ({"hysteresis": 1.0}, "hysteresis"), ("yes", "side_choice must be")):
+        with pytest.raises(ValidationError, match=match):
+            SideChoice.of(bad)
+
+
+def _readme_controller():
+    code = re.search(r"## Python API\n\n```python\n(.*?)```", README.read_text(), re.S).group(1)
+    ns: dict = {}
+    exec(compile(code, "README.md", "exec"), ns)  # noqa: S102 - the README's own example
+    return ns["ctrl"]
+
+
+def test_the_single_start_stays_behind_and_the_side_choice_passes():
+    """From rest straight behind the moving obstacle the single start converges behind it (the halfspace normal
+    is horizontal there); the side choice finds the plan over the top, about 5 % cheaper."""
+    ctrl = _readme_controller()
+    single = Controller(ctrl.horizon, ctrl.obstacles, side_choice=False, chance_obstacles="tangent")
+    chosen = Controller(ctrl.horizon, ctrl.obstacles, chance_obstacles="tangent")
+    _, a = single.step(np.zeros(4), 0)
+    _, b = chosen.step(np.zeros(4), 0)
+    assert a.sides == {"ellipse": "-px"} and a.side_candidates == 0
+    assert "+py" in b.sides["ellipse"].split() and b.side_candidates == 4  # 2 sides x 2 axes of one obstacle
+    assert b.cost < 0.96 * a.cost
+    assert b.sqp_iterations > a.sqp_iterations  # every start's effort is counted
+
+
+def test_hysteresis_keeps_the_incumbent():
+    """A candidate must be cheaper by more than the hysteresis: at 10 % the single start's plan is kept."""
+    ctrl = _readme_controller()
+    lazy = Controller(ctrl.horizon, ctrl.obstacles, chance_obstacles="tangent", side_choice={"hysteresis": 0.1})
+    _, info = lazy.step(np.zeros(4), 0)
+    assert info.sides == {"ellipse": "-px"} and info.side_candidates == 4
+
+
+@pytest.mark.slow
+def test_side_choice_plans_are_globally_good(robot):
+    """At >= 50 recorded closed-loop states of the three methods, the chosen plan costs at most the best of IPOPT
+    runs of the independent reference NLP from five guesses (above, below, behind, two random) times 1 + 1e-3,
+    in at least 98 % of them (measured: 100 %; the single start: 56 %)."""
+    pytest.importorskip("casadi")
+    from granmpc.study.side_check import check_states, recorded_states
+
+    rows = []
+    for method in ("granularity", "single_rsmpc", "single_rmpc"):
+        rows += check_states(robot, method, recorded_states(robot, method, 0, True, 2, solver="piqp"), True)
+    good = [r for r in rows if np.isfinite(r.best)]
+    within = [r for r in good if r.cost <= r.best * (1 + 1e-3)]
+    assert len(good) >= 50 and len(good) >= 0.95 * len(rows)
+    assert len(within) >= 0.98 * len(good), [(r.method, r.k, r.cost, r.best) for r in good if r not in within]
