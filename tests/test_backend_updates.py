@@ -54,14 +54,17 @@ def test_backend_receives_only_the_changed_rows_and_entries(robot, backend):
         assert info.feasible
         kinds = [c[0] for c in rec.calls]
         assert "setup" not in kinds  # never set up again on the hot path
-        # the measured state: the bounds of the initial rows only, once per step
+        # the measured state: the bounds of the initial rows only, once per start (the step's and each
+        # side-choice start's)
         first = rec.calls[0]
         assert first[0] == "bounds" and np.array_equal(first[1], qp.initial_rows)
+        initial = [c for c in rec.calls if c[0] == "bounds" and np.array_equal(c[1], qp.initial_rows)]
+        assert len(initial) == 1 + info.side_candidates and all(c[2] and c[3] for c in initial)
         iterations = kinds.count("solve")
         assert iterations == info.sqp_iterations
         # per sequential-convex iteration: the obstacle coefficients and the obstacle upper bounds
         matrix = [c for c in rec.calls if c[0] == "matrix"]
-        bounds = [c for c in rec.calls[1:] if c[0] == "bounds"]
+        bounds = [c for c in rec.calls if c[0] == "bounds" and not np.array_equal(c[1], qp.initial_rows)]
         assert len(matrix) == len(bounds) == iterations
         for m in matrix:
             assert np.array_equal(np.sort(m[1]), obstacle_ids)

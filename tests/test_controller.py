@@ -78,14 +78,24 @@ def test_fallback_applies_shifted_tail_with_tube_feedback(robot):
 
 
 def test_no_plan_first_step_failure(robot):
+    """Off the road with no plan: the last-resort QP steers back (inputs in U by construction, not by clipping)."""
     ctrl = robot.controller("single_rmpc")
     u, info = ctrl.step(np.array([0.0, 0.0, 5.0, 0.0]), 0)
-    assert info.status == Status.NO_PLAN
-    np.testing.assert_allclose(u, 0.0, atol=1e-12)  # at rest: the brake input is zero
-    # moving: brake towards the steady state at the current position, u = -K (0, vx, 0, vy)
+    assert info.status == Status.NO_PLAN and "last-resort QP" in info.message
+    np.testing.assert_allclose(u, [0.0, -3.0], atol=1e-6)  # full deceleration towards p_y <= 2.5, nothing along x
+    assert not info.saturated
     x = np.array([1.0, 2.0, 5.0, -1.0])
     u, info = ctrl.step(x, 1)
-    assert info.status == Status.NO_PLAN and "brake" in info.message
+    assert info.status == Status.NO_PLAN and np.all(np.abs(u) <= 3 + 1e-9) and not info.saturated
+
+
+def test_blind_brake_only_when_the_last_resort_fails(robot):
+    """If even the last-resort QP cannot be solved, brake to the nearest steady state, projected onto U."""
+    ctrl = robot.controller("single_rmpc")
+    ctrl.last_resort.solver = "no-such-solver"
+    x = np.array([1.0, 2.0, 5.0, -1.0])
+    u, info = ctrl.step(x, 1)
+    assert info.status == Status.NO_PLAN and "brake" in info.message and "last-resort QP raised" in info.message
     # -K (0, 2, 0, -1) = (-9.34, 4.67) lies outside U = [-3, 3]^2: the applied input is its projection
     brake = -robot.models["detailed"].gain @ np.array([0.0, 2.0, 0.0, -1.0])
     np.testing.assert_allclose(brake, [-9.34, 4.67], atol=1e-9)

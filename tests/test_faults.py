@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from granmpc import FAILED_STATUSES, Controller, EllipseObstacle
+from granmpc import FAILED_STATUSES, Controller, EllipseObstacle, Status
 from granmpc.errors import ValidationError
 from granmpc.solvers import PIQPBackend, QPStatus
 from granmpc.solvers.base import QPBackend
@@ -114,3 +114,29 @@ def test_outcome_counts_inputs_outside_u(robot):
     assert outcome(run, robot)["input_violations"] == 0
     run.inputs[1:3, 0] = [-13.0, 3.5]  # what the fallback applied before inputs were kept in U
     assert outcome(run, robot)["input_violations"] == 2
+
+
+@pytest.mark.parametrize("mode", ["raise", "nan"])
+@pytest.mark.parametrize("steps", [24, 26])
+def test_last_resort_evades_the_moving_obstacle(robot, mode, steps):
+    """The back-end dies just after the robot overtook the moving obstacle (robot ahead of it, close, both moving):
+    no plan is ever made again.  The last-resort QP, with a back-end of its own, keeps every input in U and moves
+    out of the obstacle's way; braking blindly to a standstill there is run into (measured: the true ellipse
+    a = b = 1 entered, g = -0.52 and -0.87)."""
+    x, k0 = _recorded_pass(robot, steps)
+    ell = next(o for o in robot.obstacles if isinstance(o, EllipseObstacle))
+    box = next(o for o in robot.obstacles if o is not ell)
+    gaps = {}
+    for last_resort in (True, False):
+        ctrl = study_controller(robot, "granularity", "paper", solver=Faulty(mode))
+        if not last_resort:
+            ctrl.last_resort.solver = "none"  # the last resort fails: the blind brake remains
+        infos, states = _loop(robot, ctrl, x, k0, 30)
+        assert all(i.status is Status.NO_PLAN for i in infos)
+        assert all(("last-resort QP: largest slack" in i.message) == last_resort for i in infos)
+        gaps[last_resort] = ell.distance_function(states[:, [0, 2]], k0 + np.arange(len(states))).min()
+        if last_resort:
+            assert box.distance_function(states[:, [0, 2]], 0).min() >= 0
+            assert np.all((-0.5 <= states[:, 2]) & (states[:, 2] <= 2.5))
+            assert not any(i.saturated for i in infos)  # in U by construction
+    assert gaps[True] > 0.5 and gaps[False] < 0  # the last resort keeps clear; the blind brake is run into

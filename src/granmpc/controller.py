@@ -11,7 +11,9 @@ completed iteration is safe.
 The applied input is the paper's ``kappa(x0) = K x0 + nu0*`` in granmpc's sign convention:
 ``u = -K x0 + nu0*``.  If a QP fails inside a closed loop the controller does not raise: it
 applies the shifted tail of its last feasible plan with the tube feedback,
-``u = u_nom_i - K (x0 - x_nom_i)``, and says so in :class:`StepInfo`.
+``u = u_nom_i - K (x0 - x_nom_i)``, and says so in :class:`StepInfo`; once that is used up (or
+without any plan) it solves the last-resort QP of :mod:`granmpc.fallback`, an evasive or braking
+input against the predicted obstacles with inputs in ``U``.
 """
 
 from __future__ import annotations
@@ -37,6 +39,7 @@ from .settings import (
     RobustObstacles,
     SolverName,
 )
+from .fallback import LastResort
 from .sides import SideChoice, closeness, pushed, side_label
 from .solvers import SOLUTION_PRESENT, QPBackend, QPStatus
 
@@ -50,8 +53,8 @@ class Status(StrEnum):
     MAX_ITERATIONS = "max_iterations"  #: iteration cap reached; the last plan is feasible
     STALLED = "stalled"  #: a later iteration failed; the previous (feasible) iterate is used
     FALLBACK = "fallback"  #: QP failed; shifted tail of the last feasible plan applied
-    FALLBACK_EXHAUSTED = "fallback_exhausted"  #: QP failed and the last plan's robust part is used up
-    NO_PLAN = "no_plan"  #: QP failed before any plan existed; feedback to the nearest steady state (brake)
+    FALLBACK_EXHAUSTED = "fallback_exhausted"  #: QP failed, the last plan's robust part used up: last-resort QP
+    NO_PLAN = "no_plan"  #: QP failed before any plan existed: last-resort QP (:mod:`granmpc.fallback`)
 
     @property
     def feasible(self) -> bool:
@@ -174,6 +177,9 @@ class Controller:
         _, sv, Vt = np.linalg.svd(np.hstack([m.A - np.eye(m.nx), m.B]))
         rank = int(np.sum(sv > 1e-10 * max(1.0, sv.max(initial=0.0))))
         self._rest_basis = Vt[rank:].T
+        first = [(ob.geometry, ob.margin if ob.kind is SegmentKind.ROBUST else None)
+                 for ob in self.qp.obstacle_rows if ob.segment == 0]
+        self.last_resort = LastResort(horizon, first, self.rest_point)
         self.reset()
 
     # ------------------------------------------------------------------ properties
@@ -369,26 +375,28 @@ class Controller:
     def _fallback(self, x0, k, res: SCPResult) -> tuple[np.ndarray, StepInfo]:
         K = self.model.gain
         qs = f"{res.qp_status} ({res.message})" if res.message else str(res.qp_status)
-        if self._plan is None:
-            xs, us = self.rest_point(x0)
-            u = us - K @ (x0 - xs)
-            status, msg = Status.NO_PLAN, (f"QP {qs} and no earlier plan: tube feedback to the steady state"
-                                           " nearest the current state (brake)")
-        else:
+        if self._plan is not None:
             self._since_plan += 1
-            i = self._since_plan
-            seg = self._plan[0]
-            if i < seg.inputs.shape[0]:
-                u = seg.inputs[i] - K @ (x0 - seg.states[i])
-                status, msg = Status.FALLBACK, f"QP {qs}: step {i} of the plan made at k={k - i} applied"
-            else:
-                xs, us = self.rest_point(seg.states[-1])
-                u = us - K @ (x0 - xs)
-                status, msg = (Status.FALLBACK_EXHAUSTED, f"QP {qs}: plan of k={k - i} used up; tube feedback to"
-                               " the steady state nearest its last nominal state")
+        i = self._since_plan
+        seg = self._plan[0] if self._plan is not None else None
+        if seg is not None and i < seg.inputs.shape[0]:
+            u = seg.inputs[i] - K @ (x0 - seg.states[i])
+            status, msg = Status.FALLBACK, f"QP {qs}: step {i} of the plan made at k={k - i} applied"
+        else:
+            status = Status.NO_PLAN if seg is None else Status.FALLBACK_EXHAUSTED
+            why = "no earlier plan" if seg is None else f"plan of k={k - i} used up"
+            u, msg = self._last_resort(x0, k, f"QP {qs} and {why}")
         info = StepInfo(status, u, 0.0, res.sqp_iterations, res.qp_iterations, res.qp_status,
                         plan=self._plan or [], fallback_steps=self._since_plan if self._plan else 1, message=msg)
         return u, info
+
+    def _last_resort(self, x0, k, why: str) -> tuple[np.ndarray, str]:
+        """The last-resort QP against the predicted obstacles; if even that fails, brake to the nearest rest."""
+        lr = self.last_resort.solve(x0, k)
+        if lr.input is not None:
+            return lr.input, f"{why}: {lr.message}"
+        xs, us = self.rest_point(x0)
+        return us - self.model.gain @ (x0 - xs), f"{why}; {lr.message}: tube feedback to the nearest steady state (brake)"
 
 
 def _step_index(k) -> int:

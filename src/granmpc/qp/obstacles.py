@@ -103,12 +103,14 @@ def _no_margin(normals: np.ndarray) -> np.ndarray:
 class ShiftTables:
     """Per obstacle group: the position columns at each absolute horizon step, for shifted linearisations.
 
-    ``points(x, shift)`` gives each group's positions ``shift`` steps later in the plan ``x`` (the last
-    planned position repeated), the index tables computed once per shift.
+    ``points(x, shift)`` gives each group's positions ``shift`` steps later in the plan ``x``; beyond the
+    plan's end the last planned step is continued (``p_{N+j} = p_N + j (p_N - p_{N-1})``: the last
+    planned velocity held), so a shifted plan does not stand still while a moving obstacle goes on.
+    The index tables are computed once per shift.
     """
 
     def __init__(self, groups: list[ObstacleRows], length: int):
-        self.groups, self.length = groups, length
+        self.groups, self.length = groups, length  # length: kept for callers; the plan end is per obstacle
         by_obstacle: dict[int, dict[int, np.ndarray]] = {}
         for ob in groups:
             table = by_obstacle.setdefault(id(ob.source), {})
@@ -121,14 +123,20 @@ class ShiftTables:
         if shift not in self.columns:
             self.columns[shift] = [self._columns(ob, table, shift) for ob, table in
                                    zip(self.groups, self.tables)]
-        return [x[cols] for cols in self.columns[shift]]
+        return [x[cols] + beyond[:, None] * (x[last] - x[before])
+                for cols, beyond, last, before in self.columns[shift]]
 
-    def _columns(self, ob, table: dict[int, np.ndarray], shift: int) -> np.ndarray:
-        N = self.length
-        rows = []
+    def _columns(self, ob, table: dict[int, np.ndarray], shift: int):
+        """Columns of the shifted positions, steps beyond the plan's end, and the last two planned positions."""
+        end = max(table)  # the last step at which the plan has this obstacle's coordinates
+        rows, beyond = [], []
         for t, own in zip(ob.steps, ob.cols):
-            tt = min(int(t) + shift, N)
+            want = int(t) + shift
+            tt = min(want, end)
             while tt >= 0 and tt not in table:
                 tt -= 1
             rows.append(table[tt] if tt >= 0 else own)
-        return np.array(rows, dtype=int).reshape(ob.cols.shape)
+            beyond.append(float(max(want - end, 0)) if tt == end else 0.0)
+        before = table.get(end - 1, table[end])
+        return (np.array(rows, dtype=int).reshape(ob.cols.shape), np.array(beyond),
+                np.asarray(table[end], dtype=int), np.asarray(before, dtype=int))

@@ -220,7 +220,8 @@ class HorizonQP:
         return [x[ob.cols] for ob in self.obstacle_rows]
 
     def shifted_positions(self, x: np.ndarray, shift: int) -> list[np.ndarray]:
-        """Every group's positions ``shift`` steps later in the plan ``x`` (the last planned position repeated)."""
+        """Every group's positions ``shift`` steps later in the plan ``x`` (beyond its end: the last planned
+        velocity held, see :class:`~granmpc.qp.obstacles.ShiftTables`)."""
         return self._shifted.points(x, shift)
 
     def cold_positions(self, x0: np.ndarray, guess: dict | None = None) -> list[np.ndarray]:
