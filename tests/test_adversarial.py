@@ -4,6 +4,10 @@ Adversaries (``granmpc.simulate.DisturbanceMode``): a vertex of D held, a random
 bang-bang between a vertex and its opposite, the vertex that pushes towards the nearest true
 constraint, and the vertex that pushes the tube error out of Z; from the scenario's start and from
 random starts whose first QP is feasible.
+
+The main set runs the controllers with a single start (no side choice, about nine times faster per
+step); the side choice only picks among plans that satisfy the same rows, and a smaller set with
+the side choice on checks the states it leads to.
 """
 
 from collections import Counter
@@ -17,12 +21,13 @@ from granmpc.study.paper import study_controller
 ADVERSARIES = [m for m in DisturbanceMode if m is not DisturbanceMode.UNIFORM]
 METHODS = ("granularity", "single_rsmpc", "single_rmpc")
 STARTS = 18  #: the scenario's start and 17 random ones per (method, adversary)
+SIDE_CHOICE_STARTS = 4  #: with the side choice on: the scenario's start and 3 random ones
 STEPS = 60
 
 
-def _starts(robot, ctrl, rng):
+def _starts(robot, ctrl, rng, count):
     out = [robot.initial_state.copy()]
-    while len(out) < STARTS:
+    while len(out) < count:
         x = np.array([rng.uniform(0, 3), rng.uniform(0, 1.5), rng.uniform(-0.2, 2.2), rng.uniform(-0.5, 0.5)])
         ctrl.reset()
         if ctrl.step(x, 0)[1].feasible:
@@ -30,13 +35,12 @@ def _starts(robot, ctrl, rng):
     return out
 
 
-@pytest.fixture(scope="module")
-def loops(robot):
+def _loops(robot, side_choice: bool, count: int):
     rng = np.random.default_rng(2026)
     out = []
     for method in METHODS:
-        ctrl = study_controller(robot, method, "paper", solver="piqp")
-        starts = _starts(robot, ctrl, rng)
+        ctrl = study_controller(robot, method, "paper", solver="piqp", side_choice=side_choice)
+        starts = _starts(robot, ctrl, rng, count)
         for mode in ADVERSARIES:
             for seed, x0 in enumerate(starts):
                 loop = simulate(ctrl, x0, STEPS, seed=seed, disturbance=mode, stop=robot.stop_at_target(ctrl.model))
@@ -44,8 +48,14 @@ def loops(robot):
     return out
 
 
+@pytest.fixture(scope="module", params=[False, True], ids=["single start", "side choice"])
+def loops(robot, request):
+    return _loops(robot, request.param, SIDE_CHOICE_STARTS if request.param else STARTS), request.param
+
+
 @pytest.mark.slow
 def test_no_true_constraint_input_or_tube_violation(robot, loops):
+    loops, side_choice = loops
     total, counts = 0, Counter()
     X = robot.sets["detailed"][0]
     for _method, _mode, ctrl, loop in loops:
@@ -57,7 +67,7 @@ def test_no_true_constraint_input_or_tube_violation(robot, loops):
         for k, plan in enumerate(loop.plans):  # x_{k+1} - x_nom_1 in Z after every planned step
             if plan:
                 counts["tube"] += int(np.any(Zp.H @ (loop.states[k + 1] - plan[0].states[1]) > Zp.h + 1e-9))
-    assert total >= 10_000
+    assert total >= (2_000 if side_choice else 10_000)
     assert set(counts) >= {"moving obstacle", "static box", "position bounds", "other state bounds", "tube"}
     assert sum(counts.values()) == 0, dict(counts)
 
@@ -66,6 +76,7 @@ def test_no_true_constraint_input_or_tube_violation(robot, loops):
 def test_no_fallback_under_the_adversaries(loops):
     """The initial set is not backed off: an error on Z's boundary still has a nominal start (before, 485
     fallback steps in these 10 847, in 235 of the 270 runs)."""
+    loops, _ = loops
     fallbacks = Counter()
     for method, mode, _ctrl, loop in loops:
         fallbacks[method, str(mode)] += loop.fallback_steps

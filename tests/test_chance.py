@@ -189,10 +189,14 @@ class Measurement:
 
 
 def controller(robot, p: float, form: str = "gradient") -> Controller:
-    """The study's granularity controller (paper tightening, PIQP) with the risk ``p`` and the ellipse's form."""
+    """The study's granularity controller (paper tightening, PIQP) with the risk ``p`` and the ellipse's form.
+
+    A single start (no side choice): the starts of :data:`STARTS` are chosen for the rows their plans make
+    active (along the road edge behind the obstacle, squeezed at the box), which the side choice would avoid.
+    """
     h = dataclasses.replace(robot.horizon("granularity"), risk=p)
     return Controller(h, robot.obstacles, tightening={0: study_tightening(robot, "paper")}, solver="piqp",
-                      chance_obstacles=form, **robot.tightening)
+                      chance_obstacles=form, side_choice=False, **robot.tightening)
 
 
 def closed_loop(ctrl: Controller, x0, k0: int, steps: int, seed: int):
@@ -367,7 +371,8 @@ def test_rebuilt_controller_is_the_studys(robot):
     """At the scenario's own risk the rebuilt controller plans what ``study_controller`` plans."""
     assert robot.risk == 0.8
     _, a = controller(robot, 0.8).step(robot.initial_state, 0)
-    _, b = study_controller(robot, "granularity", "paper", solver="piqp").step(robot.initial_state, 0)
+    _, b = study_controller(robot, "granularity", "paper", solver="piqp", side_choice=False).step(
+        robot.initial_state, 0)
     for pa, pb in zip(a.plan, b.plan):
         np.testing.assert_allclose(pa.states, pb.states, atol=1e-9)
 

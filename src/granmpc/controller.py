@@ -26,6 +26,7 @@ import numpy as np
 
 from ._validate import as_vector
 from .errors import ValidationError
+from .fallback import LastResort
 from .horizon import Horizon, SegmentKind, SegmentPlan
 from .qp import HorizonQP
 from .settings import (
@@ -39,7 +40,6 @@ from .settings import (
     RobustObstacles,
     SolverName,
 )
-from .fallback import LastResort
 from .sides import SideChoice, closeness, pushed, side_label
 from .solvers import SOLUTION_PRESENT, QPBackend, QPStatus
 
@@ -316,6 +316,8 @@ class Controller:
                 for sign in (1, -1):
                     pts = [pushed(o, p, k + ob.steps, axis, sign, sc.clearance) if ob.source is o else p
                            for ob, p in zip(qp.obstacle_rows, base)]
+                    if all(np.array_equal(a, b) for a, b in zip(pts, base)) and res.solution is not None:
+                        continue  # the incumbent is on that side already: its own start, nothing new
                     qp.set_initial_state(x0)  # a fresh attempt, as at the start of the step
                     r = self._iterate(pts, k, res.solution)  # the incumbent as primal guess
                     tried += 1
@@ -396,7 +398,8 @@ class Controller:
         if lr.input is not None:
             return lr.input, f"{why}: {lr.message}"
         xs, us = self.rest_point(x0)
-        return us - self.model.gain @ (x0 - xs), f"{why}; {lr.message}: tube feedback to the nearest steady state (brake)"
+        brake = us - self.model.gain @ (x0 - xs)
+        return brake, f"{why}; {lr.message}: tube feedback to the nearest steady state (brake)"
 
 
 def _step_index(k) -> int:
