@@ -63,7 +63,9 @@ def _reproduce_parser(sub) -> None:
     r.add_argument("--sweep-margins", help="margins of the sweep, comma-separated (default "
                    f"{','.join(f'{m:g}' for m in d.sweep_margins)})")
     r.add_argument("--side-runs", type=int, help="runs per method of the other two tightening modes and of the"
-                   f" cold start above the obstacle (default {d.side_runs}; 0: skip)")
+                   f" single-start part (default {d.side_runs}; 0: skip)")
+    r.add_argument("--single-start", action="store_true", help="main part and sweep with a single start of the"
+                   " sequential-convex iterations (no side choice), as the paper's fmincon")
     r.add_argument("--disturbance", choices=_values(DisturbanceMode), help=f"default {d.disturbance}")
     r.add_argument("--solver", choices=_values(SolverName),
                    help=f"QP back-end of the study (default {d.solver}, the solver its margin band was measured with)")
@@ -160,7 +162,8 @@ def _study_config(args):
              if getattr(args, name) is not None}
     if args.sweep_margins is not None:
         given["sweep_margins"] = _floats(args.sweep_margins, "--sweep-margins")
-    return StudyConfig(**given, figures=not args.no_figures, animations=not args.no_animations)
+    return StudyConfig(**given, figures=not args.no_figures, animations=not args.no_animations,
+                       side_choice=not args.single_start)
 
 
 def _cmd_reproduce(args) -> int:

@@ -2,7 +2,7 @@
 
 A campaign is a list of :class:`RunSpec`, each carrying every setting of its run (method, run
 index, seed, tightening mode, robust ellipse margin, disturbance mode, step limit, cold start,
-QP back-end, scenario) and the identity of what it runs on: the scenario file's content hash and
+side choice, QP back-end, scenario) and the identity of what it runs on: the scenario file's content hash and
 the code version (:func:`code_version`).  Its :attr:`RunSpec.key`, the file stem, spells out every
 setting and ends with a digest of all fields, so a saved run is reused only by a spec equal in
 every field: after a default, the scenario file or the code changes, no run of another
@@ -70,6 +70,7 @@ class RunSpec:
     group: str  #: campaign part (``main``, ``sweep``, ...), part of the file name
     cold_start: ColdStart
     solver: SolverName  #: QP back-end of the controller
+    side_choice: bool  #: the controller chooses each obstacle's side globally (else: a single start)
     scenario: str  #: scenario file or bundled name
     scenario_hash: str  #: sha256 of the scenario file (:attr:`Scenario.content_hash`)
     code: str  #: :func:`code_version` of the code that makes the run
@@ -91,26 +92,28 @@ class RunSpec:
         """File stem, unique per spec: every setting spelled out, then :attr:`digest`."""
         m = "none" if self.ellipse_margin is None else f"{self.ellipse_margin:.4f}"
         steps = "scenario" if self.max_steps is None else str(self.max_steps)
+        sides = "sides" if self.side_choice else "single"
         return (f"{self.group}__{self.method}__{self.tightening}__m{m}__{self.disturbance}__cs-{self.cold_start}"
-                f"__{self.solver}__steps-{steps}__seed{self.seed}__{Path(self.scenario).stem}__run{self.run:04d}"
+                f"__{sides}__{self.solver}__steps-{steps}__seed{self.seed}__{Path(self.scenario).stem}__run{self.run:04d}"
                 f"__{self.digest}")
 
     def labels(self) -> dict:
         """The labels stored in the run's file (the Parquet columns of a run)."""
         return {"run": self.run, "tightening": str(self.tightening),
                 "ellipse_margin": float("nan") if self.ellipse_margin is None else float(self.ellipse_margin),
-                "group": self.group, "cold_start": str(self.cold_start), "solver": str(self.solver)}
+                "group": self.group, "cold_start": str(self.cold_start), "solver": str(self.solver),
+                "side_choice": bool(self.side_choice)}
 
 
 def campaign_specs(methods, runs: int, config: StudyConfig = _DEFAULTS, *, scenario_hash: str | None = None,
                    code: str | None = None,
                    group: str = "main", tightening: TighteningMode | str | None = None,
                    ellipse_margin: float | None = None, cold_start: ColdStart | str = ColdStart.HOLD,
-                   base_seed: int | None = None) -> list[RunSpec]:
+                   base_seed: int | None = None, side_choice: bool | None = None) -> list[RunSpec]:
     """Specs of ``runs`` runs per method (run-major order, so partial campaigns cover all methods).
 
-    Settings come from ``config``; ``tightening``, ``ellipse_margin`` and ``base_seed`` override
-    its ``tightening``, ``ellipse_margin`` and ``base_seed``.  A ``paper`` run carries the
+    Settings come from ``config``; ``tightening``, ``ellipse_margin``, ``base_seed`` and
+    ``side_choice`` override its fields of those names.  A ``paper`` run carries the
     margin, the other modes none.  ``scenario_hash`` and ``code`` identify the scenario file and
     the code (default: computed here; a caller that plans several campaigns computes them once).
     """
@@ -127,6 +130,7 @@ def campaign_specs(methods, runs: int, config: StudyConfig = _DEFAULTS, *, scena
     return [RunSpec(method=m, run=i, seed=seed0 + i, tightening=mode,
                     ellipse_margin=margin if mode is TighteningMode.PAPER else None, disturbance=config.disturbance,
                     max_steps=config.max_steps, group=group, cold_start=cold_start, solver=config.solver,
+                    side_choice=config.side_choice if side_choice is None else bool(side_choice),
                     scenario=config.scenario, scenario_hash=scenario_hash, code=code)
             for i in range(int(runs)) for m in methods]
 
@@ -160,7 +164,7 @@ def execute(spec: RunSpec, runs_dir: str | Path) -> Path:
         raise ValidationError(f"{scen.source} changed since the campaign was planned (content hash"
                               f" {scen.content_hash[:12]}, spec {spec.scenario_hash[:12]}); plan it again")
     ctrl = study_controller(scen, spec.method, spec.tightening, spec.ellipse_margin, cold_start=spec.cold_start,
-                            solver=spec.solver)
+                            solver=spec.solver, side_choice=spec.side_choice)
     run = simulate_run(scen, ctrl, method=spec.method, seed=spec.seed, disturbance=spec.disturbance,
                        max_steps=spec.max_steps, labels=spec.labels())
     out = Path(runs_dir) / f"{spec.key}.parquet"

@@ -17,7 +17,7 @@ from ..settings import SolverName, choice
 from ..simulate import DisturbanceMode
 
 __all__ = ["StudyConfig", "TighteningMode", "ColdStart", "Method", "METHODS", "STUDY_SOLVER",
-           "DEFAULT_ELLIPSE_MARGIN", "SWEEP_MARGINS", "PASS_SHARE", "DEFAULT_SCENARIO", "option"]
+           "DEFAULT_ELLIPSE_MARGIN", "SWEEP_MARGINS", "PASS_SHARE", "DEFAULT_SCENARIO", "option", "single_start_label"]
 
 
 class TighteningMode(StrEnum):
@@ -56,6 +56,11 @@ PASS_SHARE = 0.9
 DEFAULT_SCENARIO = "robot_paper"
 
 
+def single_start_label(mode, cold_start) -> str:
+    """The name of one cell of the study's single-start part (a tightening mode and a cold start)."""
+    return f"{mode}, single start, cold start {cold_start}"
+
+
 def option(name: str) -> str:
     """How a field of :class:`StudyConfig` is named in errors: the field and its command-line flag."""
     return f"{name} (--{name.replace('_', '-')})"
@@ -91,7 +96,7 @@ class StudyConfig:
         Robust ellipse margin (semi-axis minus the true one) of every ``paper`` part.
     sweep_runs, side_runs : int
         Runs per margin and method of the margin sweep, and per method of the other tightening
-        modes and of the cold start above the obstacle (0: skip the part).
+        modes and of each cell of the single-start part (0: skip the part).
     disturbance : DisturbanceMode
     max_steps : int, optional
         Step limit per run (default: the scenario's).
@@ -105,6 +110,9 @@ class StudyConfig:
         QP back-end of every controller of the study.
     base_seed, sweep_seed : int
         Seed of run 0 of the main and side parts, and of the sweep (run ``i`` uses ``seed + i``).
+    side_choice : bool
+        The controllers of the main part and the sweep choose each obstacle's side globally
+        (:mod:`granmpc.sides`, the library's default); ``False``: a single start, as the paper's fmincon.
     pass_share : float
         Share of passed runs at which a method "passes" at a margin of the sweep.
     """
@@ -125,6 +133,7 @@ class StudyConfig:
     base_seed: int = 0
     sweep_seed: int = 1000
     pass_share: float = PASS_SHARE
+    side_choice: bool = True
 
     def __post_init__(self) -> None:
         put = lambda name, v: object.__setattr__(self, name, v)  # noqa: E731 (frozen dataclass)
@@ -147,7 +156,7 @@ class StudyConfig:
         if not isinstance(self.scenario, str) or not self.scenario:
             raise ValidationError(f"{option('scenario')} must be a scenario file or bundled name;"
                                   f" got {self.scenario!r}")
-        for name in ("figures", "animations"):
+        for name in ("figures", "animations", "side_choice"):
             if not isinstance(getattr(self, name), bool):
                 raise ValidationError(f"{option(name)} must be true or false; got {getattr(self, name)!r}")
         if not (isinstance(self.pass_share, int | float) and 0 < self.pass_share <= 1):
@@ -162,4 +171,5 @@ class StudyConfig:
         """The settings that decide what a study folder holds (``config.json``)."""
         return {"scenario": self.scenario if self.scenario == DEFAULT_SCENARIO else scenario_source,
                 "tightening": str(self.tightening), "ellipse_margin": self.ellipse_margin,
-                "disturbance": str(self.disturbance), "max_steps": self.max_steps, "solver": str(self.solver)}
+                "disturbance": str(self.disturbance), "max_steps": self.max_steps, "solver": str(self.solver),
+                "side_choice": self.side_choice}

@@ -11,9 +11,10 @@ import math
 import numpy as np
 
 from ..constraints import BoxObstacle, EllipseObstacle
+from ..sides import side_label
 from ..simulate import true_violations
 
-__all__ = ["outcome", "outcomes", "moving_obstacle", "violations", "measured_model", "first_box",
+__all__ = ["outcome", "outcomes", "moving_obstacle", "violations", "measured_model", "first_box", "side_words",
            "STANDING_SPEED", "BOX_APPROACH", "WAITING_STEPS"]
 
 #: a robot slower than this (m/s) is standing
@@ -81,6 +82,18 @@ def _steps_waiting(run, p: np.ndarray, box) -> int:
     return int(np.sum((speed < STANDING_SPEED) & (p[:, 0] < box.lower[0]) & (p[:, 0] > box.lower[0] - BOX_APPROACH)))
 
 
+def side_words(label: str) -> str:
+    """The robot's way past the moving obstacle in words, from a :func:`~granmpc.sides.side_label`."""
+    faces = label.split()
+    if "+py" in faces:
+        return "above"
+    if "-py" in faces:
+        return "below"
+    if faces and set(faces) <= {"-px"}:
+        return "behind"
+    return label or "unknown"
+
+
 def outcome(run, scenario) -> dict:
     """Outcome of one run: passed, collisions, stopped before the box, failures, timing, cost.
 
@@ -91,6 +104,8 @@ def outcome(run, scenario) -> dict:
       (road) bounds; ``collision_with`` names them;
     * ``input_violations``: steps whose applied input lies outside ``U`` (the actuator limits);
     * ``stopped_before_box``: the run ended with the robot behind the obstacle and left of the box;
+    * ``obstacle_side``: the faces of the moving obstacle the real trajectory passed, in order
+      (:func:`granmpc.sides.side_label`: ``"-px +py +px"`` passed above, ``"-px"`` stayed behind);
     * ``padded_cost``: stage costs over the full step limit; a run that stopped at the target
       rests there, contributing ``l(x_T, 0)`` per remaining step.
     """
@@ -109,6 +124,7 @@ def outcome(run, scenario) -> dict:
         "input_violations": input_violations(run, scenario),
         "other_state_violation": bool(np.any(viol["other state bounds"] > 0)),
         "stopped_before_box": bool(not overtook and left_of_box), "final_position": p[-1].tolist(),
+        "obstacle_side": side_label(ob, p, np.arange(len(p))) if ob is not None else "",
         "steps_waiting_before_box": _steps_waiting(run, p, box),
         "infeasible_steps": run.infeasible_steps, "fallback_steps": run.fallback_steps, "steps": T,
         "padded_cost": _padded_cost(run, scenario),

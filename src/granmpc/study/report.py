@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from ..simulate import DisturbanceMode
-from .config import METHODS, StudyConfig
+from .config import METHODS, ColdStart, StudyConfig, single_start_label
 from .outcomes import WAITING_STEPS, first_box, moving_obstacle
 from .paper import computed_margin, literal_margin
 from .tightening_report import tightening_report
@@ -145,30 +145,47 @@ def _similarity_row(summary: dict, scen) -> tuple:
             f" max {sim.get('max_position_gap', float('nan')):.2f} m", _yes(ok), why)
 
 
+def _ways(m: dict) -> str:
+    """How a method's runs got past the moving obstacle, from their trajectories (``ways_past_obstacle``)."""
+    ways = m.get("ways_past_obstacle") or {}
+    return ", ".join(f"{v} {k}" for k, v in sorted(ways.items(), key=lambda kv: -kv[1])) or "-"
+
+
+def _start_name(summary: dict) -> str:
+    return "with the side choice" if summary.get("side_choice", True) else "with a single start"
+
+
 def _rmpc_pass_row(summary: dict, extra: dict) -> tuple:
-    """Single-model RMPC never passes; with a cold start above the obstacle, what the constraints allow."""
+    """Single-model RMPC never passes: with the side choice, and with a single start (as fmincon) from two starts."""
     r = summary["methods"]["single_rmpc"]
     ok = r["passed"] == 0
-    parts = []
-    if not ok:
-        margin = summary.get("ellipse_margin")
-        parts.append(f"{r['passed']} of {r['runs']} RMPC runs passed with tightening `{summary['tightening']}`"
-                     + (f" (robust ellipse margin {margin:g})." if margin is not None else "."))
-        sweep_pass = sorted({d["margin"] for d in extra.get("sweep", []) if d["method"] == "single_rmpc"
-                             and d["passed"]})
-        if sweep_pass:
-            parts.append(f"In the sweep RMPC passes at margins {', '.join(f'{x:.3g}' for x in sweep_pass)}.")
-    above = extra.get("cold-start-above", {}).get(summary["tightening"], {}).get("methods")
-    if above is not None and r["passed"] < r["runs"]:
-        a = above["single_rmpc"]
-        parts.append(f"Started from a path above the obstacle (cold start `above`) RMPC passes in {a['passed']} of"
-                     f" {a['runs']} runs" + (
-                         f" without collision: the same constraints allow passing, so the {r['runs'] - r['passed']}"
-                         " runs with the default cold start that did not pass ended in a local optimum of the"
-                         " sequential-convex iterations, not at an infeasible problem."
-                         if a["passed"] and a["collisions"] == 0 else "."))
+    mode = summary["tightening"]
+    margin = summary.get("ellipse_margin")
+    where = f"tightening `{mode}`" + (f", robust ellipse margin {margin:g}" if margin is not None else "")
+    parts = [f"{_start_name(summary).capitalize()} ({where}) RMPC passes in {r['passed']} of {r['runs']} runs;"
+             f" its trajectories pass the moving obstacle: {_ways(r)}."]
+    single = {cold: extra.get("single-start", {}).get(single_start_label(mode, cold), {}).get("methods")
+              for cold in ColdStart}
+    hold, above = single[ColdStart.HOLD], single[ColdStart.ABOVE]
+    if hold is not None:
+        h = hold["single_rmpc"]
+        parts.append(f"With a single start of the sequential-convex iterations (as the paper's fmincon) from the"
+                     f" default cold start it passes in {h['passed']} of {h['runs']} ({_ways(h)})"
+                     + (f", from a path above the obstacle in {above['single_rmpc']['passed']} of"
+                        f" {above['single_rmpc']['runs']}" if above is not None else "") + ".")
+        best = max([r["passed"] / max(r["runs"], 1)] + ([above["single_rmpc"]["passed"]
+                                                          / max(above["single_rmpc"]["runs"], 1)]
+                                                         if above is not None else []))
+        if h["passed"] < h["runs"] and best > 0:
+            parts.append("The constraints allow passing, so a run that does not pass from the default start ends in"
+                         " a local optimum of the iterations, not at an infeasible problem.")
+    sweep_pass = sorted({d["margin"] for d in extra.get("sweep", []) if d["method"] == "single_rmpc"
+                         and d["pass_rate"] >= extra.get("pass_share", 1.0)})
+    if sweep_pass:
+        parts.append(f"In the sweep RMPC passes in at least {100 * extra.get('pass_share', 1.0):g} % of the runs at"
+                     f" margins {', '.join(f'{x:.3g}' for x in sweep_pass)}.")
     return ("Single-model RMPC never passes the moving obstacle", "0 of 100",
-            f"{r['passed']} of {r['runs']} passed", _yes(ok), " ".join(parts))
+            f"{r['passed']} of {r['runs']} passed ({_start_name(summary)})", _yes(ok), " ".join(parts))
 
 
 def _where_it_ended(m: dict, scen) -> str:
@@ -358,7 +375,7 @@ def _literal_row(summary: dict, scen, extra: dict) -> list[tuple]:
         f" {lg['reached_target']} reach the target within {horizon_s:g} s (mean final position ({fpl[0]:.1f},"
         f" {fpl[1]:.2f}); the obstacle is at x = {ell.centers([limit])[0, 0]:g} at {horizon_s:g} s);"
         f" {lg['infeasible_steps']} infeasible QPs."])
-    ab = extra.get("cold-start-above", {}).get("paper-literal", {}).get("methods")
+    ab = extra.get("single-start", {}).get(single_start_label("paper-literal", ColdStart.ABOVE), {}).get("methods")
     if ab is not None:
         passes = ", ".join(f"{m} passes {ab[m]['passed']} of {ab[m]['runs']}" for m in METHODS)
         why += (f" Started from a path above the obstacle, {passes}"
@@ -397,10 +414,17 @@ def _header(summary: dict, scen, extra: dict, config: StudyConfig) -> list[str]:
              f" simulation time of this invocation {extra.get('wall_time_s', 0):.0f} s (runs saved by earlier"
              " invocations are reused).", ""]
     if margin is not None:
+        lit = extra.get("paper-literal", {}).get("methods")
+        why = ""
+        if lit is not None:
+            counts = ", ".join(f"{m} passes {lit[m]['passed']} of {lit[m]['runs']}" for m in METHODS)
+            why = f": with every published value as printed {counts} (the `paper-literal` row)"
         lines += [f"**Deviation from the paper.** The published robust ellipse {published} is replaced by"
-                  f" {true_axis + margin:g}: read literally, the published values leave no way past the obstacle"
-                  " (see the sweep below and the `paper-literal` row). All other published tightened values are"
+                  f" {true_axis + margin:g}{why}; see the sweep below. All other published tightened values are"
                   " used as printed; the tube set Z of the initial constraint is computed from D.", ""]
+    lines += [f"Controllers: {_start_name(summary)} (each obstacle's side chosen from several starts, the library's"
+              " default)" if summary.get("side_choice", True) else
+              "Controllers: a single start of the sequential-convex iterations (no side choice).", ""]
     return lines
 
 
@@ -418,8 +442,8 @@ def _summary_section(summary: dict) -> list[str]:
 
 def _other_modes_section(summary: dict, extra: dict) -> list[str]:
     others = dict(summary.get("other_tightening_modes", {}))
-    for mode, S in extra.get("cold-start-above", {}).items():
-        others[f"{mode}, cold start above"] = S
+    for label, S in extra.get("single-start", {}).items():
+        others[label] = S
     if not others:
         return []
     rows = []
@@ -427,10 +451,10 @@ def _other_modes_section(summary: dict, extra: dict) -> list[str]:
         for m in METHODS:
             x = S["methods"][m]
             rows.append([mode, m, x["runs"], x["passed"], x["collisions"], x["input_violation_steps"],
-                         x["fallback_steps"], x["stopped_before_box"], f"{x['mean_stage_cost']:.2f}"])
-    return ["## Other tightening modes and the cold start above the obstacle", "",
+                         x["fallback_steps"], x["stopped_before_box"], _ways(x), f"{x['mean_stage_cost']:.2f}"])
+    return ["## Other tightening modes, and a single start of the iterations", "",
             _table(["tightening", "method", "runs", "passed", "collisions", "inputs outside U", "fallback steps",
-                    "stopped before box", "mean stage cost"], rows), ""]
+                    "stopped before box", "way past the obstacle", "mean stage cost"], rows), ""]
 
 
 def _sweep_cell(d: dict) -> str:
@@ -447,14 +471,28 @@ def _sweep_section(summary: dict, extra: dict) -> list[str]:
     for mg in sorted({d["margin"] for d in table}):
         cells = {d["method"]: d for d in table if d["margin"] == mg}
         rows.append([f"{mg:.3g}"] + [_sweep_cell(cells[m]) for m in METHODS] + ["yes" if mg in extra["band"] else ""])
-    where = ("" if margin is None else " (inside the band)" if margin in extra["band"]
-             else " (**not inside the measured band**)")
+    share = 100 * extra["pass_share"]
+    closest = extra.get("closest_passing_margin")
+    lit = extra.get("literal_margin")
+    all_pass = [mg for mg in sorted({d["margin"] for d in table})
+                if all(d["pass_rate"] >= extra["pass_share"] for d in table if d["margin"] == mg)]
+    notes = [f"Band (the paper's contrast: both R+SMPC methods pass in at least {share:g} % of the runs, RMPC in"
+             f" none): {', '.join(f'{b:g}' for b in extra['band']) or 'empty'}."]
+    if all_pass:
+        notes.append(f"All three methods pass in at least {share:g} % of the runs at margins"
+                     f" {', '.join(f'{b:g}' for b in all_pass)}.")
+    if closest is not None and lit is not None:
+        notes.append(f"The margin nearest the published {lit:.3g} at which both R+SMPC methods pass: {closest:g}.")
+    if margin is not None:
+        notes.append(f"This study's margin: {margin:g}"
+                     + (" (inside the band)." if margin in extra["band"] else
+                        " (the margin nearest the published one at which both R+SMPC methods pass)."
+                        if closest is not None and abs(margin - closest) < 1e-9 else
+                        " (**neither in the band nor the margin nearest the published one that passes**)."))
     return ["## Where the paper's numbers lead: sweep of the robust ellipse margin", "",
             "Pass counts per margin (other values as published; `fb`: runs with fallback steps, `coll`: runs with"
-            " a collision, `u∉U`: steps whose input left the actuator limits). The band"
-            f" is where both R+SMPC methods pass in at least {100 * extra['pass_share']:g} % of the runs and RMPC"
-            " in none.", "", _table(["margin", *METHODS, "in band"], rows), "",
-            f"Band: {', '.join(f'{b:g}' for b in extra['band']) or 'empty'}; default margin {margin}{where}", "",
+            " a collision, `u∉U`: steps whose input left the actuator limits).", "",
+            _table(["margin", *METHODS, "in band"], rows), "", " ".join(notes), "",
             "![margin sweep](figures/margin_sweep.png)", ""]
 
 

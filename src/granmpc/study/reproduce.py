@@ -7,9 +7,10 @@ Parts, each a campaign of :mod:`granmpc.study.campaign` in its own folder ``DIR/
   method, paper values otherwise), to find the band of margins in which both R+SMPC methods pass
   and single-model RMPC does not; its largest margin is the published one;
 * ``paper-literal`` and ``computed``: the other two tightening modes with ``side_runs`` runs each;
-* ``cold-start-above``: the main tightening and the literal one with the sequential-convex
-  solver's first step started from a path above the obstacle (``side_runs`` runs each), which
-  separates local optima of the solver from what the constraints allow.
+* ``single-start``: the main tightening and the literal one with a single start of the
+  sequential-convex iterations (no side choice, as the paper's fmincon), from the default cold
+  start ("hold the current position") and from a path above the obstacle (``side_runs`` runs
+  each): what the paper's method reaches from one start, beside what the constraints allow.
 
 Everything in ``summary.json`` and ``report.md`` is computed from the Parquet files of the runs
 (:func:`summarize`), never from constants, so an interrupted or resumed study reports the same.
@@ -26,11 +27,11 @@ import numpy as np
 from ..controller import FAILED_STATUSES
 from ..errors import ValidationError
 from .campaign import RunSpec, campaign_specs, code_version, load_runs, run_campaign
-from .config import METHODS, ColdStart, StudyConfig, TighteningMode
-from .outcomes import WAITING_STEPS, outcomes
+from .config import METHODS, ColdStart, StudyConfig, TighteningMode, single_start_label
+from .outcomes import WAITING_STEPS, outcomes, side_words
 from .paper import computed_margin, literal_margin
 
-__all__ = ["summarize", "similarity", "sweep_table", "band", "reproduce", "study_specs"]
+__all__ = ["summarize", "similarity", "sweep_table", "band", "closest_passing_margin", "reproduce", "study_specs"]
 
 _FAILED = [str(s) for s in FAILED_STATUSES]
 
@@ -85,6 +86,7 @@ def _method_summary(runs, outs) -> dict:
         "p95_solve_time_s": float(np.percentile(times, 95)) if times.size else float("nan"),
         "mean_qp_iterations": float(qp_its.mean()) if qp_its.size else float("nan"),
         "steps": int(times.size),
+        "ways_past_obstacle": _counts([side_words(o["obstacle_side"]) for o in outs]) if outs else {},
     }
 
 
@@ -156,10 +158,25 @@ def band(table: list[dict], share: float) -> list[float]:
             if r.get("granularity", 0) >= share and r.get("single_rsmpc", 0) >= share and r.get("single_rmpc", 1) == 0]
 
 
+def closest_passing_margin(table: list[dict], share: float, published: float) -> float | None:
+    """The margin nearest the published one at which both R+SMPC methods pass in ``share`` of the runs.
+
+    The study's ``paper`` mode replaces the published robust ellipse margin by this one: it deviates
+    from the paper as little as the scenario allows while keeping the paper's headline result (both
+    R+SMPC methods pass).  ``None`` when no margin of the sweep lets both pass.
+    """
+    by = {}
+    for d in table:
+        by.setdefault(d["margin"], {})[d["method"]] = d["pass_rate"]
+    ok = [m for m, r in by.items() if r.get("granularity", 0) >= share and r.get("single_rsmpc", 0) >= share]
+    return min(ok, key=lambda m: abs(m - published)) if ok else None
+
+
 # ---------------------------------------------------------------------------------------------- study
-def _cold_start_modes(config: StudyConfig) -> tuple[TighteningMode, ...]:
-    """Tightening modes of the cold-start part: the main one and the literal one."""
+def _single_start_modes(config: StudyConfig) -> tuple[TighteningMode, ...]:
+    """Tightening modes of the single-start part: the main one and the literal one."""
     return tuple(dict.fromkeys((config.tightening, TighteningMode.PAPER_LITERAL)))
+
 
 
 def study_specs(scenario, config: StudyConfig, *, code: str | None = None) -> dict[str, list[RunSpec]]:
@@ -182,9 +199,10 @@ def study_specs(scenario, config: StudyConfig, *, code: str | None = None) -> di
             if mode is not config.tightening:
                 parts[str(mode)] = campaign_specs(METHODS, config.side_runs, config, tightening=mode, group=str(mode),
                                                   **ident)
-        parts["cold-start-above"] = [s for mode in _cold_start_modes(config) for s in campaign_specs(
-            METHODS, config.side_runs, config, tightening=mode, group="cold-start-above", cold_start=ColdStart.ABOVE,
-            **ident)]
+        parts["single-start"] = [s for mode in _single_start_modes(config) for cold in ColdStart
+                                 for s in campaign_specs(METHODS, config.side_runs, config, tightening=mode,
+                                                         group="single-start", cold_start=cold, side_choice=False,
+                                                         **ident)]
     return parts
 
 
@@ -216,28 +234,32 @@ def _run_parts(out: Path, parts: dict, config: StudyConfig, progress: bool, log)
     return time.perf_counter() - t0
 
 
-def _summaries(runs_by: dict, outs_by: dict, config: StudyConfig) -> tuple[dict, dict]:
+def _summaries(runs_by: dict, outs_by: dict, config: StudyConfig, literal: float) -> tuple[dict, dict]:
     """``summary.json`` and the extra tables of the report, from the runs and their outcomes."""
     summary = summarize(runs_by["main"], outs_by["main"], config.tightening)
+    extra: dict = {"summary": summary, "literal_margin": literal}
     summary["ellipse_margin"] = config.ellipse_margin if config.tightening is TighteningMode.PAPER else None
     summary["solver"] = str(config.solver)
+    summary["side_choice"] = config.side_choice
     summary["similarity"] = similarity(runs_by["main"], outs_by["main"])
-    extra: dict = {"summary": summary}
     if "sweep" in runs_by:
         table = sweep_table(runs_by["sweep"], outs_by["sweep"])
         extra["sweep"] = table
         extra["band"] = band(table, config.pass_share)
         extra["pass_share"] = config.pass_share
         summary["band"] = extra["band"]
+        summary["closest_passing_margin"] = extra["closest_passing_margin"] = closest_passing_margin(
+            table, config.pass_share, extra["literal_margin"])
     for mode in TighteningMode:
         if str(mode) in runs_by:
             extra[str(mode)] = summarize(runs_by[str(mode)], outs_by[str(mode)], mode)
-    if "cold-start-above" in runs_by:
-        pairs = list(zip(runs_by["cold-start-above"], outs_by["cold-start-above"]))
-        extra["cold-start-above"] = {str(mode): summarize(*_unzip([p for p in pairs
-                                                                   if p[0].labels["tightening"] == mode]), mode)
-                                     for mode in _cold_start_modes(config)}
-        summary["cold_start_above"] = extra["cold-start-above"]
+    if "single-start" in runs_by:
+        pairs = list(zip(runs_by["single-start"], outs_by["single-start"]))
+        extra["single-start"] = {
+            single_start_label(mode, cold): summarize(*_unzip([p for p in pairs if p[0].labels["tightening"] == mode
+                                                               and p[0].labels["cold_start"] == cold]), mode)
+            for mode in _single_start_modes(config) for cold in ColdStart}
+        summary["single_start"] = extra["single-start"]
     summary["other_tightening_modes"] = {str(m): extra[str(m)] for m in TighteningMode if str(m) in extra}
     return summary, extra
 
@@ -267,7 +289,7 @@ def reproduce(out_dir: str | Path, config: StudyConfig | None = None, *, progres
     wall = _run_parts(out, parts, config, progress, log)
     runs_by = {part: load_runs(out / part, specs) for part, specs in parts.items()}
     outs_by = {part: outcomes(runs, scen) for part, runs in runs_by.items()}
-    summary, extra = _summaries(runs_by, outs_by, config)
+    summary, extra = _summaries(runs_by, outs_by, config, literal_margin(scen))
     extra["wall_time_s"] = wall
     extra["max_steps"] = config.max_steps if config.max_steps is not None else scen.max_steps
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
