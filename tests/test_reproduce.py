@@ -143,8 +143,9 @@ def test_paper_tightening_uses_published_values(robot):
 
 
 @pytest.mark.slow
-def test_published_ellipse_blocks_and_default_margin_separates_the_methods(robot):
-    """The literal values block, on one seed: literal 2.10 -> no R+SMPC pass; default margin -> both pass, RMPC not."""
+def test_published_ellipse_blocks_and_the_default_margin_passes(robot):
+    """The literal values block the R+SMPC methods, with the side choice too; at the default margin every method
+    passes, RMPC included: the paper's "RMPC never passes" does not hold for the global side choice."""
     res = {}
     for mode in ("paper-literal", "paper"):
         for m in METHODS:
@@ -152,8 +153,8 @@ def test_published_ellipse_blocks_and_default_margin_separates_the_methods(robot
             res[mode, m] = outcome(run, robot)
     assert not res["paper-literal", "granularity"]["passed"]
     assert not res["paper-literal", "single_rsmpc"]["passed"]
-    assert res["paper", "granularity"]["passed"] and res["paper", "single_rsmpc"]["passed"]
-    assert not res["paper", "single_rmpc"]["passed"]
+    assert all(res["paper", m]["passed"] for m in METHODS)
+    assert res["paper", "single_rmpc"]["obstacle_side"].split()[:2] == ["-px", "+py"]  # behind, then above it
     assert not any(o["collision"] for o in res.values())
 
 
@@ -168,8 +169,9 @@ def test_run_keys_spell_out_every_setting_and_identity(robot):
     assert spec.scenario_hash == robot.content_hash and re.fullmatch(r"[0-9a-f]{12}", spec.key.rsplit("__")[-1])
     fields = {f: getattr(spec, f) for f in RunSpec.__dataclass_fields__}
     # any other value of any field, the code version and the scenario hash included, gives another file
-    for name, other in (("code", "0.1.0+abd"), ("scenario_hash", "0" * 64), ("solver", "piqp"),
-                        ("ellipse_margin", 0.35), ("max_steps", 7), ("cold_start", "above"), ("seed", 1)):
+    for name, other in (("code", "0.1.0+abd"), ("scenario_hash", "0" * 64), ("solver", "osqp"),
+                        ("ellipse_margin", 0.35), ("max_steps", 7), ("cold_start", "above"), ("seed", 1),
+                        ("side_choice", False)):
         assert RunSpec(**{**fields, name: other}).key != spec.key
     assert RunSpec(**fields).key == spec.key
     assert re.fullmatch(r"\d+\.\d+\.\d+\+[0-9a-f]{12}", code_version())
@@ -311,14 +313,13 @@ def test_reproduce_cli_errors_are_one_line(tmp_path, capsys):
 
 
 @pytest.mark.slow
-def test_cold_start_above_separates_local_optima_from_infeasibility(robot):
-    """RMPC's failure at the default margin is the solver's local optimum; the literal 2.10 blocks for real."""
-    rmpc = simulate_run(robot, study_controller(robot, "single_rmpc", "paper", cold_start="above"),
-                        method="single_rmpc", seed=0)
-    assert outcome(rmpc, robot)["passed"]
-    lit = simulate_run(robot, study_controller(robot, "granularity", "paper-literal", cold_start="above"),
-                       method="granularity", seed=0)
-    assert not outcome(lit, robot)["passed"] and lit.infeasible_steps > 0
+def test_the_literal_block_is_not_a_local_optimum(robot):
+    """With every published value as printed, neither the side choice nor a single start from a path above the
+    obstacle gets granularity R+SMPC past it: the block is the constraints', not the solver's."""
+    for options in ({"side_choice": True}, {"side_choice": False, "cold_start": "above"}):
+        lit = simulate_run(robot, study_controller(robot, "granularity", "paper-literal", **options),
+                           method="granularity", seed=0)
+        assert not outcome(lit, robot)["passed"] and lit.infeasible_steps > 0, options
     with pytest.raises(ValueError, match="cold_start must be one of"):
         study_controller(robot, "granularity", cold_start="below")
 
