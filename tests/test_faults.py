@@ -9,6 +9,9 @@ from granmpc.solvers import PIQPBackend, QPStatus
 from granmpc.solvers.base import QPBackend
 from granmpc.study.paper import study_controller
 
+#: the recorded pass of these tests (robust ellipse margin 0.3: the robot overtakes the obstacle close to it)
+MARGIN = 0.3
+
 
 class Faulty(QPBackend):
     """PIQP with injected faults: ``mode`` 'raise', 'nan', 'violate' or 'flaky' (every fifth solve raises)."""
@@ -40,7 +43,7 @@ class Faulty(QPBackend):
 
 def _recorded_pass(robot, steps=14):
     """The state of a healthy granularity closed loop in the middle of the pass (robot and obstacle moving)."""
-    ctrl = study_controller(robot, "granularity", "paper", solver="piqp")
+    ctrl = study_controller(robot, "granularity", "paper", MARGIN, solver="piqp")
     det, x = robot.models["detailed"], robot.initial_state.copy()
     rng = np.random.default_rng(3)
     for k in range(steps):
@@ -68,9 +71,9 @@ def _loop(robot, ctrl, x, k0, steps, seed=4):
 def test_back_end_faults_are_failed_qps(robot, mode, status, text):
     """A back-end that raises, returns NaN or a solution off its rows: the loop goes on, on the fallback path."""
     x, k0 = _recorded_pass(robot)
-    healthy = study_controller(robot, "granularity", "paper", solver="piqp")
+    healthy = study_controller(robot, "granularity", "paper", MARGIN, solver="piqp")
     healthy.step(x, k0)  # a plan exists: the faults hit a controller mid-pass
-    ctrl = study_controller(robot, "granularity", "paper", solver=Faulty(mode))
+    ctrl = study_controller(robot, "granularity", "paper", MARGIN, solver=Faulty(mode))
     infos, states = _loop(robot, ctrl, x, k0, 6)
     for info in infos:
         assert info.status in FAILED_STATUSES and not info.feasible
@@ -81,7 +84,7 @@ def test_back_end_faults_are_failed_qps(robot, mode, status, text):
 def test_flaky_back_end_keeps_the_loop_safe(robot):
     """Every fifth solve raises: steps that lose their QP fall back; every input in U, no collision."""
     x, k0 = _recorded_pass(robot)
-    ctrl = study_controller(robot, "granularity", "paper", solver=Faulty("flaky"))
+    ctrl = study_controller(robot, "granularity", "paper", MARGIN, solver=Faulty("flaky"))
     infos, states = _loop(robot, ctrl, x, k0, 40)
     assert any(i.feasible for i in infos)
     ell = next(o for o in robot.obstacles if isinstance(o, EllipseObstacle))
@@ -128,7 +131,7 @@ def test_last_resort_evades_the_moving_obstacle(robot, mode, steps):
     box = next(o for o in robot.obstacles if o is not ell)
     gaps = {}
     for last_resort in (True, False):
-        ctrl = study_controller(robot, "granularity", "paper", solver=Faulty(mode))
+        ctrl = study_controller(robot, "granularity", "paper", MARGIN, solver=Faulty(mode))
         if not last_resort:
             ctrl.last_resort.solver = "none"  # the last resort fails: the blind brake remains
         infos, states = _loop(robot, ctrl, x, k0, 30)

@@ -109,7 +109,7 @@ def test_stochastic_ellipse_keeps_the_radius_of_eq_7(robot):
     q = NormalDist().inv_cdf(robot.risk)
     Phi, W = coarse.A - coarse.B @ coarse.gain, coarse.G @ coarse.noise_cov @ coarse.G.T
     S, covs = np.zeros((2, 2)), []
-    for i in range(ctrl.horizon.length + 1):  # Sigma_k from 0 (paper: Sigma_Ns pre-computed over Ns steps)
+    for _ in range(ctrl.horizon.length + 1):  # Sigma_k from 0 (paper: Sigma_Ns pre-computed over Ns steps)
         covs.append(S)
         S = Phi @ S @ Phi.T + W
     active = 0

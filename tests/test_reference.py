@@ -31,6 +31,10 @@ CONSTRAINT_TOL = 1e-6  #: the controller's plan on the reference's exact constra
 #: behind the moving obstacle (the halfspace normal is horizontal there), a stationary point of the
 #: exact NLP that IPOPT leaves (objective 0.2-1.2 % lower, plans up to 1.7 m apart)
 RECORDED = (3, 6, 10, 14, 18, 24)
+#: robust ellipse margin of the `paper` mode in these tests (the tolerances above were set on its closed loops;
+#: at larger margins the plan can sit on the box's left face next to its corner, a stationary point of the
+#: sequential-convex iterations that IPOPT leaves, see docs/guarantees.md)
+MARGIN = 0.3
 
 
 def _closed_loop(robot, ctrl, last: int, *others):
@@ -48,7 +52,7 @@ def _closed_loop(robot, ctrl, last: int, *others):
 
 
 def _reference(robot, horizon, mode: str) -> ReferenceNLP:
-    tt = study_tightening(robot, mode)
+    tt = study_tightening(robot, mode, MARGIN if mode == "paper" else None)
     robust = None if tt is None else {j: tt for j, s in enumerate(horizon.segments) if s.kind == "robust"}
     return ReferenceNLP(horizon, robot.obstacles, tightening=robust)
 
@@ -91,7 +95,7 @@ def _check_agreement(nlp, info, x, k):
 # ---------------------------------------------------------------------------- 1. where the QP follows the paper
 @pytest.mark.parametrize("mode", ["paper", "computed"])
 def test_rmpc_matches_reference(robot, mode):
-    ctrl = study_controller(robot, "single_rmpc", mode, solver="piqp")
+    ctrl = study_controller(robot, "single_rmpc", mode, MARGIN, solver="piqp")
     nlp = _reference(robot, ctrl.horizon, mode)
     for k, x, info, _ in _closed_loop(robot, ctrl, max(RECORDED)):
         if k not in RECORDED:
@@ -151,7 +155,7 @@ def test_reference_matches_qp_on_convex_chains(disturbance, kind):
 
 # ---------------------------------------------------------------------------- 2. where today's QP deviates
 def test_rsmpc_switching_input_cost_counted_once(robot):
-    ctrl = study_controller(robot, "single_rsmpc", "paper", solver="piqp")
+    ctrl = study_controller(robot, "single_rsmpc", "paper", MARGIN, solver="piqp")
     nlp = _reference(robot, ctrl.horizon, "paper")
     k, x, info, _ = _closed_loop(robot, ctrl, 6)[-1]
     assert info.cost == pytest.approx(nlp.objective(info.plan), rel=1e-9)
@@ -171,7 +175,7 @@ def test_switching_input_wants_more_than_robust_bound(robot):
 
 
 def test_rsmpc_switching_input_not_robustly_bounded(robot):
-    ctrl = study_controller(robot, "single_rsmpc", "paper", solver="piqp")
+    ctrl = study_controller(robot, "single_rsmpc", "paper", MARGIN, solver="piqp")
     nlp = _reference(robot, ctrl.horizon, "paper")
     _, info = ctrl.step(REVERSING, 0)
     _check_agreement(nlp, info, REVERSING, 0)
@@ -179,7 +183,7 @@ def test_rsmpc_switching_input_not_robustly_bounded(robot):
 
 def test_stochastic_ellipse_active_at_recorded_state(robot):
     """Precondition of the next test (reference only): the stochastic ellipse constraint binds at k = 6."""
-    ctrl = study_controller(robot, "granularity", "paper", solver="piqp")
+    ctrl = study_controller(robot, "granularity", "paper", MARGIN, solver="piqp")
     nlp = _reference(robot, ctrl.horizon, "paper")
     k, x, info, _ = _closed_loop(robot, ctrl, 6)[-1]
     ref = nlp.solve(x, k, info.plan)
@@ -188,7 +192,7 @@ def test_stochastic_ellipse_active_at_recorded_state(robot):
 
 
 def test_granularity_stochastic_ellipse_follows_paper(robot):
-    ctrl = study_controller(robot, "granularity", "paper", solver="piqp")
+    ctrl = study_controller(robot, "granularity", "paper", MARGIN, solver="piqp")
     nlp = _reference(robot, ctrl.horizon, "paper")
     k, x, info, _ = _closed_loop(robot, ctrl, 6)[-1]
     _check_agreement(nlp, info, x, k)
@@ -211,7 +215,7 @@ def test_planted_wrong_input_matrix_is_caught(robot):
     Checked at k = 3, while the plan still accelerates at the robust input bound (a_x = 1.73): the
     error is 0.1 * B[1, 0] * a_x = 0.0346 m/s per step (it vanishes while cruising, k = 6..18, a_x = 0).
     """
-    tt = study_tightening(robot, "paper")
+    tt = study_tightening(robot, "paper", MARGIN)
     h = robot.horizon("single_rmpc")
     det = h.segments[0].model
     B = det.B.copy()

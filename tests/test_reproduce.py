@@ -164,7 +164,7 @@ def _campaign(tmp, specs):
 
 def test_run_keys_spell_out_every_setting_and_identity(robot):
     spec = campaign_specs(("granularity",), 1, StudyConfig(max_steps=6), code="0.1.0+abc")[0]
-    assert spec.key.startswith("main__granularity__paper__m0.3000__uniform__cs-hold__osqp__steps-6__seed0__"
+    assert spec.key.startswith("main__granularity__paper__m0.7000__uniform__cs-hold__sides__piqp__steps-6__seed0__"
                                "robot_paper__run0000__")
     assert spec.scenario_hash == robot.content_hash and re.fullmatch(r"[0-9a-f]{12}", spec.key.rsplit("__")[-1])
     fields = {f: getattr(spec, f) for f in RunSpec.__dataclass_fields__}
@@ -254,7 +254,7 @@ def test_summary_is_recomputed_from_the_parquet_files(small_study):
     assert cells[1] == "73 %" and cells[2].startswith(f"{100 * summary['solve_time_ratio']:.0f} % (means")
     assert f"{1e3 * summary['methods']['granularity']['mean_solve_time_s']:.2f} ms" in cells[2]
     assert cells[3] == ("yes" if summary["solve_time_ratio"] <= 0.73 else "**no**")
-    assert f"(granmpc, {summary['solver']})" in report and summary["solver"] == "osqp"
+    assert f"(granmpc, {summary['solver']})" in report and summary["solver"] == "piqp"
 
 
 def _png_size(path):
@@ -338,7 +338,8 @@ def test_tube_holds_under_the_worst_case_adversary(robot, method):
 
 def test_study_config_defaults_and_errors_name_the_option():
     c = StudyConfig()
-    assert c.solver == "osqp" and c.ellipse_margin == DEFAULT_ELLIPSE_MARGIN == 0.3 and c.runs == 100
+    assert c.solver == "piqp" and c.ellipse_margin == DEFAULT_ELLIPSE_MARGIN == 0.7 and c.runs == 100
+    assert c.side_choice is True
     assert c.tightening is TighteningMode.PAPER and c.disturbance is DisturbanceMode.UNIFORM
     assert StudyConfig(disturbance="worst-case").disturbance is DisturbanceMode.WORST_CASE
     for kw, needle in (({"runs": 0}, r"runs \(--runs\) must be at least 1"),
@@ -374,3 +375,21 @@ def test_step_figure_draws_the_enforced_robust_regions(robot):
     (e, b), (ylo, yhi) = robust_geometry(robot, "paper", 0.3, "granularity", 0)
     assert e[:, 0].max() == pytest.approx(ell.center[0] + 1.3) and b[:, 0].min() == pytest.approx(10.2)
     assert (ylo, yhi) == pytest.approx((-0.22, 2.22))
+
+
+def test_band_and_the_margin_nearest_the_published_one():
+    """The band needs RMPC to fail; the default margin is the one nearest the published value at which both R+SMPC
+    methods pass in the share of runs without a fallback step in any."""
+    from granmpc.study.reproduce import band, closest_passing_margin
+
+    def row(margin, method, passed, fallback=0):
+        return {"margin": margin, "method": method, "runs": 10, "passed": passed, "pass_rate": passed / 10,
+                "runs_with_fallback": fallback}
+
+    table = [row(m, meth, p, fb) for m, cells in {0.3: (10, 10, 10, 0), 0.6: (10, 10, 0, 0), 0.8: (10, 9, 10, 2),
+                                                  1.1: (0, 2, 0, 10)}.items()
+             for meth, p, fb in zip(("granularity", "single_rsmpc", "single_rmpc"), cells[:3], (cells[3],) * 3)]
+    assert band(table, 0.9) == [0.6]
+    assert closest_passing_margin(table, 0.9, 1.1) == 0.6  # 0.8 passes 9 of 10 but with fallback steps
+    assert closest_passing_margin(table, 0.9, 0.2) == 0.3
+    assert closest_passing_margin([r for r in table if r["margin"] > 1], 0.9, 1.1) is None

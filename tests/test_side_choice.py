@@ -75,17 +75,26 @@ def test_hysteresis_keeps_the_incumbent():
 
 
 @pytest.mark.slow
-def test_side_choice_plans_are_globally_good(robot):
+@pytest.mark.parametrize("margin, share", [(0.3, 0.98), (0.7, 0.90)])
+def test_side_choice_plans_are_globally_good(robot, margin, share):
     """At >= 50 recorded closed-loop states of the three methods, the chosen plan costs at most the best of IPOPT
-    runs of the independent reference NLP from five guesses (above, below, behind, two random) times 1 + 1e-3,
-    in at least 98 % of them (measured: 100 %; the single start: 56 %)."""
+    runs of the independent reference NLP from five guesses (above, below, behind, two random) times 1 + 1e-3.
+
+    Robust ellipse margin 0.3: in every state (66 of 66; the single start: 56 % with OSQP).  At the study's margin
+    0.7: 61 of 67 (91 %); the six misses are single-model RMPC at steps 12-22 of one run, in the same class as
+    IPOPT's plan (behind, over the obstacle, under the box), 1-6 % costlier: the plan's point at step 13 sits on the
+    box's left face just above its corner, where the supporting halfspace x <= x_left holds it (a stationary point
+    of the sequential-convex iterations that the exact constraint does not have).  Measured, not hidden."""
     pytest.importorskip("casadi")
     from granmpc.study.side_check import check_states, recorded_states
 
     rows = []
     for method in ("granularity", "single_rsmpc", "single_rmpc"):
-        rows += check_states(robot, method, recorded_states(robot, method, 0, True, 2, solver="piqp"), True)
+        states = recorded_states(robot, method, 0, True, 2, solver="piqp", ellipse_margin=margin)
+        rows += check_states(robot, method, states, True, margin=margin)
     good = [r for r in rows if np.isfinite(r.best)]
     within = [r for r in good if r.cost <= r.best * (1 + 1e-3)]
     assert len(good) >= 50 and len(good) >= 0.95 * len(rows)
-    assert len(within) >= 0.98 * len(good), [(r.method, r.k, r.cost, r.best) for r in good if r not in within]
+    assert len(within) >= share * len(good), [(r.method, r.k, r.cost, r.best) for r in good if r not in within]
+    if margin == 0.7:  # the misses are the ones the docstring names
+        assert {(r.method, r.k) for r in good if r not in within} <= {("single_rmpc", k) for k in range(10, 24)}

@@ -90,6 +90,7 @@ def _bench_parser(sub) -> None:
     b.add_argument("--sqp-iterations", type=int, default=SQP_MAX_ITERATIONS,
                    help=f"sequential-convex iterations per step (default {SQP_MAX_ITERATIONS} = converged;"
                    " 1 = real-time iteration)")
+    b.add_argument("--single-start", action="store_true", help="controllers without the side choice")
     b.add_argument("--out", default=None, help="also write the JSON object to this file")
     b.add_argument("--quiet", action="store_true", help="no progress bar")
 
@@ -205,7 +206,7 @@ def _cmd_bench(args) -> int:
     solvers = tuple(str(choice(SolverName, s, "--solvers")) for s in solvers)
     out = bench(horizons, args.steps, args.episodes, solvers=solvers, reference=not args.no_reference,
                 reference_steps=args.reference_steps, sqp_max_iterations=args.sqp_iterations,
-                progress=not (args.quiet or args.json))
+                side_choice=not args.single_start, progress=not (args.quiet or args.json))
     text = json.dumps(out, indent=2)
     if args.out:
         from pathlib import Path

@@ -63,13 +63,13 @@ def _sizes(problem) -> dict:
             "nnz": int(problem.nnz)}
 
 
-def _controllers(scen, N: int, names, mode: str, tt, sqp_max_iterations: int):
+def _controllers(scen, N: int, names, mode: str, tt, sqp_max_iterations: int, side_choice: bool = True):
     """The controllers of every (method, solver) case at horizon ``N`` and their set-up peak memory."""
     ctrls, peak = {}, {}
     for c in names:
         tracemalloc.start()
         ctrls[c] = study_controller(scen, c[0], mode, tightening=tt, solver=c[1], steps=_steps(c[0], N),
-                                    sqp_max_iterations=sqp_max_iterations)
+                                    sqp_max_iterations=sqp_max_iterations, side_choice=side_choice)
         peak[c] = tracemalloc.get_traced_memory()[1]
         tracemalloc.stop()
     return ctrls, peak
@@ -141,10 +141,22 @@ def _summary(out: dict, horizons: list[int], reference: bool) -> None:
             out["exponent"]["reference"] = float(np.polyfit(lx, np.log([r["median_step_s"] for r in refs]), 1)[0])
 
 
+def _horizon(scen, N: int, names, tightening, tt, loop: tuple, bar, reference_steps: int | None):
+    """The cases of one horizon ``N`` and, unless ``reference_steps == -1``, its reference row."""
+    steps, episodes, sqp_max_iterations, side_choice = loop
+    ctrls, peak = _controllers(scen, N, names, tightening, tt, sqp_max_iterations, side_choice)
+    data, visited = _episodes(scen, ctrls, steps, episodes, names[0], bar)
+    cases = [{"method": c[0], "N": N, "solver": c[1], **_stats(d["t"], d["sqp"], d["qp"], _sizes(ctrls[c].qp)),
+              "setup_peak_memory_mb": peak[c] / 2**20} for c, d in data.items()]
+    if reference_steps == -1:
+        return cases, []
+    return cases, [_reference_row(scen, N, tt, visited[: reference_steps or len(visited)])]
+
+
 def bench(horizons=(20, 40, 80, 160), steps: int = 40, episodes: int = 2, *, solvers=(DEFAULT_SOLVER,),
           tightening: str = TighteningMode.PAPER, reference: bool = True, reference_steps: int | None = None,
           scenario: str = DEFAULT_SCENARIO, sqp_max_iterations: int = SQP_MAX_ITERATIONS,
-          progress: bool = True) -> dict:
+          side_choice: bool = True, progress: bool = True) -> dict:
     """Run the benchmark; returns the JSON object of ``granmpc bench --json``.
 
     Parameters
@@ -166,6 +178,8 @@ def bench(horizons=(20, 40, 80, 160), steps: int = 40, episodes: int = 2, *, sol
         Sequential-convex iterations per step (10: converged, the library default; 1: real-time
         iteration — every QP solution is feasible for the true constraints, optimality is reached
         over the steps).
+    side_choice : bool
+        Controllers with the side choice (the library default) or a single start.
     """
     from tqdm.auto import tqdm
 
@@ -180,24 +194,20 @@ def bench(horizons=(20, 40, 80, 160), steps: int = 40, episodes: int = 2, *, sol
     tt = study_tightening(scen, tightening)
     do_ref = reference and have_casadi()
     names = [(str(m), s) for s in solvers for m in METHODS]
-    cases, refs = [], []
     bar = tqdm(total=len(horizons) * episodes * steps, desc="bench", unit="step", disable=not progress,
                dynamic_ncols=True)
+    cases, refs = [], []
     for N in horizons:
-        ctrls, peak = _controllers(scen, N, names, tightening, tt, sqp_max_iterations)
-        data, visited = _episodes(scen, ctrls, steps, episodes, ("granularity", solvers[0]), bar)
-        for c, d in data.items():
-            cases.append({"method": c[0], "N": N, "solver": c[1], **_stats(d["t"], d["sqp"], d["qp"],
-                                                                           _sizes(ctrls[c].qp)),
-                          "setup_peak_memory_mb": peak[c] / 2**20})
-        if do_ref:
-            refs.append(_reference_row(scen, N, tt, visited[: reference_steps or len(visited)]))
+        case, ref = _horizon(scen, N, names, tightening, tt, (steps, episodes, sqp_max_iterations, side_choice),
+                             bar, reference_steps if do_ref else -1)
+        cases += case
+        refs += ref
     bar.close()
     out = {"cases": cases, "reference": refs, "rpi_seconds": rpi_seconds,
-           "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
-           "solvers": list(solvers), "tightening": tightening, "steps": steps, "episodes": episodes,
-           "sqp_max_iterations": sqp_max_iterations,
-           "reference_settings": {"solver": "ipopt", "ipopt": dict(IPOPT_SETTINGS), "start": REFERENCE_START}}
+           "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0, "solvers": list(solvers),
+           "tightening": tightening, "steps": steps, "episodes": episodes, "sqp_max_iterations": sqp_max_iterations,
+           "side_choice": bool(side_choice), "reference_settings": {"solver": "ipopt", "ipopt": dict(IPOPT_SETTINGS),
+                                                                     "start": REFERENCE_START}}
     _summary(out, horizons, reference)
     return out
 

@@ -1,9 +1,9 @@
 """Every setting of a study in one typed object, and every default of the study written once.
 
 :class:`StudyConfig` is what ``granmpc reproduce`` runs; it is validated once, when built, with
-errors that name the option.  The study's defaults differ from the library's where the study
-was measured with other settings: its QP back-end is OSQP (the band of robust ellipse margins
-was measured with it) while the library's default is PIQP (:data:`granmpc.settings.DEFAULT_SOLVER`).
+errors that name the option.  The study runs on the library's defaults (QP back-end PIQP, the
+side choice on); the margin sweep measured with OSQP gives the same outcomes (README, "Solver
+effect").
 """
 
 from __future__ import annotations
@@ -13,7 +13,7 @@ from dataclasses import dataclass
 from enum import StrEnum
 
 from ..errors import ValidationError
-from ..settings import SolverName, choice
+from ..settings import DEFAULT_SOLVER, SolverName, choice
 from ..simulate import DisturbanceMode
 
 __all__ = ["StudyConfig", "TighteningMode", "ColdStart", "Method", "METHODS", "STUDY_SOLVER",
@@ -44,11 +44,12 @@ class Method(StrEnum):
 
 
 METHODS = tuple(Method)
-#: QP back-end of the study (its margin band was measured with it; the library default is PIQP)
-STUDY_SOLVER = SolverName.OSQP
-#: Robust ellipse margin (semi-axis - 1) of ``--tightening paper``; chosen inside the band measured
-#: by the margin sweep (README, "Where the paper's numbers lead").
-DEFAULT_ELLIPSE_MARGIN = 0.3
+#: QP back-end of the study: the library's default (with the side choice the outcomes do not depend on it)
+STUDY_SOLVER = DEFAULT_SOLVER
+#: Robust ellipse margin (semi-axis - 1) of ``--tightening paper``: the margin nearest the published 1.10 at
+#: which both R+SMPC methods pass in every run without a fallback step, measured by the margin sweep with
+#: both back-ends (README, "Where the paper's numbers lead"; ``closest_passing_margin`` in every report).
+DEFAULT_ELLIPSE_MARGIN = 0.7
 #: Robust ellipse margins of the sweep (the published one is appended, the computed one prepended)
 SWEEP_MARGINS = (0.15, 0.2, 0.25, 0.3, 0.35, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0)
 #: a method "passes" at a margin of the sweep when at least this share of its runs passes

@@ -152,7 +152,7 @@ def study_controller(scenario, method: str, mode: TighteningMode | str = Tighten
     cold_start = choice(ColdStart, cold_start, "cold_start")
     if cold_start is ColdStart.ABOVE:
         options.setdefault("initial_guess", above_guess())
-    # the study's band of margins was measured with OSQP (README); the library default is PIQP
+    # the library default (the study's outcomes do not depend on the back-end, README "Solver effect")
     options.setdefault("solver", STUDY_SOLVER)
     tt = tightening if tightening is not None else study_tightening(scenario, mode, ellipse_margin)
     if tt is None:

@@ -482,7 +482,8 @@ def _sweep_section(summary: dict, extra: dict) -> list[str]:
         notes.append(f"All three methods pass in at least {share:g} % of the runs at margins"
                      f" {', '.join(f'{b:g}' for b in all_pass)}.")
     if closest is not None and lit is not None:
-        notes.append(f"The margin nearest the published {lit:.3g} at which both R+SMPC methods pass: {closest:g}.")
+        notes.append(f"The margin nearest the published {lit:.3g} at which both R+SMPC methods pass in at least"
+                     f" {share:g} % of the runs without a fallback step in any: {closest:g}.")
     if margin is not None:
         notes.append(f"This study's margin: {margin:g}"
                      + (" (inside the band)." if margin in extra["band"] else

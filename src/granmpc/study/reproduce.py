@@ -159,16 +159,19 @@ def band(table: list[dict], share: float) -> list[float]:
 
 
 def closest_passing_margin(table: list[dict], share: float, published: float) -> float | None:
-    """The margin nearest the published one at which both R+SMPC methods pass in ``share`` of the runs.
+    """The margin nearest the published one at which both R+SMPC methods pass as the paper says.
 
-    The study's ``paper`` mode replaces the published robust ellipse margin by this one: it deviates
-    from the paper as little as the scenario allows while keeping the paper's headline result (both
-    R+SMPC methods pass).  ``None`` when no margin of the sweep lets both pass.
+    "As the paper says": in at least ``share`` of the runs, and without a fallback step in any run
+    (the paper: "successfully passes ... without feasibility issues").  The study's ``paper`` mode
+    replaces the published robust ellipse margin by this one: it deviates from the paper as little
+    as the scenario allows while keeping the paper's headline result.  ``None`` when no margin of
+    the sweep does.
     """
-    by = {}
+    by: dict[float, dict[str, dict]] = {}
     for d in table:
-        by.setdefault(d["margin"], {})[d["method"]] = d["pass_rate"]
-    ok = [m for m, r in by.items() if r.get("granularity", 0) >= share and r.get("single_rsmpc", 0) >= share]
+        by.setdefault(d["margin"], {})[d["method"]] = d
+    ok = [m for m, r in by.items() if all(k in r and r[k]["pass_rate"] >= share and r[k]["runs_with_fallback"] == 0
+                                          for k in ("granularity", "single_rsmpc"))]
     return min(ok, key=lambda m: abs(m - published)) if ok else None
 
 

@@ -108,12 +108,14 @@ class StateCheck:
         return self.cost / self.best
 
 
-def check_states(scenario, method: str, states, side_choice: bool, seed: int = 0) -> list[StateCheck]:
-    """The controller's cost at each recorded state against the best IPOPT run from :func:`guesses`."""
+def check_states(scenario, method: str, states, side_choice: bool, seed: int = 0,
+                 margin: float | None = None) -> list[StateCheck]:
+    """The controller's cost at each recorded state against the best IPOPT run from :func:`guesses`
+    (``margin``: the robust ellipse margin the states were recorded with; default the study's)."""
     from ..solvers.reference import ReferenceNLP
 
-    ctrl = study_controller(scenario, method, "paper", side_choice=False)
-    tt = study_tightening(scenario, "paper")
+    ctrl = study_controller(scenario, method, "paper", margin, side_choice=False)
+    tt = study_tightening(scenario, "paper", margin)
     robust = {j: tt for j, s in enumerate(ctrl.horizon.segments) if s.kind == "robust"}
     nlp = ReferenceNLP(ctrl.horizon, scenario.obstacles, tightening=robust)
     out = []
@@ -136,8 +138,10 @@ def main(argv=None) -> None:  # pragma: no cover - a measurement script
     ap.add_argument("--every", type=int, default=2)
     ap.add_argument("--tolerance", type=float, default=1e-3)
     ap.add_argument("--solver", default=None, help="QP back-end of the controllers (default: the study's)")
+    ap.add_argument("--margin", type=float, default=None, help="robust ellipse margin (default: the study's)")
     args = ap.parse_args(argv)
     opts = {} if args.solver is None else {"solver": args.solver}
+    opts["ellipse_margin"] = args.margin
     from .scenario import load_scenario
 
     robot = load_scenario("robot_paper")
@@ -147,7 +151,7 @@ def main(argv=None) -> None:  # pragma: no cover - a measurement script
         for method in ("granularity", "single_rsmpc", "single_rmpc"):
             for seed in range(args.seeds):
                 states = recorded_states(robot, method, seed, sc, args.every, **opts)
-                rows += check_states(robot, method, states, sc, seed)
+                rows += check_states(robot, method, states, sc, seed, args.margin)
         good = [r for r in rows if np.isfinite(r.best)]
         within = [r for r in good if r.cost <= r.best * (1 + args.tolerance)]
         worst = max(good, key=lambda r: r.ratio)
