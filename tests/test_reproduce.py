@@ -393,3 +393,28 @@ def test_band_and_the_margin_nearest_the_published_one():
     assert closest_passing_margin(table, 0.9, 1.1) == 0.6  # 0.8 passes 9 of 10 but with fallback steps
     assert closest_passing_margin(table, 0.9, 0.2) == 0.3
     assert closest_passing_margin([r for r in table if r["margin"] > 1], 0.9, 1.1) is None
+
+
+def test_rmpc_explanation_is_computed_from_the_runs():
+    """The report's explanation of RMPC's outcome follows the numbers: the same code writes "a local optimum" only
+    where a single start fails and another start passes, and never "does not pass" beside passes."""
+    from granmpc.study.config import ColdStart, single_start_label
+    from granmpc.study.report import _rmpc_pass_row
+
+    def methods(passed, runs, ways):
+        return {"methods": {"single_rmpc": {"passed": passed, "runs": runs, "ways_past_obstacle": ways}}}
+
+    def texts(main, hold, above):
+        summary = {"tightening": "paper", "ellipse_margin": 0.7, "side_choice": True, **methods(*main)}
+        extra = {"single-start": {single_start_label("paper", ColdStart.HOLD): methods(*hold),
+                                  single_start_label("paper", ColdStart.ABOVE): methods(*above)}}
+        return _rmpc_pass_row(summary, extra)
+
+    passing = texts((100, 100, {"above": 100}), (10, 10, {"above": 10}), (10, 10, {"above": 10}))
+    assert passing[2].startswith("100 of 100 passed") and passing[3] == "**no**"
+    assert "passes in 100 of 100 runs; its trajectories pass the moving obstacle: 100 above" in passing[4]
+    assert "local optimum" not in passing[4] and "does not pass" not in passing[4]
+    stuck = texts((0, 100, {"behind": 100}), (0, 10, {"behind": 10}), (10, 10, {"above": 10}))
+    assert stuck[3] == "yes" and "100 behind" in stuck[4] and "local optimum" in stuck[4]
+    blocked = texts((0, 100, {"behind": 100}), (0, 10, {"behind": 10}), (0, 10, {"behind": 10}))
+    assert "local optimum" not in blocked[4]
