@@ -60,6 +60,9 @@ def _job(args) -> Counter:
                 e = loop.states[k + 1] - plan[0].states[1]
                 c["tube"] += int(np.any(Zp.H @ e > Zp.h + BACKOFF + RESIDUAL_TOLERANCE + 1e-9))
         c["fallback"] += loop.fallback_steps
+        failed = ~np.isin(loop.status, ("optimal", "max_iterations", "stalled"))
+        for qs in loop.qp_status[failed]:
+            c[f"fallback after QP {qs}"] += 1
     return c
 
 
@@ -87,6 +90,9 @@ def main() -> None:
         total.update(by[m])
         print(f"| {m} | " + " | ".join(str(by[m][k]) for k in keys) + " |")
     print("| all | " + " | ".join(str(total[k]) for k in keys) + " |")
+    causes = {k: v for k, v in total.items() if k.startswith("fallback after")}
+    if causes:
+        print("\n" + "; ".join(f"{k}: {v}" for k, v in sorted(causes.items())))
 
 
 if __name__ == "__main__":
