@@ -74,8 +74,8 @@ def test_no_true_constraint_input_or_tube_violation(robot, loops):
 
 @pytest.mark.slow
 def test_no_fallback_under_the_adversaries(loops):
-    """The initial set is not backed off: an error on Z's boundary still has a nominal start (before, 485
-    fallback steps in these 10 847, in 235 of the 270 runs)."""
+    """The initial set is not backed off: an error on Z's boundary still has a nominal start (before, with the
+    back-off on its rows: 485 fallback steps in 10 847 steps of these loops at margin 0.3, in 235 of 270 runs)."""
     loops, _ = loops
     fallbacks = Counter()
     for method, mode, _ctrl, loop in loops:

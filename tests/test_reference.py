@@ -21,6 +21,7 @@ from granmpc.errors import ValidationError  # noqa: E402
 from granmpc.horizon import Cost, Horizon, Segment  # noqa: E402
 from granmpc.sets import Box, HullSum, Polytope, Zonotope  # noqa: E402
 from granmpc.solvers.reference import ReferenceNLP, compare  # noqa: E402
+from granmpc.study.config import DEFAULT_ELLIPSE_MARGIN  # noqa: E402
 from granmpc.study.paper import study_controller, study_tightening  # noqa: E402
 from granmpc.tightening import RobustTightening  # noqa: E402
 
@@ -31,10 +32,8 @@ CONSTRAINT_TOL = 1e-6  #: the controller's plan on the reference's exact constra
 #: behind the moving obstacle (the halfspace normal is horizontal there), a stationary point of the
 #: exact NLP that IPOPT leaves (objective 0.2-1.2 % lower, plans up to 1.7 m apart)
 RECORDED = (3, 6, 10, 14, 18, 24)
-#: robust ellipse margin of the `paper` mode in these tests (the tolerances above were set on its closed loops;
-#: at larger margins the plan can sit on the box's left face next to its corner, a stationary point of the
-#: sequential-convex iterations that IPOPT leaves, see docs/guarantees.md)
-MARGIN = 0.3
+#: robust ellipse margin of the `paper` mode in these tests: the study's (the tolerances above hold at 0.3 as well)
+MARGIN = DEFAULT_ELLIPSE_MARGIN
 
 
 def _closed_loop(robot, ctrl, last: int, *others):

@@ -75,16 +75,16 @@ def test_hysteresis_keeps_the_incumbent():
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("margin, share", [(0.3, 0.98), (0.7, 0.90)])
-def test_side_choice_plans_are_globally_good(robot, margin, share):
+@pytest.mark.parametrize("margin", [0.3, 0.7])
+def test_side_choice_plans_are_globally_good(robot, margin):
     """At >= 50 recorded closed-loop states of the three methods, the chosen plan costs at most the best of IPOPT
-    runs of the independent reference NLP from five guesses (above, below, behind, two random) times 1 + 1e-3.
+    runs of the independent reference NLP from five guesses (above, below, behind, two random) times 1 + 1e-3, in
+    at least 98 % of them (measured: 66 of 66 at robust ellipse margin 0.3, 66 of 66 at the study's 0.7; the single
+    start: 63 of 66 and 58 of 67 with PIQP, 52 of 93 with OSQP).
 
-    Robust ellipse margin 0.3: in every state (66 of 66; the single start: 56 % with OSQP).  At the study's margin
-    0.7: 61 of 67 (91 %); the six misses are single-model RMPC at steps 12-22 of one run, in the same class as
-    IPOPT's plan (behind, over the obstacle, under the box), 1-6 % costlier: the plan's point at step 13 sits on the
-    box's left face just above its corner, where the supporting halfspace x <= x_left holds it (a stationary point
-    of the sequential-convex iterations that the exact constraint does not have).  Measured, not hidden."""
+    The starts push each group's points in the frame of the geometry its rows linearise: a robust segment's given
+    obstacle is larger than the obstacle itself (pushed in the obstacle's own frame, at margin 0.7 six RMPC plans
+    kept sitting on the box's left face next to its corner, 1-6 % costlier than IPOPT's)."""
     pytest.importorskip("casadi")
     from granmpc.study.side_check import check_states, recorded_states
 
@@ -95,6 +95,4 @@ def test_side_choice_plans_are_globally_good(robot, margin, share):
     good = [r for r in rows if np.isfinite(r.best)]
     within = [r for r in good if r.cost <= r.best * (1 + 1e-3)]
     assert len(good) >= 50 and len(good) >= 0.95 * len(rows)
-    assert len(within) >= share * len(good), [(r.method, r.k, r.cost, r.best) for r in good if r not in within]
-    if margin == 0.7:  # the misses are the ones the docstring names
-        assert {(r.method, r.k) for r in good if r not in within} <= {("single_rmpc", k) for k in range(10, 24)}
+    assert len(within) >= 0.98 * len(good), [(r.method, r.k, r.cost, r.best) for r in good if r not in within]

@@ -296,7 +296,7 @@ class Controller:
         """The obstacles within reach of the positions, nearest first, at most ``max_obstacles``."""
         sc, near, by_id = self.side_choice, {}, {}
         for ob, p in zip(self.qp.obstacle_rows, points):
-            c = float(np.min(closeness(ob.source, p, k + ob.steps)))
+            c = float(np.min(closeness(ob.geometry, p, k + ob.steps)))
             near[id(ob.source)] = min(near.get(id(ob.source), np.inf), c)
             by_id[id(ob.source)] = ob.source
         ranked = sorted((c, i) for i, c in near.items() if c <= sc.reach)
@@ -314,7 +314,9 @@ class Controller:
         for o in self._near_obstacles(base, k):
             for axis in range(o.dim):
                 for sign in (1, -1):
-                    pts = [pushed(o, p, k + ob.steps, axis, sign, sc.clearance) if ob.source is o else p
+                    # each group is pushed in the frame of the geometry its rows linearise (a robust segment's
+                    # given or enlarged obstacle is larger than the obstacle itself)
+                    pts = [pushed(ob.geometry, p, k + ob.steps, axis, sign, sc.clearance) if ob.source is o else p
                            for ob, p in zip(qp.obstacle_rows, base)]
                     if all(np.array_equal(a, b) for a, b in zip(pts, base)) and res.solution is not None:
                         continue  # the incumbent is on that side already: its own start, nothing new
