@@ -40,7 +40,7 @@ def test_unknown_key_rejected_by_name(tmp_path):
 
 def test_bad_values_name_their_key(tmp_path):
     p = _write(tmp_path, lambda s: s.replace("risk = 0.8", "risk = 1.2"))
-    with pytest.raises(ScenarioError, match="risk must satisfy 0.5 < risk < 1"):
+    with pytest.raises(ScenarioError, match=r"'scenario.risk' must be a probability with 0.5 < risk < 1"):
         load_scenario(p)
     p = _write(tmp_path, lambda s: s.replace('model = "coarse", steps = 13', 'model = "nope", steps = 13'))
     with pytest.raises(ScenarioError, match=r"methods.granularity.segments\[1\].model' names unknown model 'nope'"):

@@ -84,6 +84,9 @@ class _Model:
         if A.shape[0] != A.shape[1]:
             raise DimensionError(f"A must be square; got shape {A.shape}")
         n = A.shape[0]
+        if self.state_names is not None and len(tuple(self.state_names)) != n:
+            raise DimensionError(f"state_names has the wrong length: expected {n} (A is {n} x {n}), got"
+                                 f" {len(tuple(self.state_names))}")
         B = as_matrix(self.B, "B", shape=(n, None))
         m = B.shape[1]
         K = np.zeros((m, n)) if self.gain is None else as_matrix(self.gain, "gain", shape=(m, n))

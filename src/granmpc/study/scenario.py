@@ -11,7 +11,9 @@ robot study ships as ``robot_paper`` (``src/granmpc/study/scenarios/robot_paper.
 from __future__ import annotations
 
 import copy
+import difflib
 import hashlib
+import math
 import tomllib
 from dataclasses import dataclass, field
 from importlib import resources
@@ -65,8 +67,11 @@ def _keys(table: Any, allowed: set[str], where: str, src: str) -> dict:
         raise ScenarioError(f"{src}: '{where}' must be a table; got {type(table).__name__}")
     unknown = sorted(set(table) - allowed)
     if unknown:
-        raise ScenarioError(f"{src}: unknown key '{where}.{unknown[0]}' (allowed in '{where}': {sorted(allowed)})"
-                            if where else f"{src}: unknown top-level key '{unknown[0]}' (allowed: {sorted(allowed)})")
+        close = difflib.get_close_matches(unknown[0], sorted(allowed), n=1)
+        hint = f"did you mean '{close[0]}'? " if close else ""
+        raise ScenarioError(f"{src}: unknown key '{where}.{unknown[0]}' ({hint}allowed in '{where}': {sorted(allowed)})"
+                            if where else f"{src}: unknown top-level key '{unknown[0]}' ({hint}allowed:"
+                            f" {sorted(allowed)})")
     return table
 
 
@@ -199,8 +204,8 @@ def _build(raw: dict, src: str, content_hash: str = "") -> Scenario:
     try:
         scen = Scenario(
             name=str(sc.get("name", Path(src).stem)), description=str(sc.get("description", "")), dt=dt,
-            initial_state=np.array(_scenario_key(sc, "initial_state", src), dtype=float),
-            max_steps=int(sc.get("max_steps", 100)), risk=float(_scenario_key(sc, "risk", src)),
+            initial_state=_initial_state(sc, methods, models, src),
+            max_steps=_max_steps(sc, src), risk=_risk(sc, src),
             robot_radius=float(sc.get("robot_radius", 0.0)), target=np.array(sc.get("target", []), dtype=float),
             target_radius=float(sc.get("target_radius", 0.5)), models=models, sets=sets, costs=costs,
             projections=projections, obstacles=obstacles, methods=methods, tightening=tightening, paper=paper,
@@ -221,14 +226,49 @@ def _scenario_key(sc: dict, key: str, src: str):
     return sc[key]
 
 
+#: the sampling times a scenario may have, seconds (outside: a unit error, not a system)
+DT_RANGE = (1e-6, 1e5)
+
+
 def _dt(sc: dict, src: str) -> float:
+    value = _scenario_key(sc, "dt", src)
+    ok = isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value)
+    if not (ok and DT_RANGE[0] <= value <= DT_RANGE[1]):
+        raise ScenarioError(f"{src}: 'scenario.dt' must be a finite number of seconds in [{DT_RANGE[0]:g},"
+                            f" {DT_RANGE[1]:g}]; got {value!r}")
+    return float(value)
+
+
+def _max_steps(sc: dict, src: str) -> int:
+    value = sc.get("max_steps", 100)
+    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+        raise ScenarioError(f"{src}: 'scenario.max_steps' must be a positive integer; got {value!r}")
+    return int(value)
+
+
+def _risk(sc: dict, src: str) -> float:
+    value = _scenario_key(sc, "risk", src)
+    if isinstance(value, bool) or not isinstance(value, int | float) or not (0.5 < value < 1):
+        raise ScenarioError(f"{src}: 'scenario.risk' must be a probability with 0.5 < risk < 1 (chance"
+                            f" constraints tighten only for p > 0.5); got {value!r}")
+    return float(value)
+
+
+def _initial_state(sc: dict, methods: dict, models: dict, src: str) -> np.ndarray:
+    """``scenario.initial_state``: finite, one entry per state of every method's measured model."""
+    value = _scenario_key(sc, "initial_state", src)
     try:
-        dt = float(_scenario_key(sc, "dt", src))
-        if dt <= 0:
-            raise ValueError
+        x = np.array(value, dtype=float).ravel()
     except (TypeError, ValueError):
-        raise ScenarioError(f"{src}: 'scenario.dt' must be a positive number; got {sc.get('dt')!r}") from None
-    return dt
+        raise ScenarioError(f"{src}: 'scenario.initial_state' must be a list of numbers; got {value!r}") from None
+    if not np.all(np.isfinite(x)):
+        raise ScenarioError(f"{src}: 'scenario.initial_state' must be finite; got {x.tolist()}")
+    for name, specs in methods.items():
+        m = models[specs[0]["model"]]
+        if x.size != m.nx:
+            raise ScenarioError(f"{src}: 'scenario.initial_state' has {x.size} entries; method {name!r} measures"
+                                f" the {m.nx} states of model '{m.name}' {list(m.state_names)}")
+    return x
 
 
 def _models(mtables: dict, src: str) -> tuple[dict[str, Any], dict[str, Cost]]:

@@ -12,12 +12,14 @@ import numpy as np
 from ..constraints import BoxObstacle, EllipseObstacle, LinearRows
 from ..sets import Box
 from ..settings import RPI_EPSILON
+from ..tightening import check_fit
 from .scenario import Scenario
 
 __all__ = ["tightening_report", "format_report"]
 
 
-def _reading(scen: Scenario, model_name: str, epsilon: float) -> dict:
+def _reading(scen: Scenario, model_name: str, epsilon: float, check: bool = True) -> dict:
+    """One disturbance reading; ``check``: refuse a tightened set that is empty (the scenario's own reading)."""
     m = scen.models[model_name]
     tube = scen.tube(model_name, epsilon)
     res, Z = tube.rpi, tube.Z
@@ -27,6 +29,9 @@ def _reading(scen: Scenario, model_name: str, epsilon: float) -> dict:
     Xr, Ur = LinearRows.from_set(X, m.nx), LinearRows.from_set(U, m.nu)
     xlo, xhi = Xr.tightened(Z)
     ulo, uhi = Ur.tightened(Z.linear_map(-m.gain))
+    if check:  # the paper's Z ⊂ int(X), K Z ⊂ int(U): else no nominal trajectory exists
+        check_fit(Xr, xlo, xhi, "state", m.name, 0)
+        check_fit(Ur, ulo, uhi, "input", m.name, 0)
     state_bounds = {m.state_names[int(np.argmax(n))]: [float(a), float(b)] for n, a, b in zip(Xr.N, xlo, xhi)}
     input_bounds = {m.input_names[int(np.argmax(n))]: [float(a), float(b)] for n, a, b in zip(Ur.N, ulo, uhi)}
     tightened: dict = {"state_bounds": state_bounds, "input_bounds": input_bounds}
@@ -80,7 +85,7 @@ def tightening_report(scen: Scenario, epsilon: float | None = None) -> dict:
     if isinstance(D, Box) and np.any(D.upper == 0):
         w = float(D.upper.max())
         alt = scen.with_disturbance(np.full(D.dim, w))
-        readings["all_states"] = _reading(alt, name, eps)
+        readings["all_states"] = _reading(alt, name, eps, check=False)  # a reading to compare, not the scenario
     paper = dict(scen.paper)
     return {**main, "scenario": scen.source, "reading": "scenario", "paper": paper, "readings": readings}
 
