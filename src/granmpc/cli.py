@@ -4,6 +4,8 @@ Sub-commands:
 
 * ``granmpc sets [SCENARIO] [--json] [--epsilon E]`` — the invariant set and the tightened
   constraints the library computes, beside the paper's published values;
+* ``granmpc run [SCENARIO] [--method M] [--seed S] [--steps N] [--out DIR]`` — one closed-loop
+  episode of any scenario file: its record, a trajectory figure and an animation;
 * ``granmpc step [SCENARIO] [--method M] [--json]`` — one controller step from the start state;
 * ``granmpc reproduce [--runs 100] [--out DIR] [--jobs N] [--tightening paper]`` — the paper's
   simulation study (Section 4): Monte Carlo campaign, margin sweep, ``summary.json``, ``report.md``
@@ -106,6 +108,13 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument("scenario", nargs="?", default=DEFAULT_SCENARIO, help="scenario file or bundled name")
     s.add_argument("--json", action="store_true", help="print one JSON object")
     s.add_argument("--epsilon", type=float, default=None, help="accuracy of the minimal RPI approximation")
+    ru = sub.add_parser("run", help="one closed-loop episode of a scenario: record, figure, animation")
+    ru.add_argument("scenario", nargs="?", default=DEFAULT_SCENARIO, help="scenario file or bundled name")
+    ru.add_argument("--method", default=None, help="a method of the scenario (default: its first)")
+    ru.add_argument("--seed", type=int, default=0, help="disturbance seed (default 0)")
+    ru.add_argument("--steps", type=int, default=None, help="step limit (default: the scenario's max_steps)")
+    ru.add_argument("--out", default="granmpc-run", help="output folder (default ./granmpc-run)")
+    ru.add_argument("--no-animation", action="store_true", help="skip the GIF")
     st = sub.add_parser("step", help="one controller step from the scenario's start state")
     st.add_argument("scenario", nargs="?", default=DEFAULT_SCENARIO)
     # a user's scenario may define other methods: checked against the loaded scenario, not a fixed list
@@ -125,6 +134,20 @@ def _cmd_sets(args) -> int:
         raise ValidationError(f"--epsilon must be positive; got {args.epsilon}")
     rep = tightening_report(load_scenario(args.scenario), args.epsilon)
     print(json.dumps(rep, indent=2) if args.json else format_report(rep))
+    return 0
+
+
+def _cmd_run(args) -> int:
+    from .study.episode import run_episode
+    from .study.scenario import load_scenario
+
+    scen = load_scenario(args.scenario)
+    if args.steps is not None and args.steps < 1:
+        raise ValidationError(f"--steps must be a positive integer; got {args.steps}")
+    method = args.method or next(iter(scen.methods))
+    summary = run_episode(scen, method, seed=args.seed, steps=args.steps, out=args.out,
+                          animation=not args.no_animation, log=lambda *a: print(*a, file=sys.stderr))
+    print(json.dumps(summary, indent=2))
     return 0
 
 
@@ -219,7 +242,7 @@ def _cmd_bench(args) -> int:
 def main(argv: list[str] | None = None) -> int:
     try:
         args = _parser().parse_args(argv)
-        return {"sets": _cmd_sets, "step": _cmd_step, "reproduce": _cmd_reproduce,
+        return {"sets": _cmd_sets, "step": _cmd_step, "reproduce": _cmd_reproduce, "run": _cmd_run,
                 "bench": _cmd_bench}[args.command](args)
     except (ValidationError, OSError) as exc:
         print(f"granmpc: error: {exc}", file=sys.stderr)

@@ -1,0 +1,59 @@
+"""``granmpc run``: one episode of any scenario file — record, figure, animation — with nothing robot-shaped."""
+
+import json
+
+import pandas as pd
+
+from granmpc.cli import main
+from granmpc.study.scenario import scenario_path
+
+BASE = scenario_path("robot_paper").read_text()
+
+
+def _renamed_without_box(tmp_path):
+    """The robot with other state names (x, u, y, w), other model names, no box and no [paper] table."""
+    s = BASE[: BASE.index('[[obstacles]]\nkind = "box"')] + BASE[BASE.index("[methods.granularity]"):]
+    s = s[: s.index("[paper]")]
+    for a, b in (('"px"', '"x"'), ('"py"', '"y"'), ('"vx"', '"u"'), ('"vy"', '"w"'), ("detailed", "fine"),
+                 ('"coarse"', '"rough"'), ("models.coarse", "models.rough")):
+        s = s.replace(a, b)
+    s = s.replace("target_radius = 0.5", 'target_radius = 0.5\nposition_coordinates = ["x", "y"]')
+    p = tmp_path / "mine.toml"
+    p.write_text(s)
+    return p
+
+
+def _png(path):
+    return path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and path.stat().st_size > 10_000
+
+
+def test_run_writes_record_figure_and_animation(tmp_path, capsys):
+    path = _renamed_without_box(tmp_path)
+    out = tmp_path / "ep"
+    assert main(["run", str(path), "--method", "single_rmpc", "--steps", "15", "--out", str(out)]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["method"] == "single_rmpc" and summary["steps"] == 15
+    assert summary["steps_violating_a_true_constraint"] == 0 and summary["fallback_steps"] == 0
+    df = pd.read_parquet(out / "run.parquet")
+    assert {"x", "u", "y", "w"} <= set(df.columns) and len(df) == 16  # 15 steps and the final state
+    assert _png(out / "trajectory.png")
+    assert (out / "run.gif").read_bytes()[:6] in (b"GIF89a", b"GIF87a")
+
+
+def test_run_of_the_bundled_robot_without_animation(tmp_path, capsys):
+    out = tmp_path / "robot"
+    assert main(["run", "--steps", "10", "--out", str(out), "--no-animation"]) == 0
+    assert json.loads(capsys.readouterr().out)["method"] == "granularity"
+    assert _png(out / "trajectory.png") and not (out / "run.gif").exists()
+
+
+def test_run_errors_are_one_line(tmp_path, capsys):
+    path = _renamed_without_box(tmp_path)
+    for argv, needle in ((["--method", "fastest"], "unknown method 'fastest'"), (["--steps", "0"], "--steps must be")):
+        assert main(["run", str(path), "--out", str(tmp_path / "x"), *argv]) == 2
+        err = capsys.readouterr().err.strip()
+        assert err.startswith("granmpc: error:") and needle in err and "\n" not in err
+    bad = tmp_path / "bad.toml"
+    bad.write_text(path.read_text().replace("dt = 0.2", "dt = -1"))
+    assert main(["run", str(bad)]) == 2
+    assert "'scenario.dt'" in capsys.readouterr().err
