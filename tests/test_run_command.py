@@ -57,3 +57,16 @@ def test_run_errors_are_one_line(tmp_path, capsys):
     bad.write_text(path.read_text().replace("dt = 0.2", "dt = -1"))
     assert main(["run", str(bad)]) == 2
     assert "'scenario.dt'" in capsys.readouterr().err
+
+
+def test_step_takes_a_state_and_k(capsys):
+    assert main(["step", "--state", "8,2,1.2,0", "--k", "12", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["k"] == 12 and out["state"] == [8.0, 2.0, 1.2, 0.0] and out["status"] == "optimal"
+    assert set(out["sides"]) == {"moving obstacle", "static box"}
+    for argv, needle in ((["--state", "1,2"], "--state must have 4 finite entries (px, vx, py, vy)"),
+                         (["--state", "a,b"], "--state must be comma-separated numbers"),
+                         (["--k", "-1"], "--k must be a non-negative integer")):
+        assert main(["step", *argv]) == 2
+        err = capsys.readouterr().err.strip()
+        assert err.startswith("granmpc: error:") and needle in err and "\n" not in err

@@ -6,7 +6,7 @@ Sub-commands:
   constraints the library computes, beside the paper's published values;
 * ``granmpc run [SCENARIO] [--method M] [--seed S] [--steps N] [--out DIR]`` — one closed-loop
   episode of any scenario file: its record, a trajectory figure and an animation;
-* ``granmpc step [SCENARIO] [--method M] [--json]`` — one controller step from the start state;
+* ``granmpc step [SCENARIO] [--method M] [--state X] [--k K] [--json]`` — one controller step;
 * ``granmpc reproduce [--runs 100] [--out DIR] [--jobs N] [--tightening paper]`` — the paper's
   simulation study (Section 4): Monte Carlo campaign, margin sweep, ``summary.json``, ``report.md``
   and figures; resumes an interrupted study.
@@ -115,8 +115,10 @@ def _parser() -> argparse.ArgumentParser:
     ru.add_argument("--steps", type=int, default=None, help="step limit (default: the scenario's max_steps)")
     ru.add_argument("--out", default="granmpc-run", help="output folder (default ./granmpc-run)")
     ru.add_argument("--no-animation", action="store_true", help="skip the GIF")
-    st = sub.add_parser("step", help="one controller step from the scenario's start state")
+    st = sub.add_parser("step", help="one controller step (from the scenario's start state, or a given one)")
     st.add_argument("scenario", nargs="?", default=DEFAULT_SCENARIO)
+    st.add_argument("--state", default=None, help="measured state, comma-separated (default: the scenario's start)")
+    st.add_argument("--k", type=int, default=0, help="absolute time step (moving obstacles; default 0)")
     # a user's scenario may define other methods: checked against the loaded scenario, not a fixed list
     st.add_argument("--method", default=str(Method.GRANULARITY),
                     help=f"a method of the scenario (the paper's: {', '.join(_values(Method))})")
@@ -156,8 +158,15 @@ def _cmd_step(args) -> int:
 
     scen = load_scenario(args.scenario)
     ctrl = scen.controller(args.method)
-    u, info = ctrl.step(scen.initial_state, 0)
-    out = {"method": args.method, "status": info.status, "input": np.round(u, 6).tolist(),
+    x = scen.initial_state if args.state is None else np.array(_floats(args.state, "--state"))
+    if x.size != ctrl.model.nx or not np.all(np.isfinite(x)):
+        raise ValidationError(f"--state must have {ctrl.model.nx} finite entries ({', '.join(ctrl.model.state_names)});"
+                              f" got {x.tolist()}")
+    if args.k < 0:
+        raise ValidationError(f"--k must be a non-negative integer; got {args.k}")
+    u, info = ctrl.step(x, args.k)
+    out = {"method": args.method, "k": args.k, "state": np.round(x, 6).tolist(), "status": info.status,
+           "input": np.round(u, 6).tolist(), "sides": info.sides,
            "nominal_state": None if info.nominal_state is None else np.round(info.nominal_state, 6).tolist(),
            "cost": info.cost, "sqp_iterations": info.sqp_iterations, "qp_iterations": info.qp_iterations,
            "solve_time_s": info.solve_time, "residual": info.residual,
