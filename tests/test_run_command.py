@@ -70,3 +70,15 @@ def test_step_takes_a_state_and_k(capsys):
         assert main(["step", *argv]) == 2
         err = capsys.readouterr().err.strip()
         assert err.startswith("granmpc: error:") and needle in err and "\n" not in err
+
+
+def test_sets_names_the_systems_own_states(tmp_path, capsys):
+    """`granmpc sets` labels the tightened bounds by the model's own state and input names; the paper's rows only
+    where the scenario has a [paper] table."""
+    path = _renamed_without_box(tmp_path)
+    assert main(["sets", str(path)]) == 0
+    out = capsys.readouterr().out
+    assert "u_nom in" in out and "y_nom in" in out and "ax_nom in" in out
+    assert "moving obstacle: robust semi-axes" in out and "paper:" not in out and "|a_nom|" not in out
+    assert main(["sets"]) == 0
+    assert "paper: |a_nom| <=" in capsys.readouterr().out

@@ -109,10 +109,21 @@ def format_report(rep: dict) -> str:
             return "(" + ", ".join(fmt(x) for x in v) + ")"
         return f"{v:.4g}" if isinstance(v, float) else str(v)
 
-    for key, label in (("input_max", "|a_nom| <="), ("velocity_max", "|v_nom| <="), ("py_bounds", "py_nom in"),
-                       ("ellipse_axes", "robust ellipse a, b"), ("box", "robust box corners")):
-        if key in cols[0]["tightened"] or key in paper:
-            rows.append([label, fmt(paper.get(key, "-"))] + [fmt(c["tightened"].get(key, "-")) for c in cols])
+    # the tightened bounds of every bounded state and input, by the model's own names
+    for kind in ("state_bounds", "input_bounds"):
+        for name in cols[0]["tightened"][kind]:
+            rows.append([f"{name}_nom in", "-"] + [fmt(c["tightened"][kind].get(name, "-")) for c in cols])
+    for o in cols[0]["tightened"]["obstacles"]:
+        for key, label in (("enlarged_semi_axes_state_norm", "robust semi-axes"), ("corners", "robust corners")):
+            if key in o:
+                rows.append([f"{o['name']}: {label}", "-"] + [fmt(next((e.get(key, "-") for e in c["tightened"][
+                    "obstacles"] if e["name"] == o["name"]), "-")) for c in cols])
+    if paper:  # the paper's published values beside the computed ones (the robot scenario)
+        for key, label in (("input_max", "paper: |a_nom| <="), ("velocity_max", "paper: |v_nom| <="),
+                           ("py_bounds", "paper: py_nom in"), ("ellipse_axes", "paper: robust ellipse a, b"),
+                           ("box", "paper: robust box corners")):
+            if key in cols[0]["tightened"] or key in paper:
+                rows.append([label, fmt(paper.get(key, "-"))] + [fmt(c["tightened"].get(key, "-")) for c in cols])
     rows.append(["max ||z|| (state)", "1.10 (implied)" if paper else "-"]
                 + [f"{c['tightened']['max_norm_state']:.4f}" for c in cols])
     widths = [max(len(r[i]) for r in rows + [head]) for i in range(len(head))]
