@@ -36,6 +36,10 @@ def test_run_writes_record_figure_and_animation(tmp_path, capsys):
     assert summary["steps_violating_a_true_constraint"] == 0 and summary["fallback_steps"] == 0
     df = pd.read_parquet(out / "run.parquet")
     assert {"x", "u", "y", "w"} <= set(df.columns) and len(df) == 16  # 15 steps and the final state
+    from granmpc.study.results import Run
+
+    run = Run.from_frame(df)  # the record reads back with the system's own names
+    assert run.state_names == ("x", "u", "y", "w") and run.coordinates == ("x", "y") and run.steps == 15
     assert _png(out / "trajectory.png")
     assert (out / "run.gif").read_bytes()[:6] in (b"GIF89a", b"GIF87a")
 
