@@ -86,3 +86,24 @@ def test_sets_names_the_systems_own_states(tmp_path, capsys):
     assert "moving obstacle: robust semi-axes" in out and "paper:" not in out and "|a_nom|" not in out
     assert main(["sets"]) == 0
     assert "paper: |a_nom| <=" in capsys.readouterr().out
+
+
+def test_validate_prints_what_the_method_computes(tmp_path, capsys):
+    """Z, the tightened sets, the projected sets and the covariance at the switch, from the file alone."""
+    assert main(["validate", "--json"]) == 0
+    rep = json.loads(capsys.readouterr().out)
+    det, coarse = rep["models"]["detailed"], rep["models"]["coarse"]
+    assert det["tube"]["s"] == 79 and det["tube"]["support_along_states"]["px"] == 0.070755
+    assert coarse["state_set"] == {"py": [-0.5, 2.5]}  # projected from the detailed model (Assumption 1b)
+    robust, stoch = rep["methods"]["granularity"]["segments"]
+    assert robust["tightened_input_bounds"]["ax"] == [-2.415141, 2.415141]
+    assert robust["tightened_state_bounds"]["py"] == [-0.429245, 2.429245]
+    assert stoch["first_step"] == 7 and stoch["covariance_at_first_step_diagonal"] == [0.140288, 0.103049]
+    assert rep["methods"]["granularity"]["qp"]["variables"] == 100
+    assert main(["validate", str(_renamed_without_box(tmp_path))]) == 0
+    assert "X ⊖ Z {'u': [-2.836718, 2.836718]" in capsys.readouterr().out
+    bad = tmp_path / "bad.toml"
+    bad.write_text(BASE.replace("risk = 0.8 ", "risk = 2 "))
+    assert main(["validate", str(bad)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("granmpc: error:") and "'scenario.risk'" in err and "\n" not in err

@@ -6,6 +6,8 @@ Sub-commands:
   constraints the library computes, beside the paper's published values;
 * ``granmpc run [SCENARIO] [--method M] [--seed S] [--steps N] [--out DIR]`` — one closed-loop
   episode of any scenario file: its record, a trajectory figure and an animation;
+* ``granmpc validate [SCENARIO] [--json]`` — check a scenario file and print what the method computes
+  from it (Z, the tightened sets, the covariance at the switch, the QP sizes) without running;
 * ``granmpc step [SCENARIO] [--method M] [--state X] [--k K] [--json]`` — one controller step;
 * ``granmpc reproduce [--runs 100] [--out DIR] [--jobs N] [--tightening paper]`` — the paper's
   simulation study (Section 4): Monte Carlo campaign, margin sweep, ``summary.json``, ``report.md``
@@ -108,6 +110,9 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument("scenario", nargs="?", default=DEFAULT_SCENARIO, help="scenario file or bundled name")
     s.add_argument("--json", action="store_true", help="print one JSON object")
     s.add_argument("--epsilon", type=float, default=None, help="accuracy of the minimal RPI approximation")
+    va = sub.add_parser("validate", help="check a scenario file and print what it computes, without running")
+    va.add_argument("scenario", nargs="?", default=DEFAULT_SCENARIO, help="scenario file or bundled name")
+    va.add_argument("--json", action="store_true", help="print one JSON object")
     ru = sub.add_parser("run", help="one closed-loop episode of a scenario: record, figure, animation")
     ru.add_argument("scenario", nargs="?", default=DEFAULT_SCENARIO, help="scenario file or bundled name")
     ru.add_argument("--method", default=None, help="a method of the scenario (default: its first)")
@@ -136,6 +141,15 @@ def _cmd_sets(args) -> int:
         raise ValidationError(f"--epsilon must be positive; got {args.epsilon}")
     rep = tightening_report(load_scenario(args.scenario), args.epsilon)
     print(json.dumps(rep, indent=2) if args.json else format_report(rep))
+    return 0
+
+
+def _cmd_validate(args) -> int:
+    from .study.scenario import load_scenario
+    from .study.validate import format_validation, validate
+
+    rep = validate(load_scenario(args.scenario))
+    print(json.dumps(rep, indent=2) if args.json else format_validation(rep))
     return 0
 
 
@@ -252,6 +266,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         args = _parser().parse_args(argv)
         return {"sets": _cmd_sets, "step": _cmd_step, "reproduce": _cmd_reproduce, "run": _cmd_run,
+                "validate": _cmd_validate,
                 "bench": _cmd_bench}[args.command](args)
     except (ValidationError, OSError) as exc:
         print(f"granmpc: error: {exc}", file=sys.stderr)

@@ -1,0 +1,112 @@
+"""``granmpc validate``: check a scenario file and print what the method computes from it, without running.
+
+For every model: its size, the spectral radius of ``Phi = A - B K``, its state and input sets (the
+projected ones where the file says ``project_constraints_from``); for a model with a disturbance the
+tube set ``Z`` (Minkowski terms ``s``, ``alpha``, ``epsilon``, the support along each state).  For every
+method: its segments (model, kind, steps, first step), each robust segment's tightened state and input
+bounds (``X ⊖ Z``, ``U ⊖ (−K Z)``, paper eq. ``tightcons``), each stochastic segment's covariance at its
+first step (paper eq. ``propagation``, ``Σ`` at the switch) and the size of the method's QP.  A file the
+loader refuses is an error naming its key (exit 2 on the command line).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..constraints import LinearRows
+from ..horizon import SegmentKind
+from ..models import LinearModel
+
+__all__ = ["validate", "format_validation"]
+
+
+def _bounds(S, names) -> dict:
+    if S is None:
+        return {}
+    rows = LinearRows.from_set(S, len(names))
+    return {names[int(np.argmax(np.abs(n)))]: [float(lo), float(hi)] for n, lo, hi in zip(rows.N, rows.lower,
+                                                                                          rows.upper)}
+
+
+def _model_entry(scenario, name: str) -> dict:
+    m = scenario.models[name]
+    X, U, R = scenario.sets[name]
+    out = {"kind": "linear" if isinstance(m, LinearModel) else "gaussian", "states": list(m.state_names),
+           "inputs": list(m.input_names), "spectral_radius_Phi": float(np.max(np.abs(np.linalg.eigvals(m.Phi)))),
+           "state_set": _bounds(X, m.state_names), "input_set": _bounds(U, m.input_names),
+           "input_rate_set": _bounds(R, m.input_names)}
+    if getattr(m, "disturbance", None) is not None:
+        tube = scenario.tube(name)
+        res = tube.rpi
+        out["tube"] = {"s": int(res.s), "alpha": float(res.alpha), "epsilon": float(res.epsilon),
+                       "support_along_states": dict(zip(m.state_names, np.round(tube.Z.support(np.eye(m.nx)),
+                                                                                 6).tolist()))}
+    if hasattr(m, "noise_cov"):
+        out["noise_cov_diagonal"] = np.diag(m.noise_cov).round(6).tolist()
+    return out
+
+
+def _segment_entry(ctrl, j: int) -> dict:
+    seg, start = ctrl.horizon.segments[j], ctrl.horizon.starts[j]
+    m = seg.model
+    out = {"model": m.name, "kind": str(seg.kind), "steps": seg.steps, "first_step": int(start)}
+    if seg.kind is SegmentKind.ROBUST:
+        tt = ctrl.tightening[j]
+        X = LinearRows.from_set(seg.state_set, m.nx)
+        U = LinearRows.from_set(seg.input_set, m.nu)
+        (Xr, xlo, xhi), (Ur, ulo, uhi) = tt.state_rows(X), tt.input_rows(U, m.gain)
+        out["tightened_state_bounds"] = {m.state_names[int(np.argmax(np.abs(n)))]: [round(float(a), 6),
+                                                                                     round(float(b), 6)]
+                                         for n, a, b in zip(Xr.N, xlo, xhi)}
+        out["tightened_input_bounds"] = {m.input_names[int(np.argmax(np.abs(n)))]: [round(float(a), 6),
+                                                                                     round(float(b), 6)]
+                                         for n, a, b in zip(Ur.N, ulo, uhi)}
+    else:
+        S = ctrl.qp.covariances[j][0]
+        out["covariance_at_first_step_diagonal"] = np.diag(S).round(6).tolist()
+        out["risk"] = float(ctrl.horizon.segment_risk(j))
+    return out
+
+
+def validate(scenario) -> dict:
+    """The JSON object of ``granmpc validate`` for a loaded scenario."""
+    methods = {}
+    for name in scenario.methods:
+        ctrl = scenario.controller(name)
+        methods[name] = {"segments": [_segment_entry(ctrl, j) for j in range(len(ctrl.horizon.segments))],
+                         "qp": {"variables": int(ctrl.qp.n_variables), "constraints": int(ctrl.qp.n_constraints),
+                                "nonzeros": int(ctrl.qp.nnz)}}
+    return {"scenario": scenario.source, "name": scenario.name, "dt": scenario.dt, "risk": scenario.risk,
+            "initial_state": scenario.initial_state.tolist(), "max_steps": scenario.max_steps,
+            "positions": list(scenario.positions),
+            "obstacles": [{"name": o.name, "kind": type(o).__name__, "coordinates": list(o.coordinates)}
+                          for o in scenario.obstacles],
+            "models": {n: _model_entry(scenario, n) for n in scenario.models}, "methods": methods}
+
+
+def format_validation(rep: dict) -> str:
+    """Plain text of :func:`validate`: one line per fact."""
+    lines = [f"scenario {rep['name']} ({rep['scenario']}): dt = {rep['dt']:g} s, risk {rep['risk']:g},"
+             f" {rep['max_steps']} steps, positions {rep['positions']}, start {rep['initial_state']}"]
+    for o in rep["obstacles"]:
+        lines.append(f"  obstacle {o['name']}: {o['kind']} in {o['coordinates']}")
+    for n, m in rep["models"].items():
+        lines.append(f"model {n} ({m['kind']}): states {m['states']}, inputs {m['inputs']},"
+                     f" spectral radius of Phi {m['spectral_radius_Phi']:.4f}")
+        lines.append(f"  X {m['state_set']}; U {m['input_set']}" + (f"; rate {m['input_rate_set']}"
+                                                                   if m["input_rate_set"] else ""))
+        if "tube" in m:
+            t = m["tube"]
+            lines.append(f"  Z: s = {t['s']}, alpha = {t['alpha']:.3g}, epsilon = {t['epsilon']:g}; h_Z along the"
+                         f" states {t['support_along_states']}")
+    for n, meth in rep["methods"].items():
+        q = meth["qp"]
+        lines.append(f"method {n}: QP {q['variables']} variables, {q['constraints']} rows, {q['nonzeros']} non-zeros")
+        for s in meth["segments"]:
+            head = f"  {s['kind']} {s['model']}, steps {s['first_step']}..{s['first_step'] + s['steps']}"
+            if s["kind"] == "robust":
+                lines.append(f"{head}: X ⊖ Z {s['tightened_state_bounds']}; U ⊖ (-K Z) {s['tightened_input_bounds']}")
+            else:
+                lines.append(f"{head}: risk {s['risk']:g}, Sigma at the switch (diagonal)"
+                             f" {s['covariance_at_first_step_diagonal']}")
+    return "\n".join(lines)
