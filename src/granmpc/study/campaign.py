@@ -174,19 +174,41 @@ def execute(spec: RunSpec, runs_dir: str | Path) -> Path:
     return out
 
 
-def _ignore_sigint() -> None:
-    """Worker initializer: Ctrl-C is handled by the parent, which lets running runs finish.
+#: seconds between a worker's checks that its parent is alive (where the kernel cannot tell it)
+PARENT_POLL_S = 1.0
+
+
+def _worker_init(parent: int) -> None:
+    """Worker initializer: Ctrl-C is handled by the parent, and the worker dies with its parent.
 
     The worker leaves the terminal's process group (a Ctrl-C there reaches only the parent) and
-    ignores SIGINT; OSQP's own interrupt check would otherwise abort a solve mid-run.
+    ignores SIGINT; OSQP's own interrupt check would otherwise abort a solve mid-run.  Because it
+    left the group, a signal to the command's group no longer reaches it: so a daemon thread ends
+    the worker once its parent is gone (``getppid`` changes, checked every :data:`PARENT_POLL_S`
+    seconds), and a killed ``granmpc`` (SIGKILL included) leaves no worker behind.  (The kernel's
+    ``PR_SET_PDEATHSIG`` is not used: it fires when the *thread* that forked the worker ends.)
     """
     import signal
+    import threading
+    import time
 
     try:
         os.setpgrp()
     except OSError:  # pragma: no cover - not permitted on some platforms
         pass
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    import multiprocessing
+
+    ppid = os.getppid()  # the pool's parent (the command itself, or a fork server)
+    if ppid == 1 or (multiprocessing.get_start_method() == "fork" and ppid != parent):
+        os._exit(1)  # the command died before this worker started
+
+    def watch() -> None:
+        while os.getppid() == ppid:
+            time.sleep(PARENT_POLL_S)
+        os._exit(1)
+
+    threading.Thread(target=watch, daemon=True, name="granmpc-parent-watch").start()
 
 
 def _execute_safe(spec: RunSpec, runs_dir: str):
@@ -266,7 +288,8 @@ def _run_all(todo: list[RunSpec], jobs: int, runs_dir: str, record: _Recorder) -
         for s in todo:
             record(*_execute_safe(s, runs_dir))
         return
-    with ProcessPoolExecutor(max_workers=min(jobs, len(todo)), initializer=_ignore_sigint) as pool:
+    with ProcessPoolExecutor(max_workers=min(jobs, len(todo)), initializer=_worker_init,
+                             initargs=(os.getpid(),)) as pool:
         pending = {pool.submit(_execute_safe, s, runs_dir) for s in todo}
         try:
             while pending:
