@@ -418,3 +418,28 @@ def test_rmpc_explanation_is_computed_from_the_runs():
     assert stuck[3] == "yes" and "100 behind" in stuck[4] and "local optimum" in stuck[4]
     blocked = texts((0, 100, {"behind": 100}), (0, 10, {"behind": 10}), (0, 10, {"behind": 10}))
     assert "local optimum" not in blocked[4]
+
+
+def test_damaged_or_foreign_run_files_are_rejected_and_recomputed(tmp_path):
+    """A truncated file, a file that is not Parquet and a valid file of another run under a run's name are each
+    moved to rejected/ with the reason, recomputed, and never counted."""
+    specs = campaign_specs(("granularity", "single_rmpc"), 2, StudyConfig(max_steps=4), code="0.1.0+abc")
+    res = _campaign(tmp_path, specs)
+    assert len(res.done) == 4 and not res.rejected
+    runs = tmp_path / "runs"
+    a, b, c = (runs / f"{s.key}.parquet" for s in specs[:3])
+    good = load_runs(tmp_path, specs)
+    a.write_bytes(a.read_bytes()[:200])  # truncated
+    b.write_text("not a parquet file")  # garbage
+    c.write_bytes((runs / f"{specs[3].key}.parquet").read_bytes())  # another run's valid file under c's name
+    with pytest.raises(ValueError, match="does not open as Parquet|records granmpc_run_key"):
+        load_runs(tmp_path, specs)  # the summary can never count them
+    again = _campaign(tmp_path, specs)
+    assert set(again.rejected) == {specs[0].key, specs[1].key, specs[2].key}
+    assert "does not open as Parquet" in again.rejected[specs[0].key]
+    assert "does not open as Parquet" in again.rejected[specs[1].key]
+    assert f"records granmpc_run_key = '{specs[3].key}'" in again.rejected[specs[2].key]
+    assert len(again.done) == 3 and len(again.skipped) == 1
+    assert sorted(p.name for p in (tmp_path / "rejected").iterdir()) == sorted(f.name for f in (a, b, c))
+    for r1, r2 in zip(good, load_runs(tmp_path, specs)):
+        np.testing.assert_array_equal(r1.states, r2.states)

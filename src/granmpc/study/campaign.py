@@ -140,7 +140,8 @@ class CampaignResult:
     """What :func:`run_campaign` did."""
 
     done: list[RunSpec] = field(default_factory=list)  #: run now
-    skipped: list[RunSpec] = field(default_factory=list)  #: already on disk
+    skipped: list[RunSpec] = field(default_factory=list)  #: already on disk (and checked to be its result)
+    rejected: dict[str, str] = field(default_factory=dict)  #: key -> why its file was moved to rejected/
     failed: dict[str, str] = field(default_factory=dict)  #: key -> one-line error
 
 
@@ -169,9 +170,62 @@ def execute(spec: RunSpec, runs_dir: str | Path) -> Path:
                        max_steps=spec.max_steps, labels=spec.labels())
     out = Path(runs_dir) / f"{spec.key}.parquet"
     tmp = out.with_name(f".{spec.key}.{os.getpid()}.tmp")
-    run.to_frame().to_parquet(tmp, index=False)
+    _write_with_provenance(run.to_frame(), tmp, spec)
     os.replace(tmp, out)
     return out
+
+
+#: Parquet metadata keys of a run file: what it is a result of
+PROVENANCE = ("granmpc_run_key", "granmpc_scenario_hash", "granmpc_code")
+
+
+def _write_with_provenance(frame, path: Path, spec: RunSpec) -> None:
+    """The run's frame as Parquet, its key, scenario hash and code version in the file's metadata."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    table = pa.Table.from_pandas(frame, preserve_index=False)
+    meta = dict(table.schema.metadata or {})
+    meta.update({k.encode(): v.encode() for k, v in zip(PROVENANCE, (spec.key, spec.scenario_hash, spec.code))})
+    pq.write_table(table.replace_schema_metadata(meta), path)
+
+
+def check_run_file(path: Path, spec: RunSpec) -> str | None:
+    """Why the file at ``path`` is not the result of ``spec`` (``None``: it is): it does not open as Parquet,
+    or its recorded key, scenario hash or code version differ from the spec's."""
+    import pyarrow.parquet as pq
+
+    try:
+        meta = pq.read_schema(path).metadata or {}
+    except Exception as exc:  # any damage: truncated, empty, not Parquet
+        return f"does not open as Parquet ({type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''})"
+    want = dict(zip(PROVENANCE, (spec.key, spec.scenario_hash, spec.code)))
+    for k, v in want.items():
+        got = meta.get(k.encode(), b"").decode()
+        if got != v:
+            return f"records {k} = {got or 'nothing'!r}, not {v!r}"
+    return None
+
+
+def _sort_existing(specs: list[RunSpec], runs_dir: Path, res: CampaignResult) -> list[RunSpec]:
+    """Specs still to run: those without a file, and those whose file is not their result (moved to
+    ``rejected/``, reported in ``res.rejected``, and recomputed)."""
+    todo = []
+    for s in specs:
+        f = runs_dir / f"{s.key}.parquet"
+        if not f.exists():
+            todo.append(s)
+            continue
+        why = check_run_file(f, s)
+        if why is None:
+            res.skipped.append(s)
+            continue
+        rejected = runs_dir.parent / "rejected"
+        rejected.mkdir(exist_ok=True)
+        os.replace(f, rejected / f.name)
+        res.rejected[s.key] = why
+        todo.append(s)
+    return todo
 
 
 #: seconds between a worker's checks that its parent is alive (where the kernel cannot tell it)
@@ -247,9 +301,7 @@ def run_campaign(specs: list[RunSpec], out_dir: str | Path, *, jobs: int | None 
     for stale in runs_dir.glob(".*.tmp"):  # left by a killed worker: never a finished run
         stale.unlink(missing_ok=True)
     res = CampaignResult()
-    todo = []
-    for s in specs:
-        (res.skipped if (runs_dir / f"{s.key}.parquet").exists() else todo).append(s)
+    todo = _sort_existing(specs, runs_dir, res)
     bar = tqdm(total=len(specs), initial=len(res.skipped), desc=description, unit="run", disable=not progress,
                dynamic_ncols=True)
     recorder = _Recorder(res, Path(out_dir) / "failed", bar)
@@ -321,5 +373,9 @@ def load_runs(out_dir: str | Path, specs: list[RunSpec] | None = None):
         missing = [f.name for f in files if not f.exists()]
         if missing:
             raise ValidationError(f"{runs_dir}: {len(missing)} runs missing (first: {missing[0]}); rerun the campaign")
+        for f, s in zip(files, specs):  # never count a file that is not the spec's result
+            why = check_run_file(f, s)
+            if why is not None:
+                raise ValidationError(f"{f}: {why}; rerun the campaign to recompute it")
     return [Run.from_frame(pd.read_parquet(f)) for f in files]
 

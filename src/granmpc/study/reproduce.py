@@ -229,7 +229,9 @@ def _run_parts(out: Path, parts: dict, config: StudyConfig, progress: bool, log)
     for part, specs in parts.items():
         res = run_campaign(specs, out / part, jobs=config.jobs, progress=progress, description=part)
         failed.update(res.failed)
-        log(f"{part}: {len(res.done)} runs done, {len(res.skipped)} already saved, {len(res.failed)} failed")
+        log(f"{part}: {len(res.done)} runs done, {len(res.skipped)} already saved, {len(res.failed)} failed"
+            + (f", {len(res.rejected)} files rejected and recomputed (moved to {out / part / 'rejected'};"
+               f" first: {next(iter(res.rejected.values()))})" if res.rejected else ""))
     if failed:
         key, msg = next(iter(failed.items()))
         raise ValidationError(f"{len(failed)} runs failed (first: {key}: {msg}); tracebacks in {out}/*/failed/;"
