@@ -23,22 +23,11 @@ import numpy as np
 
 from granmpc.settings import BACKOFF, RESIDUAL_TOLERANCE
 from granmpc.simulate import DisturbanceMode, simulate, true_violations
-from granmpc.study.paper import study_controller
+from granmpc.study.paper import feasible_starts, study_controller
 from granmpc.study.scenario import load_scenario
 
 METHODS = ("granularity", "single_rsmpc", "single_rmpc")
 ADVERSARIES = [m for m in DisturbanceMode if m is not DisturbanceMode.UNIFORM]
-
-
-def _starts(robot, ctrl, count: int, seed: int):
-    rng = np.random.default_rng([2026, seed])
-    out = [robot.initial_state.copy()]
-    while len(out) < count:
-        x = np.array([rng.uniform(0, 3), rng.uniform(0, 1.5), rng.uniform(-0.2, 2.2), rng.uniform(-0.5, 0.5)])
-        ctrl.reset()
-        if ctrl.step(x, 0)[1].feasible:
-            out.append(x)
-    return out
 
 
 def _job(args) -> Counter:
@@ -48,7 +37,8 @@ def _job(args) -> Counter:
     X = robot.sets["detailed"][0]
     Zp = ctrl.Z.to_polytope()
     c = Counter()
-    for seed, x0 in enumerate(_starts(robot, ctrl, count, METHODS.index(method))):
+    starts = feasible_starts(robot, ctrl, count, np.random.default_rng([2026, METHODS.index(method)]))
+    for seed, x0 in enumerate(starts):
         loop = simulate(ctrl, x0, steps, seed=seed, disturbance=mode, stop=robot.stop_at_target(ctrl.model))
         c["runs"] += 1
         c["steps"] += loop.steps

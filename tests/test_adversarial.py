@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from granmpc.simulate import DisturbanceMode, simulate, true_violations
-from granmpc.study.paper import study_controller
+from granmpc.study.paper import feasible_starts, study_controller
 
 ADVERSARIES = [m for m in DisturbanceMode if m is not DisturbanceMode.UNIFORM]
 METHODS = ("granularity", "single_rsmpc", "single_rmpc")
@@ -25,22 +25,12 @@ SIDE_CHOICE_STARTS = 4  #: with the side choice on: the scenario's start and 3 r
 STEPS = 60
 
 
-def _starts(robot, ctrl, rng, count):
-    out = [robot.initial_state.copy()]
-    while len(out) < count:
-        x = np.array([rng.uniform(0, 3), rng.uniform(0, 1.5), rng.uniform(-0.2, 2.2), rng.uniform(-0.5, 0.5)])
-        ctrl.reset()
-        if ctrl.step(x, 0)[1].feasible:
-            out.append(x)
-    return out
-
-
 def _loops(robot, side_choice: bool, count: int):
     rng = np.random.default_rng(2026)
     out = []
     for method in METHODS:
         ctrl = study_controller(robot, method, "paper", solver="piqp", side_choice=side_choice)
-        starts = _starts(robot, ctrl, rng, count)
+        starts = feasible_starts(robot, ctrl, count, rng)
         for mode in ADVERSARIES:
             for seed, x0 in enumerate(starts):
                 loop = simulate(ctrl, x0, STEPS, seed=seed, disturbance=mode, stop=robot.stop_at_target(ctrl.model))

@@ -130,7 +130,7 @@ class LastResort:
         return P, q, sp.vstack(blocks, format="csc"), np.concatenate(lo), np.concatenate(hi), xc, uc, slack
 
     def _braking(self, x0, xs, us) -> np.ndarray:
-        """States of the braking trajectory ``u = u_s - K (x - x_s)`` (clipped to U where it is a box)."""
+        """States of the braking trajectory ``u = u_s - K (x - x_s)`` (the first linearisation points only)."""
         m = self.model
         out = [x0]
         for _ in range(self.steps):

@@ -109,8 +109,8 @@ class ShiftTables:
     The index tables are computed once per shift.
     """
 
-    def __init__(self, groups: list[ObstacleRows], length: int):
-        self.groups, self.length = groups, length  # length: kept for callers; the plan end is per obstacle
+    def __init__(self, groups: list[ObstacleRows]):
+        self.groups = groups
         by_obstacle: dict[int, dict[int, np.ndarray]] = {}
         for ob in groups:
             table = by_obstacle.setdefault(id(ob.source), {})

@@ -104,7 +104,7 @@ class HorizonQP:
             self.backend = make_backend(solver, **(solver_settings or {}))
         self.backend.setup(self.P, self.q, self.A, self.l, self.u)
         self._shift = self.layout.primal_shift()
-        self._shifted = ShiftTables(self.obstacle_rows, horizon.length)
+        self._shifted = ShiftTables(self.obstacle_rows)
 
     def _assemble_rows(self, mode: RobustObstacles, coords: EnlargementCoordinates) -> None:
         hz, lay = self.horizon, self.layout

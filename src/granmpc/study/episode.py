@@ -18,18 +18,10 @@ import numpy as np
 from ..constraints import BoxObstacle, EllipseObstacle, LinearRows, PolytopeObstacle
 from ..errors import ScenarioError
 from ..horizon import SegmentKind
+from .figures import _plt
 from .results import Run, simulate_run
 
 __all__ = ["run_episode", "trajectory_figure", "episode_animation"]
-
-
-def _plt():
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
 
 
 def _check_plane(scenario) -> tuple[str, str]:

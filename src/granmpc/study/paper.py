@@ -35,7 +35,8 @@ from ..tightening import RobustTightening
 from .config import DEFAULT_ELLIPSE_MARGIN, STUDY_SOLVER, ColdStart, TighteningMode
 from .outcomes import measured_model
 
-__all__ = ["study_tightening", "study_controller", "literal_margin", "computed_margin", "above_guess"]
+__all__ = ["study_tightening", "study_controller", "literal_margin", "computed_margin", "above_guess",
+           "feasible_starts"]
 
 #: keys of the scenario's ``[paper]`` table the two paper modes need
 _PAPER_KEYS = {"input_max", "velocity_max", "py_bounds", "ellipse_axes", "box"}
@@ -160,3 +161,15 @@ def study_controller(scenario, method: str, mode: TighteningMode | str = Tighten
     h = scenario.horizon(method, steps)
     robust = {j: tt for j, s in enumerate(h.segments) if s.kind is SegmentKind.ROBUST}
     return scenario.controller(method, steps, tightening=robust, **options)
+
+
+def feasible_starts(scenario, controller, count: int, rng) -> list[np.ndarray]:
+    """The scenario's start and ``count - 1`` random robot states near it whose first QP is feasible
+    (``p_x ∈ [0, 3]``, ``v_x ∈ [0, 1.5]``, ``p_y ∈ [-0.2, 2.2]``, ``v_y ∈ [-0.5, 0.5]``; the adversarial checks)."""
+    out = [scenario.initial_state.copy()]
+    while len(out) < count:
+        x = np.array([rng.uniform(0, 3), rng.uniform(0, 1.5), rng.uniform(-0.2, 2.2), rng.uniform(-0.5, 0.5)])
+        controller.reset()
+        if controller.step(x, 0)[1].feasible:
+            out.append(x)
+    return out

@@ -18,6 +18,12 @@ from .scenario import Scenario
 __all__ = ["tightening_report", "format_report"]
 
 
+def named_bounds(N: np.ndarray, lo, hi, names, digits: int | None = None) -> dict[str, list[float]]:
+    """``{name: [lower, upper]}`` of rows ``lower <= n^T y <= upper``, each named by its largest coefficient."""
+    r = (lambda v: float(v)) if digits is None else (lambda v: round(float(v), digits))
+    return {names[int(np.argmax(np.abs(n)))]: [r(a), r(b)] for n, a, b in zip(N, lo, hi)}
+
+
 def _reading(scen: Scenario, model_name: str, epsilon: float, check: bool = True) -> dict:
     """One disturbance reading; ``check``: refuse a tightened set that is empty (the scenario's own reading)."""
     m = scen.models[model_name]
@@ -32,8 +38,8 @@ def _reading(scen: Scenario, model_name: str, epsilon: float, check: bool = True
     if check:  # the paper's Z ⊂ int(X), K Z ⊂ int(U): else no nominal trajectory exists
         check_fit(Xr, xlo, xhi, "state", m.name, 0)
         check_fit(Ur, ulo, uhi, "input", m.name, 0)
-    state_bounds = {m.state_names[int(np.argmax(n))]: [float(a), float(b)] for n, a, b in zip(Xr.N, xlo, xhi)}
-    input_bounds = {m.input_names[int(np.argmax(n))]: [float(a), float(b)] for n, a, b in zip(Ur.N, ulo, uhi)}
+    state_bounds = named_bounds(Xr.N, xlo, xhi, m.state_names)
+    input_bounds = named_bounds(Ur.N, ulo, uhi, m.input_names)
     tightened: dict = {"state_bounds": state_bounds, "input_bounds": input_bounds}
     if input_bounds:
         tightened["input_max"] = round(min(b for _, b in input_bounds.values()), 4)

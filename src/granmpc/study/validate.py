@@ -16,6 +16,7 @@ import numpy as np
 from ..constraints import LinearRows
 from ..horizon import SegmentKind
 from ..models import LinearModel
+from .tightening_report import named_bounds
 
 __all__ = ["validate", "format_validation"]
 
@@ -24,8 +25,7 @@ def _bounds(S, names) -> dict:
     if S is None:
         return {}
     rows = LinearRows.from_set(S, len(names))
-    return {names[int(np.argmax(np.abs(n)))]: [float(lo), float(hi)] for n, lo, hi in zip(rows.N, rows.lower,
-                                                                                          rows.upper)}
+    return named_bounds(rows.N, rows.lower, rows.upper, names)
 
 
 def _model_entry(scenario, name: str) -> dict:
@@ -55,12 +55,8 @@ def _segment_entry(ctrl, j: int) -> dict:
         X = LinearRows.from_set(seg.state_set, m.nx)
         U = LinearRows.from_set(seg.input_set, m.nu)
         (Xr, xlo, xhi), (Ur, ulo, uhi) = tt.state_rows(X), tt.input_rows(U, m.gain)
-        out["tightened_state_bounds"] = {m.state_names[int(np.argmax(np.abs(n)))]: [round(float(a), 6),
-                                                                                     round(float(b), 6)]
-                                         for n, a, b in zip(Xr.N, xlo, xhi)}
-        out["tightened_input_bounds"] = {m.input_names[int(np.argmax(np.abs(n)))]: [round(float(a), 6),
-                                                                                     round(float(b), 6)]
-                                         for n, a, b in zip(Ur.N, ulo, uhi)}
+        out["tightened_state_bounds"] = named_bounds(Xr.N, xlo, xhi, m.state_names, 6)
+        out["tightened_input_bounds"] = named_bounds(Ur.N, ulo, uhi, m.input_names, 6)
     else:
         S = ctrl.qp.covariances[j][0]
         out["covariance_at_first_step_diagonal"] = np.diag(S).round(6).tolist()
