@@ -94,5 +94,6 @@ def test_in_place_updates_give_the_same_solution_as_a_fresh_setup(robot):
 def test_backend_by_name_is_validated(robot):
     from granmpc.errors import ValidationError
 
-    with pytest.raises(ValidationError, match="solver must be one of 'piqp', 'osqp', 'clarabel'; got 'gurobi'"):
+    expected = "solver must be one of 'piqp', 'osqp', 'clarabel', 'daqp', 'auto'; got 'gurobi'"
+    with pytest.raises(ValidationError, match=expected):
         Controller(robot.horizon("granularity"), robot.obstacles, solver="gurobi")

@@ -179,15 +179,15 @@ class EllipseObstacle(Obstacle):
     def supporting_halfspaces(self, points, steps):
         m = self.centers(steps)
         rel = (np.asarray(points, dtype=float) - m) / self.semi_axes  # in unit-circle coordinates
-        r = np.linalg.norm(rel, axis=1)
+        r = np.sqrt(np.einsum("ij,ij->i", rel, rel))
         small = r < 1e-9
         if small.any():
             rel[small] = self.fallback_direction / self.semi_axes
-            r[small] = np.linalg.norm(rel[small], axis=1)
+            r[small] = np.sqrt(np.einsum("ij,ij->i", rel[small], rel[small]))
         u = rel / r[:, None]  # unit-circle boundary point (radial projection)
         q = m + u * self.semi_axes  # boundary point of the ellipse
         g = u / self.semi_axes  # outward normal of the ellipse at q (gradient direction)
-        g /= np.linalg.norm(g, axis=1, keepdims=True)
+        g /= np.sqrt(np.einsum("ij,ij->i", g, g))[:, None]
         # outside: g^T (p - q) >= 0  <=>  (-g)^T p <= -g^T q
         n = -g
         return n, np.einsum("ij,ij->i", n, q)
@@ -201,11 +201,14 @@ class EllipseObstacle(Obstacle):
         """
         p = np.asarray(points, dtype=float)
         rel = (p - self.centers(steps)) / self.semi_axes
-        g = np.sum(rel**2, axis=1) - 1.0
+        g = np.einsum("ij,ij->i", rel, rel) - 1.0
         grad = 2 * rel / self.semi_axes
-        norm = np.linalg.norm(grad, axis=1)
-        n, c = self.supporting_halfspaces(p, steps)
+        norm = np.sqrt(np.einsum("ij,ij->i", grad, grad))
         ok = norm > 1e-9
+        if ok.all():
+            n = grad / -norm[:, None]
+            return n, np.einsum("ij,ij->i", n, p) + g / norm
+        n, c = self.supporting_halfspaces(p, steps)
         n[ok] = -grad[ok] / norm[ok, None]
         c[ok] = np.einsum("ij,ij->i", n[ok], p[ok]) + g[ok] / norm[ok]
         return n, c
@@ -261,8 +264,11 @@ class BoxObstacle(Obstacle):
         p = np.asarray(points, dtype=float)
         q = np.clip(p, self.lower, self.upper)
         diff = p - q
-        dist = np.linalg.norm(diff, axis=1)
+        dist = np.sqrt(np.einsum("ij,ij->i", diff, diff))
         outside = dist > 1e-9
+        if outside.all():  # the usual case: every point outside the box
+            n = diff / -dist[:, None]
+            return n, np.einsum("ij,ij->i", n, q)
         n = np.zeros_like(p)
         c = np.zeros(p.shape[0])
         if outside.any():

@@ -19,8 +19,10 @@ input against the predicted obstacles with inputs in ``U``.
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from enum import StrEnum
+from functools import cached_property
 
 import numpy as np
 
@@ -39,6 +41,7 @@ from .settings import (
     EnlargementCoordinates,
     RobustObstacles,
     SolverName,
+    TubeSet,
 )
 from .sides import SideChoice, closeness, pushed, side_label
 from .solvers import SOLUTION_PRESENT, QPBackend, QPStatus
@@ -84,12 +87,17 @@ class StepInfo:
     residual: float = float("nan")  #: largest QP row violation of the plan (constraints hold if <= backoff)
     message: str = ""
     saturated: bool = False  #: the input left U and was projected onto it (last resort; never on a planned step)
-    sides: dict[str, str] = field(default_factory=dict)  #: obstacle name -> side the plan passes it on ("+py", ...)
     side_candidates: int = 0  #: side-choice starts tried in this step (0: side choice off or nothing near)
+    side_source: Callable[[], dict[str, str]] | None = field(default=None, repr=False)  #: computes ``sides``
 
     @property
     def feasible(self) -> bool:
         return self.status in FEASIBLE_STATUSES
+
+    @cached_property
+    def sides(self) -> dict[str, str]:
+        """Obstacle name -> the side the plan passes it on (``"+py"``, ...; computed when first asked for)."""
+        return self.side_source() if self.side_source is not None else {}
 
     @property
     def robust_plan(self) -> np.ndarray | None:
@@ -131,7 +139,7 @@ class Controller:
     obstacles : sequence of Obstacle
     tightening : dict {segment index: RobustTightening}, optional
         Override of the tube sets (default: computed from each robust model's disturbance).
-    robust_obstacles, enlargement_coordinates, chance_obstacles, epsilon, backoff, solver, solver_settings
+    robust_obstacles, enlargement_coordinates, chance_obstacles, epsilon, backoff, solver, solver_settings, tube_set
         See :class:`~granmpc.qp.HorizonQP`; defaults in :mod:`granmpc.settings`.
     sqp_tolerance : float
         Stop when the predicted positions move less than this (∞-norm, in position units).
@@ -155,7 +163,8 @@ class Controller:
                  epsilon: float = RPI_EPSILON, solver: SolverName | str | QPBackend = DEFAULT_SOLVER,
                  solver_settings: dict | None = None, sqp_tolerance: float = SQP_TOLERANCE,
                  sqp_max_iterations: int = SQP_MAX_ITERATIONS, initial_guess=None, backoff: float = BACKOFF,
-                 shift_warm_start: bool = True, side_choice: bool | dict | SideChoice = True):
+                 shift_warm_start: bool = True, side_choice: bool | dict | SideChoice = True,
+                 tube_set: TubeSet | str = TubeSet.EXACT):
         if not isinstance(horizon, Horizon):
             raise ValidationError(f"horizon must be a Horizon; got {type(horizon).__name__}")
         if not (sqp_tolerance > 0):
@@ -165,7 +174,7 @@ class Controller:
         self.horizon = horizon
         self.qp = HorizonQP(horizon, obstacles, tightening=tightening, robust_obstacles=robust_obstacles,
                             enlargement_coordinates=enlargement_coordinates, chance_obstacles=chance_obstacles,
-                            epsilon=epsilon, backoff=backoff,
+                            epsilon=epsilon, backoff=backoff, tube_set=tube_set,
                             solver=solver, solver_settings=solver_settings)
         self.sqp_tolerance = float(sqp_tolerance)
         self.sqp_max_iterations = int(sqp_max_iterations)
@@ -279,7 +288,8 @@ class Controller:
                         res.qp_status, cost=self.qp.objective(best), nominal_state=x_nom0, plan=self._plan,
                         residual=res.residual,
                         message="re-linearised from the cold start after an infeasible first attempt" if retried
-                        else "", sides=self.sides(best, k), side_candidates=res.candidates)
+                        else "", side_candidates=res.candidates,
+                        side_source=lambda: self.sides(best, k))
         return u, info
 
     # ------------------------------------------------------------------ the side choice

@@ -357,7 +357,8 @@ class Zonotope(ConvexSet):
         return float(np.sqrt(total)), exact
 
     def to_polytope(self) -> Polytope | None:
-        """Exact H-representation when the zonotope splits into coordinate blocks of dimension <= 2.
+        """Exact H-representation when the zonotope is a parallelotope or splits into coordinate blocks of
+        dimension <= 2.
 
         A planar block with ``m`` (reduced) generators has ``2 m`` edges with normals
         perpendicular to the generators; a 1-D block is an interval.  Returns ``None`` for other
@@ -365,6 +366,12 @@ class Zonotope(ConvexSet):
         """
         Z = self.reduced()
         G = Z.generators
+        if G.shape[0] == G.shape[1] and G.shape[0] > 2 and np.linalg.cond(G) < 1e10:
+            # a parallelotope: its 2 n facets are the rows of G^-1
+            H = np.linalg.inv(G)
+            H /= np.linalg.norm(H, axis=1, keepdims=True)
+            H = np.vstack([H, -H])
+            return Polytope(H, Z.support(H))
         rows = []
         for block in _coordinate_blocks(G):
             if len(block) > 2:

@@ -11,8 +11,8 @@ from enum import StrEnum
 from .errors import ValidationError
 
 __all__ = ["SolverName", "RobustObstacles", "ChanceObstacles", "EnlargementCoordinates", "DEFAULT_SOLVER",
-           "RPI_EPSILON", "BACKOFF", "SQP_TOLERANCE", "SQP_MAX_ITERATIONS", "RESIDUAL_TOLERANCE",
-           "LIFT_REGULARISATION", "VIOLATION_TOLERANCE", "choice"]
+           "CONDENSED_LIMIT", "RPI_EPSILON", "BACKOFF", "SQP_TOLERANCE", "SQP_MAX_ITERATIONS", "RESIDUAL_TOLERANCE",
+           "LIFT_REGULARISATION", "TubeSet", "VIOLATION_TOLERANCE", "choice"]
 
 
 class SolverName(StrEnum):
@@ -21,6 +21,15 @@ class SolverName(StrEnum):
     PIQP = "piqp"
     OSQP = "osqp"
     CLARABEL = "clarabel"
+    DAQP = "daqp"  #: condensed dense QP, dual active set (granmpc.solvers.condensed)
+    AUTO = "auto"  #: DAQP when the condensed QP is small (CONDENSED_LIMIT), else PIQP
+
+
+class TubeSet(StrEnum):
+    """Which robust positively invariant set is the tube ``Z`` (:class:`granmpc.tightening.RobustTightening`)."""
+
+    EXACT = "exact"  #: the outer epsilon-approximation of the minimal RPI set (granmpc.invariant)
+    REDUCED = "reduced"  #: a certified invariant parallelotope Z' ⊇ Z with 2 n facets (granmpc.reduced)
 
 
 class RobustObstacles(StrEnum):
@@ -49,7 +58,10 @@ class EnlargementCoordinates(StrEnum):
 
 
 #: QP back-end of a controller (chosen by measurement, docs/performance.md)
-DEFAULT_SOLVER = SolverName.PIQP
+DEFAULT_SOLVER = SolverName.AUTO
+#: "auto" condenses (DAQP) up to this many free variables (those left after the equality rows), else PIQP:
+#: the crossover measured with ``granmpc bench --solvers daqp,piqp`` (docs/performance.md)
+CONDENSED_LIMIT = 100
 #: accuracy epsilon of the outer approximation of the minimal RPI set (Raković et al. 2005)
 RPI_EPSILON = 1e-4
 #: extra tightening of every inequality row against solver inaccuracy (position units for obstacles)

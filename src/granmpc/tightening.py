@@ -36,7 +36,7 @@ from .constraints import LinearRows, Obstacle
 from .errors import DisturbanceTooLargeError, ValidationError
 from .invariant import RPIResult, minimal_rpi
 from .sets import Box, ConvexSet, Zonotope
-from .settings import RPI_EPSILON, EnlargementCoordinates
+from .settings import RPI_EPSILON, EnlargementCoordinates, TubeSet, choice
 
 __all__ = ["quantile", "paper_quantile", "stochastic_margin", "ChanceMargin", "RobustMargin", "RobustTightening",
            "error_input_set", "error_rate_set", "check_fit"]
@@ -162,6 +162,9 @@ class RobustTightening:
         Geometry the nominal positions must avoid, used without further margin (e.g. the
         paper's enlarged ellipse ``a = b = 2.10`` and box).  Obstacles not named keep the
         computed margin.
+    reduced : ReducedRPI, optional
+        Set when ``Z`` is the certified reduced tube set (:meth:`compute` with ``tube_set="reduced"``);
+        ``rpi`` is then the exact set's computation it was compared with.
     """
 
     Z: ConvexSet
@@ -170,12 +173,23 @@ class RobustTightening:
     input_set: ConvexSet | None = None
     rate_set: ConvexSet | None = None
     obstacles: dict | None = None
+    reduced: object | None = None  #: the :class:`~granmpc.reduced.ReducedRPI` when ``Z`` is the reduced set
 
     @classmethod
-    def compute(cls, model, epsilon: float = RPI_EPSILON) -> RobustTightening:
-        """``Z`` from the model's ``Phi`` and disturbance set (:func:`~granmpc.invariant.minimal_rpi`)."""
+    def compute(cls, model, epsilon: float = RPI_EPSILON, tube_set: TubeSet | str = TubeSet.EXACT) -> RobustTightening:
+        """``Z`` from the model's ``Phi`` and disturbance set.
+
+        ``tube_set="exact"``: :func:`~granmpc.invariant.minimal_rpi`; ``"reduced"``: the certified invariant
+        parallelotope of :func:`~granmpc.reduced.reduced_rpi` (``rpi`` then holds both results).
+        """
         res = minimal_rpi(model.Phi, model.disturbance, epsilon)
-        return cls(res.Z, res)
+        if choice(TubeSet, tube_set, "tube_set") is TubeSet.EXACT:
+            return cls(res.Z, res)
+        from .reduced import reduced_rpi
+
+        exact = res.Z if isinstance(res.Z, Zonotope) else None
+        red = reduced_rpi(model.Phi, model.disturbance, terms=None if exact is not None else 0, exact=exact)
+        return cls(red.Z, res, reduced=red)
 
     def state_rows(self, rows: LinearRows) -> tuple[LinearRows, np.ndarray, np.ndarray]:
         """Rows and bounds of ``X_bar = X ⊖ Z`` (or the given tightened state set)."""

@@ -17,6 +17,7 @@ from ..errors import ValidationError
 from ..horizon import Horizon, SegmentKind, SegmentPlan
 from ..settings import (
     BACKOFF,
+    CONDENSED_LIMIT,
     DEFAULT_SOLVER,
     RESIDUAL_TOLERANCE,
     RPI_EPSILON,
@@ -24,6 +25,7 @@ from ..settings import (
     EnlargementCoordinates,
     RobustObstacles,
     SolverName,
+    TubeSet,
     choice,
 )
 from ..solvers import SOLUTION_PRESENT, QPBackend, QPResult, QPStatus, make_backend
@@ -58,13 +60,20 @@ class HorizonQP:
         a larger distance (measured in ``docs/guarantees.md``); for a box both are the same.
     epsilon : float
         Accuracy of the computed invariant sets.
+    tube_set : TubeSet
+        ``"exact"`` (default): ``Z`` is the outer epsilon-approximation of the minimal RPI set;
+        ``"reduced"``: the certified invariant parallelotope ``Z' ⊇ Z`` (:mod:`granmpc.reduced`), whose
+        ``2 n`` facets replace the lifting of every generator (for large systems); every tightening then
+        uses ``Z'``.  Ignored for segments whose tightening is given.
     backoff : float
         Every inequality row except those of the initial set ``x0 - x_nom_0 in Z`` is tightened by
         this much more, so that a QP solution accurate to ``backoff`` still satisfies the
         constraints it stands for.  The initial set is exact: under an adversary the error reaches
         ``Z``'s boundary, and a backed-off ``Z`` would leave no feasible nominal start.
     solver : SolverName or QPBackend
-        QP back-end by name (``solver_settings`` are passed to it), or a back-end instance of the
+        QP back-end by name (``"auto"``, the default: DAQP on the condensed QP when at most
+        :data:`~granmpc.settings.CONDENSED_LIMIT` variables are left after the equality rows, else PIQP;
+        ``solver_settings`` are passed to it), or a back-end instance of the
         user's own (see :class:`~granmpc.solvers.base.QPBackend`), not set up yet.
     """
 
@@ -74,7 +83,7 @@ class HorizonQP:
                  chance_obstacles: ChanceObstacles | str = ChanceObstacles.GRADIENT,
                  epsilon: float = RPI_EPSILON, backoff: float = BACKOFF,
                  solver: SolverName | str | QPBackend = DEFAULT_SOLVER,
-                 solver_settings: dict | None = None):
+                 solver_settings: dict | None = None, tube_set: TubeSet | str = TubeSet.EXACT):
         self.horizon = horizon
         self.obstacles = tuple(obstacles)
         for i, o in enumerate(self.obstacles):
@@ -88,7 +97,7 @@ class HorizonQP:
         self.backoff = float(backoff)
         given = dict(tightening or {})
         self.tightening: dict[int, RobustTightening] = {
-            j: given.get(j) or RobustTightening.compute(s.model, epsilon)
+            j: given.get(j) or RobustTightening.compute(s.model, epsilon, tube_set)
             for j, s in enumerate(horizon.segments) if s.kind is SegmentKind.ROBUST}
         self.covariances = _covariances(horizon)
         self.initial = assemble.initial_set(horizon, self.tightening)
@@ -101,10 +110,22 @@ class HorizonQP:
                                       " back-end instance itself")
             self.backend = solver
         else:
-            self.backend = make_backend(solver, **(solver_settings or {}))
+            self.backend = make_backend(self._resolve(solver), **(solver_settings or {}))
         self.backend.setup(self.P, self.q, self.A, self.l, self.u)
         self._shift = self.layout.primal_shift()
         self._shifted = ShiftTables(self.obstacle_rows)
+
+    @property
+    def free_variables(self) -> int:
+        """Variables left after the equality rows (the size of the condensed QP)."""
+        return int(self.n_variables - np.count_nonzero(np.isfinite(self.l) & (self.l == self.u)))
+
+    def _resolve(self, solver: SolverName | str) -> SolverName:
+        """``"auto"``: DAQP on the condensed QP when it has at most :data:`CONDENSED_LIMIT` variables, else PIQP."""
+        name = choice(SolverName, solver, "solver")
+        if name is not SolverName.AUTO:
+            return name
+        return SolverName.DAQP if self.free_variables <= CONDENSED_LIMIT else SolverName.PIQP
 
     def _assemble_rows(self, mode: RobustObstacles, coords: EnlargementCoordinates) -> None:
         hz, lay = self.horizon, self.layout

@@ -9,19 +9,23 @@ reference NLP (:mod:`granmpc.solvers.reference`, extra ``granmpc[nlp]``) is not 
 
 from __future__ import annotations
 
-from ..settings import DEFAULT_SOLVER, SolverName, choice
+from ..settings import SolverName, choice
 from .base import SOLUTION_PRESENT, QPBackend, QPResult, QPStatus
 from .clarabel import ClarabelBackend
+from .condensed import DAQPBackend
 from .osqp import OSQPBackend
 from .piqp import PIQPBackend
 
 __all__ = ["QPBackend", "QPResult", "QPStatus", "SOLUTION_PRESENT", "BACKENDS", "make_backend", "OSQPBackend",
-           "PIQPBackend", "ClarabelBackend"]
+           "PIQPBackend", "ClarabelBackend", "DAQPBackend"]
 
 #: the registry: solver name -> back-end class
-BACKENDS: dict[SolverName, type[QPBackend]] = {b.name: b for b in (PIQPBackend, OSQPBackend, ClarabelBackend)}
+BACKENDS: dict[SolverName, type[QPBackend]] = {
+    b.name: b for b in (PIQPBackend, OSQPBackend, ClarabelBackend, DAQPBackend)}
 
 
-def make_backend(name: SolverName | str = DEFAULT_SOLVER, **settings) -> QPBackend:
-    """A new back-end by name (see :class:`~granmpc.settings.SolverName`)."""
-    return BACKENDS[choice(SolverName, name, "solver")](**settings)
+def make_backend(name: SolverName | str = SolverName.PIQP, **settings) -> QPBackend:
+    """A new back-end by name (see :class:`~granmpc.settings.SolverName`; ``"auto"`` is resolved by
+    :class:`~granmpc.qp.HorizonQP`, which knows the problem's size; here it means PIQP)."""
+    name = choice(SolverName, name, "solver")
+    return BACKENDS[SolverName.PIQP if name is SolverName.AUTO else name](**settings)

@@ -1,0 +1,226 @@
+"""DAQP back-end on the condensed QP (dual active set, Arnström et al. 2022), warm-started by its working set.
+
+The sparse problem ``min ½ xᵀ P x + qᵀ x, l <= A x <= u`` has equality rows ``A_e x = b`` (the
+dynamics, the projections, the initial condition) whose coefficients never change; only their
+right-hand side does (the measured state).  At set-up the back-end eliminates them once:
+
+    x = N v + x_p(b),    N an orthonormal basis of ker A_e,   x_p(b) = A_e⁺ b,
+
+and with the Cholesky factor ``R`` of the (fixed) reduced Hessian ``Nᵀ P N = Rᵀ R`` and the
+change of variables ``v = R⁻¹ w`` the QP handed to DAQP is
+
+    min ½ wᵀ w + (Tᵀ (P x_p + q))ᵀ w   s.t.   l_i - A_i x_p <= (A_i T) w <= u_i - A_i x_p,
+    x = T w + x_p,   T = N R⁻¹,
+
+whose Hessian is the identity: DAQP's own factorisation (its least-distance form ``A R⁻¹``) is then
+the matrix itself, so a change of some rows of ``A`` costs a copy, not a triangular solve with
+every row.  For eq. ``modifiedocp`` ``w`` has as many components as the initial nominal state and
+the decision inputs together.  Per step only ``b`` changes (a matrix-vector product for ``x_p``,
+the linear cost and the bound offsets); per sequential-convex iteration only the obstacle rows
+(their rows of ``A_i T`` are re-computed, the others kept).  DAQP keeps its working set between
+solves, so consecutive iterations and steps, whose active rows barely change, start from the
+previous optimum's active set.
+
+Dense condensing pays for short horizons (tens of decision variables); the cost of refreshing
+DAQP's factorisation after a change of ``A`` grows with rows × variables², so for long horizons
+the sparse interior point (PIQP) is faster (``docs/performance.md``).
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import scipy.sparse as sp
+
+from ..errors import ValidationError
+from ..settings import SolverName
+from .base import QPBackend, QPResult, QPStatus
+
+__all__ = ["DAQPBackend", "DEFAULT_SETTINGS", "INFINITY"]
+
+#: DAQP's tolerances (its defaults are 1e-6 primal / 1e-12 dual); the constraint back-off covers them
+DEFAULT_SETTINGS = dict(primal_tol=1e-7, iter_limit=2000)
+#: what an infinite bound becomes for DAQP (its own infinity)
+INFINITY = 1e30
+
+_STATUS = {1: QPStatus.SOLVED, 2: QPStatus.SOLVED, -1: QPStatus.INFEASIBLE, -4: QPStatus.MAX_ITER}
+
+
+class DAQPBackend(QPBackend):
+    """Condensed dense QP solved by DAQP; see the module docstring.  Extra ``granmpc[daqp]``."""
+
+    name = SolverName.DAQP
+
+    def __init__(self, **settings):
+        try:
+            import daqp  # noqa: F401
+        except ImportError as exc:  # pragma: no cover - depends on the environment
+            raise ValidationError("solver 'daqp' needs the package: pip install daqp") from exc
+        self.settings = {**DEFAULT_SETTINGS, **settings}
+
+    # ------------------------------------------------------------------ set-up: the elimination, once
+    def setup(self, P, q, A, l, u):
+        A = sp.csc_matrix(A)
+        l, u = np.asarray(l, dtype=float), np.asarray(u, dtype=float)
+        eq = np.isfinite(l) & (l == u)
+        self._eq, self._in = np.flatnonzero(eq), np.flatnonzero(~eq)
+        self._slot = np.full(A.shape[0], -1, dtype=np.int64)  # row -> position in its block
+        self._slot[self._eq] = np.arange(self._eq.size)
+        self._slot[self._in] = np.arange(self._in.size)
+        Ae = A[self._eq].toarray()
+        self._N, self._pinv = _null_space(Ae)
+        self._Ain = A[self._in].toarray()  # inequality rows (dense: coefficients are written in place)
+        rows, cols = _coordinates(A)
+        self._entry_row, self._entry_col = self._slot[rows], cols  # of every A.data entry, in the blocks
+        self._entry_eq = eq[rows]
+        Pd = sp.csc_matrix(P)
+        Pd = (Pd + sp.triu(Pd, 1).T).toarray() if sp.tril(Pd, -1).nnz == 0 else Pd.toarray()
+        self._P, self._q = Pd, np.asarray(q, dtype=float)
+        self._T = self._N @ _inverse_factor(self._N.T @ Pd @ self._N)
+        self._TtP, self._Ttq = self._T.T @ Pd, self._T.T @ self._q
+        self._b = l[self._eq].copy()
+        self._lo, self._hi = l[self._in].copy(), u[self._in].copy()
+        self._G = self._Ain @ self._T
+        self._hi_out, self._lo_out = np.empty(self._in.size), np.empty(self._in.size)
+        self._dirty: np.ndarray | None = None  # inequality rows whose coefficients changed since the last solve
+        self._splits: dict = {}
+        self._positions: dict = {}
+        self._new_b = self._new_bounds = False
+        self._refresh_offsets()
+        self._build_model()
+
+    def _build_model(self) -> None:
+        import daqp
+
+        self.model = daqp.Model()
+        self.model.settings = self.settings
+        n = self._G.shape[1]
+        flag, _ = self.model.setup(np.eye(n), self._f, self._G, *self._bounds(), np.zeros(self._G.shape[0], np.int32))
+        if flag < 0:
+            raise ValidationError(f"DAQP set-up failed (exit flag {flag})")
+
+    def _refresh_offsets(self) -> None:
+        """``x_p``, the linear cost and the bound offsets for the current right-hand side ``b``."""
+        self._xp = self._pinv @ self._b
+        self._f = self._TtP @ self._xp + self._Ttq
+        self._offset = self._Ain @ self._xp
+        # the objective's part that does not depend on v (so the result's objective is the sparse QP's)
+        self._constant = float(0.5 * self._xp @ (self._P @ self._xp) + self._q @ self._xp)
+
+    def _bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """The shifted bounds, infinite ones as DAQP's infinity (the offsets are finite)."""
+        hi = np.subtract(self._hi, self._offset, out=self._hi_out)
+        lo = np.subtract(self._lo, self._offset, out=self._lo_out)
+        return np.minimum(hi, INFINITY, out=hi), np.maximum(lo, -INFINITY, out=lo)
+
+    # ------------------------------------------------------------------ updates
+    def _split(self, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Slots of the given rows in their blocks and which are equalities (cached per row array: the QP
+        hands over the same arrays at every step)."""
+        hit = self._splits.get(id(rows))
+        if hit is not None and hit[0] is rows:
+            return hit[1]
+        split = (self._slot[rows], np.isin(rows, self._eq))
+        self._splits[id(rows)] = (rows, split)
+        return split
+
+    def update_bounds(self, rows, lower=None, upper=None):
+        slot, is_eq = self._split(rows)
+        if lower is not None:
+            lower = lower if np.ndim(lower) else np.full(len(rows), lower)
+            if is_eq.any():
+                self._b[slot[is_eq]] = lower[is_eq]
+                self._new_b = True
+            self._lo[slot[~is_eq]] = lower[~is_eq]
+            self._new_bounds = True
+        if upper is not None:
+            upper = upper if np.ndim(upper) else np.full(len(rows), upper)
+            self._hi[slot[~is_eq]] = upper[~is_eq]
+            self._new_bounds = True
+
+    def update_matrix(self, ids, values):
+        hit = self._positions.get(id(ids))
+        if hit is None or hit[0] is not ids:
+            if np.any(self._entry_eq[ids]):
+                raise ValidationError("DAQP back-end: only inequality rows may change their coefficients")
+            r = self._entry_row[ids]
+            hit = (ids, (r, self._entry_col[ids]), np.unique(r))
+            self._positions[id(ids)] = hit
+        self._Ain[hit[1]] = values
+        self._dirty = hit[2] if self._dirty is None or self._dirty is hit[2] else np.union1d(self._dirty, hit[2])
+
+    def warm_start(self, x: np.ndarray) -> None:
+        """Ignored: DAQP starts from the working set of its previous solve, which is the better guess."""
+
+    # ------------------------------------------------------------------ the solve
+    def solve(self) -> QPResult:
+        changes = {}
+        if self._dirty is not None:
+            rows, self._dirty = self._dirty, None
+            changed = self._Ain[rows]
+            self._G[rows] = changed @ self._T
+            self._offset[rows] = changed @ self._xp
+            changes["A"] = self._G
+            self._new_bounds = True
+        if self._new_b:
+            self._refresh_offsets()
+            changes["f"] = self._f
+            self._new_b, self._new_bounds = False, True
+        if self._new_bounds:
+            changes["bupper"], changes["blower"] = self._bounds()
+            self._new_bounds = False
+        t0 = time.perf_counter()
+        if changes:
+            self.model.update(**changes)
+        v, fval, flag, info = self.model.solve()
+        dt = time.perf_counter() - t0
+        status = _STATUS.get(int(flag), QPStatus.ERROR)
+        if status not in (QPStatus.SOLVED,):
+            # a failed solve leaves a working set that is no guess for the next problem: start it afresh
+            self.model.update(sense=np.zeros(self._G.shape[0], np.int32))
+        x = self._T @ np.asarray(v) + self._xp
+        y = np.zeros(self._slot.size)
+        lam = np.asarray(info.get("lam", np.zeros(self._in.size)))
+        if lam.size == self._in.size:
+            y[self._in] = lam
+        return QPResult(x, y, status, int(info.get("iterations", 0)), float(fval) + self._constant, dt,
+                        message="" if status is QPStatus.SOLVED else f"DAQP exit flag {int(flag)}")
+
+
+def _null_space(Ae: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """An orthonormal basis of ``ker Ae`` and the pseudo-inverse ``Ae⁺`` (one SVD)."""
+    n = Ae.shape[1]
+    if Ae.shape[0] == 0:
+        return np.eye(n), np.zeros((n, 0))
+    U, s, Vt = np.linalg.svd(Ae)
+    rank = int(np.sum(s > 1e-10 * max(1.0, s.max(initial=0.0))))
+    N = Vt[rank:].T
+    pinv = Vt[:rank].T @ np.diag(1.0 / s[:rank]) @ U[:, :rank].T
+    if N.shape[1] == 0:
+        raise ValidationError("DAQP back-end: the equality rows fix every variable (nothing left to optimise)")
+    return N, pinv
+
+
+def _inverse_factor(H: np.ndarray) -> np.ndarray:
+    """``R⁻¹`` of the Cholesky factor ``H = Rᵀ R`` of the reduced Hessian (which must be positive definite)."""
+    import scipy.linalg as sla
+
+    H = 0.5 * (H + H.T)
+    try:
+        R = sla.cholesky(H, lower=False)
+    except np.linalg.LinAlgError as exc:
+        raise ValidationError("DAQP back-end: the cost is not positive definite on the variables left after the"
+                              " equality rows (every input and the initial nominal state must carry cost);"
+                              " use solver 'piqp'") from exc
+    cond = np.linalg.cond(R)
+    if not np.isfinite(cond) or cond > 1e7:
+        raise ValidationError(f"DAQP back-end: the reduced cost is ill-conditioned (condition of its factor"
+                              f" {cond:.3g} > 1e7, e.g. lifting variables of the tube set); use solver 'piqp'")
+    return sla.solve_triangular(R, np.eye(R.shape[0]), lower=False)
+
+
+def _coordinates(A: sp.csc_matrix) -> tuple[np.ndarray, np.ndarray]:
+    """Row and column of every entry of ``A.data`` (CSC order)."""
+    cols = np.repeat(np.arange(A.shape[1]), np.diff(A.indptr))
+    return A.indices.astype(np.int64), cols
