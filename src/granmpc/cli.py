@@ -95,6 +95,8 @@ def _bench_parser(sub) -> None:
                    help=f"sequential-convex iterations per step (default {SQP_MAX_ITERATIONS} = converged;"
                    " 1 = real-time iteration)")
     b.add_argument("--single-start", action="store_true", help="controllers without the side choice")
+    b.add_argument("--states", default="", help="state dimensions of the generated chain system (tube MPC,"
+                   " exact and reduced tube set), comma-separated even numbers, e.g. 4,12,20")
     b.add_argument("--out", default=None, help="also write the JSON object to this file")
     b.add_argument("--quiet", action="store_true", help="no progress bar")
 
@@ -250,14 +252,25 @@ def _cmd_bench(args) -> int:
     if not solvers:
         raise ValidationError("--solvers must name at least one back-end")
     solvers = tuple(str(choice(SolverName, s, "--solvers")) for s in solvers)
-    out = bench(horizons, args.steps, args.episodes, solvers=solvers, reference=not args.no_reference,
-                reference_steps=args.reference_steps, sqp_max_iterations=args.sqp_iterations,
-                side_choice=not args.single_start, progress=not (args.quiet or args.json))
-    text = json.dumps(out, indent=2)
+    try:
+        states = [int(n) for n in args.states.split(",") if n.strip()]
+    except ValueError:
+        raise ValidationError(f"--states must be comma-separated even integers; got {args.states!r}") from None
+    bad = [n for n in states if n < 2 or n % 2]
+    if bad:
+        raise ValidationError(f"--states: each entry must be an even number >= 2; got {bad}")
     if args.out:
         from pathlib import Path
 
-        Path(args.out).write_text(text)
+        out_path = Path(args.out)
+        if not out_path.parent.is_dir():
+            raise ValidationError(f"--out: the folder {str(out_path.parent)!r} does not exist")
+    out = bench(horizons, args.steps, args.episodes, solvers=solvers, reference=not args.no_reference,
+                reference_steps=args.reference_steps, sqp_max_iterations=args.sqp_iterations,
+                side_choice=not args.single_start, states=states, progress=not (args.quiet or args.json))
+    text = json.dumps(out, indent=2)
+    if args.out:
+        out_path.write_text(text)
     print(text if args.json else format_bench(out))
     return 0
 

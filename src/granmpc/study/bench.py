@@ -156,7 +156,7 @@ def _horizon(scen, N: int, names, tightening, tt, loop: tuple, bar, reference_st
 def bench(horizons=(20, 40, 80, 160), steps: int = 40, episodes: int = 2, *, solvers=(DEFAULT_SOLVER,),
           tightening: str = TighteningMode.PAPER, reference: bool = True, reference_steps: int | None = None,
           scenario: str = DEFAULT_SCENARIO, sqp_max_iterations: int = SQP_MAX_ITERATIONS,
-          side_choice: bool = True, progress: bool = True) -> dict:
+          side_choice: bool = True, states=(), progress: bool = True) -> dict:
     """Run the benchmark; returns the JSON object of ``granmpc bench --json``.
 
     Parameters
@@ -180,6 +180,9 @@ def bench(horizons=(20, 40, 80, 160), steps: int = 40, episodes: int = 2, *, sol
         over the steps).
     side_choice : bool
         Controllers with the side choice (the library default) or a single start.
+    states : iterable of int
+        State dimensions of the generated chain system (:mod:`granmpc.study.chain`): tube MPC with the
+        exact and the reduced tube set, PIQP and ``auto``, 20 closed-loop steps each (``out["states"]``).
     """
     from tqdm.auto import tqdm
 
@@ -203,13 +206,26 @@ def bench(horizons=(20, 40, 80, 160), steps: int = 40, episodes: int = 2, *, sol
         cases += case
         refs += ref
     bar.close()
-    out = {"cases": cases, "reference": refs, "rpi_seconds": rpi_seconds,
+    sweep = _states(states, progress)
+    out = {"cases": cases, "reference": refs, "rpi_seconds": rpi_seconds, "states": sweep,
            "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0, "solvers": list(solvers),
            "tightening": tightening, "steps": steps, "episodes": episodes, "sqp_max_iterations": sqp_max_iterations,
            "side_choice": bool(side_choice), "reference_settings": {"solver": "ipopt", "ipopt": dict(IPOPT_SETTINGS),
                                                                      "start": REFERENCE_START}}
     _summary(out, horizons, reference)
     return out
+
+
+def _states(states, progress: bool) -> list[dict]:
+    from tqdm.auto import tqdm
+
+    from .chain import state_sweep
+
+    states = [int(n) for n in states]
+    if not states:
+        return []
+    with tqdm(total=20 * len(states), desc="states", unit="step", disable=not progress, dynamic_ncols=True) as bar:
+        return state_sweep(states, progress=bar)
 
 
 def format_bench(out: dict) -> str:
@@ -228,6 +244,13 @@ def format_bench(out: dict) -> str:
     if "exponent" in out:
         lines.append("fitted exponent (median vs N): " + ", ".join(f"{k} {v:.2f}" for k, v in out["exponent"].items()))
     lines.append(f"Z: {out['rpi_seconds'] * 1e3:.1f} ms; peak RSS {out['peak_rss_mb']:.0f} MB")
+    for r in out.get("states", []):
+        ratio = "" if r["support_ratio_max"] is None else (
+            f", k = {r['reduced_terms']}, support ratio mean {r['support_ratio_mean']:.3f}"
+            f" max {r['support_ratio_max']:.3f}")
+        lines.append(f"chain n={r['states']:>3} tube {r['tube_set']:<8}{r['solver']:<5}({r['backend']}): median"
+                     f" {1e3 * r['median_step_s']:.2f} ms, p99 {1e3 * r['p99_step_s']:.2f} ms, {r['n_variables']} vars,"
+                     f" {r['tube_generators']} generators{ratio}")
     return "\n".join(lines)
 
 

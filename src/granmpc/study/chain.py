@@ -21,7 +21,7 @@ from ..horizon import Cost, Horizon, Segment
 from ..models import LinearModel
 from ..sets import Box
 
-__all__ = ["chain_model", "chain_controller", "chain_start", "CHAIN_STEPS"]
+__all__ = ["chain_model", "chain_controller", "chain_start", "state_sweep", "CHAIN_STEPS", "SWEEP_CASES"]
 
 CHAIN_STEPS = 15  #: robust prediction steps
 DT = 0.1
@@ -59,3 +59,51 @@ def chain_controller(n_states: int, **options) -> Controller:
 def chain_start(n_states: int) -> np.ndarray:
     """Every mass displaced by 1, at rest."""
     return np.r_[np.ones(n_states // 2), np.zeros(n_states // 2)]
+
+
+#: the cases of the state sweep: (tube set, QP back-end)
+SWEEP_CASES = (("exact", "piqp"), ("exact", "auto"), ("reduced", "piqp"), ("reduced", "auto"))
+
+
+def state_sweep(states, steps: int = 20, cases=SWEEP_CASES, progress=None) -> list[dict]:
+    """Median controller step of tube MPC on the chain for each state dimension and case (closed loop from
+    :func:`chain_start`, uniform disturbance, seed 0); the cases of one dimension step interleaved."""
+    import time
+
+    out = []
+    for n in states:
+        ctrls, setup = {}, {}
+        for c in cases:
+            t0 = time.perf_counter()
+            ctrls[c] = chain_controller(int(n), tube_set=c[0], solver=c[1], side_choice=False)
+            setup[c] = time.perf_counter() - t0
+        model = chain_model(int(n))
+        xs = {c: chain_start(int(n)) for c in cases}
+        rng = {c: np.random.default_rng(0) for c in cases}
+        times = {c: [] for c in cases}
+        cost = dict.fromkeys(cases, 0.0)
+        for k in range(steps):
+            for c, ctrl in ctrls.items():
+                t0 = time.perf_counter()
+                u, info = ctrl.step(xs[c], k)
+                times[c].append(time.perf_counter() - t0)
+                cost[c] += float(xs[c] @ xs[c] + 0.1 * u @ u)
+                xs[c] = model.A @ xs[c] + model.B @ u + rng[c].uniform(-DISTURBANCE, DISTURBANCE, int(n))
+            if progress is not None:
+                progress.update(1)
+        for c, ctrl in ctrls.items():
+            out.append(_sweep_row(int(n), c, ctrl, times[c], cost[c], setup[c]))
+    return out
+
+
+def _sweep_row(n: int, case, ctrl, times, cost: float, setup: float) -> dict:
+    red = ctrl.tightening[0].reduced
+    t = np.asarray(times)
+    return {"states": n, "inputs": n // 2, "tube_set": case[0], "solver": case[1], "backend": str(ctrl.qp.backend.name),
+            "median_step_s": float(np.median(t)), "p99_step_s": float(np.percentile(t, 99)), "steps": int(t.size),
+            "setup_s": setup, "n_variables": int(ctrl.qp.n_variables), "n_constraints": int(ctrl.qp.n_constraints),
+            "tube_generators": int(getattr(ctrl.Z, "order", 0)), "closed_loop_cost": cost,
+            "reduced_terms": None if red is None else red.terms,
+            "reduced_shape": None if red is None else red.shape,
+            "support_ratio_mean": None if red is None or red.support_ratio is None else red.support_ratio[0],
+            "support_ratio_max": None if red is None or red.support_ratio is None else red.support_ratio[1]}

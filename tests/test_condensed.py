@@ -1,0 +1,146 @@
+"""The condensed DAQP back-end and ``auto`` against the sparse back-ends; the reduced tube set's invariance."""
+
+import numpy as np
+import pytest
+
+from granmpc.errors import ValidationError
+from granmpc.invariant import minimal_rpi
+from granmpc.reduced import parallelotope_certificate, reduced_rpi, support_ratio
+from granmpc.sets import Box, Zonotope
+from granmpc.settings import SolverName
+from granmpc.study.chain import chain_controller, chain_model, chain_start
+from granmpc.study.outcomes import outcome
+from granmpc.study.paper import study_controller
+from granmpc.study.results import simulate_run
+
+
+@pytest.fixture(scope="module")
+def recorded(robot):
+    """(k, state, linearisation points) of a granularity closed loop (side choice, PIQP), every 3rd step."""
+    ctrl = study_controller(robot, "granularity", "paper", solver="piqp")
+    det = robot.models["detailed"]
+    x, rng, out = robot.initial_state.copy(), np.random.default_rng(4), []
+    for k in range(36):
+        u, info = ctrl.step(x, k)
+        if k % 3 == 1:
+            out.append((k, x.copy(), [p.copy() for p in ctrl.qp.positions(ctrl.solution)]))
+        x = det.A @ x + det.B @ u + rng.uniform(det.disturbance.lower, det.disturbance.upper)
+    return out
+
+
+@pytest.mark.parametrize("solver, rtol", [("daqp", 1e-6), ("clarabel", 1e-6), ("osqp", 2e-3)])
+def test_every_backend_gives_piqps_plan_on_recorded_states(robot, recorded, solver, rtol):
+    """The same QP (recorded state, recorded linearisation) solved by each back-end: objective within ``rtol``
+    of PIQP's (exact back-ends 1e-6; OSQP within its own accuracy) and the plan passes every obstacle on the
+    same side."""
+    ref = study_controller(robot, "granularity", "paper", solver="piqp")
+    other = study_controller(robot, "granularity", "paper", solver=solver)
+    assert other.qp.backend.name == solver
+    for k, x, points in recorded:
+        plans = []
+        for c in (ref, other):
+            c.qp.set_initial_state(x)
+            c.qp.linearise(points, k)
+            res = c.qp.solve()
+            assert res.status == "solved", (solver, k, res.message)
+            plans.append(res.x)
+        f_ref, f = ref.qp.objective(plans[0]), other.qp.objective(plans[1])
+        assert abs(f - f_ref) <= rtol * abs(f_ref), (solver, k, f, f_ref)
+        assert other.sides(plans[1], k) == ref.sides(plans[0], k), (solver, k)
+
+
+def test_auto_condenses_short_horizons_and_keeps_piqp_for_long_ones(robot):
+    short = study_controller(robot, "granularity", "paper", solver="auto", steps=[7, 13])
+    long = study_controller(robot, "granularity", "paper", solver="auto", steps=[7, 153])
+    assert short.qp.free_variables <= 100 < long.qp.free_variables
+    assert short.qp.backend.name == SolverName.DAQP and long.qp.backend.name == SolverName.PIQP
+
+
+def test_closed_loop_summary_is_the_same_for_the_default_backend_and_piqp(robot):
+    """10 seeds of every method: the same outcome of each run (passed, collision, side of the obstacle,
+    input-limit violations, fallback steps) and mean stage costs within 1e-4."""
+    for method in ("granularity", "single_rsmpc", "single_rmpc"):
+        rows = {}
+        for solver in ("auto", "piqp"):
+            ctrl = study_controller(robot, method, "paper", solver=solver)
+            runs = [simulate_run(robot, ctrl, method=method, seed=s, record_plans=False) for s in range(10)]
+            rows[solver] = [outcome(r, robot) for r in runs]
+        for a, b in zip(rows["auto"], rows["piqp"]):
+            for key in ("passed", "collision", "obstacle_side", "input_violations", "fallback_steps"):
+                assert a[key] == b[key], (method, key)
+            assert a["padded_cost"].mean() == pytest.approx(b["padded_cost"].mean(), rel=1e-4), method
+
+
+def test_daqp_refuses_a_cost_that_is_not_positive_definite():
+    import scipy.sparse as sp
+
+    from granmpc.solvers.condensed import DAQPBackend
+
+    P = sp.csc_matrix(np.diag([1.0, 0.0]))  # the second variable carries no cost and no equality
+    with pytest.raises(ValidationError, match="not positive definite"):
+        DAQPBackend().setup(P, np.zeros(2), sp.csc_matrix(np.eye(2)), -np.ones(2), np.ones(2))
+
+
+# ---------------------------------------------------------------------- the reduced tube set
+def _invariance_gap(Z: Zonotope, Phi: np.ndarray, D: Box, count: int = 4000) -> float:
+    """max over random directions of h_{Phi Z ⊕ D}(d) - h_Z(d) (<= 0 for an invariant Z), by support functions
+    of the generators alone (independent of the certificate's H-representation)."""
+    d = np.random.default_rng(1).normal(size=(count, Z.dim))
+    lhs = Z.linear_map(Phi).support(d) + np.abs(d) @ D.upper
+    return float(np.max((lhs - Z.support(d)) / np.linalg.norm(d, axis=1)))
+
+
+@pytest.mark.parametrize("n", [4, 12])
+def test_reduced_tube_set_is_invariant_and_contains_the_exact_one(n):
+    m = chain_model(n)
+    exact = minimal_rpi(m.Phi, m.disturbance).Z
+    for terms in (0, 3, None):
+        red = reduced_rpi(m.Phi, m.disturbance, terms=terms, exact=exact)
+        assert red.certificate <= 1.0
+        assert _invariance_gap(red.Z, m.Phi, m.disturbance) <= 1e-12
+        mean, worst = support_ratio(red.Z, exact)
+        assert mean >= 1.0 - 1e-9 and red.support_ratio == (mean, worst)
+    # the automatic choice of k keeps the largest support within 1.5 times the exact set's, with fewer generators
+    assert red.support_ratio[1] <= 1.5 and red.Z.order < exact.order
+    # the parallelotope alone (k = 0) is enforced by its facets: no lifting variable
+    assert reduced_rpi(m.Phi, m.disturbance, terms=0).Z.to_polytope().H.shape[0] == 2 * n
+
+
+def test_the_certificate_fails_for_a_set_that_is_not_invariant():
+    m = chain_model(4)
+    red = reduced_rpi(m.Phi, m.disturbance, terms=0)
+    G = red.parallelotope.generators
+    w = m.disturbance.upper
+    assert parallelotope_certificate(G, m.Phi, w) <= 1.0
+    assert parallelotope_certificate(0.9 * G, m.Phi, w) > 1.0
+    assert _invariance_gap(Zonotope(np.zeros(4), 0.9 * G), m.Phi, m.disturbance) > 0
+
+
+def test_no_contractive_shape_is_reported():
+    c, s = np.cos(np.pi / 4), np.sin(np.pi / 4)
+    Phi = 0.99 * np.array([[c, -s], [s, c]])  # |Re| + |Im| = 1.4 in every orthonormal shape
+    with pytest.raises(ValidationError, match="no invariant parallelotope"):
+        reduced_rpi(Phi, Box.symmetric([0.01, 0.01]), terms=0)
+
+
+def test_parallelotope_h_representation_is_exact(rng):
+    G = rng.normal(size=(3, 3))
+    P = Zonotope(np.array([1.0, -2.0, 0.5]), G).to_polytope()
+    assert P.H.shape == (6, 3)
+    for lam in rng.uniform(-1, 1, size=(20, 3)):
+        assert P.contains(np.array([1.0, -2.0, 0.5]) + G @ lam, tol=1e-9)
+    assert not P.contains(np.array([1.0, -2.0, 0.5]) + G @ np.array([1.05, 0, 0]), tol=1e-9)
+
+
+def test_chain_with_the_reduced_tube_keeps_its_constraints():
+    """Tube MPC on the 12-state chain with the reduced tube set and the default back-end: every step planned,
+    the real states inside X and the inputs inside U (the tube holds with Z')."""
+    n = 12
+    ctrl = chain_controller(n, tube_set="reduced", side_choice=False)
+    m = chain_model(n)
+    X, U = ctrl.horizon.segments[0].state_set, ctrl.horizon.segments[0].input_set
+    x, rng = chain_start(n), np.random.default_rng(0)
+    for k in range(25):
+        u, info = ctrl.step(x, k)
+        assert info.feasible and U.contains(u, tol=1e-9) and X.contains(x, tol=1e-9)
+        x = m.A @ x + m.B @ u + rng.choice([-0.01, 0.01], size=n)  # vertices of D
