@@ -164,7 +164,7 @@ def _campaign(tmp, specs):
 
 def test_run_keys_spell_out_every_setting_and_identity(robot):
     spec = campaign_specs(("granularity",), 1, StudyConfig(max_steps=6), code="0.1.0+abc")[0]
-    assert spec.key.startswith("main__granularity__paper__m0.7000__uniform__cs-hold__sides__piqp__steps-6__seed0__"
+    assert spec.key.startswith("main__granularity__paper__m0.7000__uniform__cs-hold__sides__auto__steps-6__seed0__"
                                "robot_paper__run0000__")
     assert spec.scenario_hash == robot.content_hash and re.fullmatch(r"[0-9a-f]{12}", spec.key.rsplit("__")[-1])
     fields = {f: getattr(spec, f) for f in RunSpec.__dataclass_fields__}
@@ -254,7 +254,7 @@ def test_summary_is_recomputed_from_the_parquet_files(small_study):
     assert cells[1] == "73 %" and cells[2].startswith(f"{100 * summary['solve_time_ratio']:.0f} % (means")
     assert f"{1e3 * summary['methods']['granularity']['mean_solve_time_s']:.2f} ms" in cells[2]
     assert cells[3] == ("yes" if summary["solve_time_ratio"] <= 0.73 else "**no**")
-    assert f"(granmpc, {summary['solver']})" in report and summary["solver"] == "piqp"
+    assert f"(granmpc, {summary['solver']})" in report and summary["solver"] == "auto"
 
 
 def _png_size(path):
@@ -338,7 +338,7 @@ def test_tube_holds_under_the_worst_case_adversary(robot, method):
 
 def test_study_config_defaults_and_errors_name_the_option():
     c = StudyConfig()
-    assert c.solver == "piqp" and c.ellipse_margin == DEFAULT_ELLIPSE_MARGIN == 0.7 and c.runs == 100
+    assert c.solver == "auto" and c.ellipse_margin == DEFAULT_ELLIPSE_MARGIN == 0.7 and c.runs == 100
     assert c.side_choice is True
     assert c.tightening is TighteningMode.PAPER and c.disturbance is DisturbanceMode.UNIFORM
     assert StudyConfig(disturbance="worst-case").disturbance is DisturbanceMode.WORST_CASE

@@ -134,4 +134,5 @@ def test_cli_choices_come_from_the_registries(capsys):
     assert "unknown method 'nope'" in capsys.readouterr().err
     assert main(["bench", "--solvers", "piqp,cplex", "--no-reference"]) == 2
     err = capsys.readouterr().err
-    assert "--solvers must be one of 'piqp', 'osqp', 'clarabel'; got 'cplex'" in err and err.count("\n") == 1
+    assert "--solvers must be one of 'piqp', 'osqp', 'clarabel', 'daqp', 'auto'; got 'cplex'" in err
+    assert err.count("\n") == 1

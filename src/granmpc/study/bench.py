@@ -191,9 +191,7 @@ def bench(horizons=(20, 40, 80, 160), steps: int = 40, episodes: int = 2, *, sol
 
     horizons = _check_arguments(horizons, steps, episodes)
     scen = load_scenario(scenario)
-    t0 = time.perf_counter()
-    RobustTightening.compute(scen.models["detailed"], float(scen.tightening.get("epsilon", RPI_EPSILON)))
-    rpi_seconds = time.perf_counter() - t0
+    rpi_seconds = _rpi_seconds(scen)
     tt = study_tightening(scen, tightening)
     do_ref = reference and have_casadi()
     names = [(str(m), s) for s in solvers for m in METHODS]
@@ -214,6 +212,12 @@ def bench(horizons=(20, 40, 80, 160), steps: int = 40, episodes: int = 2, *, sol
                                                                      "start": REFERENCE_START}}
     _summary(out, horizons, reference)
     return out
+
+
+def _rpi_seconds(scen) -> float:
+    t0 = time.perf_counter()
+    RobustTightening.compute(scen.models["detailed"], float(scen.tightening.get("epsilon", RPI_EPSILON)))
+    return time.perf_counter() - t0
 
 
 def _states(states, progress: bool) -> list[dict]:

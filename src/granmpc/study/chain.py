@@ -77,23 +77,30 @@ def state_sweep(states, steps: int = 20, cases=SWEEP_CASES, progress=None) -> li
             t0 = time.perf_counter()
             ctrls[c] = chain_controller(int(n), tube_set=c[0], solver=c[1], side_choice=False)
             setup[c] = time.perf_counter() - t0
-        model = chain_model(int(n))
-        xs = {c: chain_start(int(n)) for c in cases}
-        rng = {c: np.random.default_rng(0) for c in cases}
-        times = {c: [] for c in cases}
-        cost = dict.fromkeys(cases, 0.0)
-        for k in range(steps):
-            for c, ctrl in ctrls.items():
-                t0 = time.perf_counter()
-                u, info = ctrl.step(xs[c], k)
-                times[c].append(time.perf_counter() - t0)
-                cost[c] += float(xs[c] @ xs[c] + 0.1 * u @ u)
-                xs[c] = model.A @ xs[c] + model.B @ u + rng[c].uniform(-DISTURBANCE, DISTURBANCE, int(n))
-            if progress is not None:
-                progress.update(1)
-        for c, ctrl in ctrls.items():
-            out.append(_sweep_row(int(n), c, ctrl, times[c], cost[c], setup[c]))
+        times, cost = _interleaved(int(n), ctrls, steps, progress)
+        out += [_sweep_row(int(n), c, ctrl, times[c], cost[c], setup[c]) for c, ctrl in ctrls.items()]
     return out
+
+
+def _interleaved(n: int, ctrls: dict, steps: int, progress) -> tuple[dict, dict]:
+    """Closed loops of every case, stepped A B C A B C ...; step times and summed stage costs per case."""
+    import time
+
+    model = chain_model(n)
+    xs = {c: chain_start(n) for c in ctrls}
+    rng = {c: np.random.default_rng(0) for c in ctrls}
+    times = {c: [] for c in ctrls}
+    cost = dict.fromkeys(ctrls, 0.0)
+    for k in range(steps):
+        for c, ctrl in ctrls.items():
+            t0 = time.perf_counter()
+            u, _ = ctrl.step(xs[c], k)
+            times[c].append(time.perf_counter() - t0)
+            cost[c] += float(xs[c] @ xs[c] + 0.1 * u @ u)
+            xs[c] = model.A @ xs[c] + model.B @ u + rng[c].uniform(-DISTURBANCE, DISTURBANCE, n)
+        if progress is not None:
+            progress.update(1)
+    return times, cost
 
 
 def _sweep_row(n: int, case, ctrl, times, cost: float, setup: float) -> dict:
