@@ -19,13 +19,19 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.optimize import linprog
 
 from ._validate import as_matrix, as_vector
 from .errors import DimensionError, ValidationError
 
 __all__ = ["ConvexSet", "Polytope", "Box", "Zonotope", "HullSum", "minkowski_sum", "pontryagin_difference",
            "polytope_vertices"]
+
+
+def linprog(*args, **kwargs):
+    """:func:`scipy.optimize.linprog`, imported when first needed (SciPy's optimiser is slow to import)."""
+    from scipy.optimize import linprog as _linprog
+
+    return _linprog(*args, **kwargs)
 
 
 def _directions(directions, dim: int) -> tuple[np.ndarray, bool]:

@@ -28,8 +28,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.special import erfinv
-from scipy.stats import norm
+from scipy.special import erfinv, ndtri
 
 from ._validate import check_probability
 from .constraints import LinearRows, Obstacle
@@ -44,7 +43,7 @@ __all__ = ["quantile", "paper_quantile", "stochastic_margin", "ChanceMargin", "R
 
 def quantile(p: float) -> float:
     """``Phi^{-1}(p)``, the standard normal quantile."""
-    return float(norm.ppf(check_probability(p)))
+    return float(ndtri(check_probability(p)))
 
 
 def paper_quantile(p: float) -> float:
