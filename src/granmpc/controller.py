@@ -189,6 +189,13 @@ class Controller:
         first = [(ob.geometry, ob.margin if ob.kind is SegmentKind.ROBUST else None)
                  for ob in self.qp.obstacle_rows if ob.segment == 0]
         self.last_resort = LastResort(horizon, first, self.rest_point)
+        # per obstacle: the position columns and horizon steps of all its row groups (for the plan's sides)
+        by_obstacle: dict[int, list] = {}
+        for ob in self.qp.obstacle_rows:
+            entry = by_obstacle.setdefault(id(ob.source), [ob.source, [], []])
+            entry[1].append(ob.cols)
+            entry[2].append(ob.steps)
+        self._side_columns = [(o, np.vstack(c), np.concatenate(t)) for o, c, t in by_obstacle.values()]
         self.reset()
 
     # ------------------------------------------------------------------ properties
@@ -295,12 +302,7 @@ class Controller:
     # ------------------------------------------------------------------ the side choice
     def sides(self, x: np.ndarray, k: int) -> dict[str, str]:
         """The side of every obstacle the plan in the QP solution ``x`` (a step at ``k``) passes on."""
-        by_obstacle: dict[int, list] = {}
-        for ob, p in zip(self.qp.obstacle_rows, self.qp.positions(x)):
-            by_obstacle.setdefault(id(ob.source), [ob.source, [], []])
-            by_obstacle[id(ob.source)][1].append(p)
-            by_obstacle[id(ob.source)][2].append(k + ob.steps)
-        return {o.name: side_label(o, np.vstack(ps), np.concatenate(ks)) for o, ps, ks in by_obstacle.values()}
+        return {o.name: side_label(o, x[cols], k + steps) for o, cols, steps in self._side_columns}
 
     def _near_obstacles(self, points: list[np.ndarray], k: int) -> list:
         """The obstacles within reach of the positions, nearest first, at most ``max_obstacles``."""

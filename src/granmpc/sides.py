@@ -109,15 +109,13 @@ def side_label(obstacle: Obstacle, points: np.ndarray, steps: np.ndarray) -> str
     m, ext = obstacle.frame(steps)
     r = (np.asarray(points, dtype=float) - m) / ext
     beyond = np.abs(r) > 1.0
-    faces: list[str] = []
-    for ri, bi in zip(r, beyond):
-        if bi.sum() == 1:
-            axis = int(np.argmax(bi))
-            name = ("+" if ri[axis] > 0 else "-") + obstacle.coordinates[axis]
-            if not faces or faces[-1] != name:
-                faces.append(name)
-    if faces:
-        return " ".join(faces)
+    beside = np.count_nonzero(beyond, axis=1) == 1
+    if beside.any():
+        rb = r[beside]
+        axis = np.argmax(beyond[beside], axis=1)
+        code = 2 * axis + (rb[np.arange(rb.shape[0]), axis] > 0)
+        code = code[np.r_[True, code[1:] != code[:-1]]]  # consecutive repeats are one face
+        return " ".join(("+" if c % 2 else "-") + obstacle.coordinates[c // 2] for c in code.tolist())
     i = int(np.argmin(np.max(np.abs(r), axis=1)))
     axis = int(np.argmax(np.abs(r[i])))
     return ("+" if r[i, axis] >= 0 else "-") + obstacle.coordinates[axis]

@@ -302,19 +302,23 @@ def margin_sweep_figure(table: list[dict], path, band: list[float], chosen: floa
 
 
 def animate_run(run, scenario, path, fps: int = 10, every: int = 1) -> Path:
-    """GIF of one run: the robot, its plans and the obstacle, step by step."""
+    """GIF of one run: the robot, its plans and the obstacle, step by step.
+
+    Each frame is drawn once and its pixels taken from the canvas (matplotlib's ``FuncAnimation.save``
+    draws every frame twice); Pillow writes the GIF.
+    """
+    from PIL import Image
+
     plt = _plt()
-    from matplotlib.animation import FuncAnimation, PillowWriter
-
-    fig, ax = plt.subplots(figsize=(8, 2.8))
-    frames = list(range(0, run.steps, every))
-
-    def draw(k):
+    fig, ax = plt.subplots(figsize=(8, 2.8), dpi=70)
+    frames = []
+    for k in range(0, run.steps, every):
         ax.clear()
         step_figure(run, scenario, k, ax=ax, title=f"{LABELS.get(run.method, run.method)}: t = {k * scenario.dt:.1f} s")
-
-    anim = FuncAnimation(fig, draw, frames=frames, interval=1000 / fps)
-    anim.save(path, writer=PillowWriter(fps=fps), dpi=70)
+        fig.canvas.draw()
+        frames.append(Image.fromarray(np.asarray(fig.canvas.buffer_rgba())[..., :3]).quantize(colors=128))
     plt.close(fig)
+    if frames:
+        frames[0].save(path, save_all=True, append_images=frames[1:], duration=int(1000 / fps), loop=0)
     return Path(path)
 

@@ -39,8 +39,12 @@ def write_figures(out: Path, scen, runs_by: dict, outs_by: dict, extra: dict, an
 
     fig_dir = out / "figures"
     fig_dir.mkdir(exist_ok=True)
-    made = [F.scenario_figure(scen, fig_dir / "scenario.png")]
     main = runs_by["main"]
+    # the animations (most of the figures' time) render in worker processes while the static figures are drawn
+    gifs = [(run, fig_dir / f"{m}.gif") for m in METHODS if animations and (run := _sample(main, m)) is not None]
+    pool = _animation_pool(len(gifs))
+    pending = [pool.submit(F.animate_run, run, scen, path) for run, path in gifs] if pool is not None else []
+    made = [F.scenario_figure(scen, fig_dir / "scenario.png")]
     for method, ks in SNAPSHOTS.items():
         run = _sample(main, method)
         if run is None:
@@ -58,12 +62,21 @@ def write_figures(out: Path, scen, runs_by: dict, outs_by: dict, extra: dict, an
         made.append(F.margin_sweep_figure(extra["sweep"], fig_dir / "margin_sweep.png", extra["band"],
                                           extra["summary"].get("ellipse_margin"), literal_margin(scen),
                                           computed_margin(scen)))
-    if animations:
-        for m in METHODS:
-            run = _sample(main, m)
-            if run is not None:
-                made.append(F.animate_run(run, scen, fig_dir / f"{m}.gif"))
+    if pool is None:
+        made += [F.animate_run(run, scen, path) for run, path in gifs]
+    else:
+        with pool:
+            made += [f.result() for f in pending]
     return made
+
+
+def _animation_pool(count: int):
+    """A process pool for ``count`` animations (``None``: one core, or nothing to animate)."""
+    import os
+    from concurrent.futures import ProcessPoolExecutor
+
+    workers = min(count, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1)
+    return ProcessPoolExecutor(max_workers=workers) if workers > 1 else None
 
 
 def _yes(ok: bool) -> str:
