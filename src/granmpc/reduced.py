@@ -67,9 +67,11 @@ def support_ratio(outer: Zonotope, inner: Zonotope, count: int = 2000, seed: int
     """Mean and largest ratio of the supports ``h_outer(d) / h_inner(d)`` over random unit directions."""
     d = np.random.default_rng(seed).normal(size=(count, outer.dim))
     d /= np.linalg.norm(d, axis=1, keepdims=True)
-    hi = inner.support(d)
+    # in blocks of directions: the products with thousands of generators stay small
+    hi = np.concatenate([inner.support(b) for b in np.array_split(d, max(1, count // 200))])
+    ho = np.concatenate([outer.support(b) for b in np.array_split(d, max(1, count // 200))])
     ok = hi > 1e-12 * max(1.0, float(np.max(hi)))
-    r = outer.support(d[ok]) / hi[ok]
+    r = ho[ok] / hi[ok]
     return float(r.mean()), float(r.max())
 
 

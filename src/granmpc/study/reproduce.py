@@ -19,6 +19,7 @@ Everything in ``summary.json`` and ``report.md`` is computed from the Parquet fi
 from __future__ import annotations
 
 import json
+import os
 import time
 from pathlib import Path
 
@@ -222,13 +223,15 @@ def _check_folder(out: Path, config: StudyConfig, scenario_source: str) -> None:
     cfg_file.write_text(json.dumps(stored, indent=2))
 
 
-def _run_parts(out: Path, parts: dict, config: StudyConfig, progress: bool, log) -> float:
-    """Run every part's campaign; returns the wall time.  Raises after all parts if runs failed."""
+def _run_parts(out: Path, parts: dict, config: StudyConfig, progress: bool, log) -> tuple[float, dict]:
+    """Run every part's campaign; returns the wall time and the throughput.  Raises after all parts if runs
+    failed."""
     t0 = time.perf_counter()
-    failed = {}
+    failed, done = {}, 0
     for part, specs in parts.items():
         res = run_campaign(specs, out / part, jobs=config.jobs, progress=progress, description=part)
         failed.update(res.failed)
+        done += len(res.done)
         log(f"{part}: {len(res.done)} runs done, {len(res.skipped)} already saved, {len(res.failed)} failed"
             + (f", {len(res.rejected)} files rejected and recomputed (moved to {out / part / 'rejected'};"
                f" first: {next(iter(res.rejected.values()))})" if res.rejected else ""))
@@ -236,7 +239,10 @@ def _run_parts(out: Path, parts: dict, config: StudyConfig, progress: bool, log)
         key, msg = next(iter(failed.items()))
         raise ValidationError(f"{len(failed)} runs failed (first: {key}: {msg}); tracebacks in {out}/*/failed/;"
                               " the finished runs are saved, rerun to retry the failed ones")
-    return time.perf_counter() - t0
+    wall = time.perf_counter() - t0
+    cores = int(config.jobs or os.cpu_count() or 1)
+    return wall, {"runs_computed": done, "wall_s": wall, "workers": cores,
+                  "runs_per_second_per_core": done / wall / cores if done and wall > 0 else None}
 
 
 def _summaries(runs_by: dict, outs_by: dict, config: StudyConfig, literal: float) -> tuple[dict, dict]:
@@ -291,13 +297,17 @@ def reproduce(out_dir: str | Path, config: StudyConfig | None = None, *, progres
     out.mkdir(parents=True, exist_ok=True)
     _check_folder(out, config, scen.source)
     parts = study_specs(scen, config)
-    wall = _run_parts(out, parts, config, progress, log)
+    wall, throughput = _run_parts(out, parts, config, progress, log)
     runs_by = {part: load_runs(out / part, specs) for part, specs in parts.items()}
     outs_by = {part: outcomes(runs, scen) for part, runs in runs_by.items()}
     summary, extra = _summaries(runs_by, outs_by, config, literal_margin(scen))
     extra["wall_time_s"] = wall
+    summary["throughput"] = throughput
     extra["max_steps"] = config.max_steps if config.max_steps is not None else scen.max_steps
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     write_report(out, scen, runs_by, outs_by, summary, extra, config)
-    log(f"wrote {out / 'summary.json'}, {out / 'report.md'} and {out / 'figures'} ({wall:.0f} s of simulation)")
+    rate = throughput["runs_per_second_per_core"]
+    log(f"wrote {out / 'summary.json'}, {out / 'report.md'} and {out / 'figures'} ({wall:.0f} s of simulation"
+        + (f"; {throughput['runs_computed']} runs, {rate:.2f} runs per second per core on"
+           f" {throughput['workers']} workers)" if rate else ")"))
     return summary
