@@ -132,6 +132,13 @@ def _parser() -> argparse.ArgumentParser:
     st.add_argument("--json", action="store_true")
     _reproduce_parser(sub)
     _bench_parser(sub)
+    sw = sub.add_parser("sweep", help="a parameter sweep over a scenario's keys (local processes or Dask)")
+    sw.add_argument("sweep", help="sweep file or bundled name (e.g. sweep_risk)")
+    sw.add_argument("--out", default=None, help="output folder (default ./granmpc-sweep-NAME)")
+    sw.add_argument("--jobs", type=int, default=None, help="worker processes (default: all cores)")
+    sw.add_argument("--scheduler", default=None, help="'local' (a Dask LocalCluster) or a Dask scheduler address"
+                    " tcp://host:port (extra granmpc[dask]); default: local worker processes")
+    sw.add_argument("--quiet", action="store_true", help="no progress bar")
     return p
 
 
@@ -237,6 +244,28 @@ def _cmd_reproduce(args) -> int:
     return 0
 
 
+def _cmd_sweep(args) -> int:
+    from .study.campaign import CampaignInterrupted
+    from .study.sweep import load_sweep, run_sweep
+
+    if args.jobs is not None and args.jobs < 1:
+        raise ValidationError(f"--jobs must be at least 1; got {args.jobs}")
+    sweep = load_sweep(args.sweep)
+    out = args.out or f"granmpc-sweep-{sweep.name}"
+    log = (lambda *a: None) if args.quiet else (lambda *a: print(*a, file=sys.stderr))
+    try:
+        summary = run_sweep(sweep, out, jobs=args.jobs, scheduler=args.scheduler, progress=not args.quiet, log=log)
+    except CampaignInterrupted as exc:
+        print(f"granmpc: {exc}", file=sys.stderr)
+        return 130
+    print(f"{'point':<28}{'method':<14}{'runs':>5}{'pass':>6}{'collisions':>11}{'cost':>9}{'p50 ms':>8}")
+    for p in summary["points"]:
+        print(f"{p['point']:<28}{p['method']:<14}{p['runs']:>5}{p['pass_rate']:>6.2f}{p['collisions']:>11}"
+              f"{p['mean_cost']:>9.2f}{p['step_ms_p50']:>8.2f}")
+    print(f"{summary['total_runs']} runs, {summary['wall_s']:.1f} s ({summary['executor']}); {out}/points.csv")
+    return 0
+
+
 def _cmd_bench(args) -> int:
     from .study.bench import bench, format_bench
 
@@ -279,6 +308,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         args = _parser().parse_args(argv)
         return {"sets": _cmd_sets, "step": _cmd_step, "reproduce": _cmd_reproduce, "run": _cmd_run,
+                "sweep": _cmd_sweep,
                 "validate": _cmd_validate,
                 "bench": _cmd_bench}[args.command](args)
     except (ValidationError, OSError) as exc:

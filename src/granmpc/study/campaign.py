@@ -26,8 +26,11 @@ import hashlib
 import os
 import traceback
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+
+import numpy as np
 
 from ..errors import ValidationError
 from ..settings import SolverName, choice
@@ -72,10 +75,12 @@ class RunSpec:
     solver: SolverName  #: QP back-end of the controller
     side_choice: bool  #: the controller chooses each obstacle's side globally (else: a single start)
     scenario: str  #: scenario file or bundled name
-    scenario_hash: str  #: sha256 of the scenario file (:attr:`Scenario.content_hash`)
+    scenario_hash: str  #: sha256 of the scenario file (:attr:`Scenario.content_hash`; with overrides: of both)
     code: str  #: :func:`code_version` of the code that makes the run
+    overrides: tuple = ()  #: ((key path, value), ...) applied to the scenario file (a sweep's grid point)
 
     def __post_init__(self) -> None:
+        object.__setattr__(self, "overrides", tuple((str(k), _plain(v)) for k, v in self.overrides))
         object.__setattr__(self, "tightening", choice(TighteningMode, self.tightening, "tightening"))
         object.__setattr__(self, "disturbance", choice(DisturbanceMode, self.disturbance, "disturbance"))
         object.__setattr__(self, "cold_start", choice(ColdStart, self.cold_start, "cold_start"))
@@ -154,25 +159,81 @@ class CampaignInterrupted(Exception):
                          " rerun the same command to finish the rest")
 
 
-def execute(spec: RunSpec, runs_dir: str | Path) -> Path:
-    """Simulate one spec and write ``runs_dir/KEY.parquet`` atomically; returns the path."""
-    from .paper import study_controller
-    from .results import simulate_run
+def _plain(v):
+    """A sweep value as a plain (hashable, JSON-able) Python value."""
+    if isinstance(v, (list, tuple)):
+        return tuple(_plain(x) for x in v)
+    if isinstance(v, np.generic):
+        return v.item()
+    return v
+
+
+def spec_scenario(spec: RunSpec):
+    """The scenario of a spec: its file with the spec's overrides applied."""
     from .scenario import load_scenario
 
     scen = load_scenario(spec.scenario)
+    return scen.with_overrides(spec.overrides) if spec.overrides else scen
+
+
+#: fault injection for the tests: the first worker that creates this file kills itself (SIGKILL) mid-run
+FAULT_KILL_ONCE = "GRANMPC_FAULT_KILL_WORKER_ONCE"
+
+
+def _fault_hook() -> None:
+    path = os.environ.get(FAULT_KILL_ONCE)
+    if not path:
+        return
+    try:
+        fd = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
+    except FileExistsError:
+        return
+    os.close(fd)
+    import signal
+
+    os.kill(os.getpid(), signal.SIGKILL)
+
+
+def simulate_spec(spec: RunSpec):
+    """Simulate one spec; returns the run's frame (no file written: a remote worker calls this).
+
+    BLAS runs on one thread here, whatever the executor (a multi-threaded BLAS sums in another order:
+    the same run would differ in the last digits between a laptop's processes and a cluster's workers).
+    """
+    from threadpoolctl import threadpool_limits
+
+    with threadpool_limits(limits=1, user_api="blas"):
+        return _simulate(spec)
+
+
+def _simulate(spec: RunSpec):
+    from .paper import study_controller
+    from .results import simulate_run
+
+    scen = spec_scenario(spec)
     if scen.content_hash != spec.scenario_hash:
         raise ValidationError(f"{scen.source} changed since the campaign was planned (content hash"
                               f" {scen.content_hash[:12]}, spec {spec.scenario_hash[:12]}); plan it again")
     ctrl = study_controller(scen, spec.method, spec.tightening, spec.ellipse_margin, cold_start=spec.cold_start,
                             solver=spec.solver, side_choice=spec.side_choice)
+    _fault_hook()
     run = simulate_run(scen, ctrl, method=spec.method, seed=spec.seed, disturbance=spec.disturbance,
                        max_steps=spec.max_steps, labels=spec.labels())
+    return run.to_frame()
+
+
+def write_run(frame, spec: RunSpec, runs_dir: str | Path) -> Path:
+    """Write a run's frame to ``runs_dir/KEY.parquet`` atomically, with its provenance; returns the path."""
     out = Path(runs_dir) / f"{spec.key}.parquet"
     tmp = out.with_name(f".{spec.key}.{os.getpid()}.tmp")
-    _write_with_provenance(run.to_frame(), tmp, spec)
+    _write_with_provenance(frame, tmp, spec)
     os.replace(tmp, out)
     return out
+
+
+def execute(spec: RunSpec, runs_dir: str | Path) -> Path:
+    """Simulate one spec and write ``runs_dir/KEY.parquet`` atomically; returns the path."""
+    return write_run(simulate_spec(spec), spec, runs_dir)
 
 
 #: Parquet metadata keys of a run file: what it is a result of
@@ -274,7 +335,7 @@ def _execute_safe(spec: RunSpec, runs_dir: str):
 
 
 def run_campaign(specs: list[RunSpec], out_dir: str | Path, *, jobs: int | None = None, progress: bool = True,
-                 description: str = "runs") -> CampaignResult:
+                 description: str = "runs", scheduler: str | None = None) -> CampaignResult:
     """Run every spec without a file in ``out_dir/runs`` (see module docstring).
 
     Parameters
@@ -287,6 +348,9 @@ def run_campaign(specs: list[RunSpec], out_dir: str | Path, *, jobs: int | None 
         Worker processes (default: all cores); ``1`` runs in this process.
     progress : bool
         Show a progress bar (tqdm, on stderr).
+    scheduler : str, optional
+        Run on Dask (:mod:`granmpc.study.dask_executor`): ``"local"`` starts a ``LocalCluster`` of ``jobs``
+        worker processes, ``"tcp://host:port"`` uses an existing cluster; default: local worker processes.
     """
     from tqdm.auto import tqdm
 
@@ -306,7 +370,12 @@ def run_campaign(specs: list[RunSpec], out_dir: str | Path, *, jobs: int | None 
                dynamic_ncols=True)
     recorder = _Recorder(res, Path(out_dir) / "failed", bar)
     try:
-        _run_all(todo, jobs, str(runs_dir), recorder)
+        if scheduler is not None and todo:
+            from .dask_executor import run_dask
+
+            run_dask(todo, scheduler, jobs, str(runs_dir), recorder, simulate_spec, write_run)
+        else:
+            _run_all(todo, jobs, str(runs_dir), recorder)
     except KeyboardInterrupt:
         bar.close()
         # what is on disk counts (runs finished while the pool shut down included)
@@ -334,26 +403,53 @@ class _Recorder:
         self.bar.update(1)
 
 
+#: how often a run is restarted after the worker process running it died (killed, out of memory)
+WORKER_RETRIES = 3
+
+
 def _run_all(todo: list[RunSpec], jobs: int, runs_dir: str, record: _Recorder) -> None:
-    """Execute ``todo`` here (one job or one run) or in a pool of worker processes."""
+    """Execute ``todo`` here (one job or one run) or in a pool of worker processes.
+
+    If a worker process dies the pool breaks; the runs not finished are started again in a new pool
+    (at most :data:`WORKER_RETRIES` times each; then they are reported as failed).
+    """
     if jobs == 1 or len(todo) <= 1:
         for s in todo:
             record(*_execute_safe(s, runs_dir))
         return
+    left, attempts = list(todo), dict.fromkeys((s.key for s in todo), 0)
+    while left:
+        left = _pool_round(left, jobs, runs_dir, record)
+        for s in left:
+            attempts[s.key] += 1
+        for s in [s for s in left if attempts[s.key] > WORKER_RETRIES]:
+            record(s, ("worker died", f"the worker process running {s.key} died {attempts[s.key]} times"
+                                      " (killed, or out of memory)"))
+        left = [s for s in left if attempts[s.key] <= WORKER_RETRIES]
+
+
+def _pool_round(todo: list[RunSpec], jobs: int, runs_dir: str, record: _Recorder) -> list[RunSpec]:
+    """One pool over ``todo``; returns the runs left unfinished when a worker died (empty: all recorded)."""
     with ProcessPoolExecutor(max_workers=min(jobs, len(todo)), initializer=_worker_init,
                              initargs=(os.getpid(),)) as pool:
-        pending = {pool.submit(_execute_safe, s, runs_dir) for s in todo}
+        pending = {pool.submit(_execute_safe, s, runs_dir): s for s in todo}
         try:
             while pending:
-                finished, pending = wait(pending, return_when=FIRST_COMPLETED)
+                finished, _ = wait(pending, return_when=FIRST_COMPLETED)
                 for f in finished:
-                    record(*f.result())
+                    spec = pending.pop(f)
+                    try:
+                        record(*f.result())
+                    except BrokenProcessPool:
+                        pending[f] = spec
+                        return list(pending.values())
         except KeyboardInterrupt:
             # drop the queued runs, let the running ones finish and be saved
             for f in pending:
                 f.cancel()
             pool.shutdown(wait=True, cancel_futures=True)
             raise
+    return []
 
 
 def load_runs(out_dir: str | Path, specs: list[RunSpec] | None = None):

@@ -162,6 +162,19 @@ class Scenario:
         opts = {**self.tightening, **options}
         return Controller(self.horizon(method, steps), self.obstacles, **opts)
 
+    def with_overrides(self, overrides) -> Scenario:
+        """A copy with values replaced at dotted key paths (:func:`set_key`), validated like a file.
+
+        ``overrides``: ``((path, value), ...)``.  The copy's :attr:`content_hash` is derived from this one's and
+        the overrides, so a run of it is told apart from a run of the file itself.
+        """
+        raw = copy.deepcopy(self.raw)
+        items = tuple((str(k), v) for k, v in overrides)
+        for k, v in items:
+            set_key(raw, k, list(v) if isinstance(v, tuple) else v)
+        derived = hashlib.sha256(f"{self.content_hash}:overrides={items!r}".encode())
+        return _build(raw, self.source, derived.hexdigest())
+
     def with_disturbance(self, half_widths) -> Scenario:
         """A copy whose detailed models use the box disturbance ``|d_j| <= half_widths[j]``."""
         raw = copy.deepcopy(self.raw)
@@ -170,6 +183,39 @@ class Scenario:
                 m["disturbance"] = {"half_widths": list(map(float, half_widths))}
         derived = hashlib.sha256(f"{self.content_hash}:disturbance={list(map(float, half_widths))}".encode())
         return _build(raw, self.source, derived.hexdigest())
+
+
+def set_key(raw: dict, path: str, value, where: str = "") -> None:
+    """Set the value at a dotted key path of a scenario's tables (``"scenario.risk"``,
+    ``"methods.granularity.segments.0.steps"``: an integer indexes an array of tables) in place.
+
+    Every table on the way must exist (the final key may be new: the loader then checks that it is a key
+    of the format); a wrong step names the path and the keys that are there.
+    """
+    parts = path.split(".")
+    node = raw
+    for i, part in enumerate(parts[:-1]):
+        here = ".".join(parts[: i + 1])
+        if isinstance(node, list):
+            if not part.isdigit() or int(part) >= len(node):
+                raise ScenarioError(f"{where}key path {path!r}: {here!r} needs an index below {len(node)}")
+            node = node[int(part)]
+        elif isinstance(node, dict) and part in node:
+            node = node[part]
+        else:
+            have = sorted(node) if isinstance(node, dict) else []
+            hint = difflib.get_close_matches(part, have, n=1)
+            raise ScenarioError(f"{where}key path {path!r}: no table {here!r}"
+                                + (f" (did you mean {hint[0]!r}?)" if hint else f"; there: {have}"))
+    last = parts[-1]
+    if isinstance(node, list):
+        if not last.isdigit() or int(last) >= len(node):
+            raise ScenarioError(f"{where}key path {path!r}: the last step needs an index below {len(node)}")
+        node[int(last)] = value
+    elif isinstance(node, dict):
+        node[last] = value
+    else:
+        raise ScenarioError(f"{where}key path {path!r}: {'.'.join(parts[:-1])!r} is a value, not a table")
 
 
 def load_scenario(name_or_path: str | Path = DEFAULT_SCENARIO) -> Scenario:

@@ -1,0 +1,271 @@
+"""``granmpc sweep SWEEP.toml``: a parameter sweep over a scenario's keys, on local processes or Dask.
+
+A sweep file names a base scenario, the methods, the seeded runs per grid point and the axes of the
+grid, each axis by the scenario format's dotted key paths (``docs/scenario-format.md``)::
+
+    [sweep]
+    name = "sweep_risk"
+    scenario = "robot_paper"          # a file or a bundled name
+    methods = ["granularity", "single_rsmpc", "single_rmpc"]
+    runs = 10                         # seeded runs per grid point and method (seeds base_seed, base_seed + 1, ...)
+
+    [[axes]]
+    name = "risk"
+    keys = ["scenario.risk"]
+    values = [0.6, 0.7, 0.8, 0.9, 0.95, 0.99]
+
+    [[axes]]                          # several keys move together: one value per key
+    name = "Ns"
+    keys = ["methods.granularity.segments.0.steps", "methods.granularity.segments.1.steps"]
+    values = [[3, 17], [5, 15]]
+
+The grid is the product of the axes.  A method that an axis does not affect (a key under another
+method's table, a risk for a method without stochastic segments, a model it does not use) skips that
+axis: it runs once per value of the others, and the sweep says so.  Every run is a
+:class:`~granmpc.study.campaign.RunSpec` with the grid point's overrides, so resume, provenance and
+the rejection of damaged or foreign files are those of every campaign.  Outputs in ``--out``:
+``runs/`` (one Parquet file per run), ``runs.parquet`` (one row per run: the tidy dataset),
+``points.csv`` (a summary per grid point and method), ``summary.json`` and ``figures/``.
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+import re
+import time
+import tomllib
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+from ..errors import ScenarioError, ValidationError
+from ..settings import SolverName, choice
+from ..simulate import DisturbanceMode
+from .config import StudyConfig, TighteningMode
+
+__all__ = ["Axis", "Sweep", "load_sweep", "sweep_specs", "run_sweep", "sweep_path", "BUNDLED"]
+
+BUNDLED = Path(__file__).with_name("sweeps")
+_SWEEP_KEYS = {"name", "description", "scenario", "methods", "runs", "base_seed", "tightening", "ellipse_margin",
+               "solver", "side_choice", "max_steps", "disturbance"}
+_AXIS_KEYS = {"name", "keys", "values"}
+_NAME = re.compile(r"[A-Za-z][A-Za-z0-9_]*")
+
+
+@dataclass(frozen=True)
+class Axis:
+    """One axis of the grid: its name, the key paths it sets, and per value one entry per key."""
+
+    name: str
+    keys: tuple[str, ...]
+    values: tuple[tuple, ...]
+
+    def label(self, i: int):
+        """The value to show for index ``i`` (the first key's value)."""
+        v = self.values[i][0]
+        return list(v) if isinstance(v, tuple) else v
+
+
+@dataclass(frozen=True)
+class Sweep:
+    """A parsed sweep file."""
+
+    name: str
+    description: str
+    scenario: str
+    methods: tuple[str, ...]
+    runs: int
+    config: StudyConfig
+    axes: tuple[Axis, ...]
+    source: str
+
+
+def sweep_path(name_or_path: str | Path) -> Path:
+    """A sweep file's path: the given path, else the bundled sweep of that name."""
+    p = Path(name_or_path)
+    if p.suffix == ".toml" or p.exists():
+        return p
+    return BUNDLED / f"{name_or_path}.toml"
+
+
+def _unknown(table: dict, allowed: set, where: str, src: str) -> None:
+    import difflib
+
+    for k in table:
+        if k not in allowed:
+            hint = difflib.get_close_matches(k, sorted(allowed), n=1)
+            raise ScenarioError(f"{src}: unknown key {where}{k!r}" + (f" (did you mean {hint[0]!r}?)" if hint else "")
+                                + f"; allowed: {sorted(allowed)}")
+
+
+def _axis(i: int, t, src: str) -> Axis:
+    where = f"axes[{i}]"
+    if not isinstance(t, dict):
+        raise ScenarioError(f"{src}: {where} must be a table with name, keys and values")
+    _unknown(t, _AXIS_KEYS, f"in {where}: ", src)
+    for k in _AXIS_KEYS:
+        if k not in t:
+            raise ScenarioError(f"{src}: {where} needs the key {k!r}")
+    name, keys, values = t["name"], t["keys"], t["values"]
+    if not isinstance(name, str) or not _NAME.fullmatch(name):
+        raise ScenarioError(f"{src}: {where}.name must be a word (letters, digits, _); got {name!r}")
+    keys = [keys] if isinstance(keys, str) else keys
+    if not keys or not all(isinstance(k, str) for k in keys):
+        raise ScenarioError(f"{src}: {where}.keys must be key paths (strings); got {t['keys']!r}")
+    if not isinstance(values, list) or not values:
+        raise ScenarioError(f"{src}: {where}.values must be a non-empty list; got {values!r}")
+    rows = []
+    for j, v in enumerate(values):
+        row = v if len(keys) > 1 else [v]
+        if not isinstance(row, list) or len(row) != len(keys):
+            raise ScenarioError(f"{src}: {where}.values[{j}] must have one entry per key ({len(keys)}); got {v!r}")
+        rows.append(tuple(tuple(x) if isinstance(x, list) else x for x in row))
+    return Axis(name, tuple(keys), tuple(rows))
+
+
+def load_sweep(name_or_path: str | Path) -> Sweep:
+    """Parse and check a sweep file (every key path is applied to the base scenario once, so a wrong one fails
+    here, before any run)."""
+    path = sweep_path(name_or_path)
+    if not path.exists():
+        raise ScenarioError(f"sweep file not found: {path}")
+    src = str(path)
+    try:
+        raw = tomllib.loads(path.read_text())
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        raise ScenarioError(f"{src}: not valid TOML: {exc}") from exc
+    _unknown(raw, {"sweep", "axes"}, "", src)
+    sw = raw.get("sweep")
+    if not isinstance(sw, dict):
+        raise ScenarioError(f"{src}: missing table [sweep]")
+    _unknown(sw, _SWEEP_KEYS, "in [sweep]: ", src)
+    axes = tuple(_axis(i, t, src) for i, t in enumerate(raw.get("axes", [])))
+    if len({a.name for a in axes}) != len(axes):
+        raise ScenarioError(f"{src}: axis names must differ; got {[a.name for a in axes]}")
+    sweep = _sweep(sw, axes, src, path.stem)
+    _check_axes(sweep)
+    return sweep
+
+
+def _sweep(sw: dict, axes, src: str, stem: str) -> Sweep:
+    from .scenario import load_scenario
+
+    scenario = str(sw.get("scenario", "robot_paper"))
+    scen = load_scenario(scenario)
+    methods = tuple(sw.get("methods", ("granularity", "single_rsmpc", "single_rmpc")))
+    for m in methods:
+        if m not in scen.methods:
+            raise ScenarioError(f"{src}: [sweep].methods: unknown method {m!r}; the scenario has"
+                                f" {sorted(scen.methods)}")
+    runs = sw.get("runs", 10)
+    if isinstance(runs, bool) or not isinstance(runs, int) or runs < 1:
+        raise ScenarioError(f"{src}: [sweep].runs must be a positive integer; got {runs!r}")
+    try:
+        config = StudyConfig(tightening=choice(TighteningMode, sw.get("tightening", "paper"), "[sweep].tightening"),
+                             ellipse_margin=float(sw.get("ellipse_margin", StudyConfig.ellipse_margin)),
+                             solver=choice(SolverName, sw.get("solver", StudyConfig.solver), "[sweep].solver"),
+                             side_choice=bool(sw.get("side_choice", True)), max_steps=sw.get("max_steps"),
+                             disturbance=choice(DisturbanceMode, sw.get("disturbance", "uniform"),
+                                                "[sweep].disturbance"),
+                             base_seed=int(sw.get("base_seed", 0)), scenario=scenario)
+    except ValidationError as exc:
+        raise ScenarioError(f"{src}: {exc}") from exc
+    return Sweep(str(sw.get("name", stem)), str(sw.get("description", "")), scenario, methods, runs, config, axes,
+                 src)
+
+
+def _check_axes(sweep: Sweep) -> None:
+    """Every value of every axis applied to the base scenario (alone): a wrong key or value fails by its axis."""
+    from .scenario import load_scenario
+
+    scen = load_scenario(sweep.scenario)
+    for a in sweep.axes:
+        for j in range(len(a.values)):
+            try:
+                scen.with_overrides(zip(a.keys, a.values[j]))
+            except (ScenarioError, ValidationError) as exc:
+                raise ScenarioError(f"{sweep.source}: axis {a.name!r}, value {j} ({a.label(j)!r}): {exc}") from None
+
+
+def affects(axis: Axis, method: str, scen) -> bool:
+    """Does the axis change ``method``'s runs?  Not when every key lies under another method's table, sets
+    the risk of a method without stochastic segments, or sets a model the method does not use."""
+    specs = scen.methods[method]
+    used = {s["model"] for s in specs}
+    stochastic = any(s["kind"] == "stochastic" for s in specs)
+    for key in axis.keys:
+        parts = key.split(".")
+        if parts[0] == "methods" and len(parts) > 1 and parts[1] != method:
+            continue
+        if key == "scenario.risk" and not stochastic:
+            continue
+        if parts[0] == "models" and len(parts) > 1 and parts[1] not in used:
+            continue
+        return True
+    return False
+
+
+def grid(sweep: Sweep, method: str, scen) -> tuple[list[Axis], list[tuple[int, ...]]]:
+    """The axes that affect ``method`` and the index tuples of its grid points over them."""
+    axes = [a for a in sweep.axes if affects(a, method, scen)]
+    return axes, list(itertools.product(*(range(len(a.values)) for a in axes)))
+
+
+def sweep_specs(sweep: Sweep) -> tuple[list, dict]:
+    """Every run of the sweep and, per run key, its grid point ``{axis name: value index}`` (skipped axes absent)."""
+    from .campaign import campaign_specs, code_version
+    from .scenario import load_scenario
+
+    scen = load_scenario(sweep.scenario)
+    code = code_version()
+    specs, points = [], {}
+    for m in sweep.methods:
+        axes, idx = grid(sweep, m, scen)
+        for point in idx:
+            overrides = tuple((k, v) for a, i in zip(axes, point) for k, v in zip(a.keys, a.values[i]))
+            derived = scen.with_overrides(overrides) if overrides else scen
+            group = "-".join([sweep.name, *(f"{a.name}{i}" for a, i in zip(axes, point))])
+            for s in campaign_specs((m,), sweep.runs, sweep.config, scenario_hash=derived.content_hash, code=code,
+                                    group=group):
+                s = replace(s, overrides=overrides)
+                specs.append(s)
+                points[s.key] = {a.name: i for a, i in zip(axes, point)}
+    return specs, points
+
+
+def skipped_axes(sweep: Sweep) -> dict[str, list[str]]:
+    """Per method, the axes it skips (the method does not use what they set)."""
+    from .scenario import load_scenario
+
+    scen = load_scenario(sweep.scenario)
+    return {m: [a.name for a in sweep.axes if not affects(a, m, scen)] for m in sweep.methods}
+
+
+def run_sweep(sweep: Sweep, out_dir: str | Path, *, jobs: int | None = None, scheduler: str | None = None,
+              progress: bool = True, log=print) -> dict:
+    """Run (or resume) the sweep; write the dataset, the per-point summary and the figures; return the summary."""
+    from .campaign import run_campaign
+    from .sweep_data import write_outputs
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    specs, points = sweep_specs(sweep)
+    skipped = skipped_axes(sweep)
+    for m, names in skipped.items():
+        if names:
+            log(f"{m} skips the axis {', '.join(names)}: the method does not use what it sets")
+    t0 = time.perf_counter()
+    res = run_campaign(specs, out, jobs=jobs, progress=progress, description=sweep.name, scheduler=scheduler)
+    wall = time.perf_counter() - t0
+    log(f"{sweep.name}: {len(res.done)} runs done, {len(res.skipped)} already saved, {len(res.failed)} failed"
+        + (f", {len(res.rejected)} files rejected and recomputed" if res.rejected else ""))
+    if res.failed:
+        key, msg = next(iter(res.failed.items()))
+        raise ValidationError(f"{len(res.failed)} runs failed (first: {key}: {msg}); tracebacks in {out}/failed/;"
+                              " the finished runs are saved, rerun to retry the failed ones")
+    summary = write_outputs(sweep, out, specs, points, wall=wall, executor=scheduler or "local processes",
+                            done=len(res.done), skipped=skipped)
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    log(f"wrote {out / 'runs.parquet'}, {out / 'points.csv'}, {out / 'summary.json'} and {out / 'figures'}"
+        f" ({wall:.1f} s for {len(res.done)} runs)")
+    return summary

@@ -1,0 +1,151 @@
+"""``granmpc sweep``: the sweep file, local processes against a real Dask LocalCluster, resume, damaged files,
+workers that die."""
+
+import os
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from granmpc.cli import main
+from granmpc.errors import ScenarioError
+from granmpc.study.campaign import FAULT_KILL_ONCE
+from granmpc.study.sweep import load_sweep, run_sweep, sweep_specs
+
+TINY = """
+[sweep]
+name = "tiny"
+scenario = "robot_paper"
+methods = ["granularity", "single_rmpc"]
+runs = 2
+max_steps = 5
+
+[[axes]]
+name = "risk"
+keys = ["scenario.risk"]
+values = [0.7, 0.9]
+"""
+
+
+@pytest.fixture
+def tiny(tmp_path):
+    p = tmp_path / "tiny.toml"
+    p.write_text(TINY)
+    return load_sweep(p)
+
+
+def _states(out: Path) -> dict:
+    """Every run file's numbers (states, inputs, disturbances, nominal states, costs, residuals; not the step
+    times), by file name."""
+    out_ = {}
+    for f in sorted((out / "runs").glob("*.parquet")):
+        d = pd.read_parquet(f).drop(columns=["solve_time_s"]).select_dtypes("number")
+        assert {"px", "vx", "py", "vy", "ax", "ay", "nominal_px", "stage_cost"} <= set(d.columns)
+        out_[f.name] = d.to_numpy(dtype=float)
+    return out_
+
+
+def _quiet(*a):
+    pass
+
+
+def test_grid_and_skipped_axes(tiny):
+    specs, points = sweep_specs(tiny)
+    # granularity: 2 risk values x 2 runs; RMPC has no stochastic segment: it skips the risk axis (2 runs)
+    assert sorted((s.method, s.group) for s in specs) == [
+        ("granularity", "tiny-risk0"), ("granularity", "tiny-risk0"), ("granularity", "tiny-risk1"),
+        ("granularity", "tiny-risk1"), ("single_rmpc", "tiny"), ("single_rmpc", "tiny")]
+    assert {s.overrides for s in specs if s.method == "granularity"} == {(("scenario.risk", 0.7),),
+                                                                         (("scenario.risk", 0.9),)}
+    assert all(points[s.key] == {} for s in specs if s.method == "single_rmpc")
+
+
+@pytest.mark.parametrize("text, message", [
+    (TINY.replace("runs = 2", "runz = 2"), "unknown key in [sweep]: 'runz' (did you mean 'runs'?)"),
+    (TINY.replace('"scenario.risk"', '"scenario.riks"'), "axis 'risk', value 0 (0.7): "),
+    (TINY.replace('"scenario.risk"', '"scenaro.risk"'), "no table 'scenaro' (did you mean 'scenario'?)"),
+    (TINY.replace("[0.7, 0.9]", "[0.7, 1.5]"), "axis 'risk', value 1 (1.5)"),
+    (TINY.replace('"single_rmpc"', '"rmpc"'), "unknown method 'rmpc'"),
+    (TINY.replace('name = "risk"', 'name = "the risk"'), "must be a word"),
+])
+def test_bad_sweep_files_name_the_key(tmp_path, text, message, capsys):
+    p = tmp_path / "bad.toml"
+    p.write_text(text)
+    with pytest.raises(ScenarioError, match=None) as exc:
+        load_sweep(p)
+    assert message in str(exc.value)
+    assert main(["sweep", str(p), "--out", str(tmp_path / "o"), "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert message in err and err.count("\n") == 1
+
+
+def test_dask_local_cluster_gives_the_local_processes_results(tiny, tmp_path):
+    """A real Dask LocalCluster (2 worker processes) runs the same sweep as the local executor: the same run
+    files, the same states to the last bit, the same per-point summary."""
+    a = run_sweep(tiny, tmp_path / "local", jobs=2, progress=False, log=_quiet)
+    b = run_sweep(tiny, tmp_path / "dask", jobs=2, scheduler="local", progress=False, log=_quiet)
+    sa, sb = _states(tmp_path / "local"), _states(tmp_path / "dask")
+    assert sa.keys() == sb.keys() and len(sa) == 6
+    assert all(np.array_equal(sa[k], sb[k], equal_nan=True) for k in sa)
+    assert a["executor"] == "local processes" and b["executor"] == "local"
+    pa, pb = pd.read_csv(tmp_path / "local" / "points.csv"), pd.read_csv(tmp_path / "dask" / "points.csv")
+    cols = ["point", "method", "runs", "pass_rate", "collisions", "mean_cost", "violation_rate"]
+    pd.testing.assert_frame_equal(pa[cols], pb[cols])
+    assert (tmp_path / "dask" / "figures" / "sweep_risk.png").stat().st_size > 1000
+
+
+def test_resume_computes_only_missing_and_rejects_damaged_files(tiny, tmp_path):
+    out = tmp_path / "s"
+    first = run_sweep(tiny, out, jobs=1, progress=False, log=_quiet)
+    assert first["runs_computed"] == 6
+    before = _states(out)
+    files = sorted((out / "runs").glob("*.parquet"))
+    files[0].unlink()  # interrupted: a run missing
+    files[1].write_bytes(files[1].read_bytes()[:100])  # truncated
+    files[2].write_bytes(b"")  # empty
+    files[3].write_bytes(b"not parquet at all" * 10)  # garbage
+    files[5].write_bytes(files[4].read_bytes())  # another run's valid file under this run's name
+    again = run_sweep(tiny, out, jobs=1, progress=False, log=_quiet)
+    assert again["runs_computed"] == 5  # the missing one and the four damaged or foreign ones, nothing else
+    assert sorted(p.name for p in (out / "rejected").iterdir()) == sorted(f.name for f in (files[1], files[2],
+                                                                                           files[3], files[5]))
+    after = _states(out)
+    assert after.keys() == before.keys() and all(np.array_equal(after[k], before[k], equal_nan=True) for k in before)
+    assert len(pd.read_parquet(out / "runs.parquet")) == 6
+
+
+@pytest.mark.parametrize("scheduler", [None, "local"])
+def test_a_worker_killed_mid_run_has_its_run_retried(tiny, tmp_path, monkeypatch, scheduler):
+    """The first worker to start a run kills itself (SIGKILL) mid-run; the run is retried and the sweep's results
+    equal an undisturbed sweep's."""
+    clean = tmp_path / "clean"
+    run_sweep(tiny, clean, jobs=2, progress=False, log=_quiet)
+    flag = tmp_path / "killed"
+    monkeypatch.setenv(FAULT_KILL_ONCE, str(flag))
+    out = tmp_path / "faulty"
+    summary = run_sweep(tiny, out, jobs=2, scheduler=scheduler, progress=False, log=_quiet)
+    assert flag.exists()  # a worker did die
+    assert summary["runs_computed"] == 6
+    a, b = _states(clean), _states(out)
+    assert a.keys() == b.keys() and all(np.array_equal(a[k], b[k], equal_nan=True) for k in a)
+
+
+def test_cli_sweep_and_its_scheduler_errors(tmp_path, capsys, tiny):
+    assert main(["sweep", tiny.source, "--out", str(tmp_path / "o"), "--jobs", "1", "--quiet"]) == 0
+    out = capsys.readouterr().out
+    assert "tiny-risk0" in out and "6 runs" in out
+    assert main(["sweep", tiny.source, "--out", str(tmp_path / "p"), "--scheduler", "nowhere", "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert "--scheduler must be 'local' or a scheduler address" in err and err.count("\n") == 1
+    assert main(["sweep", "no_such_sweep", "--quiet"]) == 2
+    assert "sweep file not found" in capsys.readouterr().err
+
+
+def test_bundled_example_sweep_parses():
+    sw = load_sweep("sweep_risk")
+    specs, _ = sweep_specs(sw)
+    by = {m: sum(s.method == m for s in specs) for m in sw.methods}
+    # 6 risk levels x 4 splits x 10 runs; RMPC skips both axes (10 runs)
+    assert by == {"granularity": 240, "single_rsmpc": 240, "single_rmpc": 10}
+    assert os.path.basename(sw.source) == "sweep_risk.toml"
