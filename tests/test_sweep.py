@@ -135,6 +135,14 @@ def test_cli_sweep_and_its_scheduler_errors(tmp_path, capsys, tiny):
     assert main(["sweep", tiny.source, "--out", str(tmp_path / "o"), "--jobs", "1", "--quiet"]) == 0
     out = capsys.readouterr().out
     assert "tiny-risk0" in out and "6 runs" in out
+    import json
+
+    import pyarrow.parquet as pq
+
+    f = next((tmp_path / "o" / "runs").glob("tiny-risk1__granularity__*.parquet"))
+    spec = json.loads(pq.read_schema(f).metadata[b"granmpc_run_spec"])  # every setting, the grid point's too
+    assert spec["overrides"] == [["scenario.risk", 0.9]] and spec["method"] == "granularity"
+    assert spec["solver"] == "auto" and spec["side_choice"] is True
     assert main(["sweep", tiny.source, "--out", str(tmp_path / "p"), "--scheduler", "nowhere", "--quiet"]) == 2
     err = capsys.readouterr().err
     assert "--scheduler must be 'local' or a scheduler address" in err and err.count("\n") == 1

@@ -59,6 +59,8 @@ def _reproduce_parser(sub) -> None:
     r.add_argument("--runs", type=int, help=f"Monte Carlo runs per method (default {d.runs})")
     r.add_argument("--out", default="granmpc-paper", help="study folder (default ./granmpc-paper)")
     r.add_argument("--jobs", type=int, help="worker processes (default: all cores)")
+    r.add_argument("--scheduler", default=None, help="'local' (a Dask LocalCluster) or a Dask scheduler address"
+                   " tcp://host:port (extra granmpc[dask]); default: local worker processes")
     r.add_argument("--tightening", choices=_values(TighteningMode), help=f"robust tightening (default {d.tightening})")
     r.add_argument("--ellipse-margin", type=float,
                    help=f"robust ellipse margin of --tightening paper (default {d.ellipse_margin:g})")
@@ -229,7 +231,7 @@ def _cmd_reproduce(args) -> int:
     config = _study_config(args)
     log = (lambda *a: None) if args.quiet else (lambda *a: print(*a, file=sys.stderr))
     try:
-        summary = reproduce(args.out, config, progress=not args.quiet, log=log)
+        summary = reproduce(args.out, config, progress=not args.quiet, log=log, scheduler=args.scheduler)
     except CampaignInterrupted as exc:
         print(f"granmpc: {exc}", file=sys.stderr)
         return 130

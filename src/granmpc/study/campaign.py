@@ -23,6 +23,7 @@ depend on which worker ran it or on the runs before it.
 from __future__ import annotations
 
 import hashlib
+import json
 import os
 import traceback
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
@@ -248,6 +249,8 @@ def _write_with_provenance(frame, path: Path, spec: RunSpec) -> None:
     table = pa.Table.from_pandas(frame, preserve_index=False)
     meta = dict(table.schema.metadata or {})
     meta.update({k.encode(): v.encode() for k, v in zip(PROVENANCE, (spec.key, spec.scenario_hash, spec.code))})
+    # every setting of the run spelled out (the key abbreviates the overrides of a sweep's grid point)
+    meta[b"granmpc_run_spec"] = json.dumps(asdict(spec), default=str).encode()
     pq.write_table(table.replace_schema_metadata(meta), path)
 
 

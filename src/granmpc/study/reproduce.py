@@ -223,13 +223,15 @@ def _check_folder(out: Path, config: StudyConfig, scenario_source: str) -> None:
     cfg_file.write_text(json.dumps(stored, indent=2))
 
 
-def _run_parts(out: Path, parts: dict, config: StudyConfig, progress: bool, log) -> tuple[float, dict]:
+def _run_parts(out: Path, parts: dict, config: StudyConfig, progress: bool, log,
+               scheduler: str | None = None) -> tuple[float, dict]:
     """Run every part's campaign; returns the wall time and the throughput.  Raises after all parts if runs
     failed."""
     t0 = time.perf_counter()
     failed, done = {}, 0
     for part, specs in parts.items():
-        res = run_campaign(specs, out / part, jobs=config.jobs, progress=progress, description=part)
+        res = run_campaign(specs, out / part, jobs=config.jobs, progress=progress, description=part,
+                           scheduler=scheduler)
         failed.update(res.failed)
         done += len(res.done)
         log(f"{part}: {len(res.done)} runs done, {len(res.skipped)} already saved, {len(res.failed)} failed"
@@ -279,12 +281,14 @@ def _unzip(pairs: list) -> tuple[list, list]:
     return [r for r, _ in pairs], [o for _, o in pairs]
 
 
-def reproduce(out_dir: str | Path, config: StudyConfig | None = None, *, progress: bool = True, log=print) -> dict:
+def reproduce(out_dir: str | Path, config: StudyConfig | None = None, *, progress: bool = True, log=print,
+              scheduler: str | None = None) -> dict:
     """Run (or resume) the whole study and write ``summary.json``, ``report.md`` and ``figures/``.
 
     Returns the summary dictionary.  Finished runs are never recomputed: rerunning the same call
     after an interruption completes only the missing runs.  Each run's outcome is computed once
-    and handed to the summary, the sweep table and the figures.
+    and handed to the summary, the sweep table and the figures.  ``scheduler``: run on Dask (``"local"`` or a
+    scheduler address, :func:`~granmpc.study.campaign.run_campaign`), as ``granmpc sweep`` does.
     """
     from .report import write_report
     from .scenario import load_scenario
@@ -297,7 +301,7 @@ def reproduce(out_dir: str | Path, config: StudyConfig | None = None, *, progres
     out.mkdir(parents=True, exist_ok=True)
     _check_folder(out, config, scen.source)
     parts = study_specs(scen, config)
-    wall, throughput = _run_parts(out, parts, config, progress, log)
+    wall, throughput = _run_parts(out, parts, config, progress, log, scheduler)
     runs_by = {part: load_runs(out / part, specs) for part, specs in parts.items()}
     outs_by = {part: outcomes(runs, scen) for part, runs in runs_by.items()}
     summary, extra = _summaries(runs_by, outs_by, config, literal_margin(scen))
