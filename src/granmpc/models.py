@@ -31,7 +31,7 @@ from ._validate import as_matrix
 from .errors import DimensionError, StabilityError, ValidationError
 from .sets import Box, ConvexSet, Polytope, Zonotope
 
-__all__ = ["LinearModel", "GaussianModel", "Projection", "lqr_gain", "spectral_radius"]
+__all__ = ["LinearModel", "GaussianModel", "Projection", "lqr_gain", "spectral_radius", "derived_noise_cov"]
 
 
 def spectral_radius(M: np.ndarray) -> float:
@@ -296,3 +296,42 @@ class Projection:
         lo_t, hi_t = np.minimum(a, b), np.maximum(a, b)
         n = self.target.nx
         return Box(lo_t[:n], hi_t[:n]), Box(lo_t[n:], hi_t[n:])
+
+
+def derived_noise_cov(projection: Projection, G=None) -> np.ndarray:
+    """``Σ_w`` of a coarse model derived from the detailed model that projects into it (moment matching).
+
+    The criterion: ``G w`` has the covariance of the detailed closed loop's one-step prediction error under
+    the bounded disturbance, as the coarse model sees it through the projection.  With
+    ``z = P_x x`` (``P_u = 0``), ``v = Q_x x + Q_u u``, the tube feedback ``u = -K x + ν`` and the error
+    ``e = x - x_nom`` (``e+ = Φ e + d``), the coarse model's one-step error caused by the disturbance is
+
+        w = M e + P_x d,    M = P_x A - A_c P_x - B_c Q_x - (P_x B - B_c Q_u) K,
+
+    and with ``Σ_d = diag(w_D²)`` (the largest variance each component can have on ``D``'s bounding
+    box ``|d_i| <= w_i``: ``d_i = ±w_i``) and the stationary ``Σ_e = Φ Σ_e Φᵀ + Σ_d``,
+
+        Cov(w) = M Σ_e Mᵀ + P_x Σ_d P_xᵀ,    Σ_w = G⁺ Cov(w) G⁺ᵀ.
+
+    What the coarse model ignores deterministically (for the robot: the acceleration, which it does not
+    model) is not noise and is not included.  ``G`` defaults to the target model's.
+    """
+    import scipy.linalg
+
+    det, coarse = projection.source, projection.target
+    if not isinstance(det, LinearModel) or det.disturbance is None:
+        raise ValidationError(f"a derived noise needs a detailed model with a bounded disturbance as the"
+                              f" projection's source; '{det.name}' has none")
+    Px, Pu = projection.state_part
+    if np.any(Pu != 0):
+        raise ValidationError("a derived noise needs a projection whose coarse state does not depend on the input")
+    Qx, Qu = projection.input_part
+    w = np.maximum(np.abs(det.disturbance.support(np.eye(det.nx))), np.abs(det.disturbance.support(-np.eye(det.nx))))
+    Sd = np.diag(w**2)
+    Se = scipy.linalg.solve_discrete_lyapunov(det.Phi, Sd)
+    M = Px @ det.A - coarse.A @ Px - coarse.B @ Qx - (Px @ det.B - coarse.B @ Qu) @ det.gain
+    cov = M @ Se @ M.T + Px @ Sd @ Px.T
+    G = np.eye(coarse.nx) if G is None else as_matrix(G, "G", shape=(coarse.nx, None))
+    Gp = np.linalg.pinv(G)
+    S = Gp @ cov @ Gp.T
+    return 0.5 * (S + S.T)

@@ -242,6 +242,7 @@ def _build(raw: dict, src: str, content_hash: str = "") -> Scenario:
     mtables = _keys(_need(raw, "models", "", src), set(raw["models"]), "models", src)
     models, costs = _models(mtables, src)
     projections = _projections(raw.get("projections", []), models, src)
+    models, projections = _derive_noise(raw, mtables, models, projections, src)
     sets = {name: _constraint_sets(name, t, mtables, models, projections, src) for name, t in mtables.items()}
     obstacles = [_obstacle(i, o, dt, positions, src) for i, o in enumerate(raw.get("obstacles", []))]
     methods = _methods(_keys(_need(raw, "methods", "", src), set(raw["methods"]), "methods", src), models, src)
@@ -333,7 +334,7 @@ def _models(mtables: dict, src: str) -> tuple[dict[str, Any], dict[str, Cost]]:
             if kind == "linear":
                 models[name] = LinearModel(**common, disturbance=_disturbance(t.get("disturbance"), where, src))
             else:
-                models[name] = GaussianModel(**common, G=t.get("G"), noise_cov=_need(t, "noise_cov", where, src))
+                models[name] = GaussianModel(**common, G=t.get("G"), noise_cov=_noise(t, where, src))
             costs[name] = Cost(_need(t, "Q", where, src), _need(t, "R", where, src), t.get("reference"),
                                t.get("terminal"))
         except ScenarioError:
@@ -341,6 +342,41 @@ def _models(mtables: dict, src: str) -> tuple[dict[str, Any], dict[str, Cost]]:
         except (ValidationError, ValueError, TypeError) as exc:
             raise ScenarioError(f"{src}: {where}: {exc}") from exc
     return models, costs
+
+
+def _noise(t: dict, where: str, src: str):
+    """``noise_cov``: a matrix, or ``"derived"`` (a zero placeholder until the projections exist)."""
+    noise = _need(t, "noise_cov", where, src)
+    if not isinstance(noise, str):
+        return noise
+    if noise != "derived":
+        raise ScenarioError(f"{src}: '{where}.noise_cov' must be a matrix or \"derived\"; got {noise!r}")
+    G = np.eye(len(t["A"])) if t.get("G") is None else np.asarray(t["G"], dtype=float)
+    return np.zeros((G.shape[1], G.shape[1]))
+
+
+def _derive_noise(raw: dict, mtables: dict, models: dict, projections: dict, src: str) -> tuple[dict, dict]:
+    """Models with ``noise_cov = "derived"`` get :func:`~granmpc.models.derived_noise_cov` from the projection into
+    them from a model with a disturbance (then the projections are built again with the new models)."""
+    import dataclasses
+
+    from ..models import derived_noise_cov
+
+    derived = [n for n, t in mtables.items() if isinstance(t, dict) and t.get("noise_cov") == "derived"]
+    if not derived:
+        return models, projections
+    models = dict(models)
+    for name in derived:
+        into = [p for (a, b), p in projections.items() if b == name and getattr(models[a], "disturbance", None)]
+        if not into:
+            raise ScenarioError(f"{src}: 'models.{name}.noise_cov' = \"derived\" needs a [[projections]] entry into"
+                                f" '{name}' from a model with a disturbance")
+        try:
+            cov = derived_noise_cov(into[0], models[name].G)
+        except ValidationError as exc:
+            raise ScenarioError(f"{src}: 'models.{name}.noise_cov' = \"derived\": {exc}") from exc
+        models[name] = dataclasses.replace(models[name], noise_cov=cov)
+    return models, _projections(raw.get("projections", []), models, src)
 
 
 def _projections(tables: list, models: dict, src: str) -> dict[tuple[str, str], Projection]:

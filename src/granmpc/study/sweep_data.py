@@ -70,6 +70,11 @@ def point_summary(frame, times: dict, sweep):
     return pd.DataFrame(rows)
 
 
+def _num(v):
+    """A grid value as written (``5``, not ``5.0``: pandas makes integer columns with gaps float)."""
+    return int(v) if isinstance(v, float) and v.is_integer() else v
+
+
 def _plot(points, sweep, axis, path: Path) -> Path:
     """Pass rate and mean cost against one axis, a line per method (and per value of the other axes)."""
     from .figures import COLORS, LABELS, _plt
@@ -83,7 +88,7 @@ def _plot(points, sweep, axis, path: Path) -> Path:
         groups = g.groupby(keys, sort=False, dropna=False) if keys else [((), g)]
         for j, (val, h) in enumerate(groups):
             val = val if isinstance(val, tuple) else (val,)
-            label = LABELS.get(method, method) + "".join(f", {k} = {v}" for k, v in zip(keys, val))
+            label = LABELS.get(method, method) + "".join(f", {k} = {_num(v)}" for k, v in zip(keys, val))
             if h[axis.name].isna().all():  # the method skips this axis: one value for all of it
                 for ax, col in ((a1, "pass_rate"), (a2, "mean_cost")):
                     ax.axhline(float(h[col].iloc[0]), color=COLORS.get(method, "k"), ls=styles[j % len(styles)],
