@@ -157,3 +157,34 @@ def test_bundled_example_sweep_parses():
     # 6 risk levels x 4 splits x 10 runs; RMPC skips both axes (10 runs)
     assert by == {"granularity": 240, "single_rsmpc": 240, "single_rmpc": 10}
     assert os.path.basename(sw.source) == "sweep_risk.toml"
+
+
+def test_matrix_and_string_values_and_a_sweep_without_axes(tmp_path):
+    """An axis may set a matrix or a string (the coarse noise: 0.1 I or "derived"); a sweep without axes runs its
+    methods once (a plain Monte Carlo comparison)."""
+    p = tmp_path / "noise.toml"
+    p.write_text("""
+[sweep]
+name = "noise"
+methods = ["granularity", "single_rsmpc"]
+runs = 1
+max_steps = 4
+
+[[axes]]
+name = "coarse_noise"
+keys = ["models.coarse.noise_cov"]
+values = [[[0.1, 0.0], [0.0, 0.1]], "derived"]
+""")
+    summary = run_sweep(load_sweep(p), tmp_path / "o", jobs=1, progress=False, log=_quiet)
+    assert summary["skipped_axes"] == {"granularity": [], "single_rsmpc": ["coarse_noise"]}
+    assert sorted(pt["point"] for pt in summary["points"]) == ["noise", "noise-coarse_noise0", "noise-coarse_noise1"]
+    q = tmp_path / "plain.toml"
+    q.write_text('[sweep]\nname = "plain"\nmethods = ["granularity", "three_level"]\nruns = 1\nmax_steps = 3\n')
+    plain = run_sweep(load_sweep(q), tmp_path / "p", jobs=1, progress=False, log=_quiet)
+    assert [(pt["point"], pt["method"], pt["runs"]) for pt in plain["points"]] == [
+        ("plain", "granularity", 1), ("plain", "three_level", 1)]
+
+
+@pytest.mark.parametrize("name", ["sweep_risk", "three_granularities", "coarse_noise"])
+def test_every_bundled_sweep_loads(name):
+    assert load_sweep(name).name == name

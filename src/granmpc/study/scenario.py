@@ -169,9 +169,9 @@ class Scenario:
         the overrides, so a run of it is told apart from a run of the file itself.
         """
         raw = copy.deepcopy(self.raw)
-        items = tuple((str(k), v) for k, v in overrides)
+        items = tuple((str(k), _nested(v, tuple)) for k, v in overrides)  # one spelling, one hash
         for k, v in items:
-            set_key(raw, k, list(v) if isinstance(v, tuple) else v)
+            set_key(raw, k, _nested(v, list))
         derived = hashlib.sha256(f"{self.content_hash}:overrides={items!r}".encode())
         return _build(raw, self.source, derived.hexdigest())
 
@@ -183,6 +183,11 @@ class Scenario:
                 m["disturbance"] = {"half_widths": list(map(float, half_widths))}
         derived = hashlib.sha256(f"{self.content_hash}:disturbance={list(map(float, half_widths))}".encode())
         return _build(raw, self.source, derived.hexdigest())
+
+
+def _nested(v, kind):
+    """``v`` with every list and tuple in it (nested ones too) turned into ``kind``."""
+    return kind(_nested(x, kind) for x in v) if isinstance(v, (list, tuple)) else v
 
 
 def set_key(raw: dict, path: str, value, where: str = "") -> None:

@@ -65,6 +65,13 @@ class Axis:
         v = self.values[i][0]
         return list(v) if isinstance(v, tuple) else v
 
+    def tidy(self, i: int):
+        """The value of index ``i`` in the tidy dataset: the number or string itself, or, if any value of the axis
+        is an array (a matrix), the JSON text of each (one column type per axis)."""
+        if any(isinstance(row[0], (list, tuple)) for row in self.values):
+            return json.dumps(self.label(i), separators=(",", ":"))
+        return self.label(i)
+
 
 @dataclass(frozen=True)
 class Sweep:

@@ -22,7 +22,7 @@ def _row(spec, run, out: dict, scen, sweep, point: dict) -> dict:
         broken |= np.asarray(v) > 0
     row = {"method": spec.method, "run": spec.run, "seed": spec.seed, "point": spec.group}
     for a in sweep.axes:
-        row[a.name] = a.label(point[a.name]) if a.name in point else None  # None: the method skips the axis
+        row[a.name] = a.tidy(point[a.name]) if a.name in point else None  # None: the method skips the axis
     t = np.asarray(run.solve_time, dtype=float)
     row.update({"passed": out["passed"], "collision": out["collision"], "input_violations": out["input_violations"],
                 "violation_rate": float(broken[1:].mean()) if broken.size > 1 else 0.0,
