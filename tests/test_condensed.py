@@ -144,3 +144,20 @@ def test_chain_with_the_reduced_tube_keeps_its_constraints():
         u, info = ctrl.step(x, k)
         assert info.feasible and U.contains(u, tol=1e-9) and X.contains(x, tol=1e-9)
         x = m.A @ x + m.B @ u + rng.choice([-0.01, 0.01], size=n)  # vertices of D
+
+
+def test_auto_falls_back_to_piqp_where_daqp_refuses_the_condensed_qp():
+    """A cost without weight on a state leaves the condensed Hessian singular: DAQP refuses it by name, ``auto``
+    uses PIQP instead and the controller works."""
+    from granmpc import Controller, Cost, Horizon, LinearModel, Segment
+
+    A = np.array([[1.0, 0.1], [0.0, 1.0]])
+    B = np.array([[0.005], [0.1]])
+    m = LinearModel(A, B, np.array([[3.0, 2.5]]), ("p", "v"), ("a",), "di", disturbance=Box.symmetric([0.0, 0.01]))
+    seg = Segment(m, 10, "robust", Cost(np.diag([0.0, 1.0]), np.eye(1)), Box([-10, -2], [10, 2]), Box([-5], [5]))
+    with pytest.raises(ValidationError, match="not positive definite"):
+        Controller(Horizon([seg], []), solver="daqp", side_choice=False)
+    ctrl = Controller(Horizon([seg], []), solver="auto", side_choice=False)
+    assert ctrl.qp.backend.name == SolverName.PIQP
+    u, info = ctrl.step(np.array([1.0, 0.5]), 0)
+    assert info.feasible

@@ -110,8 +110,9 @@ class HorizonQP:
                                       " back-end instance itself")
             self.backend = solver
         else:
-            self.backend = make_backend(self._resolve(solver), **(solver_settings or {}))
-        self.backend.setup(self.P, self.q, self.A, self.l, self.u)
+            self.backend = self._setup_backend(solver, solver_settings or {})
+        if isinstance(solver, QPBackend):
+            self.backend.setup(self.P, self.q, self.A, self.l, self.u)
         self._shift = self.layout.primal_shift()
         self._shifted = ShiftTables(self.obstacle_rows)
 
@@ -119,6 +120,21 @@ class HorizonQP:
     def free_variables(self) -> int:
         """Variables left after the equality rows (the size of the condensed QP)."""
         return int(self.n_variables - np.count_nonzero(np.isfinite(self.l) & (self.l == self.u)))
+
+    def _setup_backend(self, solver: SolverName | str, settings: dict) -> QPBackend:
+        """The back-end by name, set up; ``"auto"`` falls back to PIQP where DAQP refuses the condensed QP (a cost
+        that is not positive definite on the free variables, e.g. an unweighted state of the initial nominal
+        state)."""
+        name = self._resolve(solver)
+        backend = make_backend(name, **settings)
+        try:
+            backend.setup(self.P, self.q, self.A, self.l, self.u)
+        except ValidationError:
+            if choice(SolverName, solver, "solver") is not SolverName.AUTO or name is not SolverName.DAQP:
+                raise
+            backend = make_backend(SolverName.PIQP, **settings)
+            backend.setup(self.P, self.q, self.A, self.l, self.u)
+        return backend
 
     def _resolve(self, solver: SolverName | str) -> SolverName:
         """``"auto"``: DAQP on the condensed QP when it has at most :data:`CONDENSED_LIMIT` variables, else PIQP."""
