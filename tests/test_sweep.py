@@ -80,19 +80,33 @@ def test_bad_sweep_files_name_the_key(tmp_path, text, message, capsys):
     assert message in err and err.count("\n") == 1
 
 
-def test_dask_local_cluster_gives_the_local_processes_results(tiny, tmp_path):
-    """A real Dask LocalCluster (2 worker processes) runs the same sweep as the local executor: the same run
-    files, the same states to the last bit, the same per-point summary."""
-    a = run_sweep(tiny, tmp_path / "local", jobs=2, progress=False, log=_quiet)
-    b = run_sweep(tiny, tmp_path / "dask", jobs=2, scheduler="local", progress=False, log=_quiet)
+def test_dask_local_cluster_gives_the_local_processes_results(tiny, tmp_path, capsys):
+    """``granmpc sweep --scheduler local`` (a real Dask LocalCluster of 2 worker processes) runs the same sweep as
+    the local executor: the same run files, the same numbers to the last bit, the same per-point summary."""
+    assert main(["sweep", tiny.source, "--out", str(tmp_path / "local"), "--jobs", "2", "--quiet"]) == 0
+    assert main(["sweep", tiny.source, "--out", str(tmp_path / "dask"), "--jobs", "2", "--scheduler", "local",
+                 "--quiet"]) == 0
+    assert "(local)" in capsys.readouterr().out
     sa, sb = _states(tmp_path / "local"), _states(tmp_path / "dask")
     assert sa.keys() == sb.keys() and len(sa) == 6
     assert all(np.array_equal(sa[k], sb[k], equal_nan=True) for k in sa)
-    assert a["executor"] == "local processes" and b["executor"] == "local"
     pa, pb = pd.read_csv(tmp_path / "local" / "points.csv"), pd.read_csv(tmp_path / "dask" / "points.csv")
     cols = ["point", "method", "runs", "pass_rate", "collisions", "mean_cost", "violation_rate"]
     pd.testing.assert_frame_equal(pa[cols], pb[cols])
     assert (tmp_path / "dask" / "figures" / "sweep_risk.png").stat().st_size > 1000
+
+
+def test_an_existing_dask_cluster_by_its_address(tiny, tmp_path):
+    """``--scheduler tcp://…`` submits to a cluster that is already running (here one started by the test)."""
+    from dask.distributed import LocalCluster
+
+    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cluster:
+        summary = run_sweep(tiny, tmp_path / "tcp", scheduler=cluster.scheduler_address, progress=False, log=_quiet)
+    assert summary["executor"].startswith("tcp://") and summary["runs_computed"] == 6
+    ref = run_sweep(tiny, tmp_path / "ref", jobs=1, progress=False, log=_quiet)
+    a, b = _states(tmp_path / "tcp"), _states(tmp_path / "ref")
+    assert a.keys() == b.keys() and all(np.array_equal(a[k], b[k], equal_nan=True) for k in a)
+    assert ref["total_runs"] == 6
 
 
 def test_resume_computes_only_missing_and_rejects_damaged_files(tiny, tmp_path):
