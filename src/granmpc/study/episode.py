@@ -104,13 +104,29 @@ def trajectory_figure(run: Run, scenario, ctrl, path, k: int | None = None):
         ax.plot(*scenario.target, "k*", ms=12, label="target")
     ax.set_xlabel(names[0])
     ax.set_ylabel(names[1])
-    ax.set_aspect("equal", adjustable="datalim")
+    _fit(fig, ax)
     ax.legend(loc="best", fontsize=8)
     ax.set_title(f"{scenario.name}: {run.method}, seed {run.seed}, {run.steps} steps")
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
     return Path(path)
+
+
+def _fit(fig, ax, autoscale: bool = True, width: float = 10.0) -> None:
+    """Equal axis scales with the figure's height fitted to the data; for a long, narrow scene (a road: height
+    under a sixth of the width) the scales differ instead, and the axis label says so."""
+    if autoscale:
+        ax.relim()
+        ax.autoscale_view()
+    (x0, x1), (y0, y1) = ax.get_xlim(), ax.get_ylim()
+    ratio = (y1 - y0) / max(x1 - x0, 1e-12)
+    if ratio < 1 / 6:
+        fig.set_size_inches(width, 4.0)
+        ax.set_ylabel(f"{ax.get_ylabel()} (scale ≠ {ax.get_xlabel()})")
+        return
+    fig.set_size_inches(width, float(np.clip(width * ratio + 1.2, 2.5, 8.0)))
+    ax.set_aspect("equal", adjustable="box")
 
 
 def episode_animation(run: Run, scenario, path, fps: int = 10) -> Path:
@@ -124,7 +140,7 @@ def episode_animation(run: Run, scenario, path, fps: int = 10) -> Path:
     pad = 1.0
     ax.set_xlim(p[:, 0].min() - pad, p[:, 0].max() + pad)
     ax.set_ylim(p[:, 1].min() - pad, p[:, 1].max() + pad)
-    ax.set_aspect("equal", adjustable="datalim")
+    _fit(fig, ax, autoscale=False)
     ax.set_xlabel(names[0])
     ax.set_ylabel(names[1])
     (line,) = ax.plot([], [], color="tab:orange", lw=2)
