@@ -22,7 +22,7 @@ from .errors import (
 )
 from .horizon import Cost, Horizon, Segment, SegmentKind
 from .invariant import RPIResult, minimal_rpi
-from .models import GaussianModel, LinearModel, Projection, lqr_gain
+from .models import GaussianModel, LinearModel, Projection, derived_noise_cov, lqr_gain
 from .qp import HorizonQP
 from .sets import Box, HullSum, Polytope, Zonotope
 from .settings import ChanceObstacles, EnlargementCoordinates, RobustObstacles, SolverName
@@ -33,7 +33,7 @@ __version__ = "0.1.0"
 
 __all__ = [
     "Box", "Polytope", "Zonotope", "HullSum", "minimal_rpi", "RPIResult",
-    "LinearModel", "GaussianModel", "Projection", "lqr_gain",
+    "LinearModel", "GaussianModel", "Projection", "lqr_gain", "derived_noise_cov",
     "EllipseObstacle", "BoxObstacle", "PolytopeObstacle", "LinearRows",
     "Cost", "Segment", "SegmentKind", "Horizon", "HorizonQP", "RobustTightening",
     "Controller", "StepInfo", "Status", "FEASIBLE_STATUSES", "FAILED_STATUSES", "SegmentPlan",
