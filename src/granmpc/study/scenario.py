@@ -49,7 +49,7 @@ _OBSTACLE = {"ellipse": {"kind", "name", "center", "velocity", "semi_axes", "coo
              "polytope": {"kind", "name", "H", "h", "coordinates"}}
 _METHOD = {"segments", "description"}
 _SEGMENT = {"model", "steps", "kind", "risk"}
-_TIGHTENING = {"epsilon", "robust_obstacles", "enlargement_coordinates"}
+_TIGHTENING = {"epsilon", "robust_obstacles", "enlargement_coordinates", "tube_set"}
 _PAPER = {"input_max", "velocity_max", "py_bounds", "ellipse_axes", "box", "step_time_s", "time_ratio"}
 
 
