@@ -61,3 +61,11 @@ def test_run_validate_and_sets_on_the_vehicle(tmp_path, capsys):
     assert main(["sets", "vehicle_overtaking"]) == 0
     table = capsys.readouterr().out
     assert "ay_cmd_nom in" in table and "slow car: robust semi-axes" in table and "|a_nom|" not in table
+
+
+def test_the_papers_study_refuses_the_vehicle_before_any_run(tmp_path, capsys):
+    assert main(["reproduce", "--scenario", "vehicle_overtaking", "--runs", "2", "--out", str(tmp_path / "r"),
+                 "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert "lacks ['single_rsmpc']" in err and "granmpc sweep" in err and err.count("\n") == 1
+    assert not any((tmp_path / "r").rglob("*.parquet"))

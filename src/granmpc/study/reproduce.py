@@ -223,6 +223,24 @@ def _check_folder(out: Path, config: StudyConfig, scenario_source: str) -> None:
     cfg_file.write_text(json.dumps(stored, indent=2))
 
 
+def _check_study_scenario(scen, config: StudyConfig) -> None:
+    """The paper's study needs its three methods and, for the published tightening, the ``[paper]`` values: say so
+    before any run (another system's comparison is a sweep: ``granmpc sweep`` with a sweep file without axes)."""
+    from .paper import study_tightening
+
+    missing = [str(m) for m in METHODS if m not in scen.methods]
+    hint = ("; for your own system compare methods with `granmpc sweep FILE` (a sweep file without axes is a"
+            " Monte Carlo comparison) or run one episode with `granmpc run`")
+    if missing:
+        raise ValidationError(f"{scen.source}: the paper's study needs the methods {list(map(str, METHODS))};"
+                              f" the scenario lacks {missing}{hint}")
+    for mode in {config.tightening} | ({TighteningMode.PAPER_LITERAL} if config.sweep_runs else set()):
+        try:
+            study_tightening(scen, mode)
+        except ValidationError as exc:
+            raise ValidationError(f"{exc} (or use --tightening computed){hint}") from None
+
+
 def _run_parts(out: Path, parts: dict, config: StudyConfig, progress: bool, log,
                scheduler: str | None = None) -> tuple[float, dict]:
     """Run every part's campaign; returns the wall time and the throughput.  Raises after all parts if runs
@@ -300,6 +318,7 @@ def reproduce(out_dir: str | Path, config: StudyConfig | None = None, *, progres
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     _check_folder(out, config, scen.source)
+    _check_study_scenario(scen, config)
     parts = study_specs(scen, config)
     wall, throughput = _run_parts(out, parts, config, progress, log, scheduler)
     runs_by = {part: load_runs(out / part, specs) for part, specs in parts.items()}
