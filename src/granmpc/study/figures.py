@@ -41,11 +41,13 @@ def _landscape(ax, scenario, k: int | None = None, show_obstacle: bool = True):
 
     model = measured_model(scenario)
     X = scenario.sets[model.name][0]
-    iy = model.state_names.index("py")
+    xname, yname = scenario.positions
+    ix, iy = model.state_names.index(xname), model.state_names.index(yname)
     r = scenario.robot_radius
     lo, hi = X.lower[iy] - r, X.upper[iy] + r
-    ax.axhline(lo, color="k", lw=2)
-    ax.axhline(hi, color="k", lw=2)
+    for y in (lo, hi):
+        if np.isfinite(y):
+            ax.axhline(y, color="k", lw=2)
     for ob in scenario.obstacles:
         if isinstance(ob, BoxObstacle):
             core_lo, core_hi = ob.lower + r, ob.upper - r  # the scenario's box margin is the robot radius
@@ -59,12 +61,18 @@ def _landscape(ax, scenario, k: int | None = None, show_obstacle: bool = True):
             c = ob.centers([0 if k is None else k])[0]
             ax.add_patch(mp.Circle(c, r, color="tab:blue", alpha=0.8, zorder=3))
             ax.add_patch(mp.Ellipse(c, *(2 * ob.semi_axes), fill=False, ec="tab:blue", ls="--", lw=1.5, zorder=3))
-    ax.plot(*scenario.target, marker="x", color="tab:green", ms=10, mew=2.5, zorder=4)
-    ax.set_xlim(-1, 21)
+    xs = [float(scenario.initial_state[ix])]
+    if scenario.target.size == 2:
+        ax.plot(*scenario.target, marker="x", color="tab:green", ms=10, mew=2.5, zorder=4)
+        xs.append(float(scenario.target[0]))
+    ys = [float(scenario.initial_state[iy])] + ([float(scenario.target[1])] if scenario.target.size == 2 else [])
+    lo = lo if np.isfinite(lo) else min(ys) - 3.0  # an open side: around the start and the target
+    hi = hi if np.isfinite(hi) else max(ys) + 3.0
+    ax.set_xlim(min(xs) - 1, max(xs) + 2)  # the robot: [-1, 21]
     ax.set_ylim(lo - 0.5, hi + 0.5)
     ax.set_aspect("equal")
-    ax.set_xlabel("$p_x$ [m]")
-    ax.set_ylabel("$p_y$ [m]")
+    ax.set_xlabel(f"{xname} [m]" if xname != "px" else "$p_x$ [m]")
+    ax.set_ylabel(f"{yname} [m]" if yname != "py" else "$p_y$ [m]")
 
 
 def scenario_figure(scenario, path: str | Path) -> Path:
