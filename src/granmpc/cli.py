@@ -172,6 +172,7 @@ def _cmd_run(args) -> int:
     if args.steps is not None and args.steps < 1:
         raise ValidationError(f"--steps must be a positive integer; got {args.steps}")
     method = args.method or next(iter(scen.methods))
+    _output_folder(args.out)
     summary = run_episode(scen, method, seed=args.seed, steps=args.steps, out=args.out,
                           animation=not args.no_animation, log=lambda *a: print(*a, file=sys.stderr))
     print(json.dumps(summary, indent=2))
@@ -231,6 +232,7 @@ def _cmd_reproduce(args) -> int:
     config = _study_config(args)
     log = (lambda *a: None) if args.quiet else (lambda *a: print(*a, file=sys.stderr))
     try:
+        _output_folder(args.out)
         summary = reproduce(args.out, config, progress=not args.quiet, log=log, scheduler=args.scheduler)
     except CampaignInterrupted as exc:
         print(f"granmpc: {exc}", file=sys.stderr)
@@ -254,6 +256,7 @@ def _cmd_sweep(args) -> int:
         raise ValidationError(f"--jobs must be at least 1; got {args.jobs}")
     sweep = load_sweep(args.sweep)
     out = args.out or f"granmpc-sweep-{sweep.name}"
+    _output_folder(out)
     log = (lambda *a: None) if args.quiet else (lambda *a: print(*a, file=sys.stderr))
     try:
         summary = run_sweep(sweep, out, jobs=args.jobs, scheduler=args.scheduler, progress=not args.quiet, log=log)
@@ -306,6 +309,22 @@ def _cmd_bench(args) -> int:
     return 0
 
 
+def _output_folder(path, option: str = "--out") -> None:
+    """Refuse an output folder that is a file, lies under a file, or cannot be written (before any work)."""
+    import os
+    from pathlib import Path
+
+    p = Path(path)
+    for q in (p, *p.parents):
+        if q.exists():
+            if not q.is_dir():
+                raise ValidationError(f"{option}: {str(q)!r} is a file, not a folder"
+                                      + (f" (in {str(p)!r})" if q != p else ""))
+            if not os.access(q, os.W_OK | os.X_OK):
+                raise ValidationError(f"{option}: cannot write in the folder {str(q)!r}")
+            return
+
+
 def main(argv: list[str] | None = None) -> int:
     try:
         args = _parser().parse_args(argv)
@@ -313,8 +332,12 @@ def main(argv: list[str] | None = None) -> int:
                 "sweep": _cmd_sweep,
                 "validate": _cmd_validate,
                 "bench": _cmd_bench}[args.command](args)
-    except (ValidationError, OSError) as exc:
+    except ValidationError as exc:
         print(f"granmpc: error: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:  # one line, without the errno number
+        where = f": {exc.filename}" if exc.filename else ""
+        print(f"granmpc: error: {exc.strerror or exc}{where}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:  # pragma: no cover
         print("granmpc: interrupted", file=sys.stderr)

@@ -330,7 +330,8 @@ def reproduce(out_dir: str | Path, config: StudyConfig | None = None, *, progres
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     write_report(out, scen, runs_by, outs_by, summary, extra, config)
     rate = throughput["runs_per_second_per_core"]
-    log(f"wrote {out / 'summary.json'}, {out / 'report.md'} and {out / 'figures'} ({wall:.0f} s of simulation"
+    written = f"{out / 'summary.json'}, {out / 'report.md'}" + (f" and {out / 'figures'}" if config.figures else "")
+    log(f"wrote {written} ({wall:.0f} s of simulation"
         + (f"; {throughput['runs_computed']} runs, {rate:.2f} runs per second per core on"
            f" {throughput['workers']} workers)" if rate else ")"))
     return summary
