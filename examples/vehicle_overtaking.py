@@ -2,11 +2,12 @@
 
     python examples/vehicle_overtaking.py [--out docs/figures/vehicle_overtaking.png] [--seed 0]
 
-The detailed model (robust segment, 7 steps) has five states: the car's position and speed along the
-road, its lateral position and speed, and its lateral acceleration, which follows the command with a lag
-tau = 0.4 s.  The coarse model (stochastic segment, 13 steps) is a point mass with velocity inputs whose
-Gaussian noise is derived from the detailed model (granmpc.derived_noise_cov).  The same system is the
-bundled scenario ``vehicle_overtaking`` (``granmpc run vehicle_overtaking``).
+The detailed model (robust segment, 7 steps) has five states in road coordinates: the car's position
+``s`` and speed along the road, its lateral position ``d`` and speed, and its lateral acceleration, which
+follows the command with a lag tau = 0.4 s.  The coarse model (stochastic segment, 13 steps) is a point
+mass with velocity inputs whose Gaussian noise is derived from the detailed model
+(granmpc.derived_noise_cov).  The same system is the bundled scenario ``vehicle_overtaking``
+(``granmpc run vehicle_overtaking``).
 """
 
 from __future__ import annotations
@@ -36,7 +37,7 @@ DT, TAU = 0.2, 0.4
 
 
 def models() -> tuple[LinearModel, GaussianModel, Projection]:
-    # continuous time: px' = vx, vx' = ax, py' = vy, vy' = ay, ay' = (ay_cmd - ay) / tau; exact zero-order hold
+    # continuous time: s' = vs, vs' = as, d' = vd, vd' = ad, ad' = (ad_cmd - ad) / tau; exact zero-order hold
     Ac = np.zeros((5, 5))
     Ac[0, 1] = Ac[2, 3] = Ac[3, 4] = 1.0
     Ac[4, 4] = -1.0 / TAU
@@ -45,13 +46,13 @@ def models() -> tuple[LinearModel, GaussianModel, Projection]:
     E = scipy.linalg.expm(np.block([[Ac, Bc], [np.zeros((2, 7))]]) * DT)
     A, B = E[:5, :5], E[:5, 5:]
     K = lqr_gain(A, B, np.diag([1.0, 1.0, 1.0, 1.0, 0.1]), np.eye(2))  # u = -K x + nu
-    car = LinearModel(A, B, K, ("px", "vx", "py", "vy", "ay"), ("ax", "ay_cmd"), "car",
+    car = LinearModel(A, B, K, ("s", "vs", "d", "vd", "ad"), ("as", "ad_cmd"), "car",
                       disturbance=Box.symmetric([0.0, 0.1, 0.0, 0.05, 0.05]))
     Kc = lqr_gain(np.eye(2), DT * np.eye(2), np.eye(2), np.eye(2))
-    point = GaussianModel(np.eye(2), DT * np.eye(2), Kc, ("px", "py"), ("vx", "vy"), "point", G=np.eye(2),
+    point = GaussianModel(np.eye(2), DT * np.eye(2), Kc, ("s", "d"), ("vs", "vd"), "point", G=np.eye(2),
                           noise_cov=np.zeros((2, 2)))
     M = np.zeros((4, 7))
-    M[0, 0] = M[1, 2] = M[2, 1] = M[3, 3] = 1.0  # (px, py, vx, vy) = Proj(x, u)
+    M[0, 0] = M[1, 2] = M[2, 1] = M[3, 3] = 1.0  # (s, d, vs, vd) = Proj(x, u)
     # the coarse noise: the detailed closed loop's one-step error under D, seen through the projection
     point = dataclasses.replace(point, noise_cov=derived_noise_cov(Projection(M, car, point), point.G))
     return car, point, Projection(M, car, point)
@@ -59,7 +60,7 @@ def models() -> tuple[LinearModel, GaussianModel, Projection]:
 
 def controller() -> Controller:
     car, point, proj = models()
-    X = Box([-np.inf, 0.0, -0.6, -2.5, -3.0], [np.inf, 20.0, 4.1, 2.5, 3.0])   # road: right lane py = 0
+    X = Box([-np.inf, 0.0, -0.6, -2.5, -3.0], [np.inf, 20.0, 4.1, 2.5, 3.0])   # road: right lane d = 0
     U = Box([-5.0, -3.0], [3.0, 3.0])
     Xi, V = proj.project_sets(X, U)
     ref = [160.0, 14.0, 0.0, 0.0, 0.0]  # far ahead, 14 m/s, back in the right lane
@@ -68,7 +69,7 @@ def controller() -> Controller:
         Segment(point, 13, "stochastic", Cost(np.diag([0.01, 1.0]), np.diag([0.001, 0.1]), [160.0, 0.0]), Xi, V),
     ], [proj], risk=0.9)
     slow = EllipseObstacle([18.0, 0.0], [4.5, 1.8], velocity=[6.0, 0.0], dt=DT, name="slow car",
-                           coordinates=("px", "py"))
+                           coordinates=("s", "d"))
     # the exact tube of the coupled 5-state model has 470 generators; the certified invariant Z' has 53
     return Controller(horizon, [slow], tube_set="reduced")
 
@@ -104,8 +105,8 @@ def main() -> None:
     for y in (-0.6, 4.1):
         ax.axhline(y, color="k", lw=1.5)
     ax.axhline(1.75, color="k", lw=0.8, ls="--")
-    ax.set_xlabel("px [m]")
-    ax.set_ylabel("py [m] (scale ≠ px)")
+    ax.set_xlabel("s: along the road [m]")
+    ax.set_ylabel("d: across [m] (scale ≠ s)")
     ax.set_title("granularity R+SMPC: overtaking a slower car (every 5th step, the slow car darker later)")
     ax.legend(loc="upper right", fontsize=8)
     fig.tight_layout()

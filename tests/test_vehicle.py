@@ -1,5 +1,6 @@
-"""The second example (a car with lateral actuator lag overtakes a slower car): nothing below the study is
-robot-shaped — the scenario file, the commands and the Python API example all work on it."""
+"""The second example (a car with lateral actuator lag overtakes a slower car, in road coordinates s, d): nothing
+below the study is robot-shaped — the scenario file, the commands, the study figures and the Python API example
+all work on a system whose states are not the robot's."""
 
 import importlib.util
 import json
@@ -55,12 +56,25 @@ def test_run_validate_and_sets_on_the_vehicle(tmp_path, capsys):
     assert record["reached_target"] and record["steps_violating_a_true_constraint"] == 0
     assert (tmp_path / "trajectory.png").stat().st_size > 5000 and (tmp_path / "run.gif").exists()
     run = Run.from_frame(pd.read_parquet(tmp_path / "run.parquet"))
-    assert run.state_names == ("px", "vx", "py", "vy", "ay") and run.input_names == ("ax", "ay_cmd")
+    assert run.state_names == ("s", "vs", "d", "vd", "ad") and run.input_names == ("as", "ad_cmd")
     assert main(["validate", "vehicle_overtaking"]) == 0
     assert "model car (linear)" in capsys.readouterr().out
     assert main(["sets", "vehicle_overtaking"]) == 0
     table = capsys.readouterr().out
-    assert "ay_cmd_nom in" in table and "slow car: robust semi-axes" in table and "|a_nom|" not in table
+    assert "ad_cmd_nom in" in table and "slow car: robust semi-axes" in table and "|a_nom|" not in table
+
+
+def test_study_figures_and_a_sweep_on_the_vehicle(tmp_path):
+    from granmpc.study.figures import scenario_figure
+    from granmpc.study.sweep import load_sweep, run_sweep
+
+    assert scenario_figure(load_scenario("vehicle_overtaking"), tmp_path / "s.png").stat().st_size > 5000
+    p = tmp_path / "v.toml"
+    p.write_text('[sweep]\nname = "v"\nscenario = "vehicle_overtaking"\nmethods = ["granularity"]\nruns = 1\n'
+                 'max_steps = 4\ntightening = "computed"\n[[axes]]\nname = "speed"\nkeys = ["obstacles.0.velocity"]\n'
+                 'values = [[6.0, 0.0], [4.0, 0.0]]\n')
+    summary = run_sweep(load_sweep(p), tmp_path / "o", jobs=1, progress=False, log=lambda *a: None)
+    assert [pt["runs"] for pt in summary["points"]] == [1, 1]
 
 
 def test_the_papers_study_refuses_the_vehicle_before_any_run(tmp_path, capsys):
