@@ -1,6 +1,6 @@
 """A car with lateral actuator lag overtakes a slower car on a two-lane road — granmpc's Python API only.
 
-    python examples/vehicle_overtaking.py [--out docs/figures/vehicle_overtaking.png] [--seed 0]
+    python examples/vehicle_overtaking.py [--out docs/figures/vehicle_overtaking.png] [--seed 0] [--steps 75]
 
 The detailed model (robust segment, 7 steps) has five states in road coordinates: the car's position
 ``s`` and speed along the road, its lateral position ``d`` and speed, and its lateral acceleration, which
@@ -74,14 +74,15 @@ def controller() -> Controller:
     return Controller(horizon, [slow], tube_set="reduced")
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", default="vehicle_overtaking.png")
     ap.add_argument("--seed", type=int, default=0)
-    args = ap.parse_args()
+    ap.add_argument("--steps", type=int, default=75, help="step limit (the run stops at the target)")
+    args = ap.parse_args(argv)
     ctrl = controller()
     x0 = np.array([0.0, 10.0, 0.0, 0.0, 0.0])
-    loop = simulate(ctrl, x0, 75, seed=args.seed, stop=lambda x, k: np.hypot(x[0] - 110.0, x[2]) < 3.0)
+    loop = simulate(ctrl, x0, args.steps, seed=args.seed, stop=lambda x, k: np.hypot(x[0] - 110.0, x[2]) < 3.0)
     p = loop.states[:, [0, 2]]
     slow = ctrl.obstacles[0]
     ahead = p[-1, 0] > slow.centers([loop.steps])[0, 0]

@@ -83,3 +83,35 @@ def test_the_papers_study_refuses_the_vehicle_before_any_run(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "lacks ['single_rsmpc']" in err and "granmpc sweep" in err and err.count("\n") == 1
     assert not any((tmp_path / "r").rglob("*.parquet"))
+
+
+BUNDLED = sorted(p.stem for p in (ROOT / "src" / "granmpc" / "study" / "scenarios").glob("*.toml"))
+
+
+@pytest.mark.parametrize("name", BUNDLED)
+def test_every_bundled_scenario_runs_through_the_command(tmp_path, name, capsys):
+    """Every scenario file: a short episode through ``granmpc run``, with its GIF (and without, when asked)."""
+    assert main(["run", name, "--steps", "4", "--out", str(tmp_path / "a")]) == 0
+    assert (tmp_path / "a" / "run.gif").read_bytes()[:6] in (b"GIF89a", b"GIF87a")
+    assert main(["run", name, "--steps", "3", "--out", str(tmp_path / "b"), "--no-animation"]) == 0
+    assert (tmp_path / "b" / "run.parquet").exists() and not (tmp_path / "b" / "run.gif").exists()
+    capsys.readouterr()
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_the_three_level_chain_reaches_the_target_within_the_constraints(robot, seed):
+    from granmpc.study.outcomes import input_violations, outcome, violations
+    from granmpc.study.paper import study_controller
+    from granmpc.study.results import simulate_run
+
+    run = simulate_run(robot, study_controller(robot, "three_level", "paper"), method="three_level", seed=seed,
+                       record_plans=False)
+    out = outcome(run, robot)
+    assert out["passed"] and run.reached_target and out["fallback_steps"] == 0
+    assert not any(np.any(np.asarray(v) > 0) for v in violations(run.states, robot, "three_level").values())
+    assert input_violations(run, robot) == 0
+
+
+def test_the_example_script_runs_with_few_steps(example, tmp_path, capsys):
+    example.main(["--steps", "12", "--out", str(tmp_path / "v.png")])
+    assert "12 steps" in capsys.readouterr().out and (tmp_path / "v.png").stat().st_size > 5000

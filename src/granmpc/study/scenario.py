@@ -249,9 +249,10 @@ def _build(raw: dict, src: str, content_hash: str = "") -> Scenario:
     projections = _projections(raw.get("projections", []), models, src)
     models, projections = _derive_noise(raw, mtables, models, projections, src)
     sets = {name: _constraint_sets(name, t, mtables, models, projections, src) for name, t in mtables.items()}
-    obstacles = [_obstacle(i, o, dt, positions, src) for i, o in enumerate(raw.get("obstacles", []))]
+    states = {n for m in models.values() for n in m.state_names}
+    obstacles = [_obstacle(i, o, dt, positions, src, states) for i, o in enumerate(raw.get("obstacles", []))]
     methods = _methods(_keys(_need(raw, "methods", "", src), set(raw["methods"]), "methods", src), models, src)
-    tightening = dict(_keys(raw.get("tightening", {}), _TIGHTENING, "tightening", src))
+    tightening = _tightening(dict(_keys(raw.get("tightening", {}), _TIGHTENING, "tightening", src)), src)
     paper = dict(_keys(raw.get("paper", {}), _PAPER, "paper", src))
     try:
         scen = Scenario(
@@ -340,13 +341,33 @@ def _models(mtables: dict, src: str) -> tuple[dict[str, Any], dict[str, Cost]]:
                 models[name] = LinearModel(**common, disturbance=_disturbance(t.get("disturbance"), where, src))
             else:
                 models[name] = GaussianModel(**common, G=t.get("G"), noise_cov=_noise(t, where, src))
-            costs[name] = Cost(_need(t, "Q", where, src), _need(t, "R", where, src), t.get("reference"),
-                               t.get("terminal"))
+            m = models[name]
+            for key, n in (("Q", m.nx), ("R", m.nu)):
+                shape = np.shape(_need(t, key, where, src))
+                if shape != (n, n):
+                    raise ScenarioError(f"{src}: '{where}.{key}' must be {n} x {n} (the model's"
+                                        f" {'states' if key == 'Q' else 'inputs'}); got the shape {shape}")
+            costs[name] = Cost(t["Q"], t["R"], t.get("reference"), t.get("terminal"))
         except ScenarioError:
             raise
         except (ValidationError, ValueError, TypeError) as exc:
             raise ScenarioError(f"{src}: {where}: {exc}") from exc
     return models, costs
+
+
+def _tightening(t: dict, src: str) -> dict:
+    """``[tightening]``: each value checked by its key."""
+    from ..settings import EnlargementCoordinates, RobustObstacles, TubeSet
+
+    if "epsilon" in t:
+        e = t["epsilon"]
+        if isinstance(e, bool) or not isinstance(e, (int, float)) or not (math.isfinite(e) and e > 0):
+            raise ScenarioError(f"{src}: 'tightening.epsilon' must be a positive number; got {e!r}")
+    for key, enum in (("robust_obstacles", RobustObstacles), ("enlargement_coordinates", EnlargementCoordinates),
+                      ("tube_set", TubeSet)):
+        if key in t and t[key] not in {str(m) for m in enum}:
+            raise ScenarioError(f"{src}: 'tightening.{key}' must be one of {[str(m) for m in enum]}; got {t[key]!r}")
+    return t
 
 
 def _noise(t: dict, where: str, src: str):
@@ -429,7 +450,7 @@ def _constraint_sets(name: str, t: dict, mtables: dict, models: dict, projection
         raise ScenarioError(f"{src}: {where}: {exc}") from exc
 
 
-def _obstacle(i: int, o: Any, dt: float, positions: tuple[str, ...], src: str):
+def _obstacle(i: int, o: Any, dt: float, positions: tuple[str, ...], src: str, known: set | None = None):
     """``[[obstacles]]`` entry ``i``: an ellipse, box or polytope in its ``coordinates``."""
     where = f"obstacles[{i}]"
     kind = o.get("kind") if isinstance(o, dict) else None
@@ -437,6 +458,9 @@ def _obstacle(i: int, o: Any, dt: float, positions: tuple[str, ...], src: str):
         raise ScenarioError(f"{src}: '{where}.kind' must be one of {sorted(_OBSTACLE)}; got {kind!r}")
     _keys(o, _OBSTACLE[kind], where, src)
     common = {"coordinates": tuple(o.get("coordinates", positions)), "name": o.get("name", kind)}
+    if known is not None and not set(common["coordinates"]) <= known:
+        raise ScenarioError(f"{src}: '{where}.coordinates' {list(common['coordinates'])} are not states of any model"
+                            f" (unknown: {sorted(set(common['coordinates']) - known)}; states: {sorted(known)})")
     try:
         if kind == "ellipse":
             return EllipseObstacle(center=_need(o, "center", where, src), semi_axes=_need(o, "semi_axes", where, src),
@@ -472,6 +496,17 @@ def _segment(spec: Any, w: str, models: dict, src: str) -> None:
         raise ScenarioError(f"{src}: '{w}.kind' must be 'robust' or 'stochastic'; got {spec.get('kind')!r}")
     if not isinstance(spec.get("steps"), int) or spec["steps"] < 1:
         raise ScenarioError(f"{src}: '{w}.steps' must be a positive integer; got {spec.get('steps')!r}")
+    model = models[spec["model"]]
+    if spec["kind"] == "robust" and not isinstance(model, LinearModel):
+        raise ScenarioError(f"{src}: '{w}': a robust segment needs a model of kind \"linear\" (with a disturbance);"
+                            f" '{spec['model']}' is gaussian")
+    if spec["kind"] == "stochastic" and not isinstance(model, GaussianModel):
+        raise ScenarioError(f"{src}: '{w}': a stochastic segment needs a model of kind \"gaussian\";"
+                            f" '{spec['model']}' is linear")
+    if "risk" in spec:
+        r = spec["risk"]
+        if isinstance(r, bool) or not isinstance(r, (int, float)) or not (0.5 < r < 1):
+            raise ScenarioError(f"{src}: '{w}.risk' must be a probability with 0.5 < risk < 1; got {r!r}")
 
 
 def _check_positions(scen: Scenario) -> None:
