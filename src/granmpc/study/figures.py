@@ -158,12 +158,9 @@ def _robust_region(ob, tt, model, mode: RobustObstacles, enlarge: EnlargementCoo
     return _support_outline(lambda th: h_O(th) + margin(-th))
 
 
-def robust_geometry(scenario, tightening: str, margin: float, method: str, k: int):
-    """Robust obstacle regions (outlines) at step ``k`` and tightened ``p_y`` bounds of a tightening mode.
-
-    Drawn from the tightening object the controller of ``method`` uses: the mode's
-    (:func:`~granmpc.study.paper.study_tightening`) or, for ``computed``, the scenario's tube set.
-    """
+def _geometry_context(scenario, tightening: str, margin: float, method: str):
+    """What the robust outlines of a tightening mode are drawn from (computed once per run): the tightening object
+    the controller of ``method`` uses, the obstacle modes, and the tightened bounds of the second position."""
     model = measured_model(scenario, method)
     tt = study_tightening(scenario, tightening, None if np.isnan(margin) else margin, model=model.name)
     if tt is None:
@@ -173,13 +170,23 @@ def robust_geometry(scenario, tightening: str, margin: float, method: str, k: in
     enlarge = choice(EnlargementCoordinates,
                      scenario.tightening.get("enlargement_coordinates", EnlargementCoordinates.STATE),
                      "enlargement_coordinates")
-    regions = [_robust_region(ob, tt, model, mode, enlarge, k) for ob in scenario.obstacles
-               if set(ob.coordinates) <= set(model.state_names)]
     rows, lo, hi = tt.state_rows(LinearRows.from_set(scenario.sets[model.name][0], model.nx))
-    e_py = np.eye(model.nx)[model.state_names.index("py")]
-    on_py = [i for i in range(rows.count) if np.array_equal(rows.N[i], e_py)]
-    bounds = [float(v) for i in on_py for v in (lo[i], hi[i]) if np.isfinite(v)]
-    return regions, bounds
+    e_y = np.eye(model.nx)[model.state_names.index(scenario.positions[1])]
+    on_y = [i for i in range(rows.count) if np.array_equal(rows.N[i], e_y)]
+    bounds = [float(v) for i in on_y for v in (lo[i], hi[i]) if np.isfinite(v)]
+    obstacles = [ob for ob in scenario.obstacles if set(ob.coordinates) <= set(model.state_names)]
+    return (lambda k: [_robust_region(ob, tt, model, mode, enlarge, k) for ob in obstacles]), bounds
+
+
+def robust_geometry(scenario, tightening: str, margin: float, method: str, k: int):
+    """Robust obstacle regions (outlines) at step ``k`` and tightened bounds of the second position coordinate
+    (``p_y``) of a tightening mode.
+
+    Drawn from the tightening object the controller of ``method`` uses: the mode's
+    (:func:`~granmpc.study.paper.study_tightening`) or, for ``computed``, the scenario's tube set.
+    """
+    regions, bounds = _geometry_context(scenario, tightening, margin, method)
+    return regions(k), bounds
 
 
 def step_figure(run, scenario, k: int, path: str | Path | None = None, ax=None, title: str | None = None):
@@ -310,23 +317,80 @@ def margin_sweep_figure(table: list[dict], path, band: list[float], chosen: floa
 
 
 def animate_run(run, scenario, path, fps: int = 10, every: int = 1) -> Path:
-    """GIF of one run: the robot, its plans and the obstacle, step by step.
+    """GIF of one run: the robot, its plans and the obstacle, step by step (the content of :func:`step_figure`).
 
-    Each frame is drawn once and its pixels taken from the canvas (matplotlib's ``FuncAnimation.save``
-    draws every frame twice); Pillow writes the GIF.
+    The static scene (road, box, target, tightened bounds, axes) is drawn once; each frame restores it and
+    draws only what moves (the obstacle and its robust outline, the past path, the robot, the plans, the
+    title) — blitting, about ten times faster than drawing every frame anew.  Pillow writes the GIF.
     """
+    import matplotlib.patches as mp
     from PIL import Image
 
     plt = _plt()
     fig, ax = plt.subplots(figsize=(8, 2.8), dpi=70)
+    _landscape(ax, scenario, None, show_obstacle=False)
+    regions, bounds = _geometry_context(scenario, str(run.labels.get("tightening", "computed")),
+                                        float(run.labels.get("ellipse_margin", np.nan)), run.method)
+    for y in bounds:
+        ax.axhline(y, color="tab:red", ls=":", lw=1.2)
+    dyn = _Moving(ax, scenario, mp)
+    ax.legend(handles=dyn.legend, loc="lower right", fontsize=7, ncol=3)
+    title = ax.set_title(" ", fontsize=10)
+    fig.canvas.draw()
+    background = fig.canvas.copy_from_bbox(fig.bbox)
+    p = run.positions()
     frames = []
     for k in range(0, run.steps, every):
-        ax.clear()
-        step_figure(run, scenario, k, ax=ax, title=f"{LABELS.get(run.method, run.method)}: t = {k * scenario.dt:.1f} s")
-        fig.canvas.draw()
+        fig.canvas.restore_region(background)
+        title.set_text(f"{LABELS.get(run.method, run.method)}: t = {k * scenario.dt:.1f} s")
+        for artist in dyn.update(run, p, k, regions(k)) + [title]:
+            artist.set_visible(True)
+            fig.draw_artist(artist)
         frames.append(Image.fromarray(np.asarray(fig.canvas.buffer_rgba())[..., :3]).quantize(colors=128))
     plt.close(fig)
     if frames:
         frames[0].save(path, save_all=True, append_images=frames[1:], duration=int(1000 / fps), loop=0)
     return Path(path)
+
+
+class _Moving:
+    """The artists of an animation frame that move (created once, updated per step)."""
+
+    def __init__(self, ax, scenario, mp):
+        self.scenario, self.ax, self.mp = scenario, ax, mp
+        r = scenario.robot_radius
+        ob = moving_obstacle(scenario)
+        self.obstacle = ob
+        self.body = ax.add_patch(mp.Circle((0, 0), r, color="tab:blue", alpha=0.8, zorder=3, animated=True))
+        self.safety = ax.add_patch(mp.Ellipse((0, 0), *(2 * ob.semi_axes), fill=False, ec="tab:blue", ls="--",
+                                              lw=1.5, zorder=3, animated=True)) if ob is not None else None
+        (self.past,) = ax.plot([], [], "o-", color="tab:orange", ms=3, lw=1, zorder=4, animated=True,
+                               label="past steps")
+        self.robot = ax.add_patch(mp.Circle((0, 0), r, fill=False, ec="tab:orange", lw=1.2, zorder=4, animated=True))
+        (self.robust,) = ax.plot([], [], "o", mfc="none", color="tab:red", ms=5, zorder=5, animated=True,
+                                 label="planned robust")
+        (self.stochastic,) = ax.plot([], [], "*", color="tab:purple", ms=6, zorder=5, animated=True,
+                                     label="planned stochastic")
+        self.outlines: list = []
+        self.legend = [self.past, self.robust, self.stochastic]
+
+    def update(self, run, p: np.ndarray, k: int, regions) -> list:
+        out = [self.past, self.robot, self.robust, self.stochastic]
+        if self.obstacle is not None:
+            c = self.obstacle.centers([k])[0]
+            self.body.center, self.safety.center = c, c
+            out += [self.body, self.safety]
+        while len(self.outlines) < len(regions):
+            self.outlines.append(self.ax.add_patch(self.mp.Polygon(np.zeros((3, 2)), closed=True, fill=False,
+                                                                   ec="tab:red", ls=":", lw=1.5, zorder=3,
+                                                                   animated=True)))
+        for patch, poly in zip(self.outlines, regions):
+            patch.set_xy(poly)
+        out += self.outlines[: len(regions)]
+        self.past.set_data(p[: k + 1, 0], p[: k + 1, 1])
+        self.robot.center = p[k]
+        for line, plans in ((self.robust, run.robust_predictions), (self.stochastic, run.stochastic_plans)):
+            q = plans[k] if k < len(plans) and plans[k].size else np.zeros((0, 2))
+            line.set_data(q[:, 0], q[:, 1])
+        return out
 
