@@ -38,8 +38,8 @@ from ..settings import SolverName, choice
 from ..simulate import DisturbanceMode
 from .config import ColdStart, StudyConfig, TighteningMode
 
-__all__ = ["RunSpec", "campaign_specs", "run_campaign", "CampaignResult", "CampaignInterrupted", "load_runs",
-           "execute", "code_version"]
+__all__ = ["RunSpec", "campaign_specs", "run_campaign", "run_campaigns", "CampaignResult", "CampaignInterrupted",
+           "load_runs", "execute", "code_version"]
 
 _DEFAULTS = StudyConfig()
 
@@ -355,54 +355,75 @@ def run_campaign(specs: list[RunSpec], out_dir: str | Path, *, jobs: int | None 
         Run on Dask (:mod:`granmpc.study.dask_executor`): ``"local"`` starts a ``LocalCluster`` of ``jobs``
         worker processes, ``"tcp://host:port"`` uses an existing cluster; default: local worker processes.
     """
+    return run_campaigns({description: (specs, out_dir)}, jobs=jobs, progress=progress, description=description,
+                         scheduler=scheduler)[description]
+
+
+def run_campaigns(parts: dict, *, jobs: int | None = None, progress: bool = True, description: str = "runs",
+                  scheduler: str | None = None) -> dict[str, CampaignResult]:
+    """Several campaigns (``{name: (specs, out_dir)}``) in one pool of workers and one progress bar, so that no
+    core waits at the end of one part while the next could start; returns each part's result."""
     from tqdm.auto import tqdm
 
     if jobs is not None and int(jobs) < 1:
         raise ValidationError(f"jobs must be at least 1; got {jobs}")
     jobs = int(jobs or os.cpu_count() or 1)
-    keys = [s.key for s in specs]
+    keys = [s.key for specs, _ in parts.values() for s in specs]
     if len(set(keys)) != len(keys):
         raise ValidationError("campaign specs must be unique")
-    runs_dir = Path(out_dir) / "runs"
-    runs_dir.mkdir(parents=True, exist_ok=True)
-    for stale in runs_dir.glob(".*.tmp"):  # left by a killed worker: never a finished run
-        stale.unlink(missing_ok=True)
-    res = CampaignResult()
-    todo = _sort_existing(specs, runs_dir, res)
-    bar = tqdm(total=len(specs), initial=len(res.skipped), desc=description, unit="run", disable=not progress,
+    results, todo, books = {}, [], {}
+    for name, (specs, out_dir) in parts.items():
+        runs_dir = Path(out_dir) / "runs"
+        runs_dir.mkdir(parents=True, exist_ok=True)
+        for stale in runs_dir.glob(".*.tmp"):  # left by a killed worker: never a finished run
+            stale.unlink(missing_ok=True)
+        res = results[name] = CampaignResult()
+        for s in _sort_existing(specs, runs_dir, res):
+            todo.append((s, str(runs_dir)))
+            books[s.key] = (res, Path(out_dir) / "failed")
+    total = len(keys)
+    bar = tqdm(total=total, initial=total - len(todo), desc=description, unit="run", disable=not progress,
                dynamic_ncols=True)
-    recorder = _Recorder(res, Path(out_dir) / "failed", bar)
+    recorder = _Recorder(books, bar)
     try:
         if scheduler is not None and todo:
             from .dask_executor import run_dask
 
-            run_dask(todo, scheduler, jobs, str(runs_dir), recorder, simulate_spec, write_run)
+            run_dask(todo, scheduler, jobs, recorder, simulate_spec, write_run)
         else:
-            _run_all(todo, jobs, str(runs_dir), recorder)
+            _run_all(todo, jobs, recorder)
     except KeyboardInterrupt:
         bar.close()
         # what is on disk counts (runs finished while the pool shut down included)
-        recorded = {s.key for s in res.done}
-        res.done += [s for s in todo if s.key not in recorded and (runs_dir / f"{s.key}.parquet").exists()]
-        raise CampaignInterrupted(res, len(specs)) from None
+        merged = CampaignResult()
+        for res in results.values():
+            merged.done += res.done
+            merged.skipped += res.skipped
+        recorded = {s.key for s in merged.done}
+        late = [s for s, d in todo if s.key not in recorded and (Path(d) / f"{s.key}.parquet").exists()]
+        for s in late:
+            books[s.key][0].done.append(s)
+        merged.done += late
+        raise CampaignInterrupted(merged, total) from None
     bar.close()
-    return res
+    return results
 
 
 class _Recorder:
-    """Books each finished run into the result (and ``failed/``) and advances the progress bar."""
+    """Books each finished run into its campaign's result (and ``failed/``) and advances the progress bar."""
 
-    def __init__(self, res: CampaignResult, failed_dir: Path, bar):
-        self.res, self.failed_dir, self.bar = res, failed_dir, bar
+    def __init__(self, books: dict, bar):
+        self.books, self.bar = books, bar
 
     def __call__(self, spec: RunSpec, err) -> None:
+        res, failed_dir = self.books[spec.key]
         if err is None:
-            self.res.done.append(spec)
-            (self.failed_dir / f"{spec.key}.txt").unlink(missing_ok=True)
+            res.done.append(spec)
+            (failed_dir / f"{spec.key}.txt").unlink(missing_ok=True)
         else:
-            self.res.failed[spec.key] = err[0]
-            self.failed_dir.mkdir(parents=True, exist_ok=True)
-            (self.failed_dir / f"{spec.key}.txt").write_text(err[1])
+            res.failed[spec.key] = err[0]
+            failed_dir.mkdir(parents=True, exist_ok=True)
+            (failed_dir / f"{spec.key}.txt").write_text(err[1])
         self.bar.update(1)
 
 
@@ -410,41 +431,41 @@ class _Recorder:
 WORKER_RETRIES = 3
 
 
-def _run_all(todo: list[RunSpec], jobs: int, runs_dir: str, record: _Recorder) -> None:
-    """Execute ``todo`` here (one job or one run) or in a pool of worker processes.
+def _run_all(todo: list[tuple[RunSpec, str]], jobs: int, record: _Recorder) -> None:
+    """Execute ``todo`` (spec, runs folder) here (one job or one run) or in a pool of worker processes.
 
     If a worker process dies the pool breaks; the runs not finished are started again in a new pool
     (at most :data:`WORKER_RETRIES` times each; then they are reported as failed).
     """
     if jobs == 1 or len(todo) <= 1:
-        for s in todo:
-            record(*_execute_safe(s, runs_dir))
+        for s, d in todo:
+            record(*_execute_safe(s, d))
         return
-    left, attempts = list(todo), dict.fromkeys((s.key for s in todo), 0)
+    left, attempts = list(todo), dict.fromkeys((s.key for s, _ in todo), 0)
     while left:
-        left = _pool_round(left, jobs, runs_dir, record)
-        for s in left:
+        left = _pool_round(left, jobs, record)
+        for s, _ in left:
             attempts[s.key] += 1
-        for s in [s for s in left if attempts[s.key] > WORKER_RETRIES]:
+        for s, _ in [t for t in left if attempts[t[0].key] > WORKER_RETRIES]:
             record(s, ("worker died", f"the worker process running {s.key} died {attempts[s.key]} times"
                                       " (killed, or out of memory)"))
-        left = [s for s in left if attempts[s.key] <= WORKER_RETRIES]
+        left = [t for t in left if attempts[t[0].key] <= WORKER_RETRIES]
 
 
-def _pool_round(todo: list[RunSpec], jobs: int, runs_dir: str, record: _Recorder) -> list[RunSpec]:
+def _pool_round(todo: list[tuple[RunSpec, str]], jobs: int, record: _Recorder) -> list[tuple[RunSpec, str]]:
     """One pool over ``todo``; returns the runs left unfinished when a worker died (empty: all recorded)."""
     with ProcessPoolExecutor(max_workers=min(jobs, len(todo)), initializer=_worker_init,
                              initargs=(os.getpid(),)) as pool:
-        pending = {pool.submit(_execute_safe, s, runs_dir): s for s in todo}
+        pending = {pool.submit(_execute_safe, s, d): (s, d) for s, d in todo}
         try:
             while pending:
                 finished, _ = wait(pending, return_when=FIRST_COMPLETED)
                 for f in finished:
-                    spec = pending.pop(f)
+                    item = pending.pop(f)
                     try:
                         record(*f.result())
                     except BrokenProcessPool:
-                        pending[f] = spec
+                        pending[f] = item
                         return list(pending.values())
         except KeyboardInterrupt:
             # drop the queued runs, let the running ones finish and be saved

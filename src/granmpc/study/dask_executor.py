@@ -43,16 +43,18 @@ def connect(scheduler: str, jobs: int):
         raise ValidationError(f"--scheduler: no Dask scheduler at {scheduler} ({exc})") from None
 
 
-def run_dask(todo, scheduler: str, jobs: int, runs_dir: str, record, simulate, write) -> None:
-    """Execute ``todo`` on Dask: ``simulate(spec) -> frame`` in the workers, ``write(frame, spec, runs_dir)`` here;
-    each finished run is booked by ``record(spec, error or None)``."""
+def run_dask(todo, scheduler: str, jobs: int, record, simulate, write) -> None:
+    """Execute ``todo`` ((spec, runs folder) pairs) on Dask: ``simulate(spec) -> frame`` in the workers,
+    ``write(frame, spec, runs_dir)`` here; each finished run is booked by ``record(spec, error or None)``."""
     from dask.distributed import as_completed
 
+    specs = [s for s, _ in todo]
+    folder = {s.key: d for s, d in todo}
     client, cluster = connect(scheduler, jobs)
     try:
-        futures = client.map(_simulate_safe, [simulate] * len(todo), todo, pure=False,
-                             key=[f"granmpc-{s.key}" for s in todo])
-        spec_of = {f.key: s for f, s in zip(futures, todo)}
+        futures = client.map(_simulate_safe, [simulate] * len(specs), specs, pure=False,
+                             key=[f"granmpc-{s.key}" for s in specs])
+        spec_of = {f.key: s for f, s in zip(futures, specs)}
         for f in as_completed(futures):
             try:
                 spec, frame, err = f.result()
@@ -60,7 +62,7 @@ def run_dask(todo, scheduler: str, jobs: int, runs_dir: str, record, simulate, w
                 record(spec_of[f.key], (f"{type(exc).__name__}: {exc}", traceback.format_exc()))
                 continue
             if err is None:
-                write(frame, spec, runs_dir)
+                write(frame, spec, folder[spec.key])
             record(spec, err)
     finally:
         client.close()

@@ -27,7 +27,7 @@ import numpy as np
 
 from ..controller import FAILED_STATUSES
 from ..errors import ValidationError
-from .campaign import RunSpec, campaign_specs, code_version, load_runs, run_campaign
+from .campaign import RunSpec, campaign_specs, code_version, load_runs, run_campaigns
 from .config import METHODS, ColdStart, StudyConfig, TighteningMode, single_start_label
 from .outcomes import WAITING_STEPS, outcomes, side_words
 from .paper import computed_margin, literal_margin
@@ -246,10 +246,11 @@ def _run_parts(out: Path, parts: dict, config: StudyConfig, progress: bool, log,
     """Run every part's campaign; returns the wall time and the throughput.  Raises after all parts if runs
     failed."""
     t0 = time.perf_counter()
+    # every part in one pool: no core waits at the end of a part
+    results = run_campaigns({part: (specs, out / part) for part, specs in parts.items()}, jobs=config.jobs,
+                            progress=progress, description="study", scheduler=scheduler)
     failed, done = {}, 0
-    for part, specs in parts.items():
-        res = run_campaign(specs, out / part, jobs=config.jobs, progress=progress, description=part,
-                           scheduler=scheduler)
+    for part, res in results.items():
         failed.update(res.failed)
         done += len(res.done)
         log(f"{part}: {len(res.done)} runs done, {len(res.skipped)} already saved, {len(res.failed)} failed"
