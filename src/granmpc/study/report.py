@@ -34,44 +34,42 @@ def _sample(runs, method):
 
 
 def write_figures(out: Path, scen, runs_by: dict, outs_by: dict, extra: dict, animations: bool = True) -> list[Path]:
-    """Every figure of the report into ``out/figures`` (``outs_by``: the outcomes of ``runs_by``)."""
+    """Every figure of the report into ``out/figures`` (``outs_by``: the outcomes of ``runs_by``).
+
+    The figures are independent: they are drawn in worker processes (one per core), the animations first.
+    """
     from . import figures as F
 
     fig_dir = out / "figures"
     fig_dir.mkdir(exist_ok=True)
     main = runs_by["main"]
-    # the animations (most of the figures' time) render in worker processes while the static figures are drawn
-    gifs = [(run, fig_dir / f"{m}.gif") for m in METHODS if animations and (run := _sample(main, m)) is not None]
-    pool = _animation_pool(len(gifs))
-    pending = [pool.submit(F.animate_run, run, scen, path) for run, path in gifs] if pool is not None else []
-    made = [F.scenario_figure(scen, fig_dir / "scenario.png")]
+    jobs = [(F.animate_run, (run, scen, fig_dir / f"{m}.gif")) for m in METHODS
+            if animations and (run := _sample(main, m)) is not None]
+    jobs.append((F.scenario_figure, (scen, fig_dir / "scenario.png")))
     for method, ks in SNAPSHOTS.items():
         run = _sample(main, method)
-        if run is None:
-            continue
-        for k in ks:
-            made.append(F.step_figure(run, scen, k, fig_dir / f"{method}_k{k:02d}.png"))
+        if run is not None:
+            jobs += [(F.step_figure, (run, scen, k, fig_dir / f"{method}_k{k:02d}.png")) for k in ks]
     pairs = list(zip(main, outs_by["main"]))
     by = {m: [r for r, _ in pairs if r.method == m] for m in METHODS}
     costs = {m: [o["padded_cost"] for r, o in pairs if r.method == m] for m in METHODS}
     limit = int(scen.max_steps)
-    made.append(F.cost_figure(by, costs, fig_dir / "cost.png", limit))
+    jobs.append((F.cost_figure, (by, costs, fig_dir / "cost.png", limit)))
     if by["single_rsmpc"]:
-        made.append(F.solve_time_figure(by, fig_dir / "solve_time.png", limit))
+        jobs.append((F.solve_time_figure, (by, fig_dir / "solve_time.png", limit)))
     if "sweep" in extra:
-        made.append(F.margin_sweep_figure(extra["sweep"], fig_dir / "margin_sweep.png", extra["band"],
-                                          extra["summary"].get("ellipse_margin"), literal_margin(scen),
-                                          computed_margin(scen)))
+        jobs.append((F.margin_sweep_figure, (extra["sweep"], fig_dir / "margin_sweep.png", extra["band"],
+                                             extra["summary"].get("ellipse_margin"), literal_margin(scen),
+                                             computed_margin(scen))))
+    pool = _animation_pool(len(jobs))
     if pool is None:
-        made += [F.animate_run(run, scen, path) for run, path in gifs]
-    else:
-        with pool:
-            made += [f.result() for f in pending]
-    return made
+        return [f(*args) for f, args in jobs]
+    with pool:
+        return [f.result() for f in [pool.submit(f, *args) for f, args in jobs]]
 
 
 def _animation_pool(count: int):
-    """A process pool for ``count`` animations (``None``: one core, or nothing to animate)."""
+    """A process pool for ``count`` figures (``None``: one core, or nothing to draw)."""
     import os
     from concurrent.futures import ProcessPoolExecutor
 
