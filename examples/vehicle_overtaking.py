@@ -70,7 +70,7 @@ def controller() -> Controller:
     ], [proj], risk=0.9)
     slow = EllipseObstacle([18.0, 0.0], [4.5, 1.8], velocity=[6.0, 0.0], dt=DT, name="slow car",
                            coordinates=("s", "d"))
-    # the exact tube of the coupled 5-state model has 470 generators; the certified invariant Z' has 53
+    # the exact tube of the coupled 5-state model has 532 generators; the certified invariant Z' has 53
     return Controller(horizon, [slow], tube_set="reduced")
 
 

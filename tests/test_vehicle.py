@@ -115,3 +115,17 @@ def test_the_three_level_chain_reaches_the_target_within_the_constraints(robot, 
 def test_the_example_script_runs_with_few_steps(example, tmp_path, capsys):
     example.main(["--steps", "12", "--out", str(tmp_path / "v.png")])
     assert "12 steps" in capsys.readouterr().out and (tmp_path / "v.png").stat().st_size > 5000
+
+
+def test_sets_reports_the_tube_in_use_and_the_reduced_sets_conservatism(capsys):
+    """`granmpc sets` says which tube set the scenario uses and what the certified Z' costs against Z."""
+    import re
+
+    assert main(["sets", "vehicle_overtaking", "--json"]) == 0
+    rep = json.loads(capsys.readouterr().out)
+    red = rep["reduced"]
+    assert rep["tube_set"] == "reduced" and red["available"] and red["certificate"] <= 1.0
+    assert red["generators"] < red["exact_generators"] and 1.0 <= red["support_ratio_mean"] <= red["support_ratio_max"]
+    assert main(["sets"]) == 0  # the robot: exact tube, the reduced one reported beside it
+    table = capsys.readouterr().out
+    assert re.search(r"tube set in use\s+-\s+exact", table) and "reduced Z': support / Z's, mean, max" in table

@@ -108,17 +108,19 @@ class Scenario:
     content_hash: str = ""  #: sha256 of the scenario file's bytes (of the derivation for a copy)
     _tubes: dict = field(default_factory=dict, init=False, repr=False, compare=False)
 
-    def tube(self, model: str, epsilon: float | None = None) -> RobustTightening:
-        """The computed tube set ``Z`` of ``model`` (minimal RPI approximation), computed once per scenario.
+    def tube(self, model: str, epsilon: float | None = None, tube_set: str | None = None) -> RobustTightening:
+        """The computed tube set ``Z`` of ``model``, computed once per scenario: the minimal RPI approximation, or
+        the certified reduced ``Z'`` where ``[tightening] tube_set = "reduced"``.
 
-        ``epsilon`` defaults to ``[tightening] epsilon`` of the scenario.
+        ``epsilon`` and ``tube_set`` default to the scenario's ``[tightening]`` values.
         """
         eps = float(self.tightening.get("epsilon", RPI_EPSILON) if epsilon is None else epsilon)
+        form = str(self.tightening.get("tube_set", "exact") if tube_set is None else tube_set)
         if model not in self.models:
             raise ScenarioError(f"unknown model {model!r}; the scenario defines {sorted(self.models)}")
-        key = (model, eps)
+        key = (model, eps, form)
         if key not in self._tubes:
-            self._tubes[key] = RobustTightening.compute(self.models[model], eps)
+            self._tubes[key] = RobustTightening.compute(self.models[model], eps, form)
         return self._tubes[key]
 
     def stop_at_target(self, model):

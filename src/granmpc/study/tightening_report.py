@@ -74,7 +74,24 @@ def _reading(scen: Scenario, model_name: str, epsilon: float, check: bool = True
     return {"model": model_name, "disturbed_states": disturbed, "s": res.s, "alpha": res.alpha,
             "epsilon": res.epsilon, "error_bound": res.error_bound, "inflation": res.inflation,
             "seconds": res.seconds, "generators": getattr(Z, "order", None), "max_norm_exact": exact_state,
-            "hZ": hZ, "tightened": tightened}
+            "hZ": hZ, "tightened": tightened, "tube_set": "reduced" if tube.reduced is not None else "exact",
+            "reduced": _reduced(scen, model_name, epsilon, tube)}
+
+
+def _reduced(scen: Scenario, model_name: str, epsilon: float, tube) -> dict:
+    """The certified reduced tube set ``Z'`` and its conservatism against the exact ``Z`` (whether or not the
+    scenario uses it): generators, exact terms, shape, certificate, support ratios in random directions."""
+    from ..errors import ValidationError
+
+    try:
+        red = tube.reduced if tube.reduced is not None else scen.tube(model_name, epsilon, "reduced").reduced
+    except ValidationError as exc:
+        return {"available": False, "why": str(exc)}
+    exact = getattr(tube.rpi.Z, "order", None)
+    return {"available": True, "generators": red.Z.order, "exact_generators": exact, "terms": red.terms,
+            "shape": red.shape, "contraction": red.contraction, "certificate": red.certificate,
+            "support_ratio_mean": None if red.support_ratio is None else red.support_ratio[0],
+            "support_ratio_max": None if red.support_ratio is None else red.support_ratio[1]}
 
 
 def tightening_report(scen: Scenario, epsilon: float | None = None) -> dict:
@@ -94,6 +111,20 @@ def tightening_report(scen: Scenario, epsilon: float | None = None) -> dict:
         readings["all_states"] = _reading(alt, name, eps, check=False)  # a reading to compare, not the scenario
     paper = dict(scen.paper)
     return {**main, "scenario": scen.source, "reading": "scenario", "paper": paper, "readings": readings}
+
+
+def _reduced_rows(cols: list[dict]) -> list[list[str]]:
+    """Rows on the tube set in use and the certified reduced Z' (its conservatism against the exact Z)."""
+    rows = [["tube set in use", "-"] + [c["tube_set"] for c in cols]]
+    red = [c["reduced"] for c in cols]
+    rows.append(["reduced Z': generators (exact Z)", "-"]
+                + [f"{r['generators']} ({r['exact_generators']})" if r["available"] else "not available" for r in red])
+    rows.append(["reduced Z': support / Z's, mean, max", "-"]
+                + [f"{r['support_ratio_mean']:.3f}, {r['support_ratio_max']:.3f}"
+                   if r["available"] and r["support_ratio_max"] is not None else "-" for r in red])
+    rows.append(["reduced Z': invariance certificate (<= 1)", "-"]
+                + [f"{r['certificate']:.6f}" if r["available"] else "-" for r in red])
+    return rows
 
 
 def format_report(rep: dict) -> str:
@@ -132,6 +163,7 @@ def format_report(rep: dict) -> str:
                 rows.append([label, fmt(paper.get(key, "-"))] + [fmt(c["tightened"].get(key, "-")) for c in cols])
     rows.append(["max ||z|| (state)", "1.10 (implied)" if paper else "-"]
                 + [f"{c['tightened']['max_norm_state']:.4f}" for c in cols])
+    rows += _reduced_rows(cols)
     widths = [max(len(r[i]) for r in rows + [head]) for i in range(len(head))]
     line = lambda r: "  ".join(x.ljust(w) for x, w in zip(r, widths))  # noqa: E731
     out = [f"scenario: {rep['scenario']}   model: {rep['model']}", line(head), line(["-" * w for w in widths])]
