@@ -41,9 +41,10 @@ def _alive(pid: int) -> bool:
     return state != "Z"
 
 
-def test_workers_die_with_a_killed_parent(tmp_path):
-    parent = subprocess.Popen([sys.executable, "-c", SCRIPT, str(tmp_path)], stdout=subprocess.DEVNULL,
-                              stderr=subprocess.DEVNULL)
+def _kill_busy_parent(cmd: list[str]) -> set[int]:
+    """Start ``cmd``, wait until its pool of two workers runs, SIGKILL it, and give the workers 10 s to end;
+    returns the workers' pids."""
+    parent = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     workers: set[int] = set()
     deadline = time.time() + 60
     while time.time() < deadline and len(workers) < 2:
@@ -56,6 +57,11 @@ def test_workers_die_with_a_killed_parent(tmp_path):
     deadline = time.time() + 10
     while time.time() < deadline and any(_alive(w) for w in workers):
         time.sleep(0.2)
+    return workers
+
+
+def test_workers_die_with_a_killed_parent(tmp_path):
+    workers = _kill_busy_parent([sys.executable, "-c", SCRIPT, str(tmp_path)])
     assert not any(_alive(w) for w in workers), "workers outlived their killed parent"
 
 
@@ -75,20 +81,7 @@ values = [0.7, 0.9]
 def test_sweep_workers_die_with_a_killed_parent(tmp_path):
     """The same for ``granmpc sweep`` on local worker processes."""
     (tmp_path / "killme.toml").write_text(SWEEP)
-    parent = subprocess.Popen([sys.executable, "-m", "granmpc.cli", "sweep", str(tmp_path / "killme.toml"), "--out",
-                               str(tmp_path / "out"), "--jobs", "2", "--quiet"], stdout=subprocess.DEVNULL,
-                              stderr=subprocess.DEVNULL)
-    workers: set[int] = set()
-    deadline = time.time() + 60
-    while time.time() < deadline and len(workers) < 2:
-        workers = _children(parent.pid)
-        time.sleep(0.2)
-    assert len(workers) >= 2, "the pool did not start"
-    time.sleep(1.0)
-    os.kill(parent.pid, signal.SIGKILL)
-    parent.wait()
-    deadline = time.time() + 10
-    while time.time() < deadline and any(_alive(w) for w in workers):
-        time.sleep(0.2)
+    workers = _kill_busy_parent([sys.executable, "-m", "granmpc.cli", "sweep", str(tmp_path / "killme.toml"),
+                                 "--out", str(tmp_path / "out"), "--jobs", "2", "--quiet"])
     assert not any(_alive(w) for w in workers), "sweep workers outlived their killed parent"
     assert any((tmp_path / "out" / "runs").glob("*.parquet")), "no run was finished before the kill"

@@ -29,7 +29,7 @@ class TubeSet(StrEnum):
     """Which robust positively invariant set is the tube ``Z`` (:class:`granmpc.tightening.RobustTightening`)."""
 
     EXACT = "exact"  #: the outer epsilon-approximation of the minimal RPI set (granmpc.invariant)
-    REDUCED = "reduced"  #: a certified invariant parallelotope Z' ⊇ Z with 2 n facets (granmpc.reduced)
+    REDUCED = "reduced"  #: a certified invariant Z' ⊇ Z with few generators (granmpc.reduced)
 
 
 class RobustObstacles(StrEnum):

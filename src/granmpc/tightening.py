@@ -179,7 +179,8 @@ class RobustTightening:
         """``Z`` from the model's ``Phi`` and disturbance set.
 
         ``tube_set="exact"``: :func:`~granmpc.invariant.minimal_rpi`; ``"reduced"``: the certified invariant
-        parallelotope of :func:`~granmpc.reduced.reduced_rpi` (``rpi`` then holds both results).
+        ``Z'`` of :func:`~granmpc.reduced.reduced_rpi` (``rpi`` then holds the exact set's computation,
+        ``reduced`` that of ``Z'``).
         """
         res = minimal_rpi(model.Phi, model.disturbance, epsilon)
         if choice(TubeSet, tube_set, "tube_set") is TubeSet.EXACT:

@@ -62,9 +62,10 @@ class HorizonQP:
         Accuracy of the computed invariant sets.
     tube_set : TubeSet
         ``"exact"`` (default): ``Z`` is the outer epsilon-approximation of the minimal RPI set;
-        ``"reduced"``: the certified invariant parallelotope ``Z' ⊇ Z`` (:mod:`granmpc.reduced`), whose
-        ``2 n`` facets replace the lifting of every generator (for large systems); every tightening then
-        uses ``Z'``.  Ignored for segments whose tightening is given.
+        ``"reduced"``: the certified invariant ``Z' ⊇ Z`` of :mod:`granmpc.reduced` (an invariant
+        parallelotope behind a few exact Minkowski terms), with far fewer generators to lift in the
+        initial constraint (for large systems); every tightening then uses ``Z'``.  Ignored for
+        segments whose tightening is given.
     backoff : float
         Every inequality row except those of the initial set ``x0 - x_nom_0 in Z`` is tightened by
         this much more, so that a QP solution accurate to ``backoff`` still satisfies the
@@ -109,10 +110,9 @@ class HorizonQP:
                 raise ValidationError("solver_settings apply to a back-end given by name; configure the given"
                                       " back-end instance itself")
             self.backend = solver
-        else:
-            self.backend = self._setup_backend(solver, solver_settings or {})
-        if isinstance(solver, QPBackend):
             self.backend.setup(self.P, self.q, self.A, self.l, self.u)
+        else:
+            self.backend = self._setup_backend(choice(SolverName, solver, "solver"), solver_settings or {})
         self._shift = self.layout.primal_shift()
         self._shifted = ShiftTables(self.obstacle_rows)
 
@@ -121,27 +121,22 @@ class HorizonQP:
         """Variables left after the equality rows (the size of the condensed QP)."""
         return int(self.n_variables - np.count_nonzero(np.isfinite(self.l) & (self.l == self.u)))
 
-    def _setup_backend(self, solver: SolverName | str, settings: dict) -> QPBackend:
-        """The back-end by name, set up; ``"auto"`` falls back to PIQP where DAQP refuses the condensed QP (a cost
-        that is not positive definite on the free variables, e.g. an unweighted state of the initial nominal
-        state)."""
-        name = self._resolve(solver)
+    def _setup_backend(self, solver: SolverName, settings: dict) -> QPBackend:
+        """The back-end by name, set up.  ``"auto"``: DAQP on the condensed QP when it has at most
+        :data:`CONDENSED_LIMIT` variables, else PIQP; and PIQP where DAQP refuses the condensed QP (a cost that
+        is not positive definite on the free variables, e.g. an unweighted state of the initial nominal state)."""
+        auto = solver is SolverName.AUTO
+        small = self.free_variables <= CONDENSED_LIMIT
+        name = (SolverName.DAQP if small else SolverName.PIQP) if auto else solver
         backend = make_backend(name, **settings)
         try:
             backend.setup(self.P, self.q, self.A, self.l, self.u)
         except ValidationError:
-            if choice(SolverName, solver, "solver") is not SolverName.AUTO or name is not SolverName.DAQP:
+            if not (auto and name is SolverName.DAQP):
                 raise
             backend = make_backend(SolverName.PIQP, **settings)
             backend.setup(self.P, self.q, self.A, self.l, self.u)
         return backend
-
-    def _resolve(self, solver: SolverName | str) -> SolverName:
-        """``"auto"``: DAQP on the condensed QP when it has at most :data:`CONDENSED_LIMIT` variables, else PIQP."""
-        name = choice(SolverName, solver, "solver")
-        if name is not SolverName.AUTO:
-            return name
-        return SolverName.DAQP if self.free_variables <= CONDENSED_LIMIT else SolverName.PIQP
 
     def _assemble_rows(self, mode: RobustObstacles, coords: EnlargementCoordinates) -> None:
         hz, lay = self.horizon, self.layout

@@ -48,7 +48,7 @@ _STATUS = {1: QPStatus.SOLVED, 2: QPStatus.SOLVED, -1: QPStatus.INFEASIBLE, -4: 
 
 
 class DAQPBackend(QPBackend):
-    """Condensed dense QP solved by DAQP; see the module docstring.  Extra ``granmpc[daqp]``."""
+    """Condensed dense QP solved by DAQP; see the module docstring."""
 
     name = SolverName.DAQP
 
@@ -115,28 +115,30 @@ class DAQPBackend(QPBackend):
         return np.minimum(hi, INFINITY, out=hi), np.maximum(lo, -INFINITY, out=lo)
 
     # ------------------------------------------------------------------ updates
-    def _split(self, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Slots of the given rows in their blocks and which are equalities (cached per row array: the QP
-        hands over the same arrays at every step)."""
+    def _split(self, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Where the given rows live: (positions among ``rows``, slots) in the equality and the inequality block
+        (cached per row array: the QP hands over the same arrays at every step)."""
         hit = self._splits.get(id(rows))
         if hit is not None and hit[0] is rows:
             return hit[1]
-        split = (self._slot[rows], np.isin(rows, self._eq))
+        is_eq = np.isin(rows, self._eq)
+        e, g = np.flatnonzero(is_eq), np.flatnonzero(~is_eq)
+        split = (e, self._slot[rows[e]], g, self._slot[rows[g]])  # (positions, slots) in each block
         self._splits[id(rows)] = (rows, split)
         return split
 
     def update_bounds(self, rows, lower=None, upper=None):
-        slot, is_eq = self._split(rows)
+        e, se, g, sg = self._split(rows)
         if lower is not None:
             lower = lower if np.ndim(lower) else np.full(len(rows), lower)
-            if is_eq.any():
-                self._b[slot[is_eq]] = lower[is_eq]
+            if e.size:
+                self._b[se] = lower[e]
                 self._new_b = True
-            self._lo[slot[~is_eq]] = lower[~is_eq]
+            self._lo[sg] = lower[g]
             self._new_bounds = True
         if upper is not None:
             upper = upper if np.ndim(upper) else np.full(len(rows), upper)
-            self._hi[slot[~is_eq]] = upper[~is_eq]
+            self._hi[sg] = upper[g]
             self._new_bounds = True
 
     def update_matrix(self, ids, values):

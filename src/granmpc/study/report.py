@@ -61,14 +61,14 @@ def write_figures(out: Path, scen, runs_by: dict, outs_by: dict, extra: dict, an
         jobs.append((F.margin_sweep_figure, (extra["sweep"], fig_dir / "margin_sweep.png", extra["band"],
                                              extra["summary"].get("ellipse_margin"), literal_margin(scen),
                                              computed_margin(scen))))
-    pool = _animation_pool(len(jobs))
+    pool = _figure_pool(len(jobs))
     if pool is None:
         return [f(*args) for f, args in jobs]
     with pool:
         return [f.result() for f in [pool.submit(f, *args) for f, args in jobs]]
 
 
-def _animation_pool(count: int):
+def _figure_pool(count: int):
     """A process pool for ``count`` figures (``None``: one core, or nothing to draw)."""
     import os
     from concurrent.futures import ProcessPoolExecutor
