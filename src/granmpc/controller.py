@@ -346,10 +346,11 @@ class Controller:
         chosen.candidates = tried
         return chosen
 
-    def _iterate(self, points: list[np.ndarray], k: int, warm: np.ndarray | None) -> SCPResult:
-        """Sequential-convex iterations from the linearisation ``points``."""
+    def _iterate(self, points: list[np.ndarray] | np.ndarray, k: int, warm: np.ndarray | None) -> SCPResult:
+        """Sequential-convex iterations from the linearisation ``points`` (per group, or flat)."""
         qp = self.qp
         out = SCPResult(None, Status.MAX_ITERATIONS, QPStatus.SOLVED, 0, 0)
+        points = qp.flatten(points)  # every group's points in one vector: one comparison per iteration
         for _ in range(self.sqp_max_iterations):
             qp.linearise(points, k)
             res = qp.solve(warm)
@@ -361,8 +362,8 @@ class Controller:
                 out.status = Status.STALLED if out.solution is not None else None
                 out.message = res.message
                 break
-            new = qp.positions(res.x)
-            moved = max((float(np.max(np.abs(a - b))) for a, b in zip(new, points)), default=0.0)
+            new = qp.flat_positions(res.x)
+            moved = float(np.max(np.abs(new - points), initial=0.0))
             out.solution, out.residual, points = res.x, res.residual, new
             if moved <= self.sqp_tolerance:
                 out.status = Status.OPTIMAL

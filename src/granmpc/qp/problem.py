@@ -31,6 +31,7 @@ from ..settings import (
 from ..solvers import SOLUTION_PRESENT, QPBackend, QPResult, QPStatus, make_backend
 from ..tightening import RobustTightening
 from . import assemble
+from .kernels import CSCResidual, FusedRows
 from .layout import Layout
 from .obstacles import ObstacleRows, ShiftTables, obstacle_rows
 
@@ -170,6 +171,11 @@ class HorizonQP:
         self._obstacle_upper = np.zeros(self._obstacle_row_ids.size)
         self._value_slices = _slices([ob.entry_ids.size for ob in self.obstacle_rows])
         self._upper_slices = _slices([ob.rows.size for ob in self.obstacle_rows])
+        self._fused = FusedRows.of(self.obstacle_rows)
+        # every group's position columns in one flat index (the iterations compare and hand over points flat)
+        self._flat_cols = np.concatenate([ob.cols.ravel() for ob in self.obstacle_rows] or [np.zeros(0, int)])
+        self._flat_slices = _slices([ob.cols.size for ob in self.obstacle_rows])
+        self._residual = CSCResidual.of(self.A)
         # valid numbers for the rows that change per step: x0 = 0, obstacles linearised at the origin
         self._write_initial(np.zeros(hz.segments[0].model.nx))
         self._write_obstacles([np.zeros(ob.cols.shape) for ob in self.obstacle_rows], 0)
@@ -195,12 +201,17 @@ class HorizonQP:
         self.u[self.initial_rows] = hi
         return lo, hi
 
-    def _write_obstacles(self, points: list[np.ndarray], k: int) -> tuple[np.ndarray, np.ndarray]:
-        values, upper = self._obstacle_values, self._obstacle_upper  # written in place, group by group
-        for ob, p, vs, us in zip(self.obstacle_rows, points, self._value_slices, self._upper_slices):
-            n, c = ob.halfspaces(p, k, self.backoff)
-            values[vs] = n.ravel()
-            upper[us] = c
+    def _write_obstacles(self, points: list[np.ndarray] | np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+        values, upper = self._obstacle_values, self._obstacle_upper  # written in place
+        if self._fused is not None:  # all groups in one compiled pass
+            self._fused(self.flatten(points).reshape(-1, self._fused.d), k, self.backoff, values, upper)
+        else:
+            if isinstance(points, np.ndarray):
+                points = self.unflatten(points)
+            for ob, p, vs, us in zip(self.obstacle_rows, points, self._value_slices, self._upper_slices):
+                n, c = ob.halfspaces(p, k, self.backoff)
+                values[vs] = n.ravel()
+                upper[us] = c
         self.A.data[self._obstacle_ids] = values
         self.u[self._obstacle_row_ids] = upper
         return values, upper
@@ -210,8 +221,9 @@ class HorizonQP:
         lo, hi = self._write_initial(x0)
         self.backend.update_bounds(self.initial_rows, lower=lo, upper=hi)
 
-    def linearise(self, points: list[np.ndarray], k: int) -> None:
-        """Set every obstacle row to the supporting halfspace at ``points`` (one (N_j + 1, d) array per group).
+    def linearise(self, points: list[np.ndarray] | np.ndarray, k: int) -> None:
+        """Set every obstacle row to the supporting halfspace at ``points`` (one (N_j + 1, d) array per group,
+        or all of them flat, see :meth:`flatten`).
 
         ``k`` is the absolute time step of the horizon start (moving obstacles).
         """
@@ -251,6 +263,20 @@ class HorizonQP:
         """The linearisation points of every obstacle group in ``x``."""
         return [x[ob.cols] for ob in self.obstacle_rows]
 
+    def flat_positions(self, x: np.ndarray) -> np.ndarray:
+        """:meth:`positions` of ``x`` flat: every group's ``(N_j + 1, d)`` points raveled, one after the other."""
+        return x[self._flat_cols]
+
+    def flatten(self, points: list[np.ndarray] | np.ndarray) -> np.ndarray:
+        """Per-group points (a list) as one flat vector (as :meth:`flat_positions`); a flat vector as it is."""
+        if isinstance(points, np.ndarray):
+            return points
+        return np.concatenate([np.asarray(p, dtype=float).ravel() for p in points]) if points else np.zeros(0)
+
+    def unflatten(self, flat: np.ndarray) -> list[np.ndarray]:
+        """The per-group points of a flat vector (views)."""
+        return [flat[s].reshape(ob.cols.shape) for ob, s in zip(self.obstacle_rows, self._flat_slices)]
+
     def shifted_positions(self, x: np.ndarray, shift: int) -> list[np.ndarray]:
         """Every group's positions ``shift`` steps later in the plan ``x`` (beyond its end: the last planned
         velocity held, see :class:`~granmpc.qp.obstacles.ShiftTables`)."""
@@ -286,6 +312,8 @@ class HorizonQP:
 
     def residual(self, x: np.ndarray) -> float:
         """Largest violation of the current rows by ``x`` (0 when all hold)."""
+        if self._residual is not None:
+            return self._residual(x, self.l, self.u)
         Ax = self.A @ x
         return float(max(np.max(Ax - self.u, initial=0.0), np.max(self.l - Ax, initial=0.0)))
 

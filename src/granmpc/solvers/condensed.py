@@ -87,6 +87,7 @@ class DAQPBackend(QPBackend):
         self._splits: dict = {}
         self._positions: dict = {}
         self._new_b = self._new_bounds = False
+        self._lam_ok: np.ndarray | None = None  # multipliers of the last solved QP (its active set)
         self._refresh_offsets()
         self._build_model()
 
@@ -147,22 +148,32 @@ class DAQPBackend(QPBackend):
             if np.any(self._entry_eq[ids]):
                 raise ValidationError("DAQP back-end: only inequality rows may change their coefficients")
             r = self._entry_row[ids]
-            hit = (ids, (r, self._entry_col[ids]), np.unique(r))
+            rows = np.unique(r)
+            if rows.size and rows[-1] - rows[0] + 1 == rows.size:  # contiguous (the obstacle rows): a view
+                rows = slice(int(rows[0]), int(rows[-1]) + 1)
+            hit = (ids, (r, self._entry_col[ids]), rows)
             self._positions[id(ids)] = hit
         self._Ain[hit[1]] = values
-        self._dirty = hit[2] if self._dirty is None or self._dirty is hit[2] else np.union1d(self._dirty, hit[2])
+        if self._dirty is None or self._dirty is hit[2]:
+            self._dirty = hit[2]
+        else:
+            self._dirty = np.union1d(np.arange(self._in.size)[self._dirty], np.arange(self._in.size)[hit[2]])
 
     def warm_start(self, x: np.ndarray) -> None:
         """Ignored: DAQP starts from the working set of its previous solve, which is the better guess."""
 
     # ------------------------------------------------------------------ the solve
     def solve(self) -> QPResult:
-        changes = {}
+        model, changes = self.model, {}
         if self._dirty is not None:
             rows, self._dirty = self._dirty, None
             changed = self._Ain[rows]
-            self._G[rows] = changed @ self._T
-            self._offset[rows] = changed @ self._xp
+            if isinstance(rows, slice):
+                np.matmul(changed, self._T, out=self._G[rows])
+                np.matmul(changed, self._xp, out=self._offset[rows])
+            else:
+                self._G[rows] = changed @ self._T
+                self._offset[rows] = changed @ self._xp
             changes["A"] = self._G
             self._new_bounds = True
         if self._new_b:
@@ -174,20 +185,32 @@ class DAQPBackend(QPBackend):
             self._new_bounds = False
         t0 = time.perf_counter()
         if changes:
-            self.model.update(**changes)
-        v, fval, flag, info = self.model.solve()
+            model.update(**changes)
+        v, fval, flag, info = model.solve()
         dt = time.perf_counter() - t0
         status = _STATUS.get(int(flag), QPStatus.ERROR)
-        if status not in (QPStatus.SOLVED,):
-            # a failed solve leaves a working set that is no guess for the next problem: start it afresh
-            self.model.update(sense=np.zeros(self._G.shape[0], np.int32))
-        x = self._T @ np.asarray(v) + self._xp
+        lam = info["lam"]
+        if status is QPStatus.SOLVED:
+            self._lam_ok = lam
+        else:
+            # the working set of a failed solve is no guess for the next problem: start the next one from the
+            # last optimum's active set (its multipliers' signs), or afresh when there is none
+            model.update(sense=_active_set(self._lam_ok, self._in.size))
+        x = self._T @ v
+        x += self._xp
         y = np.zeros(self._slot.size)
-        lam = np.asarray(info.get("lam", np.zeros(self._in.size)))
         if lam.size == self._in.size:
             y[self._in] = lam
-        return QPResult(x, y, status, int(info.get("iterations", 0)), float(fval) + self._constant, dt,
+        return QPResult(x, y, status, int(info["iterations"]), float(fval) + self._constant, dt,
                         message="" if status is QPStatus.SOLVED else f"DAQP exit flag {int(flag)}")
+
+
+def _active_set(lam: np.ndarray | None, rows: int) -> np.ndarray:
+    """DAQP's ``sense`` for the active set of multipliers ``lam``: upper bound active (``lam > 0``) 1, lower
+    (``lam < 0``) 1 + 2 (DAQP's flags ACTIVE and LOWER), else 0."""
+    if lam is None or lam.size != rows:
+        return np.zeros(rows, np.int32)
+    return np.where(lam > 0, 1, np.where(lam < 0, 3, 0)).astype(np.int32)
 
 
 def _null_space(Ae: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

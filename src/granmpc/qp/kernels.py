@@ -1,0 +1,241 @@
+"""The obstacle rows of every group in one compiled pass (numba, when installed; extra ``granmpc[fast]``).
+
+Each sequential-convex iteration re-linearises every obstacle row (:mod:`granmpc.qp.obstacles`):
+per row the supporting halfspace or first-order cut of its geometry at the linearisation point,
+minus its margin (``h_{CZ}(n)`` of a robust segment, eq. ``tightcons``; ``Phi^{-1}(p) sqrt(nᵀ Σ n)``
+of a stochastic one, eq. ``probeq_analytic``) and the back-off.  Row by row in NumPy this is a few
+dozen small array operations per group, each costing more in the interpreter than in arithmetic;
+:class:`FusedRows` packs the rows of all groups into flat tables once and computes them in one
+loop.
+
+Supported: :class:`~granmpc.constraints.EllipseObstacle` (tangent at the radial boundary point,
+or the first-order cut of eq. ``probeq``) and :class:`~granmpc.constraints.BoxObstacle`, with
+zonotope, chance or no margins.  Other geometries (and an environment without numba, or with
+``GRANMPC_KERNEL=numpy``) keep the per-group NumPy path, the same arithmetic written with array
+operations (``tests/test_kernels.py`` checks the two against each other, the corner cases included).
+"""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+
+from ..constraints import BoxObstacle, EllipseObstacle
+from ..tightening import ChanceMargin, RobustMargin
+from .obstacles import _no_margin
+
+__all__ = ["FusedRows", "CSCResidual", "compiled_available", "kernel_choice"]
+
+_ELLIPSE_TANGENT, _ELLIPSE_CUT, _BOX = 0, 1, 2
+_NO_MARGIN, _ROBUST, _CHANCE = 0, 1, 2
+
+
+def kernel_choice() -> str:
+    """``"numba"`` when the compiled kernel is used, else ``"numpy"`` (``GRANMPC_KERNEL=numpy`` forces it)."""
+    wanted = os.environ.get("GRANMPC_KERNEL", "auto").strip().lower()
+    if wanted == "numpy":
+        return "numpy"
+    return "numba" if compiled_available() else "numpy"
+
+
+_COMPILED: dict | None = None
+
+
+def compiled_available() -> bool:
+    """Whether numba imports (the kernels are compiled on first use and cached on disk)."""
+    return _kernel() is not None
+
+
+def _kernel(name: str = "rows"):
+    global _COMPILED
+    if _COMPILED is None:
+        try:
+            import numba
+        except ImportError:
+            _COMPILED = {}
+        else:
+            jit = numba.njit(cache=True, nogil=True)
+            _COMPILED = {"rows": jit(_rows), "residual": jit(_residual)}
+    return _COMPILED.get(name)
+
+
+class CSCResidual:
+    """``max(max(A x - u), max(l - A x), 0)`` for a CSC matrix ``A`` in one compiled pass (its data may change
+    in place between calls)."""
+
+    def __init__(self, A, kernel):
+        self.A, self.kernel = A, kernel
+        self._Ax = np.empty(A.shape[0])
+
+    @classmethod
+    def of(cls, A) -> CSCResidual | None:
+        """The compiled residual of ``A`` (CSC), or ``None`` (NumPy: ``A @ x``) when the kernels are off."""
+        if kernel_choice() != "numba" or A.format != "csc":
+            return None
+        return cls(A, _kernel("residual"))
+
+    def __call__(self, x: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> float:
+        A = self.A
+        return float(self.kernel(A.indptr, A.indices, A.data, x, lower, upper, self._Ax))
+
+
+def _residual(indptr, indices, data, x, lower, upper, Ax):  # pragma: no cover - compiled by numba
+    Ax[:] = 0.0
+    for j in range(indptr.size - 1):
+        xj = x[j]
+        for p in range(indptr[j], indptr[j + 1]):
+            Ax[indices[p]] += data[p] * xj
+    worst = 0.0
+    for i in range(Ax.size):
+        worst = max(worst, Ax[i] - upper[i], lower[i] - Ax[i])
+    return worst
+
+
+class FusedRows:
+    """The tables of every obstacle row, and the compiled pass that writes their coefficients and bounds.
+
+    Built by :meth:`of` (``None`` when some group is not supported).  Row order is the groups' order,
+    so the outputs line up with :attr:`HorizonQP._obstacle_values` / ``_obstacle_upper``.
+    """
+
+    def __init__(self, groups, kernel):
+        d = groups[0].cols.shape[1]
+        rows = sum(g.steps.size for g in groups)
+        self.d, self.rows, self.kernel = d, rows, kernel
+        self.kind = np.empty(rows, np.int64)
+        self.steps = np.empty(rows)
+        self.center, self.velocity = np.zeros((rows, d)), np.zeros((rows, d))
+        self.a, self.b, self.fallback = np.ones((rows, d)), np.zeros((rows, d)), np.zeros((rows, d))
+        self.margin = np.zeros(rows, np.int64)
+        self.g0, self.g1 = np.zeros(rows, np.int64), np.zeros(rows, np.int64)
+        self.cov, self.quantile = np.zeros((rows, d, d)), np.zeros(rows)
+        gens, width, i = [], 0, 0
+        for g in groups:
+            r = slice(i, i + g.steps.size)
+            self.steps[r] = g.steps
+            geo = g.geometry
+            if isinstance(geo, BoxObstacle):
+                self.kind[r], self.a[r], self.b[r] = _BOX, geo.lower, geo.upper
+            else:
+                self.kind[r] = _ELLIPSE_CUT if g.first_order else _ELLIPSE_TANGENT
+                self.center[r], self.velocity[r] = geo.center, geo.dt * geo.velocity
+                self.a[r], self.fallback[r] = geo.semi_axes, geo.fallback_direction
+            m = g.margin
+            if isinstance(m, RobustMargin):
+                self.margin[r], self.g0[r], self.g1[r] = _ROBUST, width, width + m.generators.shape[1]
+                gens.append(m.generators)
+                width += m.generators.shape[1]
+            elif isinstance(m, ChanceMargin):
+                self.margin[r], self.cov[r], self.quantile[r] = _CHANCE, m.covariances, m.quantile
+            i += g.steps.size
+        self.generators = np.ascontiguousarray(np.hstack(gens)) if gens else np.zeros((d, 0))
+
+    @classmethod
+    def of(cls, groups) -> FusedRows | None:
+        """The fused rows of ``groups``, or ``None`` (NumPy path) when the kernel is off or some group is not
+        supported (another geometry, a margin without generators, mixed dimensions)."""
+        if not groups or kernel_choice() != "numba":
+            return None
+        d = groups[0].cols.shape[1]
+        for g in groups:
+            if g.cols.shape[1] != d or not isinstance(g.geometry, (BoxObstacle, EllipseObstacle)):
+                return None
+            if isinstance(g.margin, RobustMargin) and g.margin.generators is None:
+                return None
+            if not isinstance(g.margin, (RobustMargin, ChanceMargin)) and g.margin is not _no_margin:
+                return None
+        return cls(groups, _kernel())
+
+    def __call__(self, points: np.ndarray, k: int, backoff: float, values: np.ndarray, upper: np.ndarray) -> None:
+        """Write the rows linearised at ``points`` ((rows, d), the groups stacked) at absolute step ``k``."""
+        self.kernel(points, float(k), float(backoff), self.kind, self.steps, self.center, self.velocity, self.a,
+                    self.b, self.fallback, self.margin, self.g0, self.g1, self.generators, self.cov, self.quantile,
+                    values, upper)
+
+
+def _rows(P, k, backoff, kind, steps, center, velocity, a, b, fallback, margin, g0, g1, G, cov, quantile,
+          values, upper):  # pragma: no cover - compiled by numba (the NumPy path is the groups' own methods)
+    rows, d = P.shape
+    n = np.empty(d)
+    rel = np.empty(d)
+    q = np.empty(d)
+    for i in range(rows):
+        if kind[i] == 2:  # box: through the closest box point; inside: the face of least penetration
+            dist2 = 0.0
+            for j in range(d):
+                q[j] = min(max(P[i, j], a[i, j]), b[i, j])
+                dist2 += (P[i, j] - q[j]) ** 2
+            dist = np.sqrt(dist2)
+            c = 0.0
+            if dist > 1e-9:
+                for j in range(d):
+                    n[j] = -(P[i, j] - q[j]) / dist
+                    c += n[j] * q[j]
+            else:
+                face, best = 0, np.inf
+                for f in range(2 * d):
+                    pen = b[i, f] - P[i, f] if f < d else P[i, f - d] - a[i, f - d]
+                    if pen < best:
+                        face, best = f, pen
+                for j in range(d):
+                    n[j] = 0.0
+                if face < d:
+                    n[face] = -1.0
+                    c = -b[i, face]
+                else:
+                    n[face - d] = 1.0
+                    c = a[i, face - d]
+        else:
+            t = k + steps[i]
+            s = 0.0
+            for j in range(d):
+                q[j] = center[i, j] + t * velocity[i, j]  # the centre at the row's step
+                rel[j] = (P[i, j] - q[j]) / a[i, j]
+                s += rel[j] ** 2
+            done = False
+            c = 0.0
+            if kind[i] == 1:  # first-order cut of g = |rel|^2 - 1 (paper eq. probeq)
+                norm2 = 0.0
+                for j in range(d):
+                    norm2 += (2.0 * rel[j] / a[i, j]) ** 2
+                norm = np.sqrt(norm2)
+                if norm > 1e-9:
+                    for j in range(d):
+                        n[j] = -(2.0 * rel[j] / a[i, j]) / norm
+                        c += n[j] * P[i, j]
+                    c += (s - 1.0) / norm
+                    done = True
+            if not done:  # tangent at the radial boundary point
+                r = np.sqrt(s)
+                if r < 1e-9:
+                    s = 0.0
+                    for j in range(d):
+                        rel[j] = fallback[i, j] / a[i, j]
+                        s += rel[j] ** 2
+                    r = np.sqrt(s)
+                gn2 = 0.0
+                for j in range(d):
+                    rel[j] /= r  # u, on the unit circle
+                    gn2 += (rel[j] / a[i, j]) ** 2
+                gn = np.sqrt(gn2)
+                c = 0.0
+                for j in range(d):
+                    n[j] = -(rel[j] / a[i, j]) / gn
+                    c += n[j] * (q[j] + rel[j] * a[i, j])
+        m = 0.0
+        if margin[i] == 1:  # h_{CZ}(n) = sum |nᵀ C G|
+            for col in range(g0[i], g1[i]):
+                s = 0.0
+                for j in range(d):
+                    s += n[j] * G[j, col]
+                m += abs(s)
+        elif margin[i] == 2:  # Phi^{-1}(p) sqrt(nᵀ Σ n)
+            var = 0.0
+            for j in range(d):
+                for l in range(d):
+                    var += n[j] * cov[i, j, l] * n[l]
+            m = quantile[i] * np.sqrt(max(var, 0.0))
+        upper[i] = c - m - backoff
+        for j in range(d):
+            values[i * d + j] = n[j]

@@ -1,0 +1,83 @@
+"""The compiled obstacle rows against each group's own NumPy methods (which the kernel must reproduce)."""
+
+import numpy as np
+import pytest
+
+from granmpc.constraints import BoxObstacle, EllipseObstacle, PolytopeObstacle
+from granmpc.qp import kernels
+from granmpc.qp.kernels import FusedRows
+from granmpc.study.paper import study_controller
+
+pytestmark = pytest.mark.skipif(not kernels.compiled_available(), reason="numba is not installed")
+
+
+def _numpy_rows(groups, points, k, backoff):
+    n = np.concatenate([g.halfspaces(p, k, backoff)[0].ravel() for g, p in zip(groups, points)])
+    c = np.concatenate([g.halfspaces(p, k, backoff)[1] for g, p in zip(groups, points)])
+    return n, c
+
+
+def _hard_points(g, k, rng):
+    """Points around the group's geometry: outside, inside, on a centre, on a corner, on the boundary."""
+    m, ext = g.geometry.frame(k + g.steps)
+    p = m + ext * rng.uniform(-3, 3, size=m.shape)
+    p[0] = m[0]  # the centre (ellipse: the fallback direction; box: a face of least penetration)
+    p[1] = m[1] + 0.3 * ext  # inside
+    p[2] = m[2] + ext  # the frame's corner (on a box corner, outside an ellipse)
+    p[3] = m[3] + np.r_[ext[0], np.zeros(ext.size - 1)]  # on the boundary of both
+    return p
+
+
+@pytest.mark.parametrize("method", ["granularity", "single_rsmpc", "single_rmpc"])
+def test_fused_rows_equal_the_groups_numpy_rows(robot, method):
+    """Every row (normal and bound, margins and back-off included) of the robot's QP, at random points and at
+    the corner cases of each geometry, equal to 1e-12 to the groups' own halfspaces and margins."""
+    ctrl = study_controller(robot, method, "paper")
+    qp, rng = ctrl.qp, np.random.default_rng(1)
+    fused = FusedRows.of(qp.obstacle_rows)
+    assert fused is not None and fused.rows == sum(g.steps.size for g in qp.obstacle_rows)
+    for k in (0, 7, 31):
+        for _ in range(20):
+            points = [_hard_points(g, k, rng) for g in qp.obstacle_rows]
+            n_ref, c_ref = _numpy_rows(qp.obstacle_rows, points, k, qp.backoff)
+            n, c = np.empty(n_ref.size), np.empty(c_ref.size)
+            fused(np.concatenate(points), k, qp.backoff, n, c)
+            np.testing.assert_allclose(n, n_ref, rtol=0, atol=1e-12)
+            np.testing.assert_allclose(c, c_ref, rtol=1e-12, atol=1e-12)
+
+
+def test_the_qp_uses_the_kernel_and_numpy_when_told(robot, monkeypatch):
+    """``GRANMPC_KERNEL=numpy`` gives the NumPy path, and the same closed-loop step to 1e-9."""
+    fast = study_controller(robot, "granularity", "paper")
+    monkeypatch.setenv("GRANMPC_KERNEL", "numpy")
+    slow = study_controller(robot, "granularity", "paper")
+    assert fast.qp._fused is not None and slow.qp._fused is None
+    x = robot.initial_state
+    for k in range(3):
+        u1, i1 = fast.step(x, k)
+        u2, i2 = slow.step(x, k)
+        np.testing.assert_allclose(u1, u2, atol=1e-9)
+        assert abs(i1.cost - i2.cost) <= 1e-9 * abs(i2.cost)
+        x = robot.models["detailed"].A @ x + robot.models["detailed"].B @ u1
+
+
+def test_three_dimensional_obstacles_and_unsupported_ones():
+    """A 3-d ellipse and box (no margin) through the kernel; a polytope keeps the NumPy path."""
+    from granmpc.qp.obstacles import ObstacleRows, _no_margin
+
+    rng = np.random.default_rng(2)
+    geos = [EllipseObstacle([1, 2, 3], [1, 2, 0.5], velocity=[0.1, 0, -0.2], dt=0.5, coordinates=("x", "y", "z")),
+            BoxObstacle([0, 0, 0], [1, 2, 3], coordinates=("x", "y", "z"))]
+    groups = [ObstacleRows(0, None, g, g, np.arange(6), np.zeros((6, 3), int), np.zeros((6, 3), int), np.arange(6),
+                           _no_margin, first_order=fo) for g in geos for fo in (False, True)]
+    fused = FusedRows.of(groups)
+    assert fused is not None
+    points = [_hard_points(g, 4, rng) for g in groups]
+    n_ref, c_ref = _numpy_rows(groups, points, 4, 0.01)
+    n, c = np.empty(n_ref.size), np.empty(c_ref.size)
+    fused(np.concatenate(points), 4, 0.01, n, c)
+    np.testing.assert_allclose(n, n_ref, atol=1e-12)
+    np.testing.assert_allclose(c, c_ref, atol=1e-12)
+    poly = PolytopeObstacle(np.vstack([np.eye(3), -np.eye(3)]), np.ones(6), coordinates=("x", "y", "z"))
+    assert FusedRows.of([*groups, ObstacleRows(0, None, poly, poly, np.arange(6), np.zeros((6, 3), int),
+                                               np.zeros((6, 3), int), np.arange(6), _no_margin)]) is None
