@@ -157,17 +157,15 @@ class FusedRows:
 def _rows(P, k, backoff, kind, steps, center, velocity, a, b, fallback, margin, g0, g1, G, cov, quantile,
           values, upper):  # pragma: no cover - compiled by numba (the NumPy path is the groups' own methods)
     rows, d = P.shape
-    n = np.empty(d)
-    rel = np.empty(d)
-    q = np.empty(d)
+    n, rel, q = np.empty(d), np.empty(d), np.empty(d)
     for i in range(rows):
+        c = 0.0
         if kind[i] == 2:  # box: through the closest box point; inside: the face of least penetration
             dist2 = 0.0
             for j in range(d):
                 q[j] = min(max(P[i, j], a[i, j]), b[i, j])
                 dist2 += (P[i, j] - q[j]) ** 2
             dist = np.sqrt(dist2)
-            c = 0.0
             if dist > 1e-9:
                 for j in range(d):
                     n[j] = -(P[i, j] - q[j]) / dist
@@ -178,8 +176,7 @@ def _rows(P, k, backoff, kind, steps, center, velocity, a, b, fallback, margin, 
                     pen = b[i, f] - P[i, f] if f < d else P[i, f - d] - a[i, f - d]
                     if pen < best:
                         face, best = f, pen
-                for j in range(d):
-                    n[j] = 0.0
+                n[:] = 0.0
                 if face < d:
                     n[face] = -1.0
                     c = -b[i, face]
@@ -194,7 +191,6 @@ def _rows(P, k, backoff, kind, steps, center, velocity, a, b, fallback, margin, 
                 rel[j] = (P[i, j] - q[j]) / a[i, j]
                 s += rel[j] ** 2
             done = False
-            c = 0.0
             if kind[i] == 1:  # first-order cut of g = |rel|^2 - 1 (paper eq. probeq)
                 norm2 = 0.0
                 for j in range(d):
@@ -219,7 +215,6 @@ def _rows(P, k, backoff, kind, steps, center, velocity, a, b, fallback, margin, 
                     rel[j] /= r  # u, on the unit circle
                     gn2 += (rel[j] / a[i, j]) ** 2
                 gn = np.sqrt(gn2)
-                c = 0.0
                 for j in range(d):
                     n[j] = -(rel[j] / a[i, j]) / gn
                     c += n[j] * (q[j] + rel[j] * a[i, j])
