@@ -43,7 +43,7 @@ from .settings import (
     SolverName,
     TubeSet,
 )
-from .sides import SideChoice, closeness, pushed, side_label
+from .sides import SideChoice, pushed_in_frame, side_label
 from .solvers import SOLUTION_PRESENT, QPBackend, QPStatus
 
 __all__ = ["Controller", "StepInfo", "Status", "SegmentPlan", "FEASIBLE_STATUSES", "FAILED_STATUSES"]
@@ -304,11 +304,12 @@ class Controller:
         """The side of every obstacle the plan in the QP solution ``x`` (a step at ``k``) passes on."""
         return {o.name: side_label(o, x[cols], k + steps) for o, cols, steps in self._side_columns}
 
-    def _near_obstacles(self, points: list[np.ndarray], k: int) -> list:
-        """The obstacles within reach of the positions, nearest first, at most ``max_obstacles``."""
+    def _near_obstacles(self, points: list[np.ndarray], frames: list) -> list:
+        """The obstacles within reach of the positions, nearest first, at most ``max_obstacles`` (``frames``: each
+        group's frame at its steps)."""
         sc, near, by_id = self.side_choice, {}, {}
-        for ob, p in zip(self.qp.obstacle_rows, points):
-            c = float(np.min(closeness(ob.geometry, p, k + ob.steps)))
+        for ob, p, (m, ext) in zip(self.qp.obstacle_rows, points, frames):
+            c = float(np.min(np.max(np.abs((np.asarray(p, dtype=float) - m) / ext), axis=1)))  # sides.closeness
             near[id(ob.source)] = min(near.get(id(ob.source), np.inf), c)
             by_id[id(ob.source)] = ob.source
         ranked = sorted((c, i) for i, c in near.items() if c <= sc.reach)
@@ -322,15 +323,19 @@ class Controller:
         """
         qp, sc = self.qp, self.side_choice
         base = qp.positions(res.solution) if res.solution is not None else start
+        # each group is pushed in the frame of the geometry its rows linearise (a robust segment's given or
+        # enlarged obstacle is larger than the obstacle itself); the frames once per step
+        frames = [ob.geometry.frame(k + ob.steps) for ob in qp.obstacle_rows]
+        flat = qp.flatten(base)
         best, best_cost, tried = None, np.inf, 0
-        for o in self._near_obstacles(base, k):
+        for o in self._near_obstacles(base, frames):
+            mine = [i for i, ob in enumerate(qp.obstacle_rows) if ob.source is o]
             for axis in range(o.dim):
                 for sign in (1, -1):
-                    # each group is pushed in the frame of the geometry its rows linearise (a robust segment's
-                    # given or enlarged obstacle is larger than the obstacle itself)
-                    pts = [pushed(ob.geometry, p, k + ob.steps, axis, sign, sc.clearance) if ob.source is o else p
-                           for ob, p in zip(qp.obstacle_rows, base)]
-                    if all(np.array_equal(a, b) for a, b in zip(pts, base)) and res.solution is not None:
+                    pts = flat.copy()
+                    for i in mine:
+                        pts[qp.flat_slices[i]] = pushed_in_frame(base[i], *frames[i], axis, sign, sc.clearance).ravel()
+                    if res.solution is not None and np.array_equal(pts, flat):
                         continue  # the incumbent is on that side already: its own start, nothing new
                     qp.set_initial_state(x0)  # a fresh attempt, as at the start of the step
                     r = self._iterate(pts, k, res.solution)  # the incumbent as primal guess

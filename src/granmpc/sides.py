@@ -33,7 +33,7 @@ import numpy as np
 from .constraints import Obstacle
 from .errors import ValidationError
 
-__all__ = ["SideChoice", "side_label", "closeness", "pushed", "SIDE_REACH", "SIDE_MAX_OBSTACLES",
+__all__ = ["SideChoice", "side_label", "closeness", "pushed", "pushed_in_frame", "SIDE_REACH", "SIDE_MAX_OBSTACLES",
            "SIDE_HYSTERESIS", "SIDE_CLEARANCE"]
 
 #: an obstacle is a candidate when a planned position comes within this many frame half-extents of it
@@ -125,6 +125,12 @@ def pushed(obstacle: Obstacle, points: np.ndarray, steps: np.ndarray, axis: int,
            clearance: float = SIDE_CLEARANCE) -> np.ndarray:
     """The points moved to the side ``(axis, sign)`` of the obstacle (a start in that homotopy class)."""
     m, ext = obstacle.frame(steps)
-    r = np.asarray(points, dtype=float) - m
-    r[:, axis] = sign * np.maximum(sign * r[:, axis], clearance * ext[axis])
-    return m + r
+    return pushed_in_frame(points, m, ext, axis, sign, clearance)
+
+
+def pushed_in_frame(points: np.ndarray, center: np.ndarray, extent: np.ndarray, axis: int, sign: int,
+                    clearance: float = SIDE_CLEARANCE) -> np.ndarray:
+    """:func:`pushed` in a frame computed beforehand (``center`` (k, d), ``extent`` (d,))."""
+    r = np.asarray(points, dtype=float) - center
+    r[:, axis] = sign * np.maximum(sign * r[:, axis], clearance * extent[axis])
+    return center + r

@@ -273,6 +273,11 @@ class HorizonQP:
             return points
         return np.concatenate([np.asarray(p, dtype=float).ravel() for p in points]) if points else np.zeros(0)
 
+    @property
+    def flat_slices(self) -> list[slice]:
+        """Where each group's points lie in a flat vector (:meth:`flatten`)."""
+        return self._flat_slices
+
     def unflatten(self, flat: np.ndarray) -> list[np.ndarray]:
         """The per-group points of a flat vector (views)."""
         return [flat[s].reshape(ob.cols.shape) for ob, s in zip(self.obstacle_rows, self._flat_slices)]

@@ -132,7 +132,7 @@ class DAQPBackend(QPBackend):
         e, se, g, sg = self._split(rows)
         if lower is not None:
             lower = lower if np.ndim(lower) else np.full(len(rows), lower)
-            if e.size:
+            if e.size and not np.array_equal(self._b[se], lower[e]):  # the same state again: nothing to refresh
                 self._b[se] = lower[e]
                 self._new_b = True
             self._lo[sg] = lower[g]
