@@ -8,6 +8,7 @@ from granmpc.invariant import minimal_rpi
 from granmpc.reduced import parallelotope_certificate, reduced_rpi, support_ratio
 from granmpc.sets import Box, Zonotope
 from granmpc.settings import SolverName
+from granmpc.solvers import QPStatus
 from granmpc.study.chain import chain_controller, chain_model, chain_start
 from granmpc.study.outcomes import outcome
 from granmpc.study.paper import study_controller
@@ -161,3 +162,29 @@ def test_auto_falls_back_to_piqp_where_daqp_refuses_the_condensed_qp():
     assert ctrl.qp.backend.name == SolverName.PIQP
     u, info = ctrl.step(np.array([1.0, 0.5]), 0)
     assert info.feasible
+
+
+def test_a_failed_solve_restarts_from_the_last_optimums_active_set(robot):
+    """After an infeasible QP, DAQP starts from the active set of the last optimum (read from the signs of
+    its multipliers): the feasible QP again takes at most 2 active-set iterations and gives the same plan, where
+    a cold start takes dozens."""
+    ctrl = study_controller(robot, "granularity", "paper", solver="daqp")
+    ctrl.step(robot.initial_state, 0)
+    qp = ctrl.qp
+    qp.linearise(qp.positions(ctrl.solution), 0)
+    good = qp.solve()
+    rows, upper = qp._obstacle_row_ids, qp.u[qp._obstacle_row_ids].copy()
+
+    def after_failure():
+        qp.backend.update_bounds(rows, upper=np.full(rows.size, -1e3))  # every obstacle row unattainable
+        assert qp.solve().status is QPStatus.INFEASIBLE
+        qp.backend.update_bounds(rows, upper=upper)
+        return qp.solve()
+
+    again = after_failure()
+    assert again.status is QPStatus.SOLVED and again.iterations <= 2
+    np.testing.assert_allclose(again.x, good.x, atol=1e-9)
+    qp.backend._lam_ok = None  # no optimum to return to: a cold start
+    cold = after_failure()
+    assert cold.iterations >= 10 * max(again.iterations, 1)
+    np.testing.assert_allclose(cold.x, good.x, atol=1e-9)

@@ -205,10 +205,13 @@ def bench(horizons=(20, 40, 80, 160), steps: int = 40, episodes: int = 2, *, sol
         refs += ref
     bar.close()
     sweep = _states(states, progress)
+    from ..qp.kernels import kernel_choice
+
     out = {"cases": cases, "reference": refs, "rpi_seconds": rpi_seconds, "states": sweep,
            "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0, "solvers": list(solvers),
            "tightening": tightening, "steps": steps, "episodes": episodes, "sqp_max_iterations": sqp_max_iterations,
-           "side_choice": bool(side_choice), "reference_settings": {"solver": "ipopt", "ipopt": dict(IPOPT_SETTINGS),
+           "side_choice": bool(side_choice), "obstacle_kernel": kernel_choice(),
+           "reference_settings": {"solver": "ipopt", "ipopt": dict(IPOPT_SETTINGS),
                                                                      "start": REFERENCE_START}}
     _summary(out, horizons, reference)
     return out
@@ -247,7 +250,8 @@ def format_bench(out: dict) -> str:
                      + ", ".join(f"N={k}: {v:.1f}x" for k, v in out["speedup_vs_reference"]["granularity"].items()))
     if "exponent" in out:
         lines.append("fitted exponent (median vs N): " + ", ".join(f"{k} {v:.2f}" for k, v in out["exponent"].items()))
-    lines.append(f"Z: {out['rpi_seconds'] * 1e3:.1f} ms; peak RSS {out['peak_rss_mb']:.0f} MB")
+    lines.append(f"Z: {out['rpi_seconds'] * 1e3:.1f} ms; peak RSS {out['peak_rss_mb']:.0f} MB; obstacle rows:"
+                 f" {out.get('obstacle_kernel', 'numpy')}")
     for r in out.get("states", []):
         ratio = "" if r["support_ratio_max"] is None else (
             f", k = {r['reduced_terms']}, support ratio mean {r['support_ratio_mean']:.3f}"
