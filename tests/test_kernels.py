@@ -3,12 +3,12 @@
 import numpy as np
 import pytest
 
+from granmpc import _jit
 from granmpc.constraints import BoxObstacle, EllipseObstacle, PolytopeObstacle
-from granmpc.qp import kernels
 from granmpc.qp.kernels import FusedRows
 from granmpc.study.paper import study_controller
 
-pytestmark = pytest.mark.skipif(not kernels.compiled_available(), reason="numba is not installed")
+pytestmark = pytest.mark.skipif(_jit.kernel_choice() != "numba", reason="numba is not installed")
 
 
 def _numpy_rows(groups, points, k, backoff):
@@ -81,3 +81,25 @@ def test_three_dimensional_obstacles_and_unsupported_ones():
     poly = PolytopeObstacle(np.vstack([np.eye(3), -np.eye(3)]), np.ones(6), coordinates=("x", "y", "z"))
     assert FusedRows.of([*groups, ObstacleRows(0, None, poly, poly, np.arange(6), np.zeros((6, 3), int),
                                                np.zeros((6, 3), int), np.arange(6), _no_margin)]) is None
+
+
+def test_residual_and_sparse_row_product_equal_numpy():
+    """The compiled residual of a CSC matrix and the product of a block of sparse rows against NumPy."""
+    import scipy.sparse as sp
+
+    rng = np.random.default_rng(3)
+    A = sp.random(40, 30, density=0.2, format="csc", random_state=4)
+    x, lo, hi = rng.normal(size=30), -np.abs(rng.normal(size=40)), np.abs(rng.normal(size=40))
+    lo[::7], hi[::5] = -np.inf, np.inf
+    Ax = A @ x
+    ref = max(np.max(Ax - hi, initial=0.0), np.max(lo - Ax, initial=0.0))
+    assert ref > 0
+    assert _jit.CSCResidual.of(A)(x, lo, hi) == pytest.approx(ref, rel=1e-14)
+    S = np.zeros((6, 30))
+    rows, cols = np.repeat(np.arange(6), 2), rng.permutation(30)[:12]  # distinct places
+    S[rows, cols] = rng.normal(size=12)
+    T, v = rng.normal(size=(30, 9)), rng.normal(size=30)
+    out, out_v = np.empty((6, 9)), np.empty(6)
+    _jit.SparseRowProduct.of(rows, cols)(S, T, v, out, out_v)
+    np.testing.assert_allclose(out, S @ T, atol=1e-13)
+    np.testing.assert_allclose(out_v, S @ v, atol=1e-13)

@@ -17,79 +17,17 @@ operations (``tests/test_kernels.py`` checks the two against each other, the cor
 
 from __future__ import annotations
 
-import os
-
 import numpy as np
 
+from .._jit import compiled, kernel_choice
 from ..constraints import BoxObstacle, EllipseObstacle
 from ..tightening import ChanceMargin, RobustMargin
 from .obstacles import _no_margin
 
-__all__ = ["FusedRows", "CSCResidual", "compiled_available", "kernel_choice"]
+__all__ = ["FusedRows"]
 
 _ELLIPSE_TANGENT, _ELLIPSE_CUT, _BOX = 0, 1, 2
 _NO_MARGIN, _ROBUST, _CHANCE = 0, 1, 2
-
-
-def kernel_choice() -> str:
-    """``"numba"`` when the compiled kernel is used, else ``"numpy"`` (``GRANMPC_KERNEL=numpy`` forces it)."""
-    wanted = os.environ.get("GRANMPC_KERNEL", "auto").strip().lower()
-    if wanted == "numpy":
-        return "numpy"
-    return "numba" if compiled_available() else "numpy"
-
-
-_COMPILED: dict | None = None
-
-
-def compiled_available() -> bool:
-    """Whether numba imports (the kernels are compiled on first use and cached on disk)."""
-    return _kernel() is not None
-
-
-def _kernel(name: str = "rows"):
-    global _COMPILED
-    if _COMPILED is None:
-        try:
-            import numba
-        except ImportError:
-            _COMPILED = {}
-        else:
-            jit = numba.njit(cache=True, nogil=True)
-            _COMPILED = {"rows": jit(_rows), "residual": jit(_residual)}
-    return _COMPILED.get(name)
-
-
-class CSCResidual:
-    """``max(max(A x - u), max(l - A x), 0)`` for a CSC matrix ``A`` in one compiled pass (its data may change
-    in place between calls)."""
-
-    def __init__(self, A, kernel):
-        self.A, self.kernel = A, kernel
-        self._Ax = np.empty(A.shape[0])
-
-    @classmethod
-    def of(cls, A) -> CSCResidual | None:
-        """The compiled residual of ``A`` (CSC), or ``None`` (NumPy: ``A @ x``) when the kernels are off."""
-        if kernel_choice() != "numba" or A.format != "csc":
-            return None
-        return cls(A, _kernel("residual"))
-
-    def __call__(self, x: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> float:
-        A = self.A
-        return float(self.kernel(A.indptr, A.indices, A.data, x, lower, upper, self._Ax))
-
-
-def _residual(indptr, indices, data, x, lower, upper, Ax):  # pragma: no cover - compiled by numba
-    Ax[:] = 0.0
-    for j in range(indptr.size - 1):
-        xj = x[j]
-        for p in range(indptr[j], indptr[j + 1]):
-            Ax[indices[p]] += data[p] * xj
-    worst = 0.0
-    for i in range(Ax.size):
-        worst = max(worst, Ax[i] - upper[i], lower[i] - Ax[i])
-    return worst
 
 
 class FusedRows:
@@ -145,7 +83,7 @@ class FusedRows:
                 return None
             if not isinstance(g.margin, (RobustMargin, ChanceMargin)) and g.margin is not _no_margin:
                 return None
-        return cls(groups, _kernel())
+        return cls(groups, compiled(_rows))
 
     def __call__(self, points: np.ndarray, k: int, backoff: float, values: np.ndarray, upper: np.ndarray) -> None:
         """Write the rows linearised at ``points`` ((rows, d), the groups stacked) at absolute step ``k``."""

@@ -12,6 +12,7 @@ from __future__ import annotations
 import numpy as np
 import scipy.sparse as sp
 
+from .._jit import CSCResidual
 from ..constraints import Obstacle
 from ..errors import ValidationError
 from ..horizon import Horizon, SegmentKind, SegmentPlan
@@ -31,7 +32,7 @@ from ..settings import (
 from ..solvers import SOLUTION_PRESENT, QPBackend, QPResult, QPStatus, make_backend
 from ..tightening import RobustTightening
 from . import assemble
-from .kernels import CSCResidual, FusedRows
+from .kernels import FusedRows
 from .layout import Layout
 from .obstacles import ObstacleRows, ShiftTables, obstacle_rows
 

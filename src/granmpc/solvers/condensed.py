@@ -33,6 +33,7 @@ import time
 import numpy as np
 import scipy.sparse as sp
 
+from .._jit import SparseRowProduct
 from ..errors import ValidationError
 from ..settings import SolverName
 from .base import QPBackend, QPResult, QPStatus
@@ -83,6 +84,7 @@ class DAQPBackend(QPBackend):
         self._lo, self._hi = l[self._in].copy(), u[self._in].copy()
         self._G = self._Ain @ self._T
         self._hi_out, self._lo_out = np.empty(self._in.size), np.empty(self._in.size)
+        self._product = None  # the compiled product for the dirty rows, when they are one known block
         self._dirty: np.ndarray | None = None  # inequality rows whose coefficients changed since the last solve
         self._splits: dict = {}
         self._positions: dict = {}
@@ -148,15 +150,19 @@ class DAQPBackend(QPBackend):
             if np.any(self._entry_eq[ids]):
                 raise ValidationError("DAQP back-end: only inequality rows may change their coefficients")
             r = self._entry_row[ids]
-            rows = np.unique(r)
+            rows, product = np.unique(r), None
             if rows.size and rows[-1] - rows[0] + 1 == rows.size:  # contiguous (the obstacle rows): a view
+                inside = (self._entry_row >= rows[0]) & (self._entry_row <= rows[-1]) & ~self._entry_eq
+                if np.count_nonzero(inside) == ids.size:  # every non-zero of these rows is handed over
+                    product = SparseRowProduct.of(r - rows[0], self._entry_col[ids])
                 rows = slice(int(rows[0]), int(rows[-1]) + 1)
-            hit = (ids, (r, self._entry_col[ids]), rows)
+            hit = (ids, (r, self._entry_col[ids]), rows, product)
             self._positions[id(ids)] = hit
         self._Ain[hit[1]] = values
         if self._dirty is None or self._dirty is hit[2]:
-            self._dirty = hit[2]
+            self._dirty, self._product = hit[2], hit[3]
         else:
+            self._product = None
             self._dirty = np.union1d(np.arange(self._in.size)[self._dirty], np.arange(self._in.size)[hit[2]])
 
     def warm_start(self, x: np.ndarray) -> None:
@@ -168,7 +174,9 @@ class DAQPBackend(QPBackend):
         if self._dirty is not None:
             rows, self._dirty = self._dirty, None
             changed = self._Ain[rows]
-            if isinstance(rows, slice):
+            if self._product is not None:  # the few non-zeros of each changed row only
+                self._product(changed, self._T, self._xp, self._G[rows], self._offset[rows])
+            elif isinstance(rows, slice):
                 np.matmul(changed, self._T, out=self._G[rows])
                 np.matmul(changed, self._xp, out=self._offset[rows])
             else:

@@ -1,0 +1,106 @@
+"""Compiled kernels of the hot path (numba, when installed: the extra ``granmpc[fast]``), and the switch.
+
+Each kernel is a plain Python function written for numba's subset; :func:`compiled` returns its
+compiled version (compiled on first use, cached on disk), or ``None`` when numba is missing or
+``GRANMPC_KERNEL=numpy`` is set, and the caller then keeps its NumPy path (which the tests check the
+kernels against).  numba is imported only when a kernel is first asked for, so ``import granmpc``
+and the command line do not pay for it.
+"""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+
+__all__ = ["kernel_choice", "compiled", "CSCResidual", "SparseRowProduct"]
+
+_NUMBA = None
+_CACHE: dict = {}
+
+
+def kernel_choice() -> str:
+    """``"numba"`` when the compiled kernels are used, else ``"numpy"`` (``GRANMPC_KERNEL=numpy`` forces it)."""
+    if os.environ.get("GRANMPC_KERNEL", "auto").strip().lower() == "numpy":
+        return "numpy"
+    return "numba" if _numba() is not None else "numpy"
+
+
+def _numba():
+    global _NUMBA
+    if _NUMBA is None:
+        try:
+            import numba
+        except ImportError:
+            _NUMBA = False
+        else:
+            _NUMBA = numba
+    return _NUMBA or None
+
+
+def compiled(function):
+    """The compiled ``function`` (one dispatcher per function), or ``None`` on the NumPy path."""
+    if kernel_choice() != "numba":
+        return None
+    if function not in _CACHE:
+        _CACHE[function] = _numba().njit(cache=True, nogil=True)(function)
+    return _CACHE[function]
+
+
+class CSCResidual:
+    """``max(max(A x - u), max(l - A x), 0)`` for a CSC matrix ``A`` in one compiled pass (its data may change
+    in place between calls)."""
+
+    def __init__(self, A, kernel):
+        self.A, self.kernel = A, kernel
+        self._Ax = np.empty(A.shape[0])
+
+    @classmethod
+    def of(cls, A) -> CSCResidual | None:
+        """The compiled residual of ``A`` (CSC), or ``None`` (NumPy: ``A @ x``) when the kernels are off."""
+        kernel = compiled(_residual) if A.format == "csc" else None
+        return None if kernel is None else cls(A, kernel)
+
+    def __call__(self, x: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> float:
+        A = self.A
+        return float(self.kernel(A.indptr, A.indices, A.data, x, lower, upper, self._Ax))
+
+
+class SparseRowProduct:
+    """``(S @ T, S @ v)`` for a block of dense rows ``S`` whose non-zeros lie at known (row, column) places —
+    the changed obstacle rows of the condensed QP (``d`` entries each) times its basis ``T`` and the
+    particular solution ``v``."""
+
+    def __init__(self, rows: np.ndarray, cols: np.ndarray, kernel):
+        self.rows, self.cols, self.kernel = np.ascontiguousarray(rows), np.ascontiguousarray(cols), kernel
+
+    @classmethod
+    def of(cls, rows: np.ndarray, cols: np.ndarray) -> SparseRowProduct | None:
+        kernel = compiled(_sparse_rows)
+        return None if kernel is None else cls(rows, cols, kernel)
+
+    def __call__(self, S: np.ndarray, T: np.ndarray, v: np.ndarray, out: np.ndarray, out_v: np.ndarray) -> None:
+        self.kernel(self.rows, self.cols, S, T, v, out, out_v)
+
+
+def _residual(indptr, indices, data, x, lower, upper, Ax):  # pragma: no cover - compiled by numba
+    Ax[:] = 0.0
+    for j in range(indptr.size - 1):
+        xj = x[j]
+        for p in range(indptr[j], indptr[j + 1]):
+            Ax[indices[p]] += data[p] * xj
+    worst = 0.0
+    for i in range(Ax.size):
+        worst = max(worst, Ax[i] - upper[i], lower[i] - Ax[i])
+    return worst
+
+
+def _sparse_rows(rows, cols, S, T, v, out, out_v):  # pragma: no cover - compiled by numba
+    out[:, :] = 0.0
+    out_v[:] = 0.0
+    for e in range(rows.size):
+        r, c = rows[e], cols[e]
+        a = S[r, c]
+        out_v[r] += a * v[c]
+        for j in range(T.shape[1]):
+            out[r, j] += a * T[c, j]
