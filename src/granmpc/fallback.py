@@ -87,28 +87,28 @@ class LastResort:
     def _cost(self, xc, uc, slack, n, xs, us):
         """``½ yᵀ P y + qᵀ y``: distance to the rest point, and ``w (s + s^2)`` on the slacks."""
         Q, R = self.cost.Q, self.cost.R
-        P = sp.lil_matrix((n, n))
+        T = _Triplets()
         q = np.zeros(n)
         for i in range(self.steps):
-            P[np.ix_(xc[i + 1], xc[i + 1])] = 2 * Q
-            P[np.ix_(uc[i], uc[i])] = 2 * R
+            T.block(xc[i + 1], xc[i + 1], 2 * Q)
+            T.block(uc[i], uc[i], 2 * R)
             q[xc[i + 1]] = -2 * Q @ xs
             q[uc[i]] = -2 * R @ us
-        P[slack, slack] = 2 * SLACK_WEIGHT
+        T.block(slack, slack, 2 * SLACK_WEIGHT * np.eye(slack.size))
         q[slack] = SLACK_WEIGHT
-        return P.tocsc(), q
+        return T.matrix((n, n)), q
 
     def _assemble(self, x0, k, points, xs, us):
         m, M = self.model, self.steps
         xc, uc, sxc, soc, n = self._columns()
         slack = np.concatenate([sxc.ravel(), soc.ravel()]).astype(int)
-        blocks, lo, hi = [], [], []
+        T, lo, hi, used = _Triplets(), [], [], [0]
 
         def rows(cols_values, count, lower, upper):
-            W = np.zeros((count, n))
+            at = used[0] + np.arange(count)
+            used[0] += count
             for cols, vals in cols_values:
-                W[:, cols] = vals
-            blocks.append(sp.csr_matrix(W))
+                T.block(at, np.asarray(cols), vals)
             lo.append(np.broadcast_to(lower, (count,)).astype(float))
             hi.append(np.broadcast_to(upper, (count,)).astype(float))
 
@@ -127,7 +127,8 @@ class LastResort:
         if slack.size:
             rows([(slack, np.eye(slack.size))], slack.size, 0.0, np.inf)
         P, q = self._cost(xc, uc, slack, n, xs, us)
-        return P, q, sp.vstack(blocks, format="csc"), np.concatenate(lo), np.concatenate(hi), xc, uc, slack
+        lo, hi = np.concatenate(lo), np.concatenate(hi)
+        return P, q, T.matrix((lo.size, n)), lo, hi, xc, uc, slack
 
     def _braking(self, x0, xs, us) -> np.ndarray:
         """States of the braking trajectory ``u = u_s - K (x - x_s)`` (the first linearisation points only)."""
@@ -162,3 +163,23 @@ class LastResort:
             points = [sol[xc][:, idx] for idx in self.index]
         worst = float(np.max(sol[slack], initial=0.0))
         return LastResortResult(sol[uc[0]], worst, f"last-resort QP: largest slack {worst:.3g}")
+
+
+class _Triplets:
+    """A sparse matrix collected block by block (dense blocks at given rows and columns; zeros left out)."""
+
+    def __init__(self):
+        self.rows, self.cols, self.values = [], [], []
+
+    def block(self, rows: np.ndarray, cols: np.ndarray, values) -> None:
+        v = np.asarray(values, dtype=float)
+        if v.shape != (rows.size, cols.size):
+            v = np.broadcast_to(v, (rows.size, cols.size))
+        r, c = np.nonzero(v)
+        self.rows.append(rows[r])
+        self.cols.append(cols[c])
+        self.values.append(v[r, c])
+
+    def matrix(self, shape) -> sp.csc_matrix:
+        cat = (lambda parts: np.concatenate(parts)) if self.rows else (lambda parts: np.zeros(0))
+        return sp.csc_matrix((cat(self.values), (cat(self.rows).astype(int), cat(self.cols).astype(int))), shape=shape)
