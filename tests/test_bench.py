@@ -37,13 +37,16 @@ def test_bench_json_shape_small():
 
 def test_bench_cli_json_and_errors(tmp_path, capsys):
     f = tmp_path / "b.json"
+    png = tmp_path / "b.png"
     assert main(["bench", "--json", "--horizons", "12", "--steps", "2", "--episodes", "1", "--no-reference",
-                 "--out", str(f)]) == 0
+                 "--out", str(f), "--plot", str(png)]) == 0
+    assert png.stat().st_size > 1000 and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     printed = json.loads(capsys.readouterr().out)
     assert printed == json.loads(f.read_text()) and printed["reference"] == []
     assert "skipped" in printed["reference_note"]
     for argv, needle in ((["--horizons", "5"], "must be integers > 7"), (["--horizons", "a,b"], "comma-separated"),
-                         (["--solvers", "gurobi"], "gurobi"), (["--sqp-iterations", "0"], "at least 1")):
+                         (["--solvers", "gurobi"], "gurobi"), (["--sqp-iterations", "0"], "at least 1"),
+                         (["--plot", str(tmp_path / "no" / "b.png")], "--plot: the folder")):
         assert main(["bench", *argv]) == 2
         err = capsys.readouterr().err.strip()
         assert err.startswith("granmpc: error:") and needle in err and "\n" not in err

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import re
 import sys
 
@@ -100,6 +101,7 @@ def _bench_parser(sub) -> None:
     b.add_argument("--states", default="", help="state dimensions of the generated chain system (tube MPC,"
                    " exact and reduced tube set), comma-separated even numbers, e.g. 4,12,20")
     b.add_argument("--out", default=None, help="also write the JSON object to this file")
+    b.add_argument("--plot", default=None, help="also draw the median step against N into this PNG file")
     b.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
@@ -293,18 +295,20 @@ def _cmd_bench(args) -> int:
     bad = [n for n in states if n < 2 or n % 2]
     if bad:
         raise ValidationError(f"--states: each entry must be an even number >= 2; got {bad}")
-    if args.out:
-        from pathlib import Path
-
-        out_path = Path(args.out)
-        if not out_path.parent.is_dir():
-            raise ValidationError(f"--out: the folder {str(out_path.parent)!r} does not exist")
+    for option, path in (("--out", args.out), ("--plot", args.plot)):
+        if path and not os.path.isdir(os.path.dirname(os.path.abspath(path))):
+            raise ValidationError(f"{option}: the folder {os.path.dirname(path)!r} does not exist")
     out = bench(horizons, args.steps, args.episodes, solvers=solvers, reference=not args.no_reference,
                 reference_steps=args.reference_steps, sqp_max_iterations=args.sqp_iterations,
                 side_choice=not args.single_start, states=states, progress=not (args.quiet or args.json))
     text = json.dumps(out, indent=2)
     if args.out:
-        out_path.write_text(text)
+        with open(args.out, "w") as f:
+            f.write(text)
+    if args.plot:
+        from .study.bench import plot_bench
+
+        plot_bench({"side choice" if not args.single_start else "single start": out}, args.plot)
     print(text if args.json else format_bench(out))
     return 0
 
