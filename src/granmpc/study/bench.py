@@ -277,7 +277,7 @@ def plot_bench(results: dict[str, dict], path) -> None:
 
     styles = ["-", "--", ":", "-."]
     marks = {"piqp": "o", "osqp": "s", "clarabel": "^"}
-    fig, ax = plt.subplots(figsize=(7.5, 4.5))
+    fig, ax = plt.subplots(figsize=(11, 5))
     for (label, out), ls in zip(results.items(), styles):
         main = out["solvers"][0]
         for m in METHODS:
@@ -297,7 +297,10 @@ def plot_bench(results: dict[str, dict], path) -> None:
     ax.set_xlabel("horizon N (Ns = 7)")
     ax.set_ylabel("median time of one controller step [ms]")
     ax.grid(alpha=0.3, which="both")
-    ax.legend(fontsize=6.5, ncol=2)
+    ns = sorted({c["N"] for out in results.values() for c in out["cases"]})
+    ax.set_xticks(ns, [str(n) for n in ns])
+    ax.minorticks_off()
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0)
     fig.tight_layout()
     fig.savefig(path, dpi=130)
     plt.close(fig)
