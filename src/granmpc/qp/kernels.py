@@ -58,7 +58,7 @@ class FusedRows:
             else:
                 self.kind[r] = _ELLIPSE_CUT if g.first_order else _ELLIPSE_TANGENT
                 self.center[r], self.velocity[r] = geo.center, geo.dt * geo.velocity
-                self.a[r], self.fallback[r] = geo.semi_axes, geo.fallback_direction
+                self.a[r], self.fallback[r] = geo.semi_axes, geo.fallback_direction / geo.semi_axes
             m = g.margin
             if isinstance(m, RobustMargin):
                 self.margin[r], self.g0[r], self.g1[r] = _ROBUST, width, width + m.generators.shape[1]
@@ -67,7 +67,8 @@ class FusedRows:
             elif isinstance(m, ChanceMargin):
                 self.margin[r], self.cov[r], self.quantile[r] = _CHANCE, m.covariances, m.quantile
             i += g.steps.size
-        self.generators = np.ascontiguousarray(np.hstack(gens)) if gens else np.zeros((d, 0))
+        self.fallback_norm2 = np.einsum("ij,ij->i", self.fallback, self.fallback)
+        self.generators = np.ascontiguousarray(np.hstack(gens).T) if gens else np.zeros((0, d))  # one row per generator
 
     @classmethod
     def of(cls, groups) -> FusedRows | None:
@@ -88,25 +89,23 @@ class FusedRows:
     def __call__(self, points: np.ndarray, k: int, backoff: float, values: np.ndarray, upper: np.ndarray) -> None:
         """Write the rows linearised at ``points`` ((rows, d), the groups stacked) at absolute step ``k``."""
         self.kernel(points, float(k), float(backoff), self.kind, self.steps, self.center, self.velocity, self.a,
-                    self.b, self.fallback, self.margin, self.g0, self.g1, self.generators, self.cov, self.quantile,
-                    values, upper)
+                    self.b, self.fallback, self.fallback_norm2, self.margin, self.g0, self.g1, self.generators,
+                    self.cov, self.quantile, values, upper)
 
 
-def _rows(P, k, backoff, kind, steps, center, velocity, a, b, fallback, margin, g0, g1, G, cov, quantile,
-          values, upper):  # pragma: no cover - compiled by numba (the NumPy path is the groups' own methods)
+def _rows(P, k, backoff, kind, steps, center, velocity, a, b, fallback, fallback_norm2, margin, g0, g1, G, cov,
+          quantile, values, upper):  # pragma: no cover - compiled by numba (the NumPy path is the groups' own methods)
     rows, d = P.shape
     n, rel, q = np.empty(d), np.empty(d), np.empty(d)
     for i in range(rows):
-        c = 0.0
+        c, s, m = 0.0, 0.0, 0.0
         if kind[i] == 2:  # box: through the closest box point; inside: the face of least penetration
-            dist2 = 0.0
             for j in range(d):
                 q[j] = min(max(P[i, j], a[i, j]), b[i, j])
-                dist2 += (P[i, j] - q[j]) ** 2
-            dist = np.sqrt(dist2)
-            if dist > 1e-9:
+                s += (P[i, j] - q[j]) ** 2
+            if np.sqrt(s) > 1e-9:
                 for j in range(d):
-                    n[j] = -(P[i, j] - q[j]) / dist
+                    n[j] = (q[j] - P[i, j]) / np.sqrt(s)
                     c += n[j] * q[j]
             else:
                 face, best = 0, np.inf
@@ -115,60 +114,39 @@ def _rows(P, k, backoff, kind, steps, center, velocity, a, b, fallback, margin, 
                     if pen < best:
                         face, best = f, pen
                 n[:] = 0.0
-                if face < d:
-                    n[face] = -1.0
-                    c = -b[i, face]
-                else:
-                    n[face - d] = 1.0
-                    c = a[i, face - d]
+                n[face % d] = -1.0 if face < d else 1.0
+                c = -b[i, face] if face < d else a[i, face - d]
         else:
-            t = k + steps[i]
-            s = 0.0
+            g2 = 0.0
             for j in range(d):
-                q[j] = center[i, j] + t * velocity[i, j]  # the centre at the row's step
+                q[j] = center[i, j] + (k + steps[i]) * velocity[i, j]  # the centre at the row's step
                 rel[j] = (P[i, j] - q[j]) / a[i, j]
                 s += rel[j] ** 2
-            done = False
-            if kind[i] == 1:  # first-order cut of g = |rel|^2 - 1 (paper eq. probeq)
-                norm2 = 0.0
+                g2 += (2.0 * rel[j] / a[i, j]) ** 2
+            if kind[i] == 1 and np.sqrt(g2) > 1e-9:  # first-order cut of g = |rel|^2 - 1 (paper eq. probeq)
                 for j in range(d):
-                    norm2 += (2.0 * rel[j] / a[i, j]) ** 2
-                norm = np.sqrt(norm2)
-                if norm > 1e-9:
-                    for j in range(d):
-                        n[j] = -(2.0 * rel[j] / a[i, j]) / norm
-                        c += n[j] * P[i, j]
-                    c += (s - 1.0) / norm
-                    done = True
-            if not done:  # tangent at the radial boundary point
-                r = np.sqrt(s)
-                if r < 1e-9:
-                    s = 0.0
-                    for j in range(d):
-                        rel[j] = fallback[i, j] / a[i, j]
-                        s += rel[j] ** 2
-                    r = np.sqrt(s)
-                gn2 = 0.0
+                    n[j] = -((2.0 * rel[j] / a[i, j]) / np.sqrt(g2))
+                    c += n[j] * P[i, j]
+                c += (s - 1.0) / np.sqrt(g2)
+            else:  # tangent at the radial boundary point (the fallback direction at the centre)
+                if np.sqrt(s) < 1e-9:  # (fallback direction / semi-axes and its squared norm, from set-up)
+                    rel[:], s = fallback[i], fallback_norm2[i]
+                r, gn2 = np.sqrt(s), 0.0
                 for j in range(d):
-                    rel[j] /= r  # u, on the unit circle
+                    rel[j] /= r  # on the unit circle
                     gn2 += (rel[j] / a[i, j]) ** 2
-                gn = np.sqrt(gn2)
                 for j in range(d):
-                    n[j] = -(rel[j] / a[i, j]) / gn
+                    n[j] = -((rel[j] / a[i, j]) / np.sqrt(gn2))
                     c += n[j] * (q[j] + rel[j] * a[i, j])
-        m = 0.0
-        if margin[i] == 1:  # h_{CZ}(n) = sum |nᵀ C G|
-            for col in range(g0[i], g1[i]):
-                s = 0.0
-                for j in range(d):
-                    s += n[j] * G[j, col]
-                m += abs(s)
-        elif margin[i] == 2:  # Phi^{-1}(p) sqrt(nᵀ Σ n)
-            var = 0.0
+        for col in range(g0[i], g1[i]):  # robust rows: h_{CZ}(n) = sum |nᵀ C G| (empty range otherwise)
+            t = 0.0
+            for j in range(d):
+                t += n[j] * G[col, j]
+            m += abs(t)
+        if margin[i] == 2:  # chance rows: Phi^{-1}(p) sqrt(nᵀ Σ n)
             for j in range(d):
                 for l in range(d):
-                    var += n[j] * cov[i, j, l] * n[l]
-            m = quantile[i] * np.sqrt(max(var, 0.0))
+                    m += n[j] * cov[i, j, l] * n[l]
+            m = quantile[i] * np.sqrt(max(m, 0.0))
         upper[i] = c - m - backoff
-        for j in range(d):
-            values[i * d + j] = n[j]
+        values[i * d:(i + 1) * d] = n

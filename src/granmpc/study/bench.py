@@ -18,6 +18,7 @@ import tracemalloc
 
 import numpy as np
 
+from .._jit import kernel_choice
 from ..errors import ValidationError
 from ..horizon import SegmentKind
 from ..settings import DEFAULT_SOLVER, RPI_EPSILON, SQP_MAX_ITERATIONS
@@ -205,8 +206,6 @@ def bench(horizons=(20, 40, 80, 160), steps: int = 40, episodes: int = 2, *, sol
         refs += ref
     bar.close()
     sweep = _states(states, progress)
-    from ..qp.kernels import kernel_choice
-
     out = {"cases": cases, "reference": refs, "rpi_seconds": rpi_seconds, "states": sweep,
            "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0, "solvers": list(solvers),
            "tightening": tightening, "steps": steps, "episodes": episodes, "sqp_max_iterations": sqp_max_iterations,
