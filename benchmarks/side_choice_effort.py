@@ -26,11 +26,13 @@ def effort(scen, method: str, N: int, steps: int, solver: str) -> dict:
     split = [N] if method == "single_rmpc" else [7, N - 7]
     ctrl = study_controller(scen, method, "paper", steps=split, solver=solver)
     backend, log = ctrl.qp.backend, []
+    obstacle_rows = ctrl.qp._obstacle_row_ids
     solve = backend.solve
 
     def counted():
         res = solve()
-        log.append((res.status is QPStatus.INFEASIBLE, res.iterations, res.seconds, np.count_nonzero(res.y)))
+        log.append((res.status is QPStatus.INFEASIBLE, res.iterations, res.seconds, np.count_nonzero(res.y),
+                    np.count_nonzero(res.y[obstacle_rows]) if res.y.size else 0))
         return res
 
     backend.solve = counted
@@ -51,6 +53,7 @@ def effort(scen, method: str, N: int, steps: int, solver: str) -> dict:
             "iterations_feasible": float(np.median(good[:, 1])) if len(good) else 0.0,
             "iterations_infeasible": float(np.median(bad[:, 1])) if len(bad) else 0.0,
             "active_rows": float(np.median(good[:, 3])) if len(good) else 0.0,
+            "active_obstacle_rows": float(np.median(good[:, 4])) if len(good) else 0.0,
             "solver_ms_per_step": 1e3 * float(a[:, 2].sum()) / steps,
             "infeasible_solver_share": float(bad[:, 2].sum() / a[:, 2].sum()) if len(a) else 0.0}
 
@@ -63,7 +66,8 @@ def main(argv=None) -> None:
     a = ap.parse_args(argv)
     scen = load_scenario("robot_paper")
     cols = ("method", "N", "backend", "free_variables", "median_step_ms", "candidates_per_step", "qps_per_step",
-            "infeasible_per_step", "iterations_feasible", "iterations_infeasible", "active_rows", "solver_ms_per_step",
+            "infeasible_per_step", "iterations_feasible", "iterations_infeasible", "active_rows", "active_obstacle_rows",
+            "solver_ms_per_step",
             "infeasible_solver_share")
     print(" | ".join(cols))
     for N in (int(n) for n in a.horizons.split(",")):
