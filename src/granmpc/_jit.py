@@ -54,6 +54,7 @@ class CSCResidual:
     def __init__(self, A, kernel):
         self.A, self.kernel = A, kernel
         self._Ax = np.empty(A.shape[0])
+        self(np.zeros(A.shape[1]), np.zeros(A.shape[0]), np.zeros(A.shape[0]))  # load the kernel now, not at a step
 
     @classmethod
     def of(cls, A) -> CSCResidual | None:

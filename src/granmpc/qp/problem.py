@@ -117,6 +117,8 @@ class HorizonQP:
             self.backend = self._setup_backend(choice(SolverName, solver, "solver"), solver_settings or {})
         self._shift = self.layout.primal_shift()
         self._shifted = ShiftTables(self.obstacle_rows)
+        # the back-end places the rows that change per step and per iteration now (set-up work, not a step's)
+        self.backend.prepare(self._obstacle_ids, (self.initial_rows, self._obstacle_row_ids))
 
     @property
     def free_variables(self) -> int:

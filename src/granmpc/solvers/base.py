@@ -79,6 +79,10 @@ class QPBackend(ABC):
     def warm_start(self, x: np.ndarray) -> None:  # noqa: B027 - optional hook
         """Optional: seed the next solve with a primal guess."""
 
+    def prepare(self, matrix_ids: np.ndarray, bound_rows: tuple[np.ndarray, ...] = ()) -> None:  # noqa: B027
+        """Optional, once after :meth:`setup`: the entries and the rows later updates will change (the very
+        arrays that will be handed over), so a back-end can place them now instead of at the first step."""
+
 
 class ChangeTracker:
     """Shared bookkeeping of the back-ends: own copies of ``l``, ``u``, ``A.data`` and what changed since the

@@ -144,20 +144,35 @@ class DAQPBackend(QPBackend):
             self._hi[sg] = upper[g]
             self._new_bounds = True
 
-    def update_matrix(self, ids, values):
+    def _place(self, ids: np.ndarray) -> tuple:
+        """Where the entries ``ids`` live (cached per array: the QP hands over the same one every iteration):
+        ``(ids, (slot rows, columns), changed rows — a slice when contiguous —, the compiled product or None)``."""
         hit = self._positions.get(id(ids))
-        if hit is None or hit[0] is not ids:
-            if np.any(self._entry_eq[ids]):
-                raise ValidationError("DAQP back-end: only inequality rows may change their coefficients")
-            r = self._entry_row[ids]
-            rows, product = np.unique(r), None
-            if rows.size and rows[-1] - rows[0] + 1 == rows.size:  # contiguous (the obstacle rows): a view
-                inside = (self._entry_row >= rows[0]) & (self._entry_row <= rows[-1]) & ~self._entry_eq
-                if np.count_nonzero(inside) == ids.size:  # every non-zero of these rows is handed over
-                    product = SparseRowProduct.of(r - rows[0], self._entry_col[ids])
-                rows = slice(int(rows[0]), int(rows[-1]) + 1)
-            hit = (ids, (r, self._entry_col[ids]), rows, product)
-            self._positions[id(ids)] = hit
+        if hit is not None and hit[0] is ids:
+            return hit
+        if np.any(self._entry_eq[ids]):
+            raise ValidationError("DAQP back-end: only inequality rows may change their coefficients")
+        r = self._entry_row[ids]
+        rows, product = np.unique(r), None
+        if rows.size and rows[-1] - rows[0] + 1 == rows.size:  # contiguous (the obstacle rows): a view
+            inside = (self._entry_row >= rows[0]) & (self._entry_row <= rows[-1]) & ~self._entry_eq
+            if np.count_nonzero(inside) == ids.size:  # every non-zero of these rows is handed over
+                product = SparseRowProduct.of(r - rows[0], self._entry_col[ids])
+                if product is not None:  # load the kernel now (into scratch), not inside a timed solve
+                    product(self._Ain[rows[0]:rows[-1] + 1], self._T, self._xp,
+                            np.empty((rows.size, self._T.shape[1])), np.empty(rows.size))
+            rows = slice(int(rows[0]), int(rows[-1]) + 1)
+        hit = (ids, (r, self._entry_col[ids]), rows, product)
+        self._positions[id(ids)] = hit
+        return hit
+
+    def prepare(self, matrix_ids, bound_rows=()):
+        self._place(matrix_ids)
+        for rows in bound_rows:
+            self._split(rows)
+
+    def update_matrix(self, ids, values):
+        hit = self._place(ids)
         self._Ain[hit[1]] = values
         if self._dirty is None or self._dirty is hit[2]:
             self._dirty, self._product = hit[2], hit[3]
