@@ -103,3 +103,20 @@ def test_residual_and_sparse_row_product_equal_numpy():
     _jit.SparseRowProduct.of(rows, cols)(S, T, v, out, out_v)
     np.testing.assert_allclose(out, S @ T, atol=1e-13)
     np.testing.assert_allclose(out_v, S @ v, atol=1e-13)
+
+
+def test_a_kernel_that_fails_leaves_the_numpy_path_with_a_warning(robot, monkeypatch):
+    """A numba that imports but cannot compile: the QP warns once per kernel and computes with NumPy."""
+    from granmpc.qp import kernels as k
+
+    def broken(*args):
+        raise RuntimeError("no LLVM today")
+
+    monkeypatch.setattr(_jit, "compiled", lambda f: broken)
+    monkeypatch.setattr(k, "compiled", lambda f: broken)
+    with pytest.warns(RuntimeWarning, match="compiled kernel failed"):
+        ctrl = study_controller(robot, "granularity", "paper")
+    assert ctrl.qp._fused is None and ctrl.qp._residual is None and ctrl.qp.backend._positions
+    assert all(hit[3] is None for hit in ctrl.qp.backend._positions.values())
+    u, info = ctrl.step(robot.initial_state, 0)
+    assert info.feasible

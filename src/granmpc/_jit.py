@@ -10,10 +10,11 @@ and the command line do not pay for it.
 from __future__ import annotations
 
 import os
+import warnings
 
 import numpy as np
 
-__all__ = ["kernel_choice", "compiled", "CSCResidual", "SparseRowProduct"]
+__all__ = ["kernel_choice", "compiled", "works", "CSCResidual", "SparseRowProduct"]
 
 _NUMBA = None
 _CACHE: dict = {}
@@ -47,6 +48,18 @@ def compiled(function):
     return _CACHE[function]
 
 
+def works(call, *args) -> bool:
+    """Make a kernel's first call (numba compiles it, or loads it from its cache, here); ``False`` with a warning
+    when that fails, so the caller keeps its NumPy path instead of failing a step."""
+    try:
+        call(*args)
+    except Exception as exc:  # a numba that imports but cannot compile: say so, and compute with NumPy
+        warnings.warn(f"granmpc: a compiled kernel failed ({type(exc).__name__}: {exc}); the NumPy path is used"
+                      " (GRANMPC_KERNEL=numpy silences this)", RuntimeWarning, stacklevel=3)
+        return False
+    return True
+
+
 class CSCResidual:
     """``max(max(A x - u), max(l - A x), 0)`` for a CSC matrix ``A`` in one compiled pass (its data may change
     in place between calls)."""
@@ -54,13 +67,15 @@ class CSCResidual:
     def __init__(self, A, kernel):
         self.A, self.kernel = A, kernel
         self._Ax = np.empty(A.shape[0])
-        self(np.zeros(A.shape[1]), np.zeros(A.shape[0]), np.zeros(A.shape[0]))  # load the kernel now, not at a step
 
     @classmethod
     def of(cls, A) -> CSCResidual | None:
         """The compiled residual of ``A`` (CSC), or ``None`` (NumPy: ``A @ x``) when the kernels are off."""
         kernel = compiled(_residual) if A.format == "csc" else None
-        return None if kernel is None else cls(A, kernel)
+        if kernel is None:
+            return None
+        out, n = cls(A, kernel), A.shape[0]
+        return out if works(out, np.zeros(A.shape[1]), np.zeros(n), np.zeros(n)) else None  # loaded now, not at a step
 
     def __call__(self, x: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> float:
         A = self.A

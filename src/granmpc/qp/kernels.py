@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .._jit import compiled, kernel_choice
+from .._jit import compiled, kernel_choice, works
 from ..constraints import BoxObstacle, EllipseObstacle
 from ..tightening import ChanceMargin, RobustMargin
 from .obstacles import _no_margin
@@ -84,7 +84,9 @@ class FusedRows:
                 return None
             if not isinstance(g.margin, (RobustMargin, ChanceMargin)) and g.margin is not _no_margin:
                 return None
-        return cls(groups, compiled(_rows))
+        out = cls(groups, compiled(_rows))
+        rows = out.rows
+        return out if works(out, np.zeros((rows, d)), 0, 0.0, np.empty(rows * d), np.empty(rows)) else None
 
     def __call__(self, points: np.ndarray, k: int, backoff: float, values: np.ndarray, upper: np.ndarray) -> None:
         """Write the rows linearised at ``points`` ((rows, d), the groups stacked) at absolute step ``k``."""

@@ -33,7 +33,7 @@ import time
 import numpy as np
 import scipy.sparse as sp
 
-from .._jit import SparseRowProduct
+from .._jit import SparseRowProduct, works
 from ..errors import ValidationError
 from ..settings import SolverName
 from .base import QPBackend, QPResult, QPStatus
@@ -158,9 +158,9 @@ class DAQPBackend(QPBackend):
             inside = (self._entry_row >= rows[0]) & (self._entry_row <= rows[-1]) & ~self._entry_eq
             if np.count_nonzero(inside) == ids.size:  # every non-zero of these rows is handed over
                 product = SparseRowProduct.of(r - rows[0], self._entry_col[ids])
-                if product is not None:  # load the kernel now (into scratch), not inside a timed solve
-                    product(self._Ain[rows[0]:rows[-1] + 1], self._T, self._xp,
-                            np.empty((rows.size, self._T.shape[1])), np.empty(rows.size))
+                if product is not None and not works(product, self._Ain[rows[0]:rows[-1] + 1], self._T, self._xp,
+                                                     np.empty((rows.size, self._T.shape[1])), np.empty(rows.size)):
+                    product = None  # (loaded now, into scratch, not inside a timed solve)
             rows = slice(int(rows[0]), int(rows[-1]) + 1)
         hit = (ids, (r, self._entry_col[ids]), rows, product)
         self._positions[id(ids)] = hit
