@@ -188,3 +188,35 @@ def test_a_failed_solve_restarts_from_the_last_optimums_active_set(robot):
     cold = after_failure()
     assert cold.iterations >= 10 * max(again.iterations, 1)
     np.testing.assert_allclose(cold.x, good.x, atol=1e-9)
+
+
+@pytest.mark.parametrize("solver", ["daqp", "piqp"])
+def test_the_first_step_screen_skips_only_infeasible_qps(robot, solver, monkeypatch):
+    """Every linearisation the first-step screen declares infeasible, solved anyway, is infeasible for the
+    back-end; and the screen finds most of the infeasible ones (granularity, side choice, 30 steps)."""
+    from granmpc.qp.problem import HorizonQP
+
+    screen, verdicts = HorizonQP.excluded_start, []
+
+    def solve_anyway(qp):
+        verdicts.append([screen(qp) is not None, None])
+        return None  # hand the rows over and solve, as without the screen
+
+    monkeypatch.setattr(HorizonQP, "excluded_start", solve_anyway)
+    ctrl = study_controller(robot, "granularity", "paper", solver=solver)
+    solve = ctrl.qp.solve
+
+    def recorded(warm=None):
+        res = solve(warm)
+        verdicts[-1][1] = res.status
+        return res
+
+    ctrl.qp.solve = recorded
+    det, x, rng = robot.models["detailed"], robot.initial_state.copy(), np.random.default_rng(0)
+    for k in range(30):
+        u, _ = ctrl.step(x, k)
+        x = det.A @ x + det.B @ u + rng.uniform(det.disturbance.lower, det.disturbance.upper)
+    screened = [status for said, status in verdicts if said]
+    infeasible = [said for said, status in verdicts if status is QPStatus.INFEASIBLE]
+    assert screened and all(status is QPStatus.INFEASIBLE for status in screened)
+    assert sum(infeasible) >= 0.5 * len(infeasible)

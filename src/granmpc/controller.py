@@ -357,7 +357,10 @@ class Controller:
         out = SCPResult(None, Status.MAX_ITERATIONS, QPStatus.SOLVED, 0, 0)
         points = qp.flatten(points)  # every group's points in one vector: one comparison per iteration
         for _ in range(self.sqp_max_iterations):
-            qp.linearise(points, k)
+            if not qp.linearise(points, k):  # certainly infeasible: as an infeasible QP, without the solve
+                out.status = Status.STALLED if out.solution is not None else None
+                out.qp_status, out.message = QPStatus.INFEASIBLE, qp.excluded_start()
+                break
             res = qp.solve(warm)
             warm = None
             out.qp_iterations += res.iterations

@@ -12,7 +12,7 @@ from .errors import ValidationError
 
 __all__ = ["SolverName", "RobustObstacles", "ChanceObstacles", "EnlargementCoordinates", "DEFAULT_SOLVER",
            "CONDENSED_LIMIT", "RPI_EPSILON", "BACKOFF", "SQP_TOLERANCE", "SQP_MAX_ITERATIONS", "RESIDUAL_TOLERANCE",
-           "LIFT_REGULARISATION", "TubeSet", "VIOLATION_TOLERANCE", "choice"]
+           "SCREEN_TOLERANCE", "LIFT_REGULARISATION", "TubeSet", "VIOLATION_TOLERANCE", "choice"]
 
 
 class SolverName(StrEnum):
@@ -68,6 +68,9 @@ RPI_EPSILON = 1e-4
 BACKOFF = 1e-4
 #: a QP solution counts only if its largest row violation is at most back-off + this (round-off of A x)
 RESIDUAL_TOLERANCE = 1e-7
+#: a linearisation is infeasible without a solve when an obstacle row at the horizon's first step misses every
+#: admissible initial nominal state by more than this (above every back-end's own feasibility tolerance)
+SCREEN_TOLERANCE = 1e-6
 #: sequential-convex iterations stop when the predicted positions move less than this (inf-norm)
 SQP_TOLERANCE = 1e-3
 #: sequential-convex iterations per step (10: converged; 1: real-time iteration)

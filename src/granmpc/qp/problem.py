@@ -22,6 +22,7 @@ from ..settings import (
     DEFAULT_SOLVER,
     RESIDUAL_TOLERANCE,
     RPI_EPSILON,
+    SCREEN_TOLERANCE,
     ChanceObstacles,
     EnlargementCoordinates,
     RobustObstacles,
@@ -175,6 +176,7 @@ class HorizonQP:
         self._value_slices = _slices([ob.entry_ids.size for ob in self.obstacle_rows])
         self._upper_slices = _slices([ob.rows.size for ob in self.obstacle_rows])
         self._fused = FusedRows.of(self.obstacle_rows)
+        self._screen = self._first_step_rows()
         # every group's position columns in one flat index (the iterations compare and hand over points flat)
         self._flat_cols = np.concatenate([ob.cols.ravel() for ob in self.obstacle_rows] or [np.zeros(0, int)])
         self._flat_slices = _slices([ob.cols.size for ob in self.obstacle_rows])
@@ -222,18 +224,58 @@ class HorizonQP:
     def set_initial_state(self, x0: np.ndarray) -> None:
         """Write the measured state into the bounds of the initial rows (and hand them to the back-end)."""
         lo, hi = self._write_initial(x0)
+        self._x0 = np.asarray(x0, dtype=float)
         self.backend.update_bounds(self.initial_rows, lower=lo, upper=hi)
 
-    def linearise(self, points: list[np.ndarray] | np.ndarray, k: int) -> None:
+    def linearise(self, points: list[np.ndarray] | np.ndarray, k: int) -> bool:
         """Set every obstacle row to the supporting halfspace at ``points`` (one (N_j + 1, d) array per group,
         or all of them flat, see :meth:`flatten`).
 
-        ``k`` is the absolute time step of the horizon start (moving obstacles).
+        ``k`` is the absolute time step of the horizon start (moving obstacles).  Returns ``False``, and hands
+        nothing to the back-end, when the linearisation is certainly infeasible (:meth:`excluded_start`).
         """
         values, upper = self._write_obstacles(points, k)
+        if self.excluded_start() is not None:
+            return False
         if values.size:
             self.backend.update_matrix(self._obstacle_ids, values)
             self.backend.update_bounds(self._obstacle_row_ids, upper=upper)
+        return True
+
+    def excluded_start(self) -> str | None:
+        """Why the current obstacle rows leave no initial nominal state, or ``None``.
+
+        A row at the horizon's first step constrains the initial nominal position: ``nᵀ C x̄0 <= c``, and the
+        initial rows ask ``x0 - x̄0 ∈ Z`` (``x̄0 = x0`` for a stochastic first segment).  Its smallest value over
+        those ``x̄0`` is ``nᵀ C x0 - h_{CZ}(n)``; above ``c`` (by more than
+        :data:`~granmpc.settings.SCREEN_TOLERANCE`) no plan exists, whatever the other rows, and the QP need not
+        be solved (a side-choice start that puts the present position on the far side of an obstacle).
+        """
+        x0 = getattr(self, "_x0", None)
+        if x0 is None:
+            return None
+        for name, vs, us, idx, support in self._screen:
+            n, c = self._obstacle_values[vs], self._obstacle_upper[us]
+            lowest = float(n @ x0[idx])
+            if lowest <= c + SCREEN_TOLERANCE:  # the present position itself is admissible (the usual case)
+                continue
+            lowest -= float(support(n[None, :])[0]) if support is not None else 0.0
+            if lowest > c + SCREEN_TOLERANCE:
+                return (f"the row of obstacle {name!r} at the first step excludes every initial nominal state"
+                        f" (by {lowest - c:.3g})")
+        return None
+
+    def _first_step_rows(self) -> list:
+        """Per obstacle group of the first segment: its first row's places, the position indices and ``h_{CZ}``."""
+        m0, tube = self.horizon.segments[0].model, self.tightening.get(0)
+        out = []
+        for ob, vs, us in zip(self.obstacle_rows, self._value_slices, self._upper_slices):
+            if ob.segment != 0 or ob.steps[0] != 0:
+                continue
+            idx = m0.state_index(ob.source.coordinates)
+            support = tube.position_margin(np.eye(m0.nx)[idx]) if tube is not None else None
+            out.append((ob.source.name, slice(vs.start, vs.start + idx.size), us.start, idx, support))
+        return out
 
     def solve(self, warm_start: np.ndarray | None = None) -> QPResult:
         """Solve with the current numbers, optionally from a primal guess.
