@@ -1,4 +1,5 @@
-"""Where the side choice's time goes, per method: QPs per step, how many are infeasible, active-set work.
+"""Where the side choice's time goes, per method: QPs per step, how many are infeasible (solved, or recognised
+by the first-step screen without a solve), active-set work.
 
     python benchmarks/side_choice_effort.py [--horizons 20,40] [--steps 40] [--solver auto]
 
@@ -36,6 +37,15 @@ def effort(scen, method: str, N: int, steps: int, solver: str) -> dict:
         return res
 
     backend.solve = counted
+    screened = [0]
+    linearise = ctrl.qp.linearise
+
+    def counted_linearise(points, k):
+        handed = linearise(points, k)
+        screened[0] += not handed  # certainly infeasible: no QP solved
+        return handed
+
+    ctrl.qp.linearise = counted_linearise
     det = scen.models["detailed"]
     x, rng, times, cands = scen.initial_state.copy(), np.random.default_rng(0), [], []
     for k in range(steps):
@@ -49,7 +59,7 @@ def effort(scen, method: str, N: int, steps: int, solver: str) -> dict:
     return {"method": method, "N": N, "backend": str(backend.name), "free_variables": ctrl.qp.free_variables,
             "rows": ctrl.qp.n_constraints, "median_step_ms": 1e3 * float(np.median(times)),
             "candidates_per_step": float(np.mean(cands)), "qps_per_step": len(a) / steps,
-            "infeasible_per_step": len(bad) / steps,
+            "infeasible_per_step": len(bad) / steps, "screened_per_step": screened[0] / steps,
             "iterations_feasible": float(np.median(good[:, 1])) if len(good) else 0.0,
             "iterations_infeasible": float(np.median(bad[:, 1])) if len(bad) else 0.0,
             "active_rows": float(np.median(good[:, 3])) if len(good) else 0.0,
@@ -66,7 +76,8 @@ def main(argv=None) -> None:
     a = ap.parse_args(argv)
     scen = load_scenario("robot_paper")
     cols = ("method", "N", "backend", "free_variables", "median_step_ms", "candidates_per_step", "qps_per_step",
-            "infeasible_per_step", "iterations_feasible", "iterations_infeasible", "active_rows", "active_obstacle_rows",
+            "infeasible_per_step", "screened_per_step", "iterations_feasible", "iterations_infeasible", "active_rows",
+            "active_obstacle_rows",
             "solver_ms_per_step",
             "infeasible_solver_share")
     print(" | ".join(cols))
