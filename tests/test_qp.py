@@ -156,3 +156,32 @@ def test_closed_loop_plans_and_real_robot_satisfy_true_constraints(robot, method
         assert ell.distance_function(p, [k + 1])[0] >= 0
         assert box.distance_function(p, [k + 1])[0] >= 0
         assert -0.5 <= x[2] <= 2.5 and np.all(np.abs(x[[1, 3]]) <= 3)
+
+
+def test_a_screened_linearisation_is_infeasible_and_judged_again_for_a_new_state(robot):
+    """Pushing the moving obstacle's points ahead of it puts the robot's present position behind a row at the
+    first step: ``linearise`` says so, hands nothing over, ``solve`` answers INFEASIBLE without the back-end;
+    a measured state ahead of the obstacle is judged again and solved with the rows written."""
+    from granmpc.controller import Controller
+    from granmpc.sides import pushed
+    from granmpc.solvers import QPStatus
+
+    ctrl = Controller(robot.horizon("granularity"), robot.obstacles, solver="daqp")
+    qp, x0 = ctrl.qp, robot.initial_state.copy()
+    ctrl.step(x0, 0)
+    moving = max(robot.obstacles, key=lambda o: float(np.abs(getattr(o, "velocity", np.zeros(1))).max()))
+    pts = [pushed(g.geometry, p, g.steps, 0, +1) if g.source is moving else p
+           for g, p in zip(qp.obstacle_rows, qp.positions(ctrl.solution))]
+    qp.set_initial_state(x0)
+    solves = []
+    backend_solve = qp.backend.solve
+    qp.backend.solve = lambda: solves.append(1) or backend_solve()
+    assert qp.linearise(pts, 0) is False and "first step" in qp.excluded_start()
+    res = qp.solve()
+    assert res.status is QPStatus.INFEASIBLE and "not solved" in res.message and solves == []
+    ahead = x0.copy()
+    ahead[0] = moving.center[0] + 3 * moving.semi_axes[0]  # the robot in front of the obstacle
+    qp.set_initial_state(ahead)
+    assert qp.excluded_start() is None
+    qp.solve()
+    assert solves == [1] and not qp._rows_pending  # the written rows handed over, then solved

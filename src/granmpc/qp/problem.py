@@ -177,6 +177,7 @@ class HorizonQP:
         self._upper_slices = _slices([ob.rows.size for ob in self.obstacle_rows])
         self._fused = FusedRows.of(self.obstacle_rows)
         self._screen = self._first_step_rows()
+        self._x0, self._excluded, self._rows_pending = None, None, False
         # every group's position columns in one flat index (the iterations compare and hand over points flat)
         self._flat_cols = np.concatenate([ob.cols.ravel() for ob in self.obstacle_rows] or [np.zeros(0, int)])
         self._flat_slices = _slices([ob.cols.size for ob in self.obstacle_rows])
@@ -226,6 +227,8 @@ class HorizonQP:
         lo, hi = self._write_initial(x0)
         self._x0 = np.asarray(x0, dtype=float)
         self.backend.update_bounds(self.initial_rows, lower=lo, upper=hi)
+        if self._rows_pending:  # the last linearisation was screened for the old state: judge it again
+            self._excluded = self.excluded_start()
 
     def linearise(self, points: list[np.ndarray] | np.ndarray, k: int) -> bool:
         """Set every obstacle row to the supporting halfspace at ``points`` (one (N_j + 1, d) array per group,
@@ -234,13 +237,19 @@ class HorizonQP:
         ``k`` is the absolute time step of the horizon start (moving obstacles).  Returns ``False``, and hands
         nothing to the back-end, when the linearisation is certainly infeasible (:meth:`excluded_start`).
         """
-        values, upper = self._write_obstacles(points, k)
-        if self.excluded_start() is not None:
+        self._write_obstacles(points, k)
+        self._excluded = self.excluded_start()
+        if self._excluded is not None:
+            self._rows_pending = True  # written here, handed over only if a solve is asked for after all
             return False
-        if values.size:
-            self.backend.update_matrix(self._obstacle_ids, values)
-            self.backend.update_bounds(self._obstacle_row_ids, upper=upper)
+        self._hand_rows()
         return True
+
+    def _hand_rows(self) -> None:
+        if self._obstacle_values.size:
+            self.backend.update_matrix(self._obstacle_ids, self._obstacle_values)
+            self.backend.update_bounds(self._obstacle_row_ids, upper=self._obstacle_upper)
+        self._rows_pending = False
 
     def excluded_start(self) -> str | None:
         """Why the current obstacle rows leave no initial nominal state, or ``None``.
@@ -251,7 +260,7 @@ class HorizonQP:
         :data:`~granmpc.settings.SCREEN_TOLERANCE`) no plan exists, whatever the other rows, and the QP need not
         be solved (a side-choice start that puts the present position on the far side of an obstacle).
         """
-        x0 = getattr(self, "_x0", None)
+        x0 = self._x0
         if x0 is None:
             return None
         for name, vs, us, idx, support in self._screen:
@@ -283,7 +292,14 @@ class HorizonQP:
         Never raises for a fault of the back-end: an exception, a non-finite solution or one that
         violates the rows by more than the back-off (+ :data:`~granmpc.settings.RESIDUAL_TOLERANCE`)
         comes back as a failed result (:attr:`QPStatus.ERROR`, :attr:`QPStatus.VIOLATED`) that says why.
+        After a linearisation that :meth:`excluded_start` rules out the result is :attr:`QPStatus.INFEASIBLE`
+        without asking the back-end.
         """
+        if self._excluded is not None:  # certainly infeasible (see excluded_start): no solve
+            return QPResult(np.full(self.n_variables, np.nan), np.zeros(0), QPStatus.INFEASIBLE, 0, float("nan"), 0.0,
+                            message=f"not solved: {self._excluded}")
+        if self._rows_pending:
+            self._hand_rows()
         try:
             if warm_start is not None:
                 self.backend.warm_start(warm_start)
