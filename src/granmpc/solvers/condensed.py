@@ -17,9 +17,11 @@ the matrix itself, so a change of some rows of ``A`` costs a copy, not a triangu
 every row.  For eq. ``modifiedocp`` ``w`` has as many components as the initial nominal state and
 the decision inputs together.  Per step only ``b`` changes (a matrix-vector product for ``x_p``,
 the linear cost and the bound offsets); per sequential-convex iteration only the obstacle rows
-(their rows of ``A_i T`` are re-computed, the others kept).  DAQP keeps its working set between
-solves, so consecutive iterations and steps, whose active rows barely change, start from the
-previous optimum's active set.
+(their rows of ``A_i T`` are re-computed from their few non-zeros, compiled where numba is installed,
+the others kept).  DAQP keeps its working set between solves, so consecutive iterations and steps,
+whose active rows barely change, start from the previous optimum's active set; after a failed
+(infeasible) solve the next one starts from the last optimum's active set, read from the signs of its
+multipliers, not from the failed one's nor from an empty one.
 
 Dense condensing pays for short horizons (tens of decision variables); the cost of refreshing
 DAQP's factorisation after a change of ``A`` grows with rows × variables², so for long horizons
