@@ -43,7 +43,7 @@ from .settings import (
     SolverName,
     TubeSet,
 )
-from .sides import SideChoice, pushed_in_frame, side_label
+from .sides import SideChoice, closeness_in_frame, pushed_in_frame, side_label
 from .solvers import SOLUTION_PRESENT, QPBackend, QPStatus
 
 __all__ = ["Controller", "StepInfo", "Status", "SegmentPlan", "FEASIBLE_STATUSES", "FAILED_STATUSES"]
@@ -309,7 +309,7 @@ class Controller:
         group's frame at its steps)."""
         sc, near, by_id = self.side_choice, {}, {}
         for ob, p, (m, ext) in zip(self.qp.obstacle_rows, points, frames):
-            c = float(np.min(np.max(np.abs((np.asarray(p, dtype=float) - m) / ext), axis=1)))  # sides.closeness
+            c = float(np.min(closeness_in_frame(p, m, ext)))
             near[id(ob.source)] = min(near.get(id(ob.source), np.inf), c)
             by_id[id(ob.source)] = ob.source
         ranked = sorted((c, i) for i, c in near.items() if c <= sc.reach)
@@ -359,7 +359,7 @@ class Controller:
         for _ in range(self.sqp_max_iterations):
             if not qp.linearise(points, k):  # certainly infeasible: as an infeasible QP, without the solve
                 out.status = Status.STALLED if out.solution is not None else None
-                out.qp_status, out.message = QPStatus.INFEASIBLE, qp.excluded_start()
+                out.qp_status, out.message = QPStatus.INFEASIBLE, qp.exclusion
                 break
             res = qp.solve(warm)
             warm = None

@@ -33,7 +33,8 @@ import numpy as np
 from .constraints import Obstacle
 from .errors import ValidationError
 
-__all__ = ["SideChoice", "side_label", "closeness", "pushed", "pushed_in_frame", "SIDE_REACH", "SIDE_MAX_OBSTACLES",
+__all__ = ["SideChoice", "side_label", "closeness", "closeness_in_frame", "pushed", "pushed_in_frame",
+           "SIDE_REACH", "SIDE_MAX_OBSTACLES",
            "SIDE_HYSTERESIS", "SIDE_CLEARANCE"]
 
 #: an obstacle is a candidate when a planned position comes within this many frame half-extents of it
@@ -93,8 +94,12 @@ class SideChoice:
 
 def closeness(obstacle: Obstacle, points: np.ndarray, steps: np.ndarray) -> np.ndarray:
     """Per point, its distance from the obstacle's centre in frame half-extents (box norm; < 1 inside the frame)."""
-    m, ext = obstacle.frame(steps)
-    return np.max(np.abs((np.asarray(points, dtype=float) - m) / ext), axis=1)
+    return closeness_in_frame(points, *obstacle.frame(steps))
+
+
+def closeness_in_frame(points: np.ndarray, center: np.ndarray, extent: np.ndarray) -> np.ndarray:
+    """:func:`closeness` in a frame computed beforehand (``center`` (k, d), ``extent`` (d,))."""
+    return np.max(np.abs((np.asarray(points, dtype=float) - center) / extent), axis=1)
 
 
 def side_label(obstacle: Obstacle, points: np.ndarray, steps: np.ndarray) -> str:

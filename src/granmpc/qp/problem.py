@@ -251,6 +251,11 @@ class HorizonQP:
             self.backend.update_bounds(self._obstacle_row_ids, upper=self._obstacle_upper)
         self._rows_pending = False
 
+    @property
+    def exclusion(self) -> str | None:
+        """Why the last linearisation was ruled out without a solve (:meth:`excluded_start`), or ``None``."""
+        return self._excluded
+
     def excluded_start(self) -> str | None:
         """Why the current obstacle rows leave no initial nominal state, or ``None``.
 
