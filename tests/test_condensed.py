@@ -220,3 +220,68 @@ def test_the_first_step_screen_skips_only_infeasible_qps(robot, solver, monkeypa
     infeasible = [said for said, status in verdicts if status is QPStatus.INFEASIBLE]
     assert screened and all(status is QPStatus.INFEASIBLE for status in screened)
     assert sum(infeasible) >= 0.5 * len(infeasible)
+
+
+def test_daqp_holds_the_recently_active_rows_and_a_violated_row_joins(robot, monkeypatch):
+    """DAQP is handed only the rows active in the last few solves; a left-out row that its optimum violates
+    joins and the QP is solved again.  Every QP of a closed loop with the side choice (30 steps) then has the
+    full QP's answer: the same status as a fresh full-row DAQP solve, the same optimum (objective to 1e-6
+    relative, solution to 1e-5), with fewer rows handed over and some rows joining on the way."""
+    import granmpc.solvers.condensed as condensed
+
+    monkeypatch.setattr(condensed, "ROW_MEMORY", 4)
+    ctrl = study_controller(robot, "granularity", "paper", solver="daqp")
+    qp, be = ctrl.qp, ctrl.qp.backend
+    held, joined, compared = [], [], [0]
+    check, solve = be._left_out_violated, be.solve
+
+    def spy_check(v):
+        found = check(v)
+        joined.append(found.size)
+        return found
+
+    def checked_solve():
+        res = solve()
+        held.append(be._sub.size)
+        full = condensed.DAQPBackend()
+        full.setup(*qp.matrices())
+        ref = full.solve()
+        assert res.status is ref.status
+        if res.status is QPStatus.SOLVED:
+            f, f_ref = qp.objective(res.x), qp.objective(ref.x)
+            assert abs(f - f_ref) <= 1e-6 * max(1.0, abs(f_ref))
+            np.testing.assert_allclose(res.x, ref.x, atol=1e-5)
+            compared[0] += 1
+        return res
+
+    be._left_out_violated, be.solve = spy_check, checked_solve
+    det, x, rng = robot.models["detailed"], robot.initial_state.copy(), np.random.default_rng(0)
+    for k in range(30):
+        u, _ = ctrl.step(x, k)
+        x = det.A @ x + det.B @ u + rng.uniform(det.disturbance.lower, det.disturbance.upper)
+    rows = be._in.size
+    assert compared[0] >= 100
+    assert np.median(held) < 0.5 * rows  # most rows left out most of the time
+    assert sum(1 for j in joined if j) >= 5  # and rows did join
+
+
+def test_an_infeasible_relaxation_is_reported_infeasible(robot, monkeypatch):
+    """With few rows held, an unattainable obstacle row still makes the QP infeasible (the relaxation that holds
+    it is), and the next feasible QP gets the full QP's optimum."""
+    import granmpc.solvers.condensed as condensed
+
+    monkeypatch.setattr(condensed, "ROW_MEMORY", 2)
+    ctrl = study_controller(robot, "granularity", "paper", solver="daqp")
+    for _ in range(6):
+        ctrl.step(robot.initial_state, 0)
+    qp, be = ctrl.qp, ctrl.qp.backend
+    qp.linearise(qp.positions(ctrl.solution), 0)
+    good = qp.solve()
+    assert be._sub.size < be._in.size
+    rows, upper = qp._obstacle_row_ids, qp.u[qp._obstacle_row_ids].copy()
+    be.update_bounds(rows, upper=np.full(rows.size, -1e3))
+    assert qp.solve().status is QPStatus.INFEASIBLE
+    be.update_bounds(rows, upper=upper)
+    again = qp.solve()
+    assert again.status is QPStatus.SOLVED
+    np.testing.assert_allclose(again.x, good.x, atol=1e-8)

@@ -96,3 +96,30 @@ def test_side_choice_plans_are_globally_good(robot, margin):
     within = [r for r in good if r.cost <= r.best * (1 + 1e-3)]
     assert len(good) >= 50 and len(good) >= 0.95 * len(rows)
     assert len(within) >= 0.98 * len(good), [(r.method, r.k, r.cost, r.best) for r in good if r not in within]
+
+
+def test_a_start_that_reaches_a_known_plan_stops_and_changes_nothing(robot, monkeypatch):
+    """A side-choice start whose iterate comes within the convergence tolerance of a plan already converged in
+    this step stops there: over a closed loop (granularity, 40 steps) the inputs and costs are those of the
+    side choice that runs every start to the end, with fewer QPs."""
+    from granmpc.study.paper import study_controller
+
+    def episode():
+        ctrl = study_controller(robot, "granularity", "paper", solver="daqp")
+        det, x, rng = robot.models["detailed"], robot.initial_state.copy(), np.random.default_rng(1)
+        inputs, costs, qps = [], [], 0
+        for k in range(40):
+            u, info = ctrl.step(x, k)
+            inputs.append(u)
+            costs.append(info.cost)
+            qps += info.sqp_iterations
+            x = det.A @ x + det.B @ u + rng.uniform(det.disturbance.lower, det.disturbance.upper)
+        return np.array(inputs), np.array(costs), qps
+
+    u_join, c_join, q_join = episode()
+    iterate = Controller._iterate
+    monkeypatch.setattr(Controller, "_iterate", lambda self, p, k, warm, known=None: iterate(self, p, k, warm))
+    u_all, c_all, q_all = episode()
+    np.testing.assert_allclose(u_join, u_all, atol=1e-7)
+    np.testing.assert_allclose(c_join, c_all, rtol=1e-9)
+    assert q_join < 0.9 * q_all

@@ -124,6 +124,7 @@ class SCPResult:
     message: str = ""  #: what the last failed QP reported
     residual: float = float("nan")  #: largest row violation of ``solution`` (computed by the QP's solve)
     candidates: int = 0  #: side-choice starts tried
+    joined: bool = False  #: the run reached a converged plan already known in this step, and stopped there
 
     def add_effort(self, other: SCPResult) -> None:
         self.sqp_iterations += other.sqp_iterations
@@ -328,6 +329,9 @@ class Controller:
         frames = [ob.geometry.frame(k + ob.steps) for ob in qp.obstacle_rows]
         flat = qp.flatten(base)
         best, best_cost, tried = None, np.inf, 0
+        # converged plans of this step (positions, result): a start whose iterate reaches one of them within the
+        # convergence tolerance would repeat that plan's last iterations, so it stops there (``_iterate``)
+        known = [(qp.flat_positions(res.solution), res)] if res.status is Status.OPTIMAL else []
         for o in self._near_obstacles(base, frames):
             mine = [i for i, ob in enumerate(qp.obstacle_rows) if ob.source is o]
             for axis in range(o.dim):
@@ -338,10 +342,14 @@ class Controller:
                     if res.solution is not None and np.array_equal(pts, flat):
                         continue  # the incumbent is on that side already: its own start, nothing new
                     qp.set_initial_state(x0)  # a fresh attempt, as at the start of the step
-                    r = self._iterate(pts, k, res.solution)  # the incumbent as primal guess
+                    r = self._iterate(pts, k, res.solution, known)  # the incumbent as primal guess
                     tried += 1
                     res.add_effort(r)
-                    if r.solution is not None and (cost := qp.objective(r.solution)) < best_cost:
+                    if r.joined or r.solution is None:
+                        continue  # a plan already weighed (or none)
+                    if r.status is Status.OPTIMAL:
+                        known.append((qp.flat_positions(r.solution), r))
+                    if (cost := qp.objective(r.solution)) < best_cost:
                         best, best_cost = r, cost
         incumbent = qp.objective(res.solution) if res.solution is not None else np.inf
         chosen = res
@@ -351,8 +359,14 @@ class Controller:
         chosen.candidates = tried
         return chosen
 
-    def _iterate(self, points: list[np.ndarray] | np.ndarray, k: int, warm: np.ndarray | None) -> SCPResult:
-        """Sequential-convex iterations from the linearisation ``points`` (per group, or flat)."""
+    def _iterate(self, points: list[np.ndarray] | np.ndarray, k: int, warm: np.ndarray | None,
+                 known: list | None = None) -> SCPResult:
+        """Sequential-convex iterations from the linearisation ``points`` (per group, or flat).
+
+        ``known``: converged plans ``(positions, result)`` of this step; an iterate whose positions lie within
+        ``sqp_tolerance`` of one of them ends the run as ``joined`` (its next linearisation would be that plan's
+        last one, up to the tolerance the iterations stop at).
+        """
         qp = self.qp
         out = SCPResult(None, Status.MAX_ITERATIONS, QPStatus.SOLVED, 0, 0)
         points = qp.flatten(points)  # every group's points in one vector: one comparison per iteration
@@ -375,6 +389,9 @@ class Controller:
             out.solution, out.residual, points = res.x, res.residual, new
             if moved <= self.sqp_tolerance:
                 out.status = Status.OPTIMAL
+                break
+            if known and any(float(np.max(np.abs(new - ep))) <= self.sqp_tolerance for ep, _ in known):
+                out.status, out.joined = Status.OPTIMAL, True
                 break
         return out
 
