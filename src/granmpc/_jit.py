@@ -124,15 +124,18 @@ def _sparse_rows(rows, cols, S, T, v, out, out_v):  # pragma: no cover - compile
 
 def violated_rows(G, v, upper, lower, tol, member, out):  # pragma: no cover - compiled by numba
     """Indices (into ``out``; their count returned) of the rows ``i`` with ``member[i] < 0`` whose value
-    ``G[i] v`` leaves ``[lower[i] - tol[i], upper[i] + tol[i]]``."""
+    ``G[i] v`` leaves ``[lower[i] - t, upper[i] + t]``, ``t = tol ||G[i]||`` (a tolerance on the normalised row)."""
     count = 0
     for i in range(G.shape[0]):
         if member[i] >= 0:
             continue
         r = 0.0
+        s = 0.0
         for j in range(G.shape[1]):
             r += G[i, j] * v[j]
-        if r > upper[i] + tol[i] or r < lower[i] - tol[i]:
+            s += G[i, j] * G[i, j]
+        t = tol * np.sqrt(s)
+        if r > upper[i] + t or r < lower[i] - t:
             out[count] = i
             count += 1
     return count

@@ -385,12 +385,12 @@ class Controller:
                 out.message = res.message
                 break
             new = qp.flat_positions(res.x)
-            moved = float(np.max(np.abs(new - points), initial=0.0))
+            moved = float(np.abs(new - points).max(initial=0.0))
             out.solution, out.residual, points = res.x, res.residual, new
             if moved <= self.sqp_tolerance:
                 out.status = Status.OPTIMAL
                 break
-            if known and any(float(np.max(np.abs(new - ep))) <= self.sqp_tolerance for ep, _ in known):
+            if known and any(float(np.abs(new - ep).max(initial=0.0)) <= self.sqp_tolerance for ep, _ in known):
                 out.status, out.joined = Status.OPTIMAL, True
                 break
         return out

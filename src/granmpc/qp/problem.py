@@ -225,7 +225,8 @@ class HorizonQP:
     def set_initial_state(self, x0: np.ndarray) -> None:
         """Write the measured state into the bounds of the initial rows (and hand them to the back-end)."""
         lo, hi = self._write_initial(x0)
-        self._x0 = np.asarray(x0, dtype=float)
+        self._x0 = np.array(x0, dtype=float)  # a copy: the screen must not see later changes
+        self._x0_screened = [self._x0[idx] for _, _, _, idx, _ in self._screen]  # the positions the screen reads
         self.backend.update_bounds(self.initial_rows, lower=lo, upper=hi)
         if self._rows_pending:  # the last linearisation was screened for the old state: judge it again
             self._excluded = self.excluded_start()
@@ -265,12 +266,11 @@ class HorizonQP:
         :data:`~granmpc.settings.SCREEN_TOLERANCE`) no plan exists, whatever the other rows, and the QP need not
         be solved (a side-choice start that puts the present position on the far side of an obstacle).
         """
-        x0 = self._x0
-        if x0 is None:
+        if self._x0 is None:
             return None
-        for name, vs, us, idx, support in self._screen:
+        for (name, vs, us, _, support), p0 in zip(self._screen, self._x0_screened):
             n, c = self._obstacle_values[vs], self._obstacle_upper[us]
-            lowest = float(n @ x0[idx])
+            lowest = float(n @ p0)
             if lowest <= c + SCREEN_TOLERANCE:  # the present position itself is admissible (the usual case)
                 continue
             lowest -= float(support(n[None, :])[0]) if support is not None else 0.0
@@ -314,7 +314,7 @@ class HorizonQP:
                             message=f"back-end {self.backend.name} raised {type(exc).__name__}: {exc}")
         if res.status not in SOLUTION_PRESENT:
             return res
-        if res.x.shape != (self.n_variables,) or not np.all(np.isfinite(res.x)):
+        if res.x.shape != (self.n_variables,) or not np.isfinite(res.x).all():
             res.status, res.message = QPStatus.ERROR, f"back-end {self.backend.name} returned a non-finite solution"
             return res
         res.residual = self.residual(res.x)

@@ -106,7 +106,7 @@ class DAQPBackend(QPBackend):
         self._new_b = self._new_bounds = False
         self._lam_ok: np.ndarray | None = None  # multipliers of the last solved QP (its active set), every row
         # the rows handed to DAQP (module docstring): all at first; each row's last solve active or violated
-        self._tol = self.settings.get("primal_tol", 1e-6) * np.sqrt(np.einsum("ij,ij->i", self._G, self._G))
+        self._tol = float(self.settings.get("primal_tol", 1e-6))  # DAQP's, on the normalised rows
         self._last = np.zeros(self._in.size, dtype=np.int64)
         self._solves = 0
         self._sub = np.arange(self._in.size)
@@ -168,12 +168,14 @@ class DAQPBackend(QPBackend):
             if e.size and not np.array_equal(self._b[se], lower[e]):  # the same state again: nothing to refresh
                 self._b[se] = lower[e]
                 self._new_b = True
-            self._lo[sg] = lower[g]
-            self._new_bounds = True
+            if g.size and not np.array_equal(self._lo[sg], lower[g]):  # (a fresh attempt at the same state)
+                self._lo[sg] = lower[g]
+                self._new_bounds = True
         if upper is not None:
             upper = upper if np.ndim(upper) else np.full(len(rows), upper)
-            self._hi[sg] = upper[g]
-            self._new_bounds = True
+            if g.size and not np.array_equal(self._hi[sg], upper[g]):
+                self._hi[sg] = upper[g]
+                self._new_bounds = True
 
     def _place(self, ids: np.ndarray) -> tuple:
         """Where the entries ``ids`` live (cached per array: the QP hands over the same one every iteration):
@@ -229,8 +231,6 @@ class DAQPBackend(QPBackend):
             else:
                 self._G[rows] = changed @ self._T
                 self._offset[rows] = changed @ self._xp
-            G = self._G[rows]
-            self._tol[rows] = np.sqrt(np.einsum("ij,ij->i", G, G)) * self.settings.get("primal_tol", 1e-6)
             changes["A"] = True
             self._new_bounds = True
         if self._new_b:
@@ -262,7 +262,8 @@ class DAQPBackend(QPBackend):
             return self._found[:self._check(self._G, v, self._hi_out, self._lo_out, self._tol, self._member,
                                             self._found)]
         r = self._G @ v
-        bad = (r > self._hi_out + self._tol) | (r < self._lo_out - self._tol)
+        tol = self._tol * np.sqrt(np.einsum("ij,ij->i", self._G, self._G))
+        bad = (r > self._hi_out + tol) | (r < self._lo_out - tol)
         bad[self._sub] = False
         return np.flatnonzero(bad)
 
