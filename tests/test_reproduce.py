@@ -77,6 +77,46 @@ def test_parquet_round_trip(tmp_path, short_run):
     assert back.labels["ellipse_margin"] == 0.3
 
 
+def _same_run(a: Run, b: Run) -> None:
+    from dataclasses import fields
+
+    for f in fields(Run):
+        u, v = getattr(a, f.name), getattr(b, f.name)
+        if isinstance(u, np.ndarray):
+            assert u.dtype == v.dtype and u.shape == v.shape, f.name
+            np.testing.assert_array_equal(u, v, err_msg=f.name)
+        elif isinstance(u, list):
+            assert len(u) == len(v), f.name
+            for p, q in zip(u, v):
+                assert p.dtype == q.dtype and p.shape == q.shape, f.name
+                np.testing.assert_array_equal(p, q)
+        elif isinstance(u, dict):
+            assert u.keys() == v.keys() and all(type(u[k]) is type(v[k]) for k in u), f.name
+            assert all(u[k] == v[k] or (u[k] != u[k] and v[k] != v[k]) for k in u), f.name
+        else:
+            assert u == v and type(u) is type(v), f.name
+
+
+def test_the_pyarrow_reader_gives_the_pandas_readers_run(robot, tmp_path, short_run):
+    """The campaign's reader of run files (pyarrow, no pandas) and :meth:`Run.from_frame` give the same record,
+    for a run with plans of every kind, one without a stochastic segment (empty plan columns), a missing numeric
+    label (``nan``) and a file whose rows are not in step order."""
+    import pyarrow.parquet as pq
+
+    from granmpc.study.results import run_from_table
+
+    rmpc = simulate_run(robot, study_controller(robot, "single_rmpc", "paper"), method="single_rmpc", seed=1,
+                        max_steps=5, labels={"ellipse_margin": float("nan"), "run": 2})
+    for i, (run, shuffle) in enumerate([(short_run, False), (rmpc, False), (short_run, True)]):
+        df = run.to_frame()
+        if shuffle:
+            df = df.iloc[::-1]
+        f = tmp_path / f"r{i}.parquet"
+        df.to_parquet(f, index=False)
+        _same_run(run_from_table(pq.read_table(f)), Run.from_frame(pd.read_parquet(f)))
+    assert all(p.shape == (0, 2) for p in run_from_table(pq.read_table(tmp_path / "r1.parquet")).stochastic_plans)
+
+
 def test_worst_case_disturbance_is_a_vertex_towards_the_obstacle(robot):
     ctrl = study_controller(robot, "granularity", "paper")
     r = simulate_run(robot, ctrl, seed=0, disturbance="worst-case", max_steps=6)

@@ -223,10 +223,15 @@ class HorizonQP:
         return values, upper
 
     def set_initial_state(self, x0: np.ndarray) -> None:
-        """Write the measured state into the bounds of the initial rows (and hand them to the back-end)."""
-        lo, hi = self._write_initial(x0)
-        self._x0 = np.array(x0, dtype=float)  # a copy: the screen must not see later changes
-        self._x0_screened = [self._x0[idx] for _, _, _, idx, _ in self._screen]  # the positions the screen reads
+        """Write the measured state into the bounds of the initial rows (and hand them to the back-end, also when
+        it is the same state again: a fresh attempt of the side choice; a back-end that would change nothing
+        may skip it)."""
+        if self._x0 is not None and np.array_equal(x0, self._x0):
+            lo, hi = self._initial_bounds
+        else:
+            lo, hi = self._initial_bounds = self._write_initial(x0)
+            self._x0 = np.array(x0, dtype=float)  # a copy: the screen must not see later changes
+            self._x0_screened = [self._x0[idx] for _, _, _, idx, _ in self._screen]  # the positions it reads
         self.backend.update_bounds(self.initial_rows, lower=lo, upper=hi)
         if self._rows_pending:  # the last linearisation was screened for the old state: judge it again
             self._excluded = self.excluded_start()

@@ -169,12 +169,31 @@ def _plain(v):
     return v
 
 
-def spec_scenario(spec: RunSpec):
-    """The scenario of a spec: its file with the spec's overrides applied."""
-    from .scenario import load_scenario
+#: scenarios a worker process has built, by (file, content hash, overrides): runs of one campaign share the
+#: parsed file and its tube sets instead of building them for every run (a changed file is a new entry)
+_SCENARIOS: dict = {}
 
-    scen = load_scenario(spec.scenario)
-    return scen.with_overrides(spec.overrides) if spec.overrides else scen
+
+def spec_scenario(spec: RunSpec):
+    """The scenario of a spec: its file with the spec's overrides applied (built once per process and content)."""
+    import hashlib
+
+    from .scenario import load_scenario, scenario_path
+
+    path = scenario_path(spec.scenario)
+    try:
+        digest = hashlib.sha256(path.read_bytes()).hexdigest()
+    except OSError:
+        digest = None  # load_scenario says what is wrong with the file
+    key = (str(path), digest, repr(spec.overrides))
+    scen = _SCENARIOS.get(key) if digest is not None else None
+    if scen is None:
+        scen = load_scenario(spec.scenario)
+        scen = scen.with_overrides(spec.overrides) if spec.overrides else scen
+        if len(_SCENARIOS) >= 64:
+            _SCENARIOS.clear()
+        _SCENARIOS[key] = scen
+    return scen
 
 
 #: fault injection for the tests: the first worker that creates this file kills itself (SIGKILL) mid-run
@@ -262,7 +281,16 @@ def check_run_file(path: Path, spec: RunSpec) -> str | None:
     try:
         meta = pq.read_schema(path).metadata or {}
     except Exception as exc:  # any damage: truncated, empty, not Parquet
-        return f"does not open as Parquet ({type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''})"
+        return _damaged(exc)
+    return _provenance_problem(meta, spec)
+
+
+def _damaged(exc: Exception) -> str:
+    return f"does not open as Parquet ({type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''})"
+
+
+def _provenance_problem(meta: dict, spec: RunSpec) -> str | None:
+    """Why a file's metadata ``meta`` is not that of ``spec``'s result (``None``: it is)."""
     want = dict(zip(PROVENANCE, (spec.key, spec.scenario_hash, spec.code)))
     for k, v in want.items():
         got = meta.get(k.encode(), b"").decode()
@@ -481,21 +509,27 @@ def load_runs(out_dir: str | Path, specs: list[RunSpec] | None = None):
 
     With ``specs``, exactly those runs, in that order (missing files raise); otherwise every file.
     """
-    import pandas as pd
+    import pyarrow.parquet as pq
 
-    from .results import Run
+    from .results import run_from_table
 
     runs_dir = Path(out_dir) / "runs"
     if specs is None:
         files = sorted(runs_dir.glob("*.parquet"))
-    else:
-        files = [runs_dir / f"{s.key}.parquet" for s in specs]
-        missing = [f.name for f in files if not f.exists()]
-        if missing:
-            raise ValidationError(f"{runs_dir}: {len(missing)} runs missing (first: {missing[0]}); rerun the campaign")
-        for f, s in zip(files, specs):  # never count a file that is not the spec's result
-            why = check_run_file(f, s)
-            if why is not None:
-                raise ValidationError(f"{f}: {why}; rerun the campaign to recompute it")
-    return [Run.from_frame(pd.read_parquet(f)) for f in files]
+        return [run_from_table(pq.read_table(f, use_threads=False)) for f in files]
+    files = [runs_dir / f"{s.key}.parquet" for s in specs]
+    missing = [f.name for f in files if not f.exists()]
+    if missing:
+        raise ValidationError(f"{runs_dir}: {len(missing)} runs missing (first: {missing[0]}); rerun the campaign")
+    out = []
+    for f, s in zip(files, specs):  # never count a file that is not the spec's result
+        try:
+            table = pq.read_table(f, use_threads=False)  # one read: the provenance is in its metadata
+        except Exception as exc:
+            raise ValidationError(f"{f}: {_damaged(exc)}; rerun the campaign to recompute it") from exc
+        why = _provenance_problem(table.schema.metadata or {}, s)
+        if why is not None:
+            raise ValidationError(f"{f}: {why}; rerun the campaign to recompute it")
+        out.append(run_from_table(table))
+    return out
 

@@ -16,7 +16,7 @@ import numpy as np
 from ..horizon import SegmentKind
 from ..simulate import ClosedLoop, DisturbanceMode, StepCounts, simulate
 
-__all__ = ["Run", "simulate_run", "plan_positions", "PLAN_KINDS"]
+__all__ = ["Run", "simulate_run", "plan_positions", "run_from_table", "PLAN_KINDS"]
 
 #: the three plan columns of a run file, in this order
 PLAN_KINDS = ("robust_plan", "robust_prediction", "stochastic_plan")
@@ -144,6 +144,56 @@ class Run(StepCounts):
             robust_plans=plans["robust_plan"], robust_predictions=plans["robust_prediction"],
             stochastic_plans=plans["stochastic_plan"], reached_target=bool(first["reached_target"]), labels=labels,
             coordinates=coordinates)
+
+
+def run_from_table(table) -> Run:
+    """:meth:`Run.from_frame` of a run file read by pyarrow (``pyarrow.parquet.read_table``), without pandas: the
+    same :class:`Run`, several times faster for the thousands of files of a campaign."""
+    k = table.column("k").to_numpy()
+    if k.size == 0 or np.any(np.diff(k) <= 0):  # not in step order: the general path sorts
+        return Run.from_frame(table.to_pandas())
+    T = k.size - 1
+    state_names, input_names, coordinates = _frame_names(list(table.column_names))
+
+    def num(name: str, dtype=float) -> np.ndarray:
+        return np.asarray(table.column(name).to_numpy(), dtype=dtype)
+
+    def block(names) -> np.ndarray:
+        return np.column_stack([num(n) for n in names]) if names else np.zeros((T + 1, 0))
+
+    plans = {}
+    for name in PLAN_KINDS:
+        cols = [table.column(f"{name}_{c}").combine_chunks() for c in coordinates]
+        parts = [(a.offsets.to_numpy(), np.asarray(a.flatten().to_numpy(zero_copy_only=False), dtype=float))
+                 for a in cols]
+        plans[name] = [np.column_stack([v[o[i]:o[i + 1]] for o, v in parts]) for i in range(T)]
+    known = {*_STEP_COLUMNS, *_META_COLUMNS, *state_names, *input_names}
+    known |= {f"{p}_{n}" for p in ("d", "nominal") for n in state_names}
+    known |= {f"{p}_{c}" for p in PLAN_KINDS for c in coordinates}
+    first = {c: _scalar(table.column(c)) for c in table.column_names if c not in known or c in _META_COLUMNS}
+    return Run(
+        method=str(first["method"]), seed=int(first["seed"]), disturbance_mode=str(first["disturbance_mode"]),
+        state_names=state_names, input_names=input_names, states=block(state_names),
+        inputs=block(input_names)[:T], disturbances=block([f"d_{n}" for n in state_names])[:T],
+        nominal=block([f"nominal_{n}" for n in state_names])[:T], stage_cost=num("stage_cost")[:T],
+        solve_time=num("solve_time_s")[:T], sqp_iterations=num("sqp_iterations", None)[:T],
+        qp_iterations=num("qp_iterations", None)[:T],
+        status=np.asarray(table.column("status").to_numpy(zero_copy_only=False)[:T]).astype(str),
+        qp_status=np.asarray(table.column("qp_status").to_numpy(zero_copy_only=False)[:T]).astype(str),
+        residual=num("residual")[:T], robust_plans=plans["robust_plan"],
+        robust_predictions=plans["robust_prediction"], stochastic_plans=plans["stochastic_plan"],
+        reached_target=bool(first["reached_target"]), labels={c: v for c, v in first.items() if c not in known},
+        coordinates=coordinates)
+
+
+def _scalar(column):
+    """The first value of a label column as pandas reads it: a missing number is ``nan``."""
+    import pyarrow as pa
+
+    v = column[0].as_py()
+    if v is None and (pa.types.is_floating(column.type) or pa.types.is_integer(column.type)):
+        return float("nan")
+    return v
 
 
 def _frame_names(columns: list[str]) -> tuple[tuple[str, ...], tuple[str, ...], tuple[str, ...]]:
