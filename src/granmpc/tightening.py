@@ -261,8 +261,21 @@ def check_fit(rows: LinearRows, lo: np.ndarray, hi: np.ndarray, what: str, model
             f" {what} set (paper: Z ⊂ int(X), K Z ⊂ int(U))")
 
 
+#: answers of :func:`_has_interior` by its exact arguments (a campaign asks the same few questions per run)
+_INTERIOR: dict = {}
+
+
 def _has_interior(N: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> bool:
-    """Whether ``{y : lo <= N y <= hi}`` has a ball of positive radius inside (Chebyshev LP)."""
+    """Whether ``{y : lo <= N y <= hi}`` has a ball of positive radius inside (Chebyshev LP; remembered)."""
+    key = (N.shape, N.tobytes(), np.asarray(lo, float).tobytes(), np.asarray(hi, float).tobytes())
+    if key not in _INTERIOR:
+        if len(_INTERIOR) >= 256:
+            _INTERIOR.clear()
+        _INTERIOR[key] = _chebyshev_interior(N, lo, hi)
+    return _INTERIOR[key]
+
+
+def _chebyshev_interior(N: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> bool:
     from scipy.optimize import linprog
 
     norms = np.linalg.norm(N, axis=1)
