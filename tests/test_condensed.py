@@ -107,6 +107,39 @@ def test_reduced_tube_set_is_invariant_and_contains_the_exact_one(n):
     assert reduced_rpi(m.Phi, m.disturbance, terms=0).Z.to_polytope().H.shape[0] == 2 * n
 
 
+@pytest.mark.parametrize("n", [4, 12])
+def test_the_scaled_zonotope_has_few_generators_and_its_own_certificate(n):
+    """Where ``Z'_k`` needs more than 7 n generators, the automatic choice is the order-7 zonotope scaled by the
+    linear program: its certificate, computed again from its generators and witness, is <= 1, no random direction
+    finds ``Φ Z ⊕ D`` outside it, it contains the exact set and stays within the support ratio 1.5, with far fewer
+    generators than ``Z'_k``."""
+    from granmpc.reduced import ORDER, zonotope_certificate
+
+    m = chain_model(n)
+    exact = minimal_rpi(m.Phi, m.disturbance).Z
+    red = reduced_rpi(m.Phi, m.disturbance, terms=None, exact=exact)
+    terms_only = reduced_rpi(m.Phi, m.disturbance, terms=red.terms, exact=exact)
+    assert red.form == "scaled zonotope" and red.Z.order <= ORDER * n < terms_only.Z.order
+    assert zonotope_certificate(red.Z.generators, m.Phi, m.disturbance.upper, red.witness) <= 1.0
+    assert red.certificate <= 1.0
+    assert _invariance_gap(red.Z, m.Phi, m.disturbance) <= 1e-12
+    mean, worst = support_ratio(red.Z, exact)
+    assert 1.0 - 1e-9 <= mean and worst <= 1.5
+
+
+def test_the_zonotope_certificate_fails_for_a_set_that_is_not_invariant():
+    from granmpc.reduced import zonotope_certificate
+
+    m = chain_model(4)
+    red = reduced_rpi(m.Phi, m.disturbance, terms=None, exact=minimal_rpi(m.Phi, m.disturbance).Z)
+    G, w = red.Z.generators, m.disturbance.upper
+    assert zonotope_certificate(G, m.Phi, w, red.witness) <= 1.0
+    q = G.shape[1]
+    shrunk = np.hstack([red.witness[:, :q], red.witness[:, q:] / 0.9])  # the witness for 0.9 Z
+    assert zonotope_certificate(0.9 * G, m.Phi, w, shrunk) > 1.0
+    assert _invariance_gap(Zonotope(np.zeros(4), 0.9 * G), m.Phi, m.disturbance) > 0
+
+
 def test_the_certificate_fails_for_a_set_that_is_not_invariant():
     m = chain_model(4)
     red = reduced_rpi(m.Phi, m.disturbance, terms=0)

@@ -17,12 +17,22 @@ feedback, every tightening, the initial constraint):
    tightest valid one (smallest volume) is kept;
 2. optionally ``k`` exact terms in front: ``Z'_k = D ⊕ Φ D ⊕ … ⊕ Φ^{k-1} D ⊕ Φ^k P``, invariant
    because ``Φ Z'_k ⊕ D = F_{k+1} ⊕ Φ^{k+1} P = F_k ⊕ Φ^k (Φ P ⊕ D) ⊆ Z'_k``, and tighter as ``k``
-   grows (``Φ^k P → 0``).
+   grows (``Φ^k P → 0``);
+3. for large systems, where ``Z'_k`` within the support ratio needs hundreds of generators, an
+   **order-reduced zonotope with optimised scaling**: ``Z'_k`` is reduced to :data:`ORDER` ``n``
+   generators ``G`` (Girard 2005: the generators with the smallest ``||g||_1 - ||g||_∞`` boxed), and
+   a linear program chooses the scaling ``σ >= 0`` of the smallest mean support for which
+   ``Z(σ) = G diag(σ) B_∞`` is invariant by the sufficient condition of zonotope containment
+   (Sadraddini and Tedrake 2019): ``[Φ G_σ, W] = G_σ Γ`` with every row of ``Γ`` of 1-norm
+   ``<= 1``, linear in ``σ`` and ``Γ' = diag(σ) Γ``.  The set is kept when it certifies (below),
+   lies within the support ratio and has fewer generators than ``Z'_k``.
 
-The certificate (1) is computed in :func:`reduced_rpi` from the final generators, independently
-of how ``σ`` was found, and the set is refused if it fails.  The price is conservatism: the
-support of ``Z'`` against the exact ``Z`` in random directions is reported
-(:attr:`ReducedRPI.support_ratio`, ``granmpc sets``).
+The certificates are computed from the final generators, independently of how they were found, and a
+set is refused if its certificate fails: (1) for the parallelotope; for the scaled zonotope
+:func:`zonotope_certificate`, which repairs the linear program's rounding (``Γ`` plus
+``G_σ⁺`` times the residual of ``[Φ G_σ, W] = G_σ Γ``, exact because ``G_σ`` has full row rank)
+and takes the largest row 1-norm.  The price is conservatism: the support of ``Z'`` against the
+exact ``Z`` in random directions is reported (:attr:`ReducedRPI.support_ratio`, ``granmpc sets``).
 """
 
 from __future__ import annotations
@@ -36,7 +46,13 @@ from ._validate import as_matrix
 from .errors import StabilityError, ValidationError
 from .sets import Box, Zonotope
 
-__all__ = ["ReducedRPI", "reduced_rpi", "parallelotope_certificate", "support_ratio"]
+__all__ = ["ReducedRPI", "reduced_rpi", "parallelotope_certificate", "zonotope_certificate", "support_ratio",
+           "ORDER"]
+
+#: generators per state of the order-reduced zonotope (form 3 of the module docstring)
+ORDER = 7
+#: the scaled zonotope's row budgets are 1 minus this (a margin for the linear program's rounding)
+CONTRACTION_MARGIN = 1e-6
 
 
 @dataclass(frozen=True)
@@ -48,9 +64,15 @@ class ReducedRPI:
     terms: int  #: exact Minkowski terms ``k`` in front of ``Φ^k P``
     shape: str  #: which shape ``T`` gave ``P``
     contraction: float  #: ``ρ(|T⁻¹ Φ T|) < 1``
-    certificate: float  #: ``max_i h_{ΦP}(g_i) + h_D(g_i)`` over the facets of ``P``; ``<= 1`` certifies
+    certificate: float  #: ``<= 1`` certifies: ``max_i h_{ΦP}(g_i) + h_D(g_i)`` over the facets of ``P``, or (form
+    #: ``"scaled zonotope"``) :func:`zonotope_certificate` of ``Z``
     support_ratio: tuple[float, float] | None  #: mean and largest ``h_{Z'}(d) / h_Z(d)`` (``None``: no exact Z)
     seconds: float
+    #: ``"terms"`` (``Z'_k`` itself) or ``"scaled zonotope"`` (``Z'_k`` reduced to :data:`ORDER` ``n`` generators,
+    #: scaled by the linear program; ``certificate`` is then :func:`zonotope_certificate`'s)
+    form: str = "terms"
+    #: the scaled zonotope's ``Γ`` (``[Φ G, W] = G Γ``, :func:`zonotope_certificate`): anyone can check it again
+    witness: np.ndarray | None = None
 
 
 def parallelotope_certificate(G: np.ndarray, Phi: np.ndarray, w: np.ndarray) -> float:
@@ -61,6 +83,87 @@ def parallelotope_certificate(G: np.ndarray, Phi: np.ndarray, w: np.ndarray) -> 
     """
     Gi = np.linalg.inv(G)
     return float(np.max(np.abs(Gi @ Phi @ G).sum(axis=1) + np.abs(Gi) @ w))
+
+
+def zonotope_certificate(G: np.ndarray, Phi: np.ndarray, w: np.ndarray, Gamma: np.ndarray) -> float:
+    """Largest row 1-norm of ``Γ + G⁺ R``, ``R = [Φ G, W] - G Γ`` (``W = diag(w)``): ``<= 1`` certifies
+    ``Φ Z ⊕ D ⊆ Z`` for ``Z = G B_∞`` and ``D = {|d| <= w}``.
+
+    ``G`` (``n × p``) must have full row rank; then ``G (Γ + G⁺ R) = [Φ G, W]``, so every point
+    ``[Φ G, W] ξ`` (``|ξ|_∞ <= 1``) of ``Φ Z ⊕ D`` is ``G λ`` with ``|λ|_∞ <= 1``.
+    """
+    n = G.shape[0]
+    if np.linalg.matrix_rank(G) < n:
+        return float("inf")
+    rhs = np.hstack([Phi @ G, np.diag(w)])
+    total = Gamma + np.linalg.pinv(G) @ (rhs - G @ Gamma)
+    return float(np.abs(total).sum(axis=1).max())
+
+
+def _girard(G: np.ndarray, order: int) -> np.ndarray:
+    """An outer zonotope of ``order`` generators (``>= n``): the largest ``order - n`` by ``||g||_1 - ||g||_∞``
+    kept, the others replaced by their bounding box (Girard 2005)."""
+    n = G.shape[0]
+    score = np.abs(G).sum(axis=0) - np.abs(G).max(axis=0)
+    ranked = np.argsort(-score, kind="stable")
+    kept, boxed = ranked[: order - n], ranked[order - n:]
+    return np.hstack([G[:, kept], np.diag(np.abs(G[:, boxed]).sum(axis=1))])
+
+
+def _scaled_invariant(Phi: np.ndarray, w: np.ndarray, G: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    """``(G diag(σ), Γ)`` of the invariant scaling of smallest mean support (module docstring, form 3), with
+    ``[Φ G_σ, W] = G_σ Γ`` up to the solver's tolerance; ``None`` when the linear program finds none."""
+    import scipy.sparse as sp
+    from scipy.optimize import linprog
+
+    n, p = G.shape
+    q = p + n  # columns of [Φ G_σ, W]
+    # variables: σ (p), then Γ' = diag(σ) Γ split as Γ⁺ - Γ⁻ (p × q each, entry (j, c) at j q + c)
+    # equality row c n + i:  Σ_j G[i, j] Γ'[j, c] - [c < p] (Φ G)[i, c] σ_c = [c >= p] W[i, c - p]
+    c, i, j = np.meshgrid(np.arange(q), np.arange(n), np.arange(p), indexing="ij")
+    nz = G[i, j] != 0
+    Gk = sp.csr_matrix((G[i, j][nz], ((c * n + i)[nz], (j * q + c)[nz])), shape=(q * n, p * q))
+    cs, ic = np.meshgrid(np.arange(p), np.arange(n), indexing="ij")
+    S = sp.csr_matrix((-(Phi @ G)[ic, cs].ravel(), ((cs * n + ic).ravel(), cs.ravel())), shape=(q * n, p))
+    b_eq = np.zeros(q * n)
+    b_eq[(p + np.arange(n)) * n + np.arange(n)] = w
+    rows = sp.kron(sp.identity(p), np.ones((1, q)), format="csr")
+    A_eq = sp.hstack([S, Gk, -Gk], format="csr")
+    # row budgets Σ_c |Γ'[j, c]| <= (1 - CONTRACTION_MARGIN) σ_j: a margin well above the solver's rounding, which
+    # the certificate then absorbs (_certified)
+    A_ub = sp.hstack([-(1 - CONTRACTION_MARGIN) * sp.identity(p), rows, rows], format="csr")
+    d = np.random.default_rng(0).normal(size=(200, n))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    cost = np.concatenate([np.abs(d @ G).mean(axis=0), np.zeros(2 * p * q)])
+    res = linprog(cost, A_ub=A_ub, b_ub=np.zeros(p), A_eq=A_eq, b_eq=b_eq, bounds=(0, None), method="highs-ipm")
+    if res.status != 0:
+        return None
+    sigma = res.x[:p]
+    Gam = (res.x[p: p + p * q] - res.x[p + p * q:]).reshape(p, q)
+    keep = sigma > 1e-12 * max(float(sigma.max()), 1e-300)
+    # Γ = diag(1/σ) Γ' on the kept generators; the columns of dropped ones are zero in [Φ G_σ, W]
+    Gamma = Gam[keep] / sigma[keep, None]
+    return G[:, keep] * sigma[keep], np.hstack([Gamma[:, :p][:, keep], Gamma[:, p:]])
+
+
+def _certified(Gs: np.ndarray, Phi: np.ndarray, w: np.ndarray, Gamma: np.ndarray):
+    """``(G, Γ, certificate)`` of ``Gs`` scaled by the least ``s >= 1`` whose certificate is ``<= 1`` (the linear
+    program's row sums may exceed 1 by its tolerance), or ``None``.
+
+    For ``s Z``, ``[Φ s G, W] = s G [Γ_Φ, Γ_W / s]``: the disturbance part of each row shrinks by ``1/s``, so
+    ``s = max_j b_j / (1 - a_j)`` (``a``, ``b``: the row 1-norms of the repaired ``Γ_Φ``, ``Γ_W``) suffices.
+    """
+    p = Gs.shape[1]
+    if np.linalg.matrix_rank(Gs) < Gs.shape[0]:
+        return None
+    total = Gamma + np.linalg.pinv(Gs) @ (np.hstack([Phi @ Gs, np.diag(w)]) - Gs @ Gamma)
+    a, b = np.abs(total[:, :p]).sum(axis=1), np.abs(total[:, p:]).sum(axis=1)
+    if np.any(a >= 1):
+        return None
+    scale = max(1.0, float(np.max(b / (1 - a)))) * (1 + 1e-9)
+    G2, Gamma2 = scale * Gs, np.hstack([total[:, :p], total[:, p:] / scale])
+    cert = zonotope_certificate(G2, Phi, w, Gamma2)
+    return (G2, Gamma2, cert) if cert <= 1.0 else None
 
 
 def support_ratio(outer: Zonotope, inner: Zonotope, count: int = 2000, seed: int = 0) -> tuple[float, float]:
@@ -122,7 +225,9 @@ def reduced_rpi(Phi, disturbance: Box, terms: int | None = 0, exact: Zonotope | 
         Exact Minkowski terms ``k`` in front of the parallelotope (0: the parallelotope itself,
         enforced by its ``2 n`` facets without any lifting).  ``None``: the smallest ``k`` in
         ``0, 1, 2, 4, 8, ...`` whose largest support ratio against ``exact`` is at most ``max_ratio``
-        (needs ``exact``).
+        (needs ``exact``); when that ``Z'_k`` has more than :data:`ORDER` ``n`` generators, the scaled
+        zonotope of that order (module docstring, form 3) replaces it if it certifies and keeps the
+        largest support ratio within ``max_ratio``.
     exact : Zonotope, optional
         The exact tube set, for the shape "principal axes of Z" and the reported conservatism.
 
@@ -155,7 +260,17 @@ def reduced_rpi(Phi, disturbance: Box, terms: int | None = 0, exact: Zonotope | 
     if not cert <= 1.0 + 1e-12:
         raise ValidationError(f"the reduced tube set failed its invariance certificate ({cert:.6g} > 1)")
     k, Zk, ratio = _terms(Phi, w, G, terms, exact, max_ratio)
-    return ReducedRPI(Zk, Zonotope(np.zeros(n), G), k, name, rho, cert, ratio, time.perf_counter() - t0)
+    form = "terms"
+    if terms is None and Zk.order > ORDER * n:  # form 3: fewer generators within the same support ratio
+        scaled = _scaled_invariant(Phi, w, _girard(Zk.generators, ORDER * n))
+        done = _certified(*scaled[:1], Phi, w, scaled[1]) if scaled is not None else None
+        if done is not None:
+            Zs = Zonotope(np.zeros(n), done[0])
+            r = support_ratio(Zs, exact)
+            if r[1] <= max_ratio and Zs.order < Zk.order:
+                Zk, ratio, cert, form, witness = Zs, r, done[2], "scaled zonotope", done[1]
+    return ReducedRPI(Zk, Zonotope(np.zeros(n), G), k, name, rho, cert, ratio, time.perf_counter() - t0, form,
+                      witness if form == "scaled zonotope" else None)
 
 
 def _terms(Phi, w, G, terms, exact, max_ratio) -> tuple[int, Zonotope, tuple[float, float] | None]:

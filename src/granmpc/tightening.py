@@ -139,6 +139,18 @@ class _SumSet(ConvexSet):
         return out[0] if np.ndim(directions) == 1 else out
 
 
+#: tube sets computed in this process, by (Phi, disturbance, epsilon, form) (:meth:`RobustTightening.compute`)
+_TUBES: dict = {}
+
+
+def _exact_key(obj):
+    """A key that tells apart any two different sets: their type and every attribute, arrays by their bytes."""
+    items = vars(obj).items() if hasattr(obj, "__dict__") else ()
+    return (type(obj).__qualname__, tuple(
+        (k, (v.dtype.str, v.shape, v.tobytes()) if isinstance(v, np.ndarray) else
+         _exact_key(v) if hasattr(v, "__dict__") else repr(v)) for k, v in sorted(items)))
+
+
 @dataclass(frozen=True)
 class RobustTightening:
     """What a robust segment is tightened with: the tube set ``Z`` (and how it was obtained).
@@ -182,8 +194,20 @@ class RobustTightening:
         ``Z'`` of :func:`~granmpc.reduced.reduced_rpi` (``rpi`` then holds the exact set's computation,
         ``reduced`` that of ``Z'``).
         """
+        form = choice(TubeSet, tube_set, "tube_set")
+        D = model.disturbance
+        key = (model.Phi.tobytes(), model.Phi.shape, _exact_key(D), float(epsilon), str(form))
+        hit = _TUBES.get(key)
+        if hit is None:  # a pure function of Phi, D and epsilon: computed once per process (sweeps, benches)
+            if len(_TUBES) >= 32:
+                _TUBES.clear()
+            hit = _TUBES[key] = cls._computed(model, epsilon, form)
+        return hit
+
+    @classmethod
+    def _computed(cls, model, epsilon: float, form: TubeSet) -> RobustTightening:
         res = minimal_rpi(model.Phi, model.disturbance, epsilon)
-        if choice(TubeSet, tube_set, "tube_set") is TubeSet.EXACT:
+        if form is TubeSet.EXACT:
             return cls(res.Z, res)
         from .reduced import reduced_rpi
 

@@ -253,7 +253,8 @@ def format_bench(out: dict) -> str:
                  f" {out.get('obstacle_kernel', 'numpy')}")
     for r in out.get("states", []):
         ratio = "" if r["support_ratio_max"] is None else (
-            f", k = {r['reduced_terms']}, support ratio mean {r['support_ratio_mean']:.3f}"
+            f", {r.get('reduced_form', 'terms')}, k = {r['reduced_terms']},"
+            f" support ratio mean {r['support_ratio_mean']:.3f}"
             f" max {r['support_ratio_max']:.3f}")
         lines.append(f"chain n={r['states']:>3} tube {r['tube_set']:<8}{r['solver']:<5}({r['backend']}): median"
                      f" {1e3 * r['median_step_s']:.2f} ms, p99 {1e3 * r['p99_step_s']:.2f} ms, {r['n_variables']} vars,"

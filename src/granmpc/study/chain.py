@@ -112,5 +112,6 @@ def _sweep_row(n: int, case, ctrl, times, cost: float, setup: float) -> dict:
             "tube_generators": int(getattr(ctrl.Z, "order", 0)), "closed_loop_cost": cost,
             "reduced_terms": None if red is None else red.terms,
             "reduced_shape": None if red is None else red.shape,
+            "reduced_form": None if red is None else red.form,
             "support_ratio_mean": None if red is None or red.support_ratio is None else red.support_ratio[0],
             "support_ratio_max": None if red is None or red.support_ratio is None else red.support_ratio[1]}

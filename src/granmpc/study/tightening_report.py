@@ -89,7 +89,7 @@ def _reduced(scen: Scenario, model_name: str, epsilon: float, tube) -> dict:
         return {"available": False, "why": str(exc)}
     exact = getattr(tube.rpi.Z, "order", None)
     return {"available": True, "generators": red.Z.order, "exact_generators": exact, "terms": red.terms,
-            "shape": red.shape, "contraction": red.contraction, "certificate": red.certificate,
+            "form": red.form, "shape": red.shape, "contraction": red.contraction, "certificate": red.certificate,
             "support_ratio_mean": None if red.support_ratio is None else red.support_ratio[0],
             "support_ratio_max": None if red.support_ratio is None else red.support_ratio[1]}
 
@@ -118,7 +118,8 @@ def _reduced_rows(cols: list[dict]) -> list[list[str]]:
     rows = [["tube set in use", "-"] + [c["tube_set"] for c in cols]]
     red = [c["reduced"] for c in cols]
     rows.append(["reduced Z': generators (exact Z)", "-"]
-                + [f"{r['generators']} ({r['exact_generators']})" if r["available"] else "not available" for r in red])
+                + [f"{r['generators']} ({r['exact_generators']}), {r['form']}" if r["available"] else "not available"
+                   for r in red])
     rows.append(["reduced Z': support / Z's, mean, max", "-"]
                 + [f"{r['support_ratio_mean']:.3f}, {r['support_ratio_max']:.3f}"
                    if r["available"] and r["support_ratio_max"] is not None else "-" for r in red])
