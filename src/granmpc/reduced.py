@@ -53,6 +53,8 @@ __all__ = ["ReducedRPI", "reduced_rpi", "parallelotope_certificate", "zonotope_c
 ORDER = 7
 #: the scaled zonotope's row budgets are 1 minus this (a margin for the linear program's rounding)
 CONTRACTION_MARGIN = 1e-6
+#: each column of ``[Φ G, W]`` is written with this many times ``n`` nearest generators (plus the boxed ones)
+NEIGHBOURS = 2
 
 
 @dataclass(frozen=True)
@@ -112,34 +114,49 @@ def _girard(G: np.ndarray, order: int) -> np.ndarray:
 
 def _scaled_invariant(Phi: np.ndarray, w: np.ndarray, G: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
     """``(G diag(σ), Γ)`` of the invariant scaling of smallest mean support (module docstring, form 3), with
-    ``[Φ G_σ, W] = G_σ Γ`` up to the solver's tolerance; ``None`` when the linear program finds none."""
+    ``[Φ G_σ, W] = G_σ Γ`` up to the solver's tolerance; ``None`` when the linear program finds none.
+
+    Each column of ``[Φ G_σ, W]`` is written with the :data:`NEIGHBOURS` ``n`` generators most parallel to it
+    and the ``n`` boxed ones (which span the space): a sparse ``Γ``, a linear program a few times smaller (in
+    memory too) than with every generator, at almost the same support (measured: ``docs/performance.md``).
+    """
     import scipy.sparse as sp
     from scipy.optimize import linprog
 
     n, p = G.shape
     q = p + n  # columns of [Φ G_σ, W]
-    # variables: σ (p), then Γ' = diag(σ) Γ split as Γ⁺ - Γ⁻ (p × q each, entry (j, c) at j q + c)
+    PG = Phi @ G
+    cols = np.hstack([PG, np.diag(w)])
+    cosine = np.abs((G / np.linalg.norm(G, axis=0)).T @ (cols / np.linalg.norm(cols, axis=0)))  # (p, q)
+    near = np.argsort(-cosine, axis=0, kind="stable")[: NEIGHBOURS * n]  # (K, q)
+    allowed = np.zeros((p, q), dtype=bool)
+    allowed[near, np.arange(q)] = True
+    allowed[p - n:] = True  # the boxed generators (Girard puts them last)
+    j, c = np.nonzero(allowed)  # the entries of Γ' = diag(σ) Γ that may be non-zero, split as Γ⁺ - Γ⁻
+    m = j.size
     # equality row c n + i:  Σ_j G[i, j] Γ'[j, c] - [c < p] (Φ G)[i, c] σ_c = [c >= p] W[i, c - p]
-    c, i, j = np.meshgrid(np.arange(q), np.arange(n), np.arange(p), indexing="ij")
-    nz = G[i, j] != 0
-    Gk = sp.csr_matrix((G[i, j][nz], ((c * n + i)[nz], (j * q + c)[nz])), shape=(q * n, p * q))
+    ii = np.repeat(np.arange(n)[None, :], m, axis=0)
+    r, e = (c[:, None] * n + ii).ravel(), np.repeat(np.arange(m), n)
+    v = G[ii, j[:, None]].ravel()
+    Gk = sp.csr_matrix((v, (r, e)), shape=(q * n, m))
     cs, ic = np.meshgrid(np.arange(p), np.arange(n), indexing="ij")
-    S = sp.csr_matrix((-(Phi @ G)[ic, cs].ravel(), ((cs * n + ic).ravel(), cs.ravel())), shape=(q * n, p))
+    S = sp.csr_matrix((-PG[ic, cs].ravel(), ((cs * n + ic).ravel(), cs.ravel())), shape=(q * n, p))
     b_eq = np.zeros(q * n)
     b_eq[(p + np.arange(n)) * n + np.arange(n)] = w
-    rows = sp.kron(sp.identity(p), np.ones((1, q)), format="csr")
+    budget = sp.csr_matrix((np.ones(m), (j, np.arange(m))), shape=(p, m))
     A_eq = sp.hstack([S, Gk, -Gk], format="csr")
     # row budgets Σ_c |Γ'[j, c]| <= (1 - CONTRACTION_MARGIN) σ_j: a margin well above the solver's rounding, which
     # the certificate then absorbs (_certified)
-    A_ub = sp.hstack([-(1 - CONTRACTION_MARGIN) * sp.identity(p), rows, rows], format="csr")
+    A_ub = sp.hstack([-(1 - CONTRACTION_MARGIN) * sp.identity(p), budget, budget], format="csr")
     d = np.random.default_rng(0).normal(size=(200, n))
     d /= np.linalg.norm(d, axis=1, keepdims=True)
-    cost = np.concatenate([np.abs(d @ G).mean(axis=0), np.zeros(2 * p * q)])
+    cost = np.concatenate([np.abs(d @ G).mean(axis=0), np.zeros(2 * m)])
     res = linprog(cost, A_ub=A_ub, b_ub=np.zeros(p), A_eq=A_eq, b_eq=b_eq, bounds=(0, None), method="highs-ipm")
     if res.status != 0:
         return None
     sigma = res.x[:p]
-    Gam = (res.x[p: p + p * q] - res.x[p + p * q:]).reshape(p, q)
+    Gam = np.zeros((p, q))
+    Gam[j, c] = res.x[p: p + m] - res.x[p + m:]
     keep = sigma > 1e-12 * max(float(sigma.max()), 1e-300)
     # Γ = diag(1/σ) Γ' on the kept generators; the columns of dropped ones are zero in [Φ G_σ, W]
     Gamma = Gam[keep] / sigma[keep, None]

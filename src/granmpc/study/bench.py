@@ -205,9 +205,11 @@ def bench(horizons=(20, 40, 80, 160), steps: int = 40, episodes: int = 2, *, sol
         cases += case
         refs += ref
     bar.close()
+    horizons_peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
     sweep = _states(states, progress)
     out = {"cases": cases, "reference": refs, "rpi_seconds": rpi_seconds, "states": sweep,
-           "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0, "solvers": list(solvers),
+           "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
+           "peak_rss_mb_horizons": horizons_peak, "solvers": list(solvers),
            "tightening": tightening, "steps": steps, "episodes": episodes, "sqp_max_iterations": sqp_max_iterations,
            "side_choice": bool(side_choice), "obstacle_kernel": kernel_choice(),
            "reference_settings": {"solver": "ipopt", "ipopt": dict(IPOPT_SETTINGS),
@@ -217,8 +219,11 @@ def bench(horizons=(20, 40, 80, 160), steps: int = 40, episodes: int = 2, *, sol
 
 
 def _rpi_seconds(scen) -> float:
-    t0 = time.perf_counter()
-    RobustTightening.compute(scen.models["detailed"], float(scen.tightening.get("epsilon", RPI_EPSILON)))
+    from ..settings import TubeSet
+
+    t0 = time.perf_counter()  # the computation itself, not the process's cache of tube sets
+    RobustTightening._computed(scen.models["detailed"], float(scen.tightening.get("epsilon", RPI_EPSILON)),
+                               TubeSet.EXACT)
     return time.perf_counter() - t0
 
 
@@ -249,8 +254,9 @@ def format_bench(out: dict) -> str:
                      + ", ".join(f"N={k}: {v:.1f}x" for k, v in out["speedup_vs_reference"]["granularity"].items()))
     if "exponent" in out:
         lines.append("fitted exponent (median vs N): " + ", ".join(f"{k} {v:.2f}" for k, v in out["exponent"].items()))
-    lines.append(f"Z: {out['rpi_seconds'] * 1e3:.1f} ms; peak RSS {out['peak_rss_mb']:.0f} MB; obstacle rows:"
-                 f" {out.get('obstacle_kernel', 'numpy')}")
+    lines.append(f"Z: {out['rpi_seconds'] * 1e3:.1f} ms; peak RSS {out['peak_rss_mb']:.0f} MB"
+                 f" ({out.get('peak_rss_mb_horizons', out['peak_rss_mb']):.0f} MB before the state sweep);"
+                 f" obstacle rows: {out.get('obstacle_kernel', 'numpy')}")
     for r in out.get("states", []):
         ratio = "" if r["support_ratio_max"] is None else (
             f", {r.get('reduced_form', 'terms')}, k = {r['reduced_terms']},"
