@@ -111,9 +111,13 @@ def test_the_pyarrow_reader_gives_the_pandas_readers_run(robot, tmp_path, short_
         df = run.to_frame()
         if shuffle:
             df = df.iloc[::-1]
-        f = tmp_path / f"r{i}.parquet"
+        f, g = tmp_path / f"r{i}.parquet", tmp_path / f"t{i}.parquet"
         df.to_parquet(f, index=False)
-        _same_run(run_from_table(pq.read_table(f)), Run.from_frame(pd.read_parquet(f)))
+        pq.write_table(run.to_table(), g)  # the campaign's writer: the same record without pandas
+        ref = Run.from_frame(pd.read_parquet(f))
+        for back in (run_from_table(pq.read_table(f)), run_from_table(pq.read_table(g)),
+                     Run.from_frame(pd.read_parquet(g))):
+            _same_run(back, ref)
     assert all(p.shape == (0, 2) for p in run_from_table(pq.read_table(tmp_path / "r1.parquet")).stochastic_plans)
 
 

@@ -127,7 +127,8 @@ def _scaled_invariant(Phi: np.ndarray, w: np.ndarray, G: np.ndarray) -> tuple[np
     q = p + n  # columns of [Φ G_σ, W]
     PG = Phi @ G
     cols = np.hstack([PG, np.diag(w)])
-    cosine = np.abs((G / np.linalg.norm(G, axis=0)).T @ (cols / np.linalg.norm(cols, axis=0)))  # (p, q)
+    unit = [M / np.where(np.linalg.norm(M, axis=0) > 0, np.linalg.norm(M, axis=0), 1.0) for M in (G, cols)]
+    cosine = np.abs(unit[0].T @ unit[1])  # (p, q)
     near = np.argsort(-cosine, axis=0, kind="stable")[: NEIGHBOURS * n]  # (K, q)
     allowed = np.zeros((p, q), dtype=bool)
     allowed[near, np.arange(q)] = True
@@ -278,7 +279,9 @@ def reduced_rpi(Phi, disturbance: Box, terms: int | None = 0, exact: Zonotope | 
         raise ValidationError(f"the reduced tube set failed its invariance certificate ({cert:.6g} > 1)")
     k, Zk, ratio = _terms(Phi, w, G, terms, exact, max_ratio)
     form = "terms"
-    if terms is None and Zk.order > ORDER * n:  # form 3: fewer generators within the same support ratio
+    # form 3, fewer generators within the same support ratio (a zonotope of full dimension only: its certificate
+    # needs generators of full row rank)
+    if terms is None and Zk.order > ORDER * n and np.linalg.matrix_rank(Zk.generators) == n:
         scaled = _scaled_invariant(Phi, w, _girard(Zk.generators, ORDER * n))
         done = _certified(*scaled[:1], Phi, w, scaled[1]) if scaled is not None else None
         if done is not None:

@@ -215,7 +215,8 @@ def _fault_hook() -> None:
 
 
 def simulate_spec(spec: RunSpec):
-    """Simulate one spec; returns the run's frame (no file written: a remote worker calls this).
+    """Simulate one spec; returns the run's table (:meth:`~granmpc.study.results.Run.to_table`; no file written: a
+    remote worker calls this).
 
     BLAS runs on one thread here, whatever the executor (a multi-threaded BLAS sums in another order:
     the same run would differ in the last digits between a laptop's processes and a cluster's workers).
@@ -239,11 +240,11 @@ def _simulate(spec: RunSpec):
     _fault_hook()
     run = simulate_run(scen, ctrl, method=spec.method, seed=spec.seed, disturbance=spec.disturbance,
                        max_steps=spec.max_steps, labels=spec.labels())
-    return run.to_frame()
+    return run.to_table()
 
 
 def write_run(frame, spec: RunSpec, runs_dir: str | Path) -> Path:
-    """Write a run's frame to ``runs_dir/KEY.parquet`` atomically, with its provenance; returns the path."""
+    """Write a run's table (or frame) to ``runs_dir/KEY.parquet`` atomically, with its provenance; returns its path."""
     out = Path(runs_dir) / f"{spec.key}.parquet"
     tmp = out.with_name(f".{spec.key}.{os.getpid()}.tmp")
     _write_with_provenance(frame, tmp, spec)
@@ -265,7 +266,7 @@ def _write_with_provenance(frame, path: Path, spec: RunSpec) -> None:
     import pyarrow as pa
     import pyarrow.parquet as pq
 
-    table = pa.Table.from_pandas(frame, preserve_index=False)
+    table = frame if isinstance(frame, pa.Table) else pa.Table.from_pandas(frame, preserve_index=False)
     meta = dict(table.schema.metadata or {})
     meta.update({k.encode(): v.encode() for k, v in zip(PROVENANCE, (spec.key, spec.scenario_hash, spec.code))})
     # every setting of the run spelled out (the key abbreviates the overrides of a sweep's grid point)

@@ -1,6 +1,6 @@
 """Runs of a campaign as Dask tasks: a ``LocalCluster`` started here, or an existing cluster by address.
 
-Each run is one task (:func:`~granmpc.study.campaign.simulate_spec`) that returns the run's frame; the
+Each run is one task (:func:`~granmpc.study.campaign.simulate_spec`) that returns the run's table; the
 client writes the file (atomically, with its provenance), so the workers need no shared file system.
 A worker that dies has its task rescheduled by the scheduler (Dask's ``allowed-failures``); a task
 that keeps killing workers is reported as failed.  Dask's nanny starts every worker with one BLAS

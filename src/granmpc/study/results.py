@@ -114,6 +114,47 @@ class Run(StepCounts):
             df[key] = v
         return df
 
+    def to_table(self):
+        """:meth:`to_frame` as a pyarrow Table, built without pandas (the campaign's run files): the same columns
+        and types, read back by :func:`run_from_table` and ``pandas.read_parquet`` alike."""
+        import pyarrow as pa
+
+        def arr(x, kind=None):  # NaN stored as null, as pandas writes it
+            return pa.array(x, kind, from_pandas=True)
+
+        T = self.steps
+        pad = np.full((1,), np.nan)
+        cols: dict = {"k": arr(np.arange(T + 1, dtype=np.int64))}
+        for i, n in enumerate(self.state_names):
+            cols[n] = arr(np.asarray(self.states[:, i], dtype=float))
+        for i, n in enumerate(self.input_names):
+            cols[n] = arr(np.r_[self.inputs[:, i], pad])
+        for i, n in enumerate(self.state_names):
+            cols[f"d_{n}"] = arr(np.r_[self.disturbances[:, i], pad])
+            cols[f"nominal_{n}"] = arr(np.r_[self.nominal[:, i], pad])
+        cols["stage_cost"] = arr(np.r_[self.stage_cost, pad])
+        cols["solve_time_s"] = arr(np.r_[self.solve_time, pad])
+        cols["sqp_iterations"] = arr(np.r_[self.sqp_iterations, -1].astype(np.int64))
+        cols["qp_iterations"] = arr(np.r_[self.qp_iterations, -1].astype(np.int64))
+        cols["status"] = arr([str(v) for v in self.status] + ["end"], pa.large_string())
+        cols["qp_status"] = arr([str(v) for v in self.qp_status] + ["end"], pa.large_string())
+        cols["residual"] = arr(np.r_[self.residual, pad])
+        for name, plans in self._plan_lists():
+            sizes = np.zeros(T + 1, dtype=np.int32)
+            sizes[: len(plans)] = [0 if p is None else p.shape[0] for p in plans]
+            offsets = pa.array(np.r_[0, np.cumsum(sizes)].astype(np.int32))
+            for j, c in enumerate(self.coordinates):
+                parts = [p[:, j] for p in plans if p is not None and p.size]
+                values = np.concatenate(parts).astype(float) if parts else np.zeros(0)
+                cols[f"{name}_{c}"] = pa.ListArray.from_arrays(offsets, pa.array(values, pa.float64()))
+        meta = {"method": self.method, "seed": int(self.seed), "disturbance_mode": self.disturbance_mode,
+                "reached_target": bool(self.reached_target), **self.labels}
+        for key, v in meta.items():
+            kind = next((t for cls, t in ((bool, pa.bool_()), (int, pa.int64()), (float, pa.float64()),
+                                           (str, pa.large_string())) if isinstance(v, cls)), None)
+            cols[key] = arr([v] * (T + 1), kind)
+        return pa.table(cols)
+
     @classmethod
     def from_frame(cls, df) -> Run:
         """Inverse of :meth:`to_frame`; state, input and plan coordinate names are read from the columns."""
