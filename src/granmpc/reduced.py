@@ -278,19 +278,28 @@ def reduced_rpi(Phi, disturbance: Box, terms: int | None = 0, exact: Zonotope | 
     if not cert <= 1.0 + 1e-12:
         raise ValidationError(f"the reduced tube set failed its invariance certificate ({cert:.6g} > 1)")
     k, Zk, ratio = _terms(Phi, w, G, terms, exact, max_ratio)
-    form = "terms"
-    # form 3, fewer generators within the same support ratio (a zonotope of full dimension only: its certificate
-    # needs generators of full row rank)
-    if terms is None and Zk.order > ORDER * n and np.linalg.matrix_rank(Zk.generators) == n:
-        scaled = _scaled_invariant(Phi, w, _girard(Zk.generators, ORDER * n))
-        done = _certified(*scaled[:1], Phi, w, scaled[1]) if scaled is not None else None
-        if done is not None:
-            Zs = Zonotope(np.zeros(n), done[0])
-            r = support_ratio(Zs, exact)
-            if r[1] <= max_ratio and Zs.order < Zk.order:
-                Zk, ratio, cert, form, witness = Zs, r, done[2], "scaled zonotope", done[1]
-    return ReducedRPI(Zk, Zonotope(np.zeros(n), G), k, name, rho, cert, ratio, time.perf_counter() - t0, form,
-                      witness if form == "scaled zonotope" else None)
+    Zs = _scaled_form(Phi, w, Zk, exact, max_ratio) if terms is None and Zk.order > ORDER * n else None
+    if Zs is not None:  # form 3: fewer generators within the same support ratio
+        Zk, ratio, cert, witness = Zs
+        return ReducedRPI(Zk, Zonotope(np.zeros(n), G), k, name, rho, cert, ratio, time.perf_counter() - t0,
+                          "scaled zonotope", witness)
+    return ReducedRPI(Zk, Zonotope(np.zeros(n), G), k, name, rho, cert, ratio, time.perf_counter() - t0)
+
+
+def _scaled_form(Phi, w, Zk: Zonotope, exact: Zonotope, max_ratio: float):
+    """``(Z, support ratio, certificate, witness)`` of the scaled zonotope of ``Z'_k`` (module docstring, form 3),
+    or ``None`` when it does not certify, leaves ``max_ratio`` or is not smaller.  Only for a zonotope of full
+    dimension: its certificate needs generators of full row rank."""
+    n = Phi.shape[0]
+    if np.linalg.matrix_rank(Zk.generators) < n:
+        return None
+    scaled = _scaled_invariant(Phi, w, _girard(Zk.generators, ORDER * n))
+    done = _certified(scaled[0], Phi, w, scaled[1]) if scaled is not None else None
+    if done is None:
+        return None
+    Zs = Zonotope(np.zeros(n), done[0])
+    r = support_ratio(Zs, exact)
+    return (Zs, r, done[2], done[1]) if r[1] <= max_ratio and Zs.order < Zk.order else None
 
 
 def _terms(Phi, w, G, terms, exact, max_ratio) -> tuple[int, Zonotope, tuple[float, float] | None]:

@@ -205,17 +205,19 @@ def bench(horizons=(20, 40, 80, 160), steps: int = 40, episodes: int = 2, *, sol
         cases += case
         refs += ref
     bar.close()
-    horizons_peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
-    sweep = _states(states, progress)
-    out = {"cases": cases, "reference": refs, "rpi_seconds": rpi_seconds, "states": sweep,
-           "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
-           "peak_rss_mb_horizons": horizons_peak, "solvers": list(solvers),
-           "tightening": tightening, "steps": steps, "episodes": episodes, "sqp_max_iterations": sqp_max_iterations,
-           "side_choice": bool(side_choice), "obstacle_kernel": kernel_choice(),
-           "reference_settings": {"solver": "ipopt", "ipopt": dict(IPOPT_SETTINGS),
-                                                                     "start": REFERENCE_START}}
+    horizons_peak, sweep = _peak_mb(), _states(states, progress)  # (in this order: the peak before the sweep)
+    out = {"cases": cases, "reference": refs, "rpi_seconds": rpi_seconds, "states": sweep, "peak_rss_mb": _peak_mb(),
+           "peak_rss_mb_horizons": horizons_peak, "solvers": list(solvers), "tightening": tightening, "steps": steps,
+           "episodes": episodes, "sqp_max_iterations": sqp_max_iterations, "side_choice": bool(side_choice),
+           "obstacle_kernel": kernel_choice(),
+           "reference_settings": {"solver": "ipopt", "ipopt": dict(IPOPT_SETTINGS), "start": REFERENCE_START}}
     _summary(out, horizons, reference)
     return out
+
+
+def _peak_mb() -> float:
+    """Peak resident memory of this process so far, MB."""
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
 def _rpi_seconds(scen) -> float:
