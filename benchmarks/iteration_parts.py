@@ -57,7 +57,7 @@ def main(argv=None) -> None:
     be = qp.backend
     if hasattr(be, "model"):  # DAQP: its own update (a changed matrix) and solve
         rows["DAQP update(A, bounds) + solve"] = lambda: (
-            be.model.update(A=be._Gs, bupper=be._his, blower=be._los), be.model.solve())
+            be.model.update(A=be._G, bupper=be._hi_out, blower=be._lo_out), be.model.solve())
     for name, f in rows.items():
         print(f"{name:<48} {per_call_us(f):8.1f} us")
     lr = ctrl.last_resort

@@ -103,16 +103,6 @@ def test_residual_and_sparse_row_product_equal_numpy():
     _jit.SparseRowProduct.of(rows, cols)(S, T, v, out, out_v)
     np.testing.assert_allclose(out, S @ T, atol=1e-13)
     np.testing.assert_allclose(out_v, S @ v, atol=1e-13)
-    # the left-out rows that a point violates (the condensed back-end's check), against NumPy
-    G, w = rng.normal(size=(50, 8)), rng.normal(size=8)
-    r, tol = G @ w, 1e-7 * np.linalg.norm(G, axis=1)
-    hi, lo = r + rng.normal(scale=0.5, size=50), r - np.abs(rng.normal(scale=0.5, size=50))
-    member = np.where(rng.random(50) < 0.3, np.arange(50), -1)
-    bad = np.flatnonzero(((r > hi + tol) | (r < lo - tol)) & (member < 0))
-    assert bad.size
-    found = np.empty(50, dtype=np.int64)
-    count = _jit.compiled(_jit.violated_rows)(G, w, hi, lo, 1e-7, member, found)
-    np.testing.assert_array_equal(found[:count], bad)
 
 
 def test_a_kernel_that_fails_leaves_the_numpy_path_with_a_warning(robot, monkeypatch):

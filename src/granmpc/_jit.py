@@ -14,7 +14,7 @@ import warnings
 
 import numpy as np
 
-__all__ = ["kernel_choice", "compiled", "works", "CSCResidual", "SparseRowProduct", "violated_rows"]
+__all__ = ["kernel_choice", "compiled", "works", "CSCResidual", "SparseRowProduct"]
 
 _NUMBA = None
 _CACHE: dict = {}
@@ -120,22 +120,3 @@ def _sparse_rows(rows, cols, S, T, v, out, out_v):  # pragma: no cover - compile
         out_v[r] += a * v[c]
         for j in range(T.shape[1]):
             out[r, j] += a * T[c, j]
-
-
-def violated_rows(G, v, upper, lower, tol, member, out):  # pragma: no cover - compiled by numba
-    """Indices (into ``out``; their count returned) of the rows ``i`` with ``member[i] < 0`` whose value
-    ``G[i] v`` leaves ``[lower[i] - t, upper[i] + t]``, ``t = tol ||G[i]||`` (a tolerance on the normalised row)."""
-    count = 0
-    for i in range(G.shape[0]):
-        if member[i] >= 0:
-            continue
-        r = 0.0
-        s = 0.0
-        for j in range(G.shape[1]):
-            r += G[i, j] * v[j]
-            s += G[i, j] * G[i, j]
-        t = tol * np.sqrt(s)
-        if r > upper[i] + t or r < lower[i] - t:
-            out[count] = i
-            count += 1
-    return count

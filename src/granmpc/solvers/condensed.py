@@ -23,17 +23,6 @@ whose active rows barely change, start from the previous optimum's active set; a
 (infeasible) solve the next one starts from the last optimum's active set, read from the signs of its
 multipliers, not from the failed one's nor from an empty one.
 
-**Only the rows that matter go to DAQP** (constraint generation).  DAQP's update after a change of
-``A`` copies and normalises every row it holds and re-factorises its working set, so its cost grows
-with the rows it is given, most of which are never active.  The back-end therefore hands DAQP the rows
-active at some optimum of the last :data:`ROW_MEMORY` solves (all rows at the first solve) and checks
-every other row at DAQP's solution (one product with the full ``A_i T``): a row violated by more than
-DAQP's own tolerance joins the set and the QP is solved again, from the same active set.  The
-answer is the full QP's: an optimum of a relaxation that satisfies every left-out row is an optimum
-of the full problem (the Hessian is the identity, so the optimum is unique), and a relaxation that is
-infeasible proves the full QP infeasible.  Rows not active for :data:`ROW_MEMORY` solves leave the
-set again.
-
 Dense condensing pays for short horizons (tens of decision variables); the cost of refreshing
 DAQP's factorisation after a change of ``A`` grows with rows × variables², so for long horizons
 the sparse interior point (PIQP) is faster (``docs/performance.md``).
@@ -46,19 +35,17 @@ import time
 import numpy as np
 import scipy.sparse as sp
 
-from .._jit import SparseRowProduct, compiled, violated_rows, works
+from .._jit import SparseRowProduct, works
 from ..errors import ValidationError
 from ..settings import SolverName
 from .base import QPBackend, QPResult, QPStatus
 
-__all__ = ["DAQPBackend", "DEFAULT_SETTINGS", "INFINITY", "ROW_MEMORY"]
+__all__ = ["DAQPBackend", "DEFAULT_SETTINGS", "INFINITY"]
 
 #: DAQP's tolerances (its defaults are 1e-6 primal / 1e-12 dual); the constraint back-off covers them
 DEFAULT_SETTINGS = dict(primal_tol=1e-7, iter_limit=2000)
 #: what an infinite bound becomes for DAQP (its own infinity)
 INFINITY = 1e30
-#: solves after which a row that was neither active nor violated leaves the rows handed to DAQP
-ROW_MEMORY = 64
 
 _STATUS = {1: QPStatus.SOLVED, 2: QPStatus.SOLVED, -1: QPStatus.INFEASIBLE, -4: QPStatus.MAX_ITER}
 
@@ -104,33 +91,17 @@ class DAQPBackend(QPBackend):
         self._splits: dict = {}
         self._positions: dict = {}
         self._new_b = self._new_bounds = False
-        self._lam_ok: np.ndarray | None = None  # multipliers of the last solved QP (its active set), every row
-        # the rows handed to DAQP (module docstring): all at first; each row's last solve active or violated
-        self._tol = float(self.settings.get("primal_tol", 1e-6))  # DAQP's, on the normalised rows
-        self._last = np.zeros(self._in.size, dtype=np.int64)
-        self._solves = 0
-        self._sub = np.arange(self._in.size)
-        self._member = np.arange(self._in.size)  # each row's place among the rows handed to DAQP (-1: left out)
-        self._found = np.empty(self._in.size, dtype=np.int64)
-        self._check = compiled(violated_rows)
-        if self._check is not None and not works(self._check, self._G, np.zeros(self._G.shape[1]), self._hi,
-                                                 self._lo, self._tol, self._member, self._found):
-            self._check = None
+        self._lam_ok: np.ndarray | None = None  # multipliers of the last solved QP (its active set)
         self._refresh_offsets()
-        self._bounds()
-        self._build_model(np.zeros(self._in.size, np.int32))
+        self._build_model()
 
-    def _build_model(self, sense: np.ndarray) -> None:
-        """A DAQP model on the rows ``self._sub`` (``sense``: their starting working set)."""
+    def _build_model(self) -> None:
         import daqp
 
-        sub = self._sub
-        self._Gs = self._G[sub]
-        self._his, self._los = self._hi_out[sub], self._lo_out[sub]
         self.model = daqp.Model()
         self.model.settings = self.settings
         n = self._G.shape[1]
-        flag, _ = self.model.setup(np.eye(n), self._f, self._Gs, self._his, self._los, sense)
+        flag, _ = self.model.setup(np.eye(n), self._f, self._G, *self._bounds(), np.zeros(self._G.shape[0], np.int32))
         if flag < 0:
             raise ValidationError(f"DAQP set-up failed (exit flag {flag})")
 
@@ -217,9 +188,8 @@ class DAQPBackend(QPBackend):
         """Ignored: DAQP starts from the working set of its previous solve, which is the better guess."""
 
     # ------------------------------------------------------------------ the solve
-    def _write_changes(self) -> dict:
-        """Bring the changed rows, offsets and bounds into the full arrays; what DAQP's model must take."""
-        changes = {}
+    def solve(self) -> QPResult:
+        model, changes = self.model, {}
         if self._dirty is not None:
             rows, self._dirty = self._dirty, None
             changed = self._Ain[rows]
@@ -231,89 +201,34 @@ class DAQPBackend(QPBackend):
             else:
                 self._G[rows] = changed @ self._T
                 self._offset[rows] = changed @ self._xp
-            changes["A"] = True
+            changes["A"] = self._G
             self._new_bounds = True
         if self._new_b:
             self._refresh_offsets()
             changes["f"] = self._f
             self._new_b, self._new_bounds = False, True
         if self._new_bounds:
-            self._bounds()
-            changes["bounds"] = True
+            changes["bupper"], changes["blower"] = self._bounds()
             self._new_bounds = False
-        return changes
-
-    def _hand_over(self, changes: dict) -> None:
-        """The changed numbers of the rows DAQP holds."""
-        kw = {}
-        if "A" in changes:
-            kw["A"] = self._G.take(self._sub, axis=0, out=self._Gs)
-        if "bounds" in changes:
-            kw["bupper"] = self._hi_out.take(self._sub, out=self._his)
-            kw["blower"] = self._lo_out.take(self._sub, out=self._los)
-        if "f" in changes:
-            kw["f"] = changes["f"]
-        if kw:
-            self.model.update(**kw)
-
-    def _left_out_violated(self, v: np.ndarray) -> np.ndarray:
-        """Rows not handed to DAQP that ``v`` violates by more than DAQP's tolerance (on the normalised row)."""
-        if self._check is not None:
-            return self._found[:self._check(self._G, v, self._hi_out, self._lo_out, self._tol, self._member,
-                                            self._found)]
-        r = self._G @ v
-        tol = self._tol * np.sqrt(np.einsum("ij,ij->i", self._G, self._G))
-        bad = (r > self._hi_out + tol) | (r < self._lo_out - tol)
-        bad[self._sub] = False
-        return np.flatnonzero(bad)
-
-    def _choose_rows(self, rows: np.ndarray, lam: np.ndarray | None) -> None:
-        """Hand DAQP the rows ``rows`` from now on, starting from the active set of ``lam`` (every row)."""
-        self._sub = rows if rows.size else np.arange(1)
-        self._member[:] = -1
-        self._member[self._sub] = np.arange(self._sub.size)
-        self._build_model(_active_set(None if lam is None else lam[self._sub], self._sub.size))
-
-    def solve(self) -> QPResult:
-        changes = self._write_changes()
-        self._solves += 1
-        if self._solves % ROW_MEMORY == 0:  # rows neither active nor violated for ROW_MEMORY solves leave
-            keep = np.flatnonzero(self._last > self._solves - ROW_MEMORY)
-            if keep.size < self._sub.size:
-                self._choose_rows(keep, self._lam_ok)
-                changes = {}
-        self._hand_over(changes)
         t0 = time.perf_counter()
-        iterations = 0
-        while True:
-            v, fval, flag, info = self.model.solve()
-            iterations += int(info["iterations"])
-            status = _STATUS.get(int(flag), QPStatus.ERROR)
-            lam = np.zeros(self._in.size)
-            if info["lam"].size == self._sub.size:
-                lam[self._sub] = info["lam"]
-            if status is not QPStatus.SOLVED:
-                break
-            missing = self._left_out_violated(v)
-            if not missing.size:
-                break
-            # a left-out row is violated: it joins, and the relaxation is solved again from its active set
-            self._last[missing] = self._solves
-            self._choose_rows(np.union1d(self._sub, missing), lam)
+        if changes:
+            model.update(**changes)
+        v, fval, flag, info = model.solve()
         dt = time.perf_counter() - t0
+        status = _STATUS.get(int(flag), QPStatus.ERROR)
+        lam = info["lam"]
         if status is QPStatus.SOLVED:
             self._lam_ok = lam
-            self._last[self._sub[info["lam"] != 0]] = self._solves
         else:
             # the working set of a failed solve is no guess for the next problem: start the next one from the
             # last optimum's active set (its multipliers' signs), or afresh when there is none
-            self.model.update(sense=_active_set(None if self._lam_ok is None else self._lam_ok[self._sub],
-                                                self._sub.size))
+            model.update(sense=_active_set(self._lam_ok, self._in.size))
         x = self._T @ v
         x += self._xp
         y = np.zeros(self._slot.size)
-        y[self._in] = lam
-        return QPResult(x, y, status, iterations, float(fval) + self._constant, dt,
+        if lam.size == self._in.size:
+            y[self._in] = lam
+        return QPResult(x, y, status, int(info["iterations"]), float(fval) + self._constant, dt,
                         message="" if status is QPStatus.SOLVED else f"DAQP exit flag {int(flag)}")
 
 
