@@ -123,3 +123,26 @@ def test_a_start_that_reaches_a_known_plan_stops_and_changes_nothing(robot, monk
     np.testing.assert_allclose(u_join, u_all, atol=1e-7)
     np.testing.assert_allclose(c_join, c_all, rtol=1e-9)
     assert q_join < 0.9 * q_all
+
+
+def test_no_start_runs_twice_in_a_step(robot, monkeypatch):
+    """Two pushes that give the very same start (another obstacle's or axis's) run it once per step."""
+    from granmpc.study.paper import study_controller
+
+    seen, repeats = set(), []
+    iterate = Controller._iterate
+
+    def recorded(self, points, k, warm, known=None):
+        if known is not None:  # a side-choice start
+            key = (k, np.asarray(points).tobytes())
+            repeats.append(key in seen)
+            seen.add(key)
+        return iterate(self, points, k, warm, known)
+
+    monkeypatch.setattr(Controller, "_iterate", recorded)
+    ctrl = study_controller(robot, "granularity", "paper", solver="daqp")
+    det, x, rng = robot.models["detailed"], robot.initial_state.copy(), np.random.default_rng(0)
+    for k in range(40):
+        u, _ = ctrl.step(x, k)
+        x = det.A @ x + det.B @ u + rng.uniform(det.disturbance.lower, det.disturbance.upper)
+    assert len(repeats) > 100 and not any(repeats)

@@ -332,6 +332,7 @@ class Controller:
         # converged plans of this step (positions, result): a start whose iterate reaches one of them within the
         # convergence tolerance would repeat that plan's last iterations, so it stops there (``_iterate``)
         known = [(qp.flat_positions(res.solution), res)] if res.status is Status.OPTIMAL else []
+        started = set()  # the starts run in this step: the same start again would repeat its run
         for o in self._near_obstacles(base, frames):
             mine = [i for i, ob in enumerate(qp.obstacle_rows) if ob.source is o]
             for axis in range(o.dim):
@@ -341,6 +342,9 @@ class Controller:
                         pts[qp.flat_slices[i]] = pushed_in_frame(base[i], *frames[i], axis, sign, sc.clearance).ravel()
                     if res.solution is not None and np.array_equal(pts, flat):
                         continue  # the incumbent is on that side already: its own start, nothing new
+                    if (key := pts.tobytes()) in started:
+                        continue  # another obstacle's or axis's push gave this very start
+                    started.add(key)
                     qp.set_initial_state(x0)  # a fresh attempt, as at the start of the step
                     r = self._iterate(pts, k, res.solution, known)  # the incumbent as primal guess
                     tried += 1
