@@ -329,9 +329,9 @@ class Controller:
         frames = [ob.geometry.frame(k + ob.steps) for ob in qp.obstacle_rows]
         flat = qp.flatten(base)
         best, best_cost, tried = None, np.inf, 0
-        # converged plans of this step (positions, result): a start whose iterate reaches one of them within the
+        # the positions of this step's converged plans: a start whose iterate reaches one of them within the
         # convergence tolerance would repeat that plan's last iterations, so it stops there (``_iterate``)
-        known = [(qp.flat_positions(res.solution), res)] if res.status is Status.OPTIMAL else []
+        known = [qp.flat_positions(res.solution)] if res.status is Status.OPTIMAL else []
         started = set()  # the starts run in this step: the same start again would repeat its run
         for o in self._near_obstacles(base, frames):
             mine = [i for i, ob in enumerate(qp.obstacle_rows) if ob.source is o]
@@ -352,7 +352,7 @@ class Controller:
                     if r.joined or r.solution is None:
                         continue  # a plan already weighed (or none)
                     if r.status is Status.OPTIMAL:
-                        known.append((qp.flat_positions(r.solution), r))
+                        known.append(qp.flat_positions(r.solution))
                     if (cost := qp.objective(r.solution)) < best_cost:
                         best, best_cost = r, cost
         incumbent = qp.objective(res.solution) if res.solution is not None else np.inf
@@ -367,7 +367,7 @@ class Controller:
                  known: list | None = None) -> SCPResult:
         """Sequential-convex iterations from the linearisation ``points`` (per group, or flat).
 
-        ``known``: converged plans ``(positions, result)`` of this step; an iterate whose positions lie within
+        ``known``: the positions of this step's converged plans; an iterate whose positions lie within
         ``sqp_tolerance`` of one of them ends the run as ``joined`` (its next linearisation would be that plan's
         last one, up to the tolerance the iterations stop at).
         """
@@ -394,7 +394,7 @@ class Controller:
             if moved <= self.sqp_tolerance:
                 out.status = Status.OPTIMAL
                 break
-            if known and any(float(np.abs(new - ep).max(initial=0.0)) <= self.sqp_tolerance for ep, _ in known):
+            if known and any(float(np.abs(new - ep).max(initial=0.0)) <= self.sqp_tolerance for ep in known):
                 out.status, out.joined = Status.OPTIMAL, True
                 break
         return out

@@ -22,7 +22,6 @@ from .._jit import kernel_choice
 from ..errors import ValidationError
 from ..horizon import SegmentKind
 from ..settings import DEFAULT_SOLVER, RPI_EPSILON, SQP_MAX_ITERATIONS
-from ..tightening import RobustTightening
 from .config import DEFAULT_SCENARIO, METHODS, TighteningMode
 from .paper import study_controller, study_tightening
 
@@ -221,11 +220,11 @@ def _peak_mb() -> float:
 
 
 def _rpi_seconds(scen) -> float:
-    from ..settings import TubeSet
+    from ..invariant import minimal_rpi
 
+    model = scen.models["detailed"]
     t0 = time.perf_counter()  # the computation itself, not the process's cache of tube sets
-    RobustTightening._computed(scen.models["detailed"], float(scen.tightening.get("epsilon", RPI_EPSILON)),
-                               TubeSet.EXACT)
+    minimal_rpi(model.Phi, model.disturbance, float(scen.tightening.get("epsilon", RPI_EPSILON)))
     return time.perf_counter() - t0
 
 

@@ -82,41 +82,16 @@ class Run(StepCounts):
         return zip(PLAN_KINDS, (self.robust_plans, self.robust_predictions, self.stochastic_plans))
 
     def to_frame(self):
-        """One row per step (plus a final row with the last state), for Parquet files."""
-        import pandas as pd
-
-        T = self.steps
-        cols: dict = {"k": np.arange(T + 1)}
-        for i, n in enumerate(self.state_names):
-            cols[n] = self.states[:, i]
-        pad = np.full((1,), np.nan)
-        for i, n in enumerate(self.input_names):
-            cols[n] = np.r_[self.inputs[:, i], pad]
-        for i, n in enumerate(self.state_names):
-            cols[f"d_{n}"] = np.r_[self.disturbances[:, i], pad]
-            cols[f"nominal_{n}"] = np.r_[self.nominal[:, i], pad]
-        cols["stage_cost"] = np.r_[self.stage_cost, pad]
-        cols["solve_time_s"] = np.r_[self.solve_time, pad]
-        cols["sqp_iterations"] = np.r_[self.sqp_iterations, -1].astype(np.int64)
-        cols["qp_iterations"] = np.r_[self.qp_iterations, -1].astype(np.int64)
-        cols["status"] = list(self.status) + ["end"]
-        cols["qp_status"] = list(self.qp_status) + ["end"]
-        cols["residual"] = np.r_[self.residual, pad]
-        for name, plans in self._plan_lists():
-            for j, c in enumerate(self.coordinates):
-                col = [p[:, j].tolist() if p is not None and p.size else [] for p in plans]
-                cols[f"{name}_{c}"] = col + [[]] * (T + 1 - len(col))
-        df = pd.DataFrame(cols)
+        """One row per step (plus a final row with the last state), for Parquet files: :meth:`to_table` as a
+        pandas DataFrame."""
+        df = self.to_table().to_pandas()
         df.attrs = {}
-        meta = {"method": self.method, "seed": int(self.seed), "disturbance_mode": self.disturbance_mode,
-                "reached_target": bool(self.reached_target), **self.labels}
-        for key, v in meta.items():
-            df[key] = v
         return df
 
     def to_table(self):
-        """:meth:`to_frame` as a pyarrow Table, built without pandas (the campaign's run files): the same columns
-        and types, read back by :func:`run_from_table` and ``pandas.read_parquet`` alike."""
+        """One row per step (plus a final row with the last state) as a pyarrow Table, built without pandas (the
+        campaign's run files; :meth:`to_frame` for pandas), read back by :func:`run_from_table` and
+        ``pandas.read_parquet`` alike."""
         import pyarrow as pa
 
         def arr(x, kind=None):  # NaN stored as null, as pandas writes it

@@ -106,11 +106,10 @@ class Scenario:
     raw: dict = field(default_factory=dict, repr=False)
     positions: tuple[str, ...] = DEFAULT_POSITIONS  #: position coordinates (target, plans)
     content_hash: str = ""  #: sha256 of the scenario file's bytes (of the derivation for a copy)
-    _tubes: dict = field(default_factory=dict, init=False, repr=False, compare=False)
 
     def tube(self, model: str, epsilon: float | None = None, tube_set: str | None = None) -> RobustTightening:
-        """The computed tube set ``Z`` of ``model``, computed once per scenario: the minimal RPI approximation, or
-        the certified reduced ``Z'`` where ``[tightening] tube_set = "reduced"``.
+        """The computed tube set ``Z`` of ``model`` (computed once per process, :meth:`RobustTightening.compute`):
+        the minimal RPI approximation, or the certified reduced ``Z'`` where ``[tightening] tube_set = "reduced"``.
 
         ``epsilon`` and ``tube_set`` default to the scenario's ``[tightening]`` values.
         """
@@ -118,10 +117,7 @@ class Scenario:
         form = str(self.tightening.get("tube_set", "exact") if tube_set is None else tube_set)
         if model not in self.models:
             raise ScenarioError(f"unknown model {model!r}; the scenario defines {sorted(self.models)}")
-        key = (model, eps, form)
-        if key not in self._tubes:
-            self._tubes[key] = RobustTightening.compute(self.models[model], eps, form)
-        return self._tubes[key]
+        return RobustTightening.compute(self.models[model], eps, form)
 
     def stop_at_target(self, model):
         """``stop(x, k)`` for :func:`granmpc.simulate.simulate`: the position of ``model``'s state ``x``
