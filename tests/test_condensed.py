@@ -57,6 +57,25 @@ def test_auto_condenses_short_horizons_and_keeps_piqp_for_long_ones(robot):
     assert short.qp.backend.name == SolverName.DAQP and long.qp.backend.name == SolverName.PIQP
 
 
+def test_auto_condenses_a_larger_qp_whose_rows_never_change():
+    """Without obstacles the constraint matrix is fixed: ``auto`` condenses up to FIXED_ROWS_CONDENSED_LIMIT free
+    variables (12-state chain, reduced tube: 174 > 100), not beyond (exact tube: 1 038); the condensed plan is
+    PIQP's (objective within 1e-6 relative, inputs within 1e-5) over a short closed loop."""
+    auto = chain_controller(12, tube_set="reduced", solver="auto", side_choice=False)
+    piqp = chain_controller(12, tube_set="reduced", solver="piqp", side_choice=False)
+    assert 100 < auto.qp.free_variables <= 600 and auto.qp.backend.name == SolverName.DAQP
+    assert chain_controller(12, tube_set="exact", solver="auto", side_choice=False).qp.backend.name == SolverName.PIQP
+    model, x = chain_model(12), chain_start(12)
+    for k in range(5):
+        ua, ia = auto.step(x, k)
+        up, ip = piqp.step(x, k)
+        assert ia.status == ip.status == "optimal", (k, ia.message, ip.message)
+        fa, fp = auto.qp.objective(auto.solution), piqp.qp.objective(piqp.solution)
+        assert abs(fa - fp) <= 1e-6 * abs(fp), (k, fa, fp)
+        np.testing.assert_allclose(ua, up, atol=1e-5)
+        x = model.A @ x + model.B @ up
+
+
 def test_closed_loop_summary_is_the_same_for_the_default_backend_and_piqp(robot):
     """10 seeds of every method: the same outcome of each run (passed, collision, side of the obstacle,
     input-limit violations, fallback steps) and mean stage costs within 1e-4."""

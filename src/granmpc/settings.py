@@ -11,7 +11,8 @@ from enum import StrEnum
 from .errors import ValidationError
 
 __all__ = ["SolverName", "RobustObstacles", "ChanceObstacles", "EnlargementCoordinates", "DEFAULT_SOLVER",
-           "CONDENSED_LIMIT", "RPI_EPSILON", "BACKOFF", "SQP_TOLERANCE", "SQP_MAX_ITERATIONS", "RESIDUAL_TOLERANCE",
+           "CONDENSED_LIMIT", "FIXED_ROWS_CONDENSED_LIMIT", "RPI_EPSILON", "BACKOFF", "SQP_TOLERANCE",
+           "SQP_MAX_ITERATIONS", "RESIDUAL_TOLERANCE",
            "SCREEN_TOLERANCE", "LIFT_REGULARISATION", "TubeSet", "VIOLATION_TOLERANCE", "choice"]
 
 
@@ -22,7 +23,7 @@ class SolverName(StrEnum):
     OSQP = "osqp"
     CLARABEL = "clarabel"
     DAQP = "daqp"  #: condensed dense QP, dual active set (granmpc.solvers.condensed)
-    AUTO = "auto"  #: DAQP when the condensed QP is small (CONDENSED_LIMIT), else PIQP
+    AUTO = "auto"  #: DAQP when the condensed QP is small (CONDENSED_LIMIT, FIXED_ROWS_CONDENSED_LIMIT), else PIQP
 
 
 class TubeSet(StrEnum):
@@ -62,6 +63,11 @@ DEFAULT_SOLVER = SolverName.AUTO
 #: "auto" condenses (DAQP) up to this many free variables (those left after the equality rows), else PIQP:
 #: the crossover measured with ``granmpc bench --solvers daqp,piqp`` (docs/performance.md)
 CONDENSED_LIMIT = 100
+#: ... and up to this many when no row is linearised (no obstacles: the constraint matrix never changes, so DAQP only
+#: takes new bounds and keeps its factorised working set); measured on the chain of ``granmpc bench --states``
+#: (docs/performance.md): DAQP 0.62 / 1.29 / 3.23 ms against PIQP 2.14 / 6.85 / 19.6 ms at 174 / 289 / 405 free
+#: variables, about even at 1 038, slower at 1 750
+FIXED_ROWS_CONDENSED_LIMIT = 600
 #: accuracy epsilon of the outer approximation of the minimal RPI set (Raković et al. 2005)
 RPI_EPSILON = 1e-4
 #: extra tightening of every inequality row against solver inaccuracy (position units for obstacles)

@@ -20,6 +20,7 @@ from ..settings import (
     BACKOFF,
     CONDENSED_LIMIT,
     DEFAULT_SOLVER,
+    FIXED_ROWS_CONDENSED_LIMIT,
     RESIDUAL_TOLERANCE,
     RPI_EPSILON,
     SCREEN_TOLERANCE,
@@ -76,7 +77,8 @@ class HorizonQP:
         ``Z``'s boundary, and a backed-off ``Z`` would leave no feasible nominal start.
     solver : SolverName or QPBackend
         QP back-end by name (``"auto"``, the default: DAQP on the condensed QP when at most
-        :data:`~granmpc.settings.CONDENSED_LIMIT` variables are left after the equality rows, else PIQP;
+        :data:`~granmpc.settings.CONDENSED_LIMIT` variables are left after the equality rows, or at most
+        :data:`~granmpc.settings.FIXED_ROWS_CONDENSED_LIMIT` where no row is linearised (no obstacles), else PIQP;
         ``solver_settings`` are passed to it), or a back-end instance of the
         user's own (see :class:`~granmpc.solvers.base.QPBackend`), not set up yet.
     """
@@ -128,10 +130,12 @@ class HorizonQP:
 
     def _setup_backend(self, solver: SolverName, settings: dict) -> QPBackend:
         """The back-end by name, set up.  ``"auto"``: DAQP on the condensed QP when it has at most
-        :data:`CONDENSED_LIMIT` variables, else PIQP; and PIQP where DAQP refuses the condensed QP (a cost that
-        is not positive definite on the free variables, e.g. an unweighted state of the initial nominal state)."""
+        :data:`CONDENSED_LIMIT` variables (:data:`FIXED_ROWS_CONDENSED_LIMIT` when no row is ever linearised, so
+        that DAQP only receives new bounds and keeps its factorised working set), else PIQP; and PIQP where DAQP
+        refuses the condensed QP (a cost that is not positive definite on the free variables, e.g. an unweighted state of the initial nominal state)."""
         auto = solver is SolverName.AUTO
-        small = self.free_variables <= CONDENSED_LIMIT
+        limit = CONDENSED_LIMIT if self.obstacle_rows else FIXED_ROWS_CONDENSED_LIMIT
+        small = self.free_variables <= limit
         name = (SolverName.DAQP if small else SolverName.PIQP) if auto else solver
         backend = make_backend(name, **settings)
         try:
