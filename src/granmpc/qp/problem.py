@@ -132,7 +132,8 @@ class HorizonQP:
         """The back-end by name, set up.  ``"auto"``: DAQP on the condensed QP when it has at most
         :data:`CONDENSED_LIMIT` variables (:data:`FIXED_ROWS_CONDENSED_LIMIT` when no row is ever linearised, so
         that DAQP only receives new bounds and keeps its factorised working set), else PIQP; and PIQP where DAQP
-        refuses the condensed QP (a cost that is not positive definite on the free variables, e.g. an unweighted state of the initial nominal state)."""
+        refuses the condensed QP (a cost that is not positive definite on the free variables, e.g. an unweighted
+        state of the initial nominal state)."""
         auto = solver is SolverName.AUTO
         limit = CONDENSED_LIMIT if self.obstacle_rows else FIXED_ROWS_CONDENSED_LIMIT
         small = self.free_variables <= limit
