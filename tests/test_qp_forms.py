@@ -132,3 +132,21 @@ def test_stochastic_first_segment_starts_at_the_measured_state():
     info = _check(ctrl, prob.value, z.value, ur, x0)
     np.testing.assert_allclose(info.plan[0].states[0], x0, atol=1e-9)
     assert np.max(info.plan[0].states[:, 1]) > 0.6 - marg[-1] - 1e-3  # the chance-tightened bound is active
+
+
+def test_opposite_facets_of_z_share_one_two_sided_row():
+    """A zonotope's facets come in opposite pairs: the initial constraint has one two-sided row per pair, and
+    a point satisfies the rows exactly when it is in the polytope (an unpaired facet stays one-sided)."""
+    from granmpc.qp.assemble import paired_facets
+
+    rng = np.random.default_rng(3)
+    P = Zonotope(np.zeros(2), rng.standard_normal((2, 5))).to_polytope()
+    H, h, g = paired_facets(P.H, P.h)
+    assert H.shape[0] * 2 == P.H.shape[0] and np.isfinite(g).all()
+    Hx, hx = np.vstack([P.H, [[1.0, 1.0]]]), np.r_[P.h, 0.3]  # one more facet, without an opposite
+    H2, h2, g2 = paired_facets(Hx, hx)
+    assert H2.shape[0] == H.shape[0] + 1 and np.isinf(g2).sum() == 1
+    for pt in rng.uniform(-4, 4, (2000, 2)):
+        inside = bool(np.all(Hx @ pt <= hx))
+        v = H2 @ pt
+        assert inside == bool(np.all((v <= h2) & (v >= -g2)))

@@ -21,8 +21,8 @@ from ..settings import LIFT_REGULARISATION
 from ..tightening import ChanceMargin, RobustTightening, check_fit, quantile
 from .layout import Layout
 
-__all__ = ["Entries", "Rows", "InitialForm", "InitialSet", "initial_set", "cost", "dynamics", "projections",
-           "bounds"]
+__all__ = ["Entries", "Rows", "InitialForm", "InitialSet", "initial_set", "paired_facets", "cost", "dynamics",
+           "projections", "bounds"]
 
 
 class Entries:
@@ -116,7 +116,7 @@ class InitialForm(StrEnum):
 
     EQUAL = "equal"  #: stochastic first segment: z_0 = x0 (e_0 = 0, paper Assumption 2)
     LIFTED = "lifted"  #: x_nom_0 + G lam = x0 - c with lam in a simple set (zonotope or hull sum)
-    POLYTOPE = "polytope"  #: H x_nom_0 >= H x0 - h (H-representation of Z)
+    POLYTOPE = "polytope"  #: H x0 - h <= H x_nom_0 <= H x0 + g (H-representation of Z, opposite facets paired)
 
 
 @dataclass(frozen=True)
@@ -127,6 +127,7 @@ class InitialSet:
     Z: object = None
     H: np.ndarray | None = None
     h: np.ndarray | None = None
+    g: np.ndarray | None = None  #: polytope: the opposite facet's offset of each row (inf where there is none)
     offset: np.ndarray | None = None
 
     @property
@@ -147,7 +148,8 @@ class InitialSet:
             return x0, x0
         if self.form is InitialForm.LIFTED:
             return x0 - self.offset, x0 - self.offset
-        return self.H @ x0 - self.h, np.full(self.h.size, np.inf)
+        Hx = self.H @ x0
+        return Hx - self.h, Hx + self.g
 
 
 def initial_set(horizon: Horizon, tightening: dict[int, RobustTightening]) -> InitialSet:
@@ -160,12 +162,34 @@ def initial_set(horizon: Horizon, tightening: dict[int, RobustTightening]) -> In
     if P is not None:
         # exact and free of the degenerate lifting variables (better conditioned QP)
         fin = np.isfinite(P.h)
-        return InitialSet(InitialForm.POLYTOPE, P, P.H[fin], P.h[fin])
+        H, h, g = paired_facets(P.H[fin], P.h[fin])
+        return InitialSet(InitialForm.POLYTOPE, P, H, h, g)
     if isinstance(Z, Zonotope):
         return InitialSet(InitialForm.LIFTED, Z, offset=Z.center)
     if isinstance(Z, HullSum):
         return InitialSet(InitialForm.LIFTED, Z, offset=np.zeros(first.model.nx))
     raise ValidationError(f"tube set of type {type(Z).__name__} cannot be enforced in the QP")
+
+
+def paired_facets(H: np.ndarray, h: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``H x <= h`` as two-sided rows ``-g <= H' x <= h'``: a facet whose exact negative is also a facet (every
+    facet of a zonotope, e.g. ``Z``) joins it in one row, so the QP has half the rows, the same set.
+
+    Returns ``(H', h', g)`` with ``g = inf`` for a row without its opposite.  Only exact negatives are paired
+    (``-0.0`` counts as ``0.0``), so nothing is rounded.
+    """
+    first: dict[bytes, int] = {}
+    keep, opposite = [], []
+    for i, row in enumerate(H + 0.0):
+        j = first.get((-row + 0.0).tobytes())
+        if j is not None and opposite[j] is None:
+            opposite[j] = i
+            continue
+        first.setdefault(row.tobytes(), len(keep))
+        keep.append(i)
+        opposite.append(None)
+    g = np.array([np.inf if o is None else h[o] for o in opposite], dtype=float)
+    return H[keep], h[keep], g
 
 
 def initial_rows(R: Rows, init: InitialSet, layout: Layout, nx: int) -> np.ndarray:
