@@ -29,6 +29,7 @@ import traceback
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import asdict, dataclass, field
+from functools import cached_property
 from pathlib import Path
 
 import numpy as np
@@ -87,13 +88,13 @@ class RunSpec:
         object.__setattr__(self, "cold_start", choice(ColdStart, self.cold_start, "cold_start"))
         object.__setattr__(self, "solver", choice(SolverName, self.solver, "solver"))
 
-    @property
+    @cached_property
     def digest(self) -> str:
         """Short hash of every field (scenario hash and code version included)."""
         text = repr(sorted((k, str(v)) for k, v in asdict(self).items()))
         return hashlib.sha256(text.encode()).hexdigest()[:12]
 
-    @property
+    @cached_property
     def key(self) -> str:
         """File stem, unique per spec: every setting spelled out, then :attr:`digest`."""
         m = "none" if self.ellipse_margin is None else f"{self.ellipse_margin:.4f}"
@@ -514,10 +515,14 @@ def load_runs(out_dir: str | Path, specs: list[RunSpec] | None = None):
 
     from .results import run_from_table
 
+    def read(path: Path):  # (ParquetFile.read: the same table as read_table, without the dataset layer: 2x faster)
+        with pq.ParquetFile(path) as pf:
+            return pf.read(use_threads=False)
+
     runs_dir = Path(out_dir) / "runs"
     if specs is None:
         files = sorted(runs_dir.glob("*.parquet"))
-        return [run_from_table(pq.read_table(f, use_threads=False)) for f in files]
+        return [run_from_table(read(f)) for f in files]
     files = [runs_dir / f"{s.key}.parquet" for s in specs]
     missing = [f.name for f in files if not f.exists()]
     if missing:
@@ -525,7 +530,7 @@ def load_runs(out_dir: str | Path, specs: list[RunSpec] | None = None):
     out = []
     for f, s in zip(files, specs):  # never count a file that is not the spec's result
         try:
-            table = pq.read_table(f, use_threads=False)  # one read: the provenance is in its metadata
+            table = read(f)  # one read: the provenance is in its metadata
         except Exception as exc:
             raise ValidationError(f"{f}: {_damaged(exc)}; rerun the campaign to recompute it") from exc
         why = _provenance_problem(table.schema.metadata or {}, s)

@@ -20,7 +20,7 @@ from .outcomes import WAITING_STEPS, first_box, moving_obstacle
 from .paper import computed_margin, literal_margin
 from .tightening_report import tightening_report
 
-__all__ = ["write_report", "write_figures", "claims"]
+__all__ = ["write_report", "write_figures", "FigureDrawing", "claims"]
 
 SNAPSHOTS = {"granularity": (8, 16, 23), "single_rmpc": (8,)}
 #: largest relative difference of the mean stage costs at which two methods' costs count as equal
@@ -33,39 +33,78 @@ def _sample(runs, method):
     return cand[0] if cand else None
 
 
-def write_figures(out: Path, scen, runs_by: dict, outs_by: dict, extra: dict, animations: bool = True) -> list[Path]:
-    """Every figure of the report into ``out/figures`` (``outs_by``: the outcomes of ``runs_by``).
+class FigureDrawing:
+    """The report's figures, drawn in worker processes (one per core) while the study goes on.
 
-    The figures are independent: they are drawn in worker processes (one per core), the animations first.
+    :meth:`start` hands over the figures that need only the main part's sample runs (the animations, the
+    snapshots, the scenario) as soon as those runs are loaded; :meth:`finish` adds the figures of the tables
+    (cost, solve time, margin sweep) and waits for all.  Use it as a context manager: the workers are shut
+    down whatever happens.
     """
-    from . import figures as F
 
-    fig_dir = out / "figures"
-    fig_dir.mkdir(exist_ok=True)
-    main = runs_by["main"]
-    jobs = [(F.animate_run, (run, scen, fig_dir / f"{m}.gif")) for m in METHODS
-            if animations and (run := _sample(main, m)) is not None]
-    jobs.append((F.scenario_figure, (scen, fig_dir / "scenario.png")))
-    for method, ks in SNAPSHOTS.items():
-        run = _sample(main, method)
-        if run is not None:
-            jobs += [(F.step_figure, (run, scen, k, fig_dir / f"{method}_k{k:02d}.png")) for k in ks]
-    pairs = list(zip(main, outs_by["main"]))
-    by = {m: [r for r, _ in pairs if r.method == m] for m in METHODS}
-    costs = {m: [o["padded_cost"] for r, o in pairs if r.method == m] for m in METHODS}
-    limit = int(scen.max_steps)
-    jobs.append((F.cost_figure, (by, costs, fig_dir / "cost.png", limit)))
-    if by["single_rsmpc"]:
-        jobs.append((F.solve_time_figure, (by, fig_dir / "solve_time.png", limit)))
-    if "sweep" in extra:
-        jobs.append((F.margin_sweep_figure, (extra["sweep"], fig_dir / "margin_sweep.png", extra["band"],
-                                             extra["summary"].get("ellipse_margin"), literal_margin(scen),
-                                             computed_margin(scen))))
-    pool = _figure_pool(len(jobs))
-    if pool is None:
-        return [f(*args) for f, args in jobs]
-    with pool:
-        return [f.result() for f in [pool.submit(f, *args) for f, args in jobs]]
+    def __init__(self, out: Path, scen, animations: bool = True):
+        self.dir, self.scen, self.animations = Path(out) / "figures", scen, animations
+        self.dir.mkdir(parents=True, exist_ok=True)
+        self._pool, self._futures, self._done = None, [], []
+
+    def __enter__(self) -> FigureDrawing:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(wait=True, cancel_futures=True)
+            self._pool = None
+
+    def _submit(self, jobs: list) -> None:
+        if self._pool is None and not self._futures:
+            self._pool = _figure_pool(2)
+        if self._pool is None:
+            self._done += [f(*args) for f, args in jobs]
+        else:
+            self._futures += [self._pool.submit(f, *args) for f, args in jobs]
+
+    def start(self, main: list) -> None:
+        """The figures of the main part's sample runs and of the scenario."""
+        from . import figures as F
+
+        d, scen = self.dir, self.scen
+        jobs = [(F.animate_run, (run, scen, d / f"{m}.gif")) for m in METHODS
+                if self.animations and (run := _sample(main, m)) is not None]
+        jobs.append((F.scenario_figure, (scen, d / "scenario.png")))
+        for method, ks in SNAPSHOTS.items():
+            run = _sample(main, method)
+            if run is not None:
+                jobs += [(F.step_figure, (run, scen, k, d / f"{method}_k{k:02d}.png")) for k in ks]
+        self._submit(jobs)
+
+    def finish(self, runs_by: dict, outs_by: dict, extra: dict) -> list[Path]:
+        """The figures of the tables; waits for every figure and returns their paths."""
+        from . import figures as F
+
+        d, scen = self.dir, self.scen
+        pairs = list(zip(runs_by["main"], outs_by["main"]))
+        by = {m: [r for r, _ in pairs if r.method == m] for m in METHODS}
+        costs = {m: [o["padded_cost"] for r, o in pairs if r.method == m] for m in METHODS}
+        limit = int(scen.max_steps)
+        jobs = [(F.cost_figure, (by, costs, d / "cost.png", limit))]
+        if by["single_rsmpc"]:
+            jobs.append((F.solve_time_figure, (by, d / "solve_time.png", limit)))
+        if "sweep" in extra:
+            jobs.append((F.margin_sweep_figure, (extra["sweep"], d / "margin_sweep.png", extra["band"],
+                                                 extra["summary"].get("ellipse_margin"), literal_margin(scen),
+                                                 computed_margin(scen))))
+        self._submit(jobs)
+        paths, self._done = self._done + [f.result() for f in self._futures], []
+        self._futures = []
+        return paths
+
+
+def write_figures(out: Path, scen, runs_by: dict, outs_by: dict, extra: dict, animations: bool = True) -> list[Path]:
+    """Every figure of the report into ``out/figures`` (``outs_by``: the outcomes of ``runs_by``), in worker
+    processes (:class:`FigureDrawing`)."""
+    with FigureDrawing(out, scen, animations) as drawing:
+        drawing.start(runs_by["main"])
+        return drawing.finish(runs_by, outs_by, extra)
 
 
 def _figure_pool(count: int):
@@ -523,10 +562,13 @@ def _figures_section(out: Path) -> list[str]:
 
 
 def write_report(out: Path, scen, runs_by: dict, outs_by: dict, summary: dict, extra: dict,
-                 config: StudyConfig) -> Path:
-    """Write ``report.md`` (and, with ``config.figures``, the figures) into ``out``."""
+                 config: StudyConfig, drawing: FigureDrawing | None = None) -> Path:
+    """Write ``report.md`` (and, with ``config.figures``, the figures) into ``out``; ``drawing``: the figures
+    started already (:meth:`FigureDrawing.start`), finished here."""
     out = Path(out)
-    if config.figures:
+    if drawing is not None:
+        drawing.finish(runs_by, outs_by, extra)
+    elif config.figures:
         write_figures(out, scen, runs_by, outs_by, extra, config.draw_animations)
     lines = ["# Reproduction of Brüdigam et al. (IFAC 2020), Section 4", ""]
     lines += _header(summary, scen, extra, config)

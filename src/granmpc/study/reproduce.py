@@ -21,6 +21,7 @@ from __future__ import annotations
 import json
 import os
 import time
+from contextlib import nullcontext
 from pathlib import Path
 
 import numpy as np
@@ -309,7 +310,7 @@ def reproduce(out_dir: str | Path, config: StudyConfig | None = None, *, progres
     and handed to the summary, the sweep table and the figures.  ``scheduler``: run on Dask (``"local"`` or a
     scheduler address, :func:`~granmpc.study.campaign.run_campaign`), as ``granmpc sweep`` does.
     """
-    from .report import write_report
+    from .report import FigureDrawing, write_report
     from .scenario import load_scenario
 
     config = StudyConfig() if config is None else config
@@ -322,14 +323,18 @@ def reproduce(out_dir: str | Path, config: StudyConfig | None = None, *, progres
     _check_study_scenario(scen, config)
     parts = study_specs(scen, config)
     wall, throughput = _run_parts(out, parts, config, progress, log, scheduler)
-    runs_by = {part: load_runs(out / part, specs) for part, specs in parts.items()}
-    outs_by = {part: outcomes(runs, scen) for part, runs in runs_by.items()}
-    summary, extra = _summaries(runs_by, outs_by, config, literal_margin(scen))
-    extra["wall_time_s"] = wall
-    summary["throughput"] = throughput
-    extra["max_steps"] = config.max_steps if config.max_steps is not None else scen.max_steps
-    (out / "summary.json").write_text(json.dumps(summary, indent=2))
-    write_report(out, scen, runs_by, outs_by, summary, extra, config)
+    with FigureDrawing(out, scen, config.draw_animations) if config.figures else nullcontext() as drawing:
+        runs_by = {"main": load_runs(out / "main", parts["main"])}
+        if drawing is not None:  # the sample runs' figures are drawn while the other parts are read
+            drawing.start(runs_by["main"])
+        runs_by |= {part: load_runs(out / part, specs) for part, specs in parts.items() if part != "main"}
+        outs_by = {part: outcomes(runs, scen) for part, runs in runs_by.items()}
+        summary, extra = _summaries(runs_by, outs_by, config, literal_margin(scen))
+        extra["wall_time_s"] = wall
+        summary["throughput"] = throughput
+        extra["max_steps"] = config.max_steps if config.max_steps is not None else scen.max_steps
+        (out / "summary.json").write_text(json.dumps(summary, indent=2))
+        write_report(out, scen, runs_by, outs_by, summary, extra, config, drawing)
     rate = throughput["runs_per_second_per_core"]
     written = f"{out / 'summary.json'}, {out / 'report.md'}" + (f" and {out / 'figures'}" if config.figures else "")
     log(f"wrote {written} ({wall:.0f} s of simulation"

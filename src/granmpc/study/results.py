@@ -177,12 +177,7 @@ def run_from_table(table) -> Run:
     def block(names) -> np.ndarray:
         return np.column_stack([num(n) for n in names]) if names else np.zeros((T + 1, 0))
 
-    plans = {}
-    for name in PLAN_KINDS:
-        cols = [table.column(f"{name}_{c}").combine_chunks() for c in coordinates]
-        parts = [(a.offsets.to_numpy(), np.asarray(a.flatten().to_numpy(zero_copy_only=False), dtype=float))
-                 for a in cols]
-        plans[name] = [np.column_stack([v[o[i]:o[i + 1]] for o, v in parts]) for i in range(T)]
+    plans = {name: _plan_column(table, name, coordinates, T) for name in PLAN_KINDS}
     known = {*_STEP_COLUMNS, *_META_COLUMNS, *state_names, *input_names}
     known |= {f"{p}_{n}" for p in ("d", "nominal") for n in state_names}
     known |= {f"{p}_{c}" for p in PLAN_KINDS for c in coordinates}
@@ -200,6 +195,20 @@ def run_from_table(table) -> Run:
         robust_predictions=plans["robust_prediction"], stochastic_plans=plans["stochastic_plan"],
         reached_target=bool(first["reached_target"]), labels={c: v for c, v in first.items() if c not in known},
         coordinates=coordinates)
+
+
+def _plan_column(table, name: str, coordinates: tuple[str, ...], T: int) -> list[np.ndarray]:
+    """The first ``T`` plans of one kind: one ``(points, coordinates)`` array per step (views of one block)."""
+    cols = [table.column(f"{name}_{c}").combine_chunks() for c in coordinates]
+    offsets = [a.offsets.to_numpy() for a in cols]
+    values = [np.asarray(a.flatten().to_numpy(zero_copy_only=False), dtype=float) for a in cols]
+    if not cols:
+        return [np.zeros((0, 0)) for _ in range(T)]
+    o = offsets[0] - offsets[0][0]
+    if all(np.array_equal(p - p[0], o) for p in offsets[1:]):  # every coordinate has each step's points (as written)
+        block = np.column_stack(values)
+        return [block[o[i]:o[i + 1]] for i in range(T)]
+    return [np.column_stack([v[p[i] - p[0]:p[i + 1] - p[0]] for p, v in zip(offsets, values)]) for i in range(T)]
 
 
 def _scalar(column):
