@@ -128,7 +128,8 @@ class DAQPBackend(QPBackend):
             return hit[1]
         is_eq = np.isin(rows, self._eq)
         e, g = np.flatnonzero(is_eq), np.flatnonzero(~is_eq)
-        split = (e, self._slot[rows[e]], g, self._slot[rows[g]])  # (positions, slots) in each block
+        # (positions, slots) in each block; contiguous ones as slices, so that reading and writing them are views
+        split = (_as_slice(e), _as_slice(self._slot[rows[e]]), _as_slice(g), _as_slice(self._slot[rows[g]]))
         self._splits[id(rows)] = (rows, split)
         return split
 
@@ -136,15 +137,15 @@ class DAQPBackend(QPBackend):
         e, se, g, sg = self._split(rows)
         if lower is not None:
             lower = lower if np.ndim(lower) else np.full(len(rows), lower)
-            if e.size and not np.array_equal(self._b[se], lower[e]):  # the same state again: nothing to refresh
+            if _changed(self._b, se, lower, e):  # the same state again: nothing to refresh
                 self._b[se] = lower[e]
                 self._new_b = True
-            if g.size and not np.array_equal(self._lo[sg], lower[g]):  # (a fresh attempt at the same state)
+            if _changed(self._lo, sg, lower, g):  # (a fresh attempt at the same state)
                 self._lo[sg] = lower[g]
                 self._new_bounds = True
         if upper is not None:
             upper = upper if np.ndim(upper) else np.full(len(rows), upper)
-            if g.size and not np.array_equal(self._hi[sg], upper[g]):
+            if _changed(self._hi, sg, upper, g):
                 self._hi[sg] = upper[g]
                 self._new_bounds = True
 
@@ -230,6 +231,19 @@ class DAQPBackend(QPBackend):
             y[self._in] = lam
         return QPResult(x, y, status, int(info["iterations"]), float(fval) + self._constant, dt,
                         message="" if status is QPStatus.SOLVED else f"DAQP exit flag {int(flag)}")
+
+
+def _as_slice(idx: np.ndarray) -> np.ndarray | slice:
+    """``idx`` as a slice when it is a contiguous increasing range (indexing then gives views), else itself."""
+    if idx.size and idx[-1] - idx[0] + 1 == idx.size and np.all(np.diff(idx) == 1):
+        return slice(int(idx[0]), int(idx[-1]) + 1)
+    return idx
+
+
+def _changed(kept: np.ndarray, at, new: np.ndarray, of) -> bool:
+    """Whether ``new[of]`` differs from ``kept[at]`` (nothing to compare: no change)."""
+    a, b = kept[at], new[of]
+    return a.size > 0 and not (a == b).all()
 
 
 def _active_set(lam: np.ndarray | None, rows: int) -> np.ndarray:
