@@ -125,6 +125,58 @@ def test_a_start_that_reaches_a_known_plan_stops_and_changes_nothing(robot, monk
     assert q_join < 0.9 * q_all
 
 
+@pytest.mark.parametrize("solver", ["daqp", "piqp"])
+def test_no_candidate_runs_when_no_obstacle_binds_the_incumbent_and_nothing_changes(robot, monkeypatch, solver):
+    """When no obstacle row is active at the incumbent it solves the QP without obstacle rows, a relaxation of every
+    candidate's QP, so the side choice runs no candidate: over a closed loop (granularity, 60 steps) the inputs and
+    costs are those of the side choice that runs them, in fewer QPs, and such steps occur (candidates = 0 while an
+    obstacle is within reach)."""
+    from granmpc.study.paper import study_controller
+
+    def episode():
+        ctrl = study_controller(robot, "granularity", "paper", solver=solver)
+        det, x, rng = robot.models["detailed"], robot.initial_state.copy(), np.random.default_rng(2)
+        inputs, costs, qps, skipped = [], [], 0, 0
+        for k in range(60):
+            u, info = ctrl.step(x, k)
+            inputs.append(u)
+            costs.append(info.cost)
+            qps += info.sqp_iterations
+            skipped += info.side_candidates == 0
+            x = det.A @ x + det.B @ u + rng.uniform(det.disturbance.lower, det.disturbance.upper)
+        return np.array(inputs), np.array(costs), qps, skipped
+
+    u_skip, c_skip, q_skip, n_skip = episode()
+    monkeypatch.setattr(type(study_controller(robot, "granularity", "paper", solver=solver).qp),
+                        "obstacles_unbound", lambda self, *a: False)
+    u_all, c_all, q_all, n_all = episode()
+    np.testing.assert_allclose(u_skip, u_all, atol=1e-6)
+    np.testing.assert_allclose(c_skip, c_all, rtol=1e-7, atol=1e-6)  # (PIQP: its warm starts differ)
+    assert n_skip >= n_all + 10 and q_skip < 0.9 * q_all
+
+
+def test_an_active_obstacle_row_binds_the_plan(robot):
+    """At a plan that touches an obstacle's row the test says it binds (so the candidates run)."""
+    from granmpc.sides import UNBOUND_DUAL, UNBOUND_SLACK
+    from granmpc.study.paper import study_controller
+
+    ctrl = study_controller(robot, "granularity", "paper", solver="daqp")
+    det, x, rng = robot.models["detailed"], robot.initial_state.copy(), np.random.default_rng(0)
+    bound = 0
+    for k in range(30):
+        u, info = ctrl.step(x, k)
+        qp = ctrl.qp
+        qp.set_initial_state(x)
+        assert qp.linearise(qp.flat_positions(ctrl.solution), k)
+        r = qp.solve()
+        rows = qp._obstacle_row_ids
+        active = np.min(qp.u[rows] - (qp.A @ r.x)[rows]) <= 1e-9
+        assert qp.obstacles_unbound(r.x, r.y, UNBOUND_SLACK, UNBOUND_DUAL) is not bool(active)
+        bound += bool(active)
+        x = det.A @ x + det.B @ u + rng.uniform(det.disturbance.lower, det.disturbance.upper)
+    assert bound >= 5
+
+
 def test_no_start_runs_twice_in_a_step(robot, monkeypatch):
     """Two pushes that give the very same start (another obstacle's or axis's) run it once per step."""
     from granmpc.study.paper import study_controller

@@ -43,7 +43,7 @@ from .settings import (
     SolverName,
     TubeSet,
 )
-from .sides import SideChoice, closeness_in_frame, pushed_in_frame, side_label
+from .sides import UNBOUND_DUAL, UNBOUND_SLACK, SideChoice, closeness_in_frame, pushed_in_frame, side_label
 from .solvers import SOLUTION_PRESENT, QPBackend, QPStatus
 
 __all__ = ["Controller", "StepInfo", "Status", "SegmentPlan", "FEASIBLE_STATUSES", "FAILED_STATUSES"]
@@ -125,6 +125,7 @@ class SCPResult:
     residual: float = float("nan")  #: largest row violation of ``solution`` (computed by the QP's solve)
     candidates: int = 0  #: side-choice starts tried
     joined: bool = False  #: the run reached a converged plan already known in this step, and stopped there
+    duals: np.ndarray | None = None  #: the multipliers of the QP that gave ``solution``
 
     def add_effort(self, other: SCPResult) -> None:
         self.sqp_iterations += other.sqp_iterations
@@ -323,6 +324,12 @@ class Controller:
         by more than the hysteresis; the effort of every run is counted in the result.
         """
         qp, sc = self.qp, self.side_choice
+        if res.status in (Status.OPTIMAL, Status.MAX_ITERATIONS) and res.solution is not None and \
+                qp.obstacles_unbound(res.solution, res.duals, UNBOUND_SLACK, UNBOUND_DUAL):
+            # (the rows are still those of the incumbent's last QP: its run ended with a solve) no obstacle row
+            # binds the incumbent, so it solves the QP without them, a relaxation of every candidate's QP
+            res.candidates = 0
+            return res
         base = qp.positions(res.solution) if res.solution is not None else start
         # each group is pushed in the frame of the geometry its rows linearise (a robust segment's given or
         # enlarged obstacle is larger than the obstacle itself); the frames once per step
@@ -390,7 +397,7 @@ class Controller:
                 break
             new = qp.flat_positions(res.x)
             moved = float(np.abs(new - points).max(initial=0.0))
-            out.solution, out.residual, points = res.x, res.residual, new
+            out.solution, out.residual, out.duals, points = res.x, res.residual, res.y, new
             if moved <= self.sqp_tolerance:
                 out.status = Status.OPTIMAL
                 break

@@ -398,6 +398,17 @@ class HorizonQP:
         Ax = self.A @ x
         return float(max(np.max(Ax - self.u, initial=0.0), np.max(self.l - Ax, initial=0.0)))
 
+    def obstacles_unbound(self, x: np.ndarray, y: np.ndarray | None, slack: float, dual: float) -> bool:
+        """Whether no obstacle row binds the solution ``x`` (multipliers ``y``) of the current rows: each has more
+        than ``slack`` left and a multiplier below ``dual`` (``x`` then also solves the QP without obstacle rows)."""
+        rows = self._obstacle_row_ids
+        if rows.size == 0:
+            return True
+        if y is None or y.size != self.n_constraints:  # no multipliers to confirm it: do not claim it
+            return False
+        left = self.u[rows] - (self.A @ x)[rows]
+        return bool(left.min() > slack and np.abs(y[rows]).max() < dual)
+
     def objective(self, x: np.ndarray) -> float:
         """Cost of eq. ``modifiedocp`` at ``x`` (including the constant terms)."""
         return float(0.5 * x @ (self.P @ x) + self.q @ x + self.cost_constant)
