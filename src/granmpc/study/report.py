@@ -289,8 +289,8 @@ def _timing_rows(summary: dict, scen) -> list[tuple]:
     why = "" if ok else (
         f"The coarse model shrinks the prediction variables to {vg} from {vs} ({100 * vg / vs:.0f} %); with"
         f" {solver} the mean QP iterations per step are {g.get('mean_qp_iterations', float('nan')):.1f} vs"
-        f" {s.get('mean_qp_iterations', float('nan')):.1f}, and the time per step falls to {100 * T:.0f} %, not"
-        f" to {100 * paper_ratio:.0f} %.")
+        f" {s.get('mean_qp_iterations', float('nan')):.1f}, and the time per step is {100 * T:.0f} % of the"
+        f" single model's, not {100 * paper_ratio:.0f} %.")
     rows = [(f"Granularity R+SMPC needs {100 * paper_ratio:.0f} % of the single-model R+SMPC computation time",
              f"{100 * paper_ratio:.0f} %",
              f"{100 * T:.0f} % (means over all steps: {1e3 * g['mean_solve_time_s']:.2f} ms vs"
