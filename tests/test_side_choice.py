@@ -198,3 +198,33 @@ def test_no_start_runs_twice_in_a_step(robot, monkeypatch):
         u, _ = ctrl.step(x, k)
         x = det.A @ x + det.B @ u + rng.uniform(det.disturbance.lower, det.disturbance.upper)
     assert len(repeats) > 100 and not any(repeats)
+
+
+def test_flat_frames_give_the_per_group_closeness_and_pushes_bit_for_bit(robot):
+    """The side choice's whole-array frames (moving ellipse, box, and an obstacle that only knows ``frame``) equal
+    closeness_in_frame and pushed_in_frame per group, exactly."""
+    from granmpc.sides import FlatFrames, closeness_in_frame, pushed_in_frame
+    from granmpc.study.paper import study_controller
+
+    class OnlyFrame(EllipseObstacle):  # a user's obstacle without frame_motion
+        def frame_motion(self):
+            return None
+
+    ctrl = study_controller(robot, "granularity", "paper", solver="daqp")
+    groups = [(ob.geometry, ob.steps, ob.source) for ob in ctrl.qp.obstacle_rows]
+    odd = OnlyFrame([3.0, 1.0], [1.0, 0.5], velocity=[0.5, 0.1], dt=0.2, coordinates=("px", "py"))
+    groups.append((odd, np.arange(4), odd))
+    frames = FlatFrames(groups)
+    rng = np.random.default_rng(5)
+    pts = [rng.uniform(-5, 25, (st.size, g.dim)) for g, st, _ in groups]
+    flat = np.concatenate([p.ravel() for p in pts])
+    for k in (0, 7, 31):
+        C, E = frames.at(k)
+        per_group = [closeness_in_frame(p, *g.frame(k + st)) for p, (g, st, _) in zip(pts, groups)]
+        assert frames.closeness(flat, C, E).tolist() == [float(np.min(c)) for c in per_group]
+        for src in {id(s): s for _, _, s in groups}.values():
+            for axis in range(2):
+                for sign in (1, -1):
+                    want = np.concatenate([pushed_in_frame(p, *g.frame(k + st), axis, sign, 1.1).ravel() if s is src
+                                           else p.ravel() for p, (g, st, s) in zip(pts, groups)])
+                    assert np.array_equal(frames.push(flat, C, E, src, axis, sign, 1.1), want)

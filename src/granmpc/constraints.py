@@ -117,6 +117,12 @@ class Obstacle:
         """
         raise NotImplementedError  # pragma: no cover
 
+    def frame_motion(self) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+        """The frame as ``(centre at step 0, change of the centre per step, half-extent)`` when its centre moves
+        linearly (:meth:`frame` at step ``k`` is then ``centre + k * change``, bit for bit); ``None`` (the default
+        for an obstacle of the user's own): only :meth:`frame` knows it."""
+        return None
+
 
 def _coords(coordinates: Sequence[str], d: int) -> tuple[str, ...]:
     c = tuple(str(s) for s in coordinates)
@@ -220,6 +226,9 @@ class EllipseObstacle(Obstacle):
     def frame(self, steps):
         return self.centers(steps), self.semi_axes.copy()
 
+    def frame_motion(self):
+        return self.center, self.dt * self.velocity, self.semi_axes
+
     def enlarged(self, radius_per_axis, radius):
         return EllipseObstacle(self.center, self.semi_axes + radius, self.velocity, self.dt, self.fallback_direction,
                                self.name, coordinates=self.coordinates)
@@ -301,6 +310,9 @@ class BoxObstacle(Obstacle):
         k = np.asarray(steps).size
         return np.tile((self.lower + self.upper) / 2, (k, 1)), (self.upper - self.lower) / 2
 
+    def frame_motion(self):
+        return (self.lower + self.upper) / 2, np.zeros(self.dim), (self.upper - self.lower) / 2
+
     def enlarged(self, radius_per_axis, radius):
         r = np.asarray(radius_per_axis, dtype=float)
         return BoxObstacle(self.lower - r, self.upper + r, 0.0, self.name, coordinates=self.coordinates)
@@ -346,6 +358,11 @@ class PolytopeObstacle(Obstacle):
             object.__setattr__(self, "_bounding_box", self._bounds())
         lo, hi = self._bounding_box
         return np.tile((lo + hi) / 2, (np.asarray(steps).size, 1)), (hi - lo) / 2
+
+    def frame_motion(self):
+        self.frame(np.zeros(0))
+        lo, hi = self._bounding_box
+        return (lo + hi) / 2, np.zeros(self.dim), (hi - lo) / 2
 
     def _bounds(self) -> tuple[np.ndarray, np.ndarray]:
         """The bounding box, one linear program per side (computed once)."""

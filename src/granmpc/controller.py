@@ -43,7 +43,7 @@ from .settings import (
     SolverName,
     TubeSet,
 )
-from .sides import UNBOUND_DUAL, UNBOUND_SLACK, SideChoice, closeness_in_frame, pushed_in_frame, side_label
+from .sides import UNBOUND_DUAL, UNBOUND_SLACK, FlatFrames, SideChoice, side_label
 from .solvers import SOLUTION_PRESENT, QPBackend, QPStatus
 
 __all__ = ["Controller", "StepInfo", "Status", "SegmentPlan", "FEASIBLE_STATUSES", "FAILED_STATUSES"]
@@ -198,6 +198,7 @@ class Controller:
             entry[1].append(ob.cols)
             entry[2].append(ob.steps)
         self._side_columns = [(o, np.vstack(c), np.concatenate(t)) for o, c, t in by_obstacle.values()]
+        self._frames = FlatFrames([(ob.geometry, ob.steps, ob.source) for ob in self.qp.obstacle_rows])
         self.reset()
 
     # ------------------------------------------------------------------ properties
@@ -306,12 +307,11 @@ class Controller:
         """The side of every obstacle the plan in the QP solution ``x`` (a step at ``k``) passes on."""
         return {o.name: side_label(o, x[cols], k + steps) for o, cols, steps in self._side_columns}
 
-    def _near_obstacles(self, points: list[np.ndarray], frames: list) -> list:
-        """The obstacles within reach of the positions, nearest first, at most ``max_obstacles`` (``frames``: each
-        group's frame at its steps)."""
+    def _near_obstacles(self, flat: np.ndarray, frames: tuple[np.ndarray, np.ndarray]) -> list:
+        """The obstacles within reach of the positions (flat), nearest first, at most ``max_obstacles``
+        (``frames``: every point's frame, :meth:`FlatFrames.at`)."""
         sc, near, by_id = self.side_choice, {}, {}
-        for ob, p, (m, ext) in zip(self.qp.obstacle_rows, points, frames):
-            c = float(np.min(closeness_in_frame(p, m, ext)))
+        for ob, c in zip(self.qp.obstacle_rows, self._frames.closeness(flat, *frames).tolist()):
             near[id(ob.source)] = min(near.get(id(ob.source), np.inf), c)
             by_id[id(ob.source)] = ob.source
         ranked = sorted((c, i) for i, c in near.items() if c <= sc.reach)
@@ -330,23 +330,19 @@ class Controller:
             # binds the incumbent, so it solves the QP without them, a relaxation of every candidate's QP
             res.candidates = 0
             return res
-        base = qp.positions(res.solution) if res.solution is not None else start
         # each group is pushed in the frame of the geometry its rows linearise (a robust segment's given or
         # enlarged obstacle is larger than the obstacle itself); the frames once per step
-        frames = [ob.geometry.frame(k + ob.steps) for ob in qp.obstacle_rows]
-        flat = qp.flatten(base)
+        frames = self._frames.at(k)
+        flat = qp.flat_positions(res.solution) if res.solution is not None else qp.flatten(start)
         best, best_cost, tried = None, np.inf, 0
         # the positions of this step's converged plans: a start whose iterate reaches one of them within the
         # convergence tolerance would repeat that plan's last iterations, so it stops there (``_iterate``)
         known = [qp.flat_positions(res.solution)] if res.status is Status.OPTIMAL else []
         started = set()  # the starts run in this step: the same start again would repeat its run
-        for o in self._near_obstacles(base, frames):
-            mine = [i for i, ob in enumerate(qp.obstacle_rows) if ob.source is o]
+        for o in self._near_obstacles(flat, frames):
             for axis in range(o.dim):
                 for sign in (1, -1):
-                    pts = flat.copy()
-                    for i in mine:
-                        pts[qp.flat_slices[i]] = pushed_in_frame(base[i], *frames[i], axis, sign, sc.clearance).ravel()
+                    pts = self._frames.push(flat, *frames, o, axis, sign, sc.clearance)
                     if res.solution is not None and np.array_equal(pts, flat):
                         continue  # the incumbent is on that side already: its own start, nothing new
                     if (key := pts.tobytes()) in started:

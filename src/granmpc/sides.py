@@ -41,7 +41,7 @@ import numpy as np
 from .constraints import Obstacle
 from .errors import ValidationError
 
-__all__ = ["SideChoice", "side_label", "closeness", "closeness_in_frame", "pushed", "pushed_in_frame",
+__all__ = ["SideChoice", "FlatFrames", "side_label", "closeness", "closeness_in_frame", "pushed", "pushed_in_frame",
            "SIDE_REACH", "SIDE_MAX_OBSTACLES",
            "SIDE_HYSTERESIS", "SIDE_CLEARANCE", "UNBOUND_SLACK", "UNBOUND_DUAL"]
 
@@ -153,3 +153,79 @@ def pushed_in_frame(points: np.ndarray, center: np.ndarray, extent: np.ndarray, 
     r = np.asarray(points, dtype=float) - center
     r[:, axis] = sign * np.maximum(sign * r[:, axis], clearance * extent[axis])
     return center + r
+
+
+class FlatFrames:
+    """Every obstacle group's frame at each of its linearisation points, in the flat layout of the points
+    (:meth:`~granmpc.qp.HorizonQP.flatten`: each group's ``(m, d)`` points raveled, one group after the other), so
+    that the side choice's per-step work takes a few whole-array operations instead of a few per group.
+
+    :meth:`closeness` and :meth:`push` give bit for bit what :func:`closeness_in_frame` and
+    :func:`pushed_in_frame` give per group.  ``groups``: per group ``(geometry, steps, source)`` with ``steps`` the
+    horizon steps of its points (offsets to the absolute step) and ``source`` the obstacle it stands for.
+    """
+
+    def __init__(self, groups):
+        self.groups = [(g, np.asarray(st, dtype=np.int64), src) for g, st, src in groups]
+        dims = [g.dim for g, _, _ in self.groups]
+        counts = [st.size for _, st, _ in self.groups]
+        size = int(sum(c * d for c, d in zip(counts, dims)))
+        self.axis = np.concatenate([np.tile(np.arange(d), c) for c, d in zip(counts, dims)] or [np.zeros(0, int)])
+        self.steps = np.concatenate([np.repeat(st.astype(float), g.dim) for g, st, _ in self.groups]
+                                    or [np.zeros(0)])
+        self.c0, self.v, self.ext = np.zeros(size), np.zeros(size), np.ones(size)
+        self.other = []  # groups whose frame only ``frame`` knows: (index, entries)
+        self.entries, start = [], 0
+        for i, (g, st, _) in enumerate(self.groups):
+            sl = slice(start, start + st.size * g.dim)
+            start = sl.stop
+            self.entries.append(sl)
+            motion = g.frame_motion()
+            if motion is None:
+                self.other.append(i)
+                continue
+            c0, v, ext = (np.asarray(a, dtype=float) for a in motion)
+            self.c0[sl], self.v[sl], self.ext[sl] = np.tile(c0, st.size), np.tile(v, st.size), np.tile(ext, st.size)
+        self.point_starts = np.cumsum([0] + [d for c, d in zip(counts, dims) for _ in range(c)])[:-1]
+        self.group_points = np.cumsum([0] + counts)  # each group's first point (its index among all points)
+        self._masks: dict = {}
+
+    def at(self, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """Centres and half-extents at every entry for the horizon starting at absolute step ``k``."""
+        C = self.c0 + (k + self.steps) * self.v
+        E = self.ext
+        if self.other:
+            E = E.copy()
+            for i in self.other:
+                g, st, _ = self.groups[i]
+                m, ext = g.frame(k + st)
+                C[self.entries[i]] = np.asarray(m, dtype=float).ravel()
+                E[self.entries[i]] = np.tile(np.asarray(ext, dtype=float), st.size)
+        return C, E
+
+    def closeness(self, flat: np.ndarray, C: np.ndarray, E: np.ndarray) -> np.ndarray:
+        """Per group, the smallest :func:`closeness_in_frame` of its points (``inf`` for a group without points)."""
+        out = np.full(len(self.groups), np.inf)
+        if flat.size == 0:
+            return out
+        per_point = np.maximum.reduceat(np.abs((flat - C) / E), self.point_starts)
+        filled = np.diff(self.group_points) > 0
+        out[filled] = np.minimum.reduceat(per_point, self.group_points[:-1][filled])
+        return out
+
+    def push(self, flat: np.ndarray, C: np.ndarray, E: np.ndarray, source, axis: int, sign: int,
+             clearance: float) -> np.ndarray:
+        """``flat`` with the points of every group of ``source`` moved to its side ``(axis, sign)``."""
+        key = (id(source), axis)
+        if key not in self._masks:
+            mine = np.zeros(flat.size, dtype=bool)
+            for (_, _, src), sl in zip(self.groups, self.entries):
+                if src is source:
+                    mine[sl] = True
+            self._masks[key] = (mine, mine & (self.axis == axis))
+        mine, on_axis = self._masks[key]
+        r = flat - C
+        r[on_axis] = sign * np.maximum(sign * r[on_axis], clearance * E[on_axis])
+        out = flat.copy()
+        out[mine] = C[mine] + r[mine]
+        return out
