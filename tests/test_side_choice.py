@@ -201,14 +201,15 @@ def test_no_start_runs_twice_in_a_step(robot, monkeypatch):
 
 
 def test_flat_frames_give_the_per_group_closeness_and_pushes_bit_for_bit(robot):
-    """The side choice's whole-array frames (moving ellipse, box, and an obstacle that only knows ``frame``) equal
-    closeness_in_frame and pushed_in_frame per group, exactly."""
+    """The side choice's whole-array frames (moving ellipse, box, and a subclass moving on a curve, whose frame the
+    inherited linear motion would get wrong) equal closeness_in_frame and pushed_in_frame per group, exactly."""
     from granmpc.sides import FlatFrames, closeness_in_frame, pushed_in_frame
     from granmpc.study.paper import study_controller
 
-    class OnlyFrame(EllipseObstacle):  # a user's obstacle without frame_motion
-        def frame_motion(self):
-            return None
+    class OnlyFrame(EllipseObstacle):  # a user's obstacle that moves on a curve: only its frame knows
+        def centers(self, steps):
+            k = np.asarray(steps, dtype=float).reshape(-1, 1)
+            return super().centers(steps) + np.hstack([np.cos(k), np.sin(k)])
 
     ctrl = study_controller(robot, "granularity", "paper", solver="daqp")
     groups = [(ob.geometry, ob.steps, ob.source) for ob in ctrl.qp.obstacle_rows]
@@ -228,3 +229,14 @@ def test_flat_frames_give_the_per_group_closeness_and_pushes_bit_for_bit(robot):
                     want = np.concatenate([pushed_in_frame(p, *g.frame(k + st), axis, sign, 1.1).ravel() if s is src
                                            else p.ravel() for p, (g, st, s) in zip(pts, groups)])
                     assert np.array_equal(frames.push(flat, C, E, src, axis, sign, 1.1), want)
+
+
+def test_a_controller_without_side_choice_needs_no_obstacle_frames(robot):
+    """The frames are built at the first side choice: an unbounded polytope (a wall, which has no frame) is fine
+    without it."""
+    from granmpc import PolytopeObstacle
+
+    wall = PolytopeObstacle([[0.0, 1.0]], [-3.0], name="wall", coordinates=("px", "py"))
+    ctrl = Controller(robot.horizon("single_rmpc"), [wall], side_choice=False, solver="daqp")
+    u, info = ctrl.step(robot.initial_state, 0)
+    assert info.feasible and np.all(np.isfinite(u))

@@ -124,6 +124,11 @@ class Obstacle:
         return None
 
 
+def _overrides(obj, cls: type, names: tuple[str, ...]) -> bool:
+    """Whether ``obj``'s class replaces any of ``cls``'s methods ``names`` (its frame is then its own)."""
+    return any(getattr(type(obj), n) is not getattr(cls, n) for n in names)
+
+
 def _coords(coordinates: Sequence[str], d: int) -> tuple[str, ...]:
     c = tuple(str(s) for s in coordinates)
     if len(c) != d:
@@ -227,6 +232,8 @@ class EllipseObstacle(Obstacle):
         return self.centers(steps), self.semi_axes.copy()
 
     def frame_motion(self):
+        if _overrides(self, EllipseObstacle, ("frame", "centers")):
+            return None  # a subclass that moves otherwise: only its frame knows
         return self.center, self.dt * self.velocity, self.semi_axes
 
     def enlarged(self, radius_per_axis, radius):
@@ -311,6 +318,8 @@ class BoxObstacle(Obstacle):
         return np.tile((self.lower + self.upper) / 2, (k, 1)), (self.upper - self.lower) / 2
 
     def frame_motion(self):
+        if _overrides(self, BoxObstacle, ("frame",)):
+            return None
         return (self.lower + self.upper) / 2, np.zeros(self.dim), (self.upper - self.lower) / 2
 
     def enlarged(self, radius_per_axis, radius):
@@ -360,6 +369,8 @@ class PolytopeObstacle(Obstacle):
         return np.tile((lo + hi) / 2, (np.asarray(steps).size, 1)), (hi - lo) / 2
 
     def frame_motion(self):
+        if _overrides(self, PolytopeObstacle, ("frame",)):
+            return None
         self.frame(np.zeros(0))
         lo, hi = self._bounding_box
         return (lo + hi) / 2, np.zeros(self.dim), (hi - lo) / 2

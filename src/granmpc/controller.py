@@ -198,7 +198,7 @@ class Controller:
             entry[1].append(ob.cols)
             entry[2].append(ob.steps)
         self._side_columns = [(o, np.vstack(c), np.concatenate(t)) for o, c, t in by_obstacle.values()]
-        self._frames = FlatFrames([(ob.geometry, ob.steps, ob.source) for ob in self.qp.obstacle_rows])
+        self._flat_frames: FlatFrames | None = None  # built at the first side choice (frames may run LPs)
         self.reset()
 
     # ------------------------------------------------------------------ properties
@@ -307,6 +307,12 @@ class Controller:
         """The side of every obstacle the plan in the QP solution ``x`` (a step at ``k``) passes on."""
         return {o.name: side_label(o, x[cols], k + steps) for o, cols, steps in self._side_columns}
 
+    @property
+    def _frames(self) -> FlatFrames:
+        if self._flat_frames is None:
+            self._flat_frames = FlatFrames([(ob.geometry, ob.steps, ob.source) for ob in self.qp.obstacle_rows])
+        return self._flat_frames
+
     def _near_obstacles(self, flat: np.ndarray, frames: tuple[np.ndarray, np.ndarray]) -> list:
         """The obstacles within reach of the positions (flat), nearest first, at most ``max_obstacles``
         (``frames``: every point's frame, :meth:`FlatFrames.at`)."""
@@ -324,8 +330,8 @@ class Controller:
         by more than the hysteresis; the effort of every run is counted in the result.
         """
         qp, sc = self.qp, self.side_choice
-        if res.status in (Status.OPTIMAL, Status.MAX_ITERATIONS) and res.solution is not None and \
-                qp.obstacles_unbound(res.solution, res.duals, UNBOUND_SLACK, UNBOUND_DUAL):
+        if res.status in (Status.OPTIMAL, Status.MAX_ITERATIONS) and res.qp_status is QPStatus.SOLVED and \
+                res.solution is not None and qp.obstacles_unbound(res.solution, res.duals, UNBOUND_SLACK, UNBOUND_DUAL):
             # (the rows are still those of the incumbent's last QP: its run ended with a solve) no obstacle row
             # binds the incumbent, so it solves the QP without them, a relaxation of every candidate's QP
             res.candidates = 0

@@ -26,10 +26,10 @@ equal cost do not alternate.
 **When no obstacle binds.**  Every candidate's QP has the incumbent's rows but for the obstacle rows
 (the same state, cost, dynamics and bounds; only the linearisation points differ), so the QP without
 any obstacle row is a relaxation of all of them.  When no obstacle row is active at the incumbent
-(slack above :data:`UNBOUND_SLACK`, multiplier below :data:`UNBOUND_DUAL`), the incumbent solves that
-relaxation (a convex QP: its constraints near the solution are the same), no candidate can be cheaper,
-and none is run.  Exact for an active-set solver (DAQP: inactive rows have multiplier 0), up to the
-solver's tolerance, far below the hysteresis, for the others.
+(slack above :data:`UNBOUND_SLACK`, multiplier below :data:`UNBOUND_DUAL` times the cost's gradient), the
+incumbent solves that relaxation (a convex QP: its constraints near the solution are the same), no
+candidate can be cheaper, and none is run.  Exact for an active-set solver (DAQP: inactive rows have
+multiplier 0), up to the solver's tolerance, far below the hysteresis, for the others.
 """
 
 from __future__ import annotations
@@ -53,11 +53,11 @@ SIDE_MAX_OBSTACLES = 3
 SIDE_HYSTERESIS = 1e-4
 #: a start for a side puts the linearisation points this many half-extents out on that side
 SIDE_CLEARANCE = 1.1
-#: an obstacle row with more slack than this at the incumbent (and a multiplier below UNBOUND_DUAL) does not bind
+#: an obstacle row with more slack than this at the incumbent (and a small multiplier, UNBOUND_DUAL) does not bind
 #: it (above every back-end's feasibility tolerance; the rows are backed off by 1e-4)
 UNBOUND_SLACK = 1e-6
-#: ... and multiplier below this (an interior point leaves about 1e-4 on inactive rows; active ones carry the
-#: cost's gradient, 2 to 50 for the robot)
+#: ... and a multiplier of at most this times the cost's gradient (an interior point leaves about 1e-4 on
+#: inactive rows of the robot, whose active rows carry 2 to 50 and whose cost gradient is of that order)
 UNBOUND_DUAL = 1e-3
 
 

@@ -400,14 +400,18 @@ class HorizonQP:
 
     def obstacles_unbound(self, x: np.ndarray, y: np.ndarray | None, slack: float, dual: float) -> bool:
         """Whether no obstacle row binds the solution ``x`` (multipliers ``y``) of the current rows: each has more
-        than ``slack`` left and a multiplier below ``dual`` (``x`` then also solves the QP without obstacle rows)."""
+        than ``slack`` left and a multiplier of at most ``dual`` times the cost's gradient ``|P x + q|_inf`` (the
+        scale of an active row's multiplier); ``x`` then also solves the QP without obstacle rows."""
         rows = self._obstacle_row_ids
         if rows.size == 0:
             return True
         if y is None or y.size != self.n_constraints:  # no multipliers to confirm it: do not claim it
             return False
         left = self.u[rows] - (self.A @ x)[rows]
-        return bool(left.min() > slack and np.abs(y[rows]).max() < dual)
+        if left.min() <= slack:
+            return False
+        gradient = float(np.abs(self.P @ x + self.q).max(initial=0.0))
+        return bool(np.abs(y[rows]).max() <= dual * gradient)
 
     def objective(self, x: np.ndarray) -> float:
         """Cost of eq. ``modifiedocp`` at ``x`` (including the constant terms)."""

@@ -45,7 +45,7 @@ class QPResult:
     """Outcome of one QP solve."""
 
     x: np.ndarray
-    y: np.ndarray
+    y: np.ndarray  #: the multipliers, one per row (empty when the back-end has none)
     status: QPStatus
     iterations: int
     objective: float

@@ -226,8 +226,8 @@ class DAQPBackend(QPBackend):
             model.update(sense=_active_set(self._lam_ok, self._in.size))
         x = self._T @ v
         x += self._xp
-        y = np.zeros(self._slot.size)
-        if lam.size == self._in.size:
+        y = np.zeros(self._slot.size) if lam.size == self._in.size else np.zeros(0)  # (no multipliers: none)
+        if y.size:
             y[self._in] = lam
         return QPResult(x, y, status, int(info["iterations"]), float(fval) + self._constant, dt,
                         message="" if status is QPStatus.SOLVED else f"DAQP exit flag {int(flag)}")

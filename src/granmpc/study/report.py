@@ -57,7 +57,7 @@ class FigureDrawing:
 
     def _submit(self, jobs: list) -> None:
         if self._pool is None and not self._futures:
-            self._pool = _figure_pool(2)
+            self._pool = _figure_pool(len(METHODS) + 8)  # (about as many figures as a study draws: one per core)
         if self._pool is None:
             self._done += [f(*args) for f, args in jobs]
         else:
