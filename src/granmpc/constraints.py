@@ -363,20 +363,22 @@ class PolytopeObstacle(Obstacle):
         return np.max(p @ self.H.T - self.h, axis=1)
 
     def frame(self, steps):
-        if getattr(self, "_bounding_box", None) is None:
-            object.__setattr__(self, "_bounding_box", self._bounds())
-        lo, hi = self._bounding_box
+        lo, hi = self._bounds()
         return np.tile((lo + hi) / 2, (np.asarray(steps).size, 1)), (hi - lo) / 2
 
     def frame_motion(self):
         if _overrides(self, PolytopeObstacle, ("frame",)):
             return None
-        self.frame(np.zeros(0))
-        lo, hi = self._bounding_box
+        lo, hi = self._bounds()
         return (lo + hi) / 2, np.zeros(self.dim), (hi - lo) / 2
 
     def _bounds(self) -> tuple[np.ndarray, np.ndarray]:
-        """The bounding box, one linear program per side (computed once)."""
+        """The bounding box, one linear program per side (computed once, then kept)."""
+        if getattr(self, "_bounding_box", None) is None:
+            object.__setattr__(self, "_bounding_box", self._box_lps())
+        return self._bounding_box
+
+    def _box_lps(self) -> tuple[np.ndarray, np.ndarray]:
         from scipy.optimize import linprog
 
         d = self.H.shape[1]

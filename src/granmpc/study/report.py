@@ -57,7 +57,7 @@ class FigureDrawing:
 
     def _submit(self, jobs: list) -> None:
         if self._pool is None and not self._futures:
-            self._pool = _figure_pool(len(METHODS) + 8)  # (about as many figures as a study draws: one per core)
+            self._pool = _figure_pool()
         if self._pool is None:
             self._done += [f(*args) for f, args in jobs]
         else:
@@ -107,12 +107,12 @@ def write_figures(out: Path, scen, runs_by: dict, outs_by: dict, extra: dict, an
         return drawing.finish(runs_by, outs_by, extra)
 
 
-def _figure_pool(count: int):
-    """A process pool for ``count`` figures (``None``: one core, or nothing to draw)."""
+def _figure_pool():
+    """A process pool of one worker per core (``None`` on one core: the figures are drawn in this process)."""
     import os
     from concurrent.futures import ProcessPoolExecutor
 
-    workers = min(count, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1)
+    workers = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
     return ProcessPoolExecutor(max_workers=workers) if workers > 1 else None
 
 

@@ -199,11 +199,11 @@ def run_from_table(table) -> Run:
 
 def _plan_column(table, name: str, coordinates: tuple[str, ...], T: int) -> list[np.ndarray]:
     """The first ``T`` plans of one kind: one ``(points, coordinates)`` array per step (views of one block)."""
+    if not coordinates:
+        return [np.zeros((0, 0)) for _ in range(T)]
     cols = [table.column(f"{name}_{c}").combine_chunks() for c in coordinates]
     offsets = [a.offsets.to_numpy() for a in cols]
     values = [np.asarray(a.flatten().to_numpy(zero_copy_only=False), dtype=float) for a in cols]
-    if not cols:
-        return [np.zeros((0, 0)) for _ in range(T)]
     o = offsets[0] - offsets[0][0]
     if all(np.array_equal(p - p[0], o) for p in offsets[1:]):  # every coordinate has each step's points (as written)
         block = np.column_stack(values)
