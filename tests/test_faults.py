@@ -143,3 +143,25 @@ def test_last_resort_evades_the_moving_obstacle(robot, mode, steps):
             assert np.all((-0.5 <= states[:, 2]) & (states[:, 2] <= 2.5))
             assert not any(i.saturated for i in infos)  # in U by construction
     assert gaps[True] > 0.5 and gaps[False] < 0  # the last resort keeps clear; the blind brake is run into
+
+
+def test_the_last_resort_keeps_its_pattern_and_not_one_calls_numbers(robot):
+    """The last resort builds its QP's pattern at the first call and writes each call's numbers into it: after calls
+    at other states (another obstacle position, another rest point) it gives the input of a fresh last resort."""
+    x, k = _recorded_pass(robot, 24)
+    fresh = study_controller(robot, "granularity", "paper", MARGIN, solver="piqp").last_resort.solve(x, k)
+    used = study_controller(robot, "granularity", "paper", MARGIN, solver="piqp").last_resort
+    for other, at in (([3.0, 1.0, 0.5, -1.0], 5), ([12.0, -2.0, 2.0, 0.5], 40)):
+        assert used.solve(np.array(other), at).input is not None
+    again = used.solve(x, k)
+    assert fresh.input is not None
+    np.testing.assert_allclose(again.input, fresh.input, rtol=0, atol=1e-12)
+    assert again.slack == pytest.approx(fresh.slack, abs=1e-12)
+    # its obstacle rows are the obstacles' halfspaces at the points of this call, moved by the tube's margin
+    pat = used._pattern()
+    traj = used._braking(x, *used.rest_point(x))
+    data, _, hi, _ = used._numbers(pat, x, k, [traj[:, i] for i in used.index], *used.rest_point(x))
+    for j, (ob, margin) in enumerate(zip(used.obstacles, used.margins)):
+        n, c = ob.supporting_halfspaces(traj[1:, used.index[j]], k + 1 + np.arange(used.steps))
+        np.testing.assert_array_equal(data[pat.ob_ids[j]], n)
+        np.testing.assert_array_equal(hi[pat.ob_rows[:, j]], c - margin(n))

@@ -14,7 +14,7 @@ import warnings
 
 import numpy as np
 
-__all__ = ["kernel_choice", "compiled", "works", "CSCResidual", "SparseRowProduct"]
+__all__ = ["kernel_choice", "compiled", "works", "CSCResidual", "CSCQuadratic", "SparseRowProduct"]
 
 _NUMBA = None
 _CACHE: dict = {}
@@ -82,6 +82,26 @@ class CSCResidual:
         return float(self.kernel(A.indptr, A.indices, A.data, x, lower, upper, self._Ax))
 
 
+class CSCQuadratic:
+    """``½ xᵀ P x + qᵀ x + c`` for a CSC matrix ``P`` in one compiled pass (no product vector allocated)."""
+
+    def __init__(self, P, q: np.ndarray, constant: float, kernel):
+        self.P, self.q, self.constant, self.kernel = P, q, float(constant), kernel
+
+    @classmethod
+    def of(cls, P, q: np.ndarray, constant: float) -> CSCQuadratic | None:
+        """The compiled quadratic form, or ``None`` (NumPy: ``P @ x``) when the kernels are off."""
+        kernel = compiled(_quadratic) if P.format == "csc" else None
+        if kernel is None:
+            return None
+        out = cls(P, q, constant, kernel)
+        return out if works(out, np.zeros(P.shape[1])) else None  # loaded now, not at a step
+
+    def __call__(self, x: np.ndarray) -> float:
+        P = self.P
+        return float(self.kernel(P.indptr, P.indices, P.data, self.q, x)) + self.constant
+
+
 class SparseRowProduct:
     """``(S @ T, S @ v)`` for a block of dense rows ``S`` whose non-zeros lie at known (row, column) places —
     the changed obstacle rows of the condensed QP (``d`` entries each) times its basis ``T`` and the
@@ -109,6 +129,19 @@ def _residual(indptr, indices, data, x, lower, upper, Ax):  # pragma: no cover -
     for i in range(Ax.size):
         worst = max(worst, Ax[i] - upper[i], lower[i] - Ax[i])
     return worst
+
+
+def _quadratic(indptr, indices, data, q, x):  # pragma: no cover - compiled by numba
+    quad = 0.0
+    lin = 0.0
+    for j in range(indptr.size - 1):
+        xj = x[j]
+        col = 0.0
+        for p in range(indptr[j], indptr[j + 1]):
+            col += data[p] * x[indices[p]]
+        quad += col * xj
+        lin += q[j] * xj
+    return 0.5 * quad + lin
 
 
 def _sparse_rows(rows, cols, S, T, v, out, out_v):  # pragma: no cover - compiled by numba

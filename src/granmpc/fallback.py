@@ -49,7 +49,9 @@ class LastResortResult:
 
 
 class LastResort:
-    """The last-resort QP of a controller (set up per call: it runs only when everything else failed).
+    """The last-resort QP of a controller: its pattern (rows, Hessian, where the obstacle normals go) is built at the
+    first call and kept, its numbers (the measured state, the obstacle rows, the cost's rest point) are written per
+    call, each of its QPs is handed to a fresh back-end.
 
     Parameters
     ----------
@@ -60,7 +62,7 @@ class LastResort:
         geometry) and its position margin (a callable normals -> margins, e.g. ``h_{CZ}(n)``).
     rest_point : callable x -> (x_s, u_s)
     solver : SolverName
-        Back-end of the last resort (a fresh instance per call).
+        Back-end of the last resort (a fresh instance per QP).
     """
 
     def __init__(self, horizon: Horizon, obstacles, rest_point, solver: SolverName | str = SolverName.PIQP):
@@ -73,6 +75,7 @@ class LastResort:
         self.index = [seg.model.state_index(o.coordinates) for o in self.obstacles]
         self.rest_point = rest_point
         self.solver = solver
+        self._fixed: _Pattern | None = None  # the QP's pattern, built at the first call
 
     # ------------------------------------------------------------------ the problem
     def _columns(self):
@@ -84,25 +87,27 @@ class LastResort:
         so = x.size + u.size + sx.size + np.arange(M * len(self.obstacles)).reshape(M, len(self.obstacles))
         return x, u, sx, so, x.size + u.size + sx.size + so.size
 
-    def _cost(self, xc, uc, slack, n, xs, us):
-        """``½ yᵀ P y + qᵀ y``: distance to the rest point, and ``w (s + s^2)`` on the slacks."""
+    def _hessian(self, xc, uc, slack, n) -> sp.csc_matrix:
+        """``P`` of ``½ yᵀ P y + qᵀ y``: distance to the rest point, and ``w (s + s^2)`` on the slacks (``q`` per
+        call, :meth:`_numbers`)."""
         Q, R = self.cost.Q, self.cost.R
         T = _Triplets()
-        q = np.zeros(n)
         for i in range(self.steps):
             T.block(xc[i + 1], xc[i + 1], 2 * Q)
             T.block(uc[i], uc[i], 2 * R)
-            q[xc[i + 1]] = -2 * Q @ xs
-            q[uc[i]] = -2 * R @ us
         T.block(slack, slack, 2 * SLACK_WEIGHT * np.eye(slack.size))
-        q[slack] = SLACK_WEIGHT
-        return T.matrix((n, n)), q
+        return T.matrix((n, n))
 
-    def _assemble(self, x0, k, points, xs, us):
+    def _pattern(self) -> _Pattern:
+        """The last resort's QP without its per-call numbers (built at the first call, kept): the matrix with
+        placeholder obstacle normals, where those normals and the obstacle rows' bounds go, the fixed Hessian."""
+        if self._fixed is not None:
+            return self._fixed
         m, M = self.model, self.steps
         xc, uc, sxc, soc, n = self._columns()
         slack = np.concatenate([sxc.ravel(), soc.ravel()]).astype(int)
         T, lo, hi, used = _Triplets(), [], [], [0]
+        ob_rows = np.zeros((M, len(self.obstacles)), dtype=int)
 
         def rows(cols_values, count, lower, upper):
             at = used[0] + np.arange(count)
@@ -111,8 +116,9 @@ class LastResort:
                 T.block(at, np.asarray(cols), vals)
             lo.append(np.broadcast_to(lower, (count,)).astype(float))
             hi.append(np.broadcast_to(upper, (count,)).astype(float))
+            return at
 
-        rows([(xc[0], np.eye(m.nx))], m.nx, x0, x0)
+        x0_rows = rows([(xc[0], np.eye(m.nx))], m.nx, 0.0, 0.0)
         for i in range(M):
             rows([(xc[i + 1], np.eye(m.nx)), (xc[i], -m.A), (uc[i], -m.B)], m.nx, 0.0, 0.0)
             if self.U.count:
@@ -120,15 +126,38 @@ class LastResort:
             if self.X.count:  # lower - s <= N x <= upper + s
                 rows([(xc[i + 1], self.X.N), (sxc[i], -np.eye(self.X.count))], self.X.count, -np.inf, self.X.upper)
                 rows([(xc[i + 1], self.X.N), (sxc[i], np.eye(self.X.count))], self.X.count, self.X.lower, np.inf)
-            for j, (o, idx, margin) in enumerate(zip(self.obstacles, self.index, self.margins)):
-                nrm, c = o.supporting_halfspaces(points[j][i + 1][None, :], np.array([k + i + 1]))
-                c = c - (margin(nrm) if margin is not None else 0.0)
-                rows([(xc[i + 1][idx], nrm), (soc[i, j:j + 1], -np.ones((1, 1)))], 1, -np.inf, c)
+            for j, idx in enumerate(self.index):  # n^T p - s <= c (the normal written per call)
+                ob_rows[i, j] = rows([(xc[i + 1][idx], np.ones((1, idx.size))), (soc[i, j:j + 1], -np.ones((1, 1)))],
+                                     1, -np.inf, 0.0)[0]
         if slack.size:
             rows([(slack, np.eye(slack.size))], slack.size, 0.0, np.inf)
-        P, q = self._cost(xc, uc, slack, n, xs, us)
-        lo, hi = np.concatenate(lo), np.concatenate(hi)
-        return P, q, T.matrix((lo.size, n)), lo, hi, xc, uc, slack
+        A = T.matrix((used[0], n))
+        A.sort_indices()
+        # where each obstacle row's normal lies in A.data: (steps, obstacles, d) entry positions
+        ob_ids = [[[_entry(A, ob_rows[i, j], c) for c in xc[i + 1][idx]] for j, idx in enumerate(self.index)]
+                  for i in range(M)]
+        P = self._hessian(xc, uc, slack, n)
+        per_obstacle = [np.array([ob_ids[i][j] for i in range(M)], dtype=int) for j in range(len(self.index))]
+        self._fixed = _Pattern(A, np.concatenate(lo), np.concatenate(hi), P, xc, uc, slack, x0_rows, ob_rows,
+                               per_obstacle)
+        return self._fixed
+
+    def _numbers(self, pat: _Pattern, x0, k, points, xs, us):
+        """``(A.data, lower, upper, q)`` of one call: the measured state, the obstacle rows at ``points`` (every
+        step's halfspace of an obstacle in one call), the cost towards the rest point."""
+        data, lo, hi = pat.A.data.copy(), pat.lower.copy(), pat.upper.copy()
+        lo[pat.x0_rows] = x0
+        hi[pat.x0_rows] = x0
+        steps = k + 1 + np.arange(self.steps)
+        for j, (o, margin) in enumerate(zip(self.obstacles, self.margins)):
+            nrm, c = o.supporting_halfspaces(points[j][1:], steps)
+            data[pat.ob_ids[j]] = nrm
+            hi[pat.ob_rows[:, j]] = c - (margin(nrm) if margin is not None else 0.0)
+        q = np.zeros(pat.P.shape[0])
+        q[pat.xc[1:]] = -2 * self.cost.Q @ xs
+        q[pat.uc] = -2 * self.cost.R @ us
+        q[pat.slack] = SLACK_WEIGHT
+        return data, lo, hi, q
 
     def _braking(self, x0, xs, us) -> np.ndarray:
         """States of the braking trajectory ``u = u_s - K (x - x_s)`` (the first linearisation points only)."""
@@ -146,12 +175,15 @@ class LastResort:
         xs, us = self.rest_point(x0)
         traj = self._braking(x0, xs, us)
         points = [traj[:, idx] for idx in self.index]
-        sol = None
+        pat, sol = self._pattern(), None
         for _ in range(1 + RELINEARISATIONS):
-            P, q, A, lo, hi, xc, uc, slack = self._assemble(x0, k, points, xs, us)
+            data, lo, hi, q = self._numbers(pat, x0, k, points, xs, us)
             try:
+                # a fresh back-end per QP (PIQP's update of the re-linearised rows keeps the first QP's scaling, and
+                # its solutions then differ by up to 3e-5 on this badly scaled problem; the two set-ups more cost
+                # about 1 ms per call, measured)
                 backend = make_backend(self.solver)
-                backend.setup(P, q, A, lo, hi)
+                backend.setup(pat.P, q, sp.csc_matrix((data, pat.A.indices, pat.A.indptr), shape=pat.A.shape), lo, hi)
                 res = backend.solve()
             except Exception as exc:  # the last resort must not raise either
                 return LastResortResult(None, np.inf, f"last-resort QP raised {type(exc).__name__}: {exc}")
@@ -160,9 +192,34 @@ class LastResort:
                     return LastResortResult(None, np.inf, f"last-resort QP {res.status}")
                 break
             sol = res.x
-            points = [sol[xc][:, idx] for idx in self.index]
-        worst = float(np.max(sol[slack], initial=0.0))
-        return LastResortResult(sol[uc[0]], worst, f"last-resort QP: largest slack {worst:.3g}")
+            points = [sol[pat.xc][:, idx] for idx in self.index]
+        worst = float(np.max(sol[pat.slack], initial=0.0))
+        return LastResortResult(sol[pat.uc[0]], worst, f"last-resort QP: largest slack {worst:.3g}")
+
+
+@dataclass
+class _Pattern:
+    """What every call of the last resort shares (see :meth:`LastResort._pattern`)."""
+
+    A: sp.csc_matrix  #: the constraint matrix, obstacle normals as placeholders (sorted indices)
+    lower: np.ndarray
+    upper: np.ndarray
+    P: sp.csc_matrix
+    xc: np.ndarray
+    uc: np.ndarray
+    slack: np.ndarray
+    x0_rows: np.ndarray
+    ob_rows: np.ndarray  #: (steps, obstacles) the row of each obstacle's halfspace
+    ob_ids: list  #: per obstacle, (steps, d) positions of its normals in ``A.data``
+
+
+def _entry(A: sp.csc_matrix, row: int, col: int) -> int:
+    """The position of entry ``(row, col)`` in ``A.data`` (CSC, sorted indices)."""
+    start, stop = A.indptr[col], A.indptr[col + 1]
+    pos = start + int(np.searchsorted(A.indices[start:stop], row))
+    if pos >= stop or A.indices[pos] != row:
+        raise ValueError(f"no entry ({row}, {col}) in the pattern")  # pragma: no cover - built with it
+    return pos
 
 
 class _Triplets:

@@ -12,7 +12,7 @@ from __future__ import annotations
 import numpy as np
 import scipy.sparse as sp
 
-from .._jit import CSCResidual
+from .._jit import CSCQuadratic, CSCResidual
 from ..constraints import Obstacle
 from ..errors import ValidationError
 from ..horizon import Horizon, SegmentKind, SegmentPlan
@@ -187,6 +187,7 @@ class HorizonQP:
         self._flat_cols = np.concatenate([ob.cols.ravel() for ob in self.obstacle_rows] or [np.zeros(0, int)])
         self._flat_slices = _slices([ob.cols.size for ob in self.obstacle_rows])
         self._residual = CSCResidual.of(self.A)
+        self._objective = CSCQuadratic.of(self.P, self.q, self.cost_constant)
         # valid numbers for the rows that change per step: x0 = 0, obstacles linearised at the origin
         self._write_initial(np.zeros(hz.segments[0].model.nx))
         self._write_obstacles([np.zeros(ob.cols.shape) for ob in self.obstacle_rows], 0)
@@ -232,6 +233,10 @@ class HorizonQP:
         it is the same state again: a fresh attempt of the side choice; a back-end that would change nothing
         may skip it)."""
         if self._x0 is not None and np.array_equal(x0, self._x0):
+            if not self.backend.repeated_bounds_matter:  # the same bounds again would change nothing
+                if self._rows_pending:
+                    self._excluded = self.excluded_start()
+                return
             lo, hi = self._initial_bounds
         else:
             lo, hi = self._initial_bounds = self._write_initial(x0)
@@ -415,6 +420,8 @@ class HorizonQP:
 
     def objective(self, x: np.ndarray) -> float:
         """Cost of eq. ``modifiedocp`` at ``x`` (including the constant terms)."""
+        if self._objective is not None:
+            return self._objective(x)
         return float(0.5 * x @ (self.P @ x) + self.q @ x + self.cost_constant)
 
     def matrices(self) -> tuple[sp.csc_matrix, np.ndarray, sp.csc_matrix, np.ndarray, np.ndarray]:

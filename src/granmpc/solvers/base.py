@@ -58,6 +58,10 @@ class QPBackend(ABC):
     """Interface: :meth:`setup` once, then :meth:`update_bounds` / :meth:`update_matrix` and :meth:`solve`."""
 
     name: ClassVar[SolverName]
+    #: whether handing rows the bounds they already have can change the next solve (OSQP's iterates after an
+    #: infeasible solve depend on it); a back-end that says ``False`` is not handed a fresh attempt's unchanged
+    #: initial bounds again
+    repeated_bounds_matter: ClassVar[bool] = True
 
     @abstractmethod
     def setup(self, P: sp.csc_matrix, q: np.ndarray, A: sp.csc_matrix, l: np.ndarray, u: np.ndarray) -> None:

@@ -54,6 +54,7 @@ class DAQPBackend(QPBackend):
     """Condensed dense QP solved by DAQP; see the module docstring."""
 
     name = SolverName.DAQP
+    repeated_bounds_matter = False  # update_bounds compares, and an unchanged row changes nothing
 
     def __init__(self, **settings):
         try:
