@@ -103,6 +103,21 @@ def test_residual_and_sparse_row_product_equal_numpy():
     _jit.SparseRowProduct.of(rows, cols)(S, T, v, out, out_v)
     np.testing.assert_allclose(out, S @ T, atol=1e-13)
     np.testing.assert_allclose(out_v, S @ v, atol=1e-13)
+    P = sp.random(30, 30, density=0.2, format="csc", random_state=5)
+    P = sp.csc_matrix(P @ P.T + sp.eye(30))
+    q = rng.normal(size=30)
+    quad = _jit.CSCQuadratic.of(P, q, 2.5)
+    assert quad(x) == pytest.approx(0.5 * x @ (P @ x) + q @ x + 2.5, rel=1e-13)
+
+
+def test_the_qp_objective_is_the_compiled_one_and_equals_numpy(robot):
+    """The cost of eq. ``modifiedocp`` at a plan: the compiled pass against ``½ xᵀ P x + qᵀ x + c`` in NumPy."""
+    ctrl = study_controller(robot, "granularity", "paper")
+    u, info = ctrl.step(robot.initial_state, 0)
+    qp, x = ctrl.qp, ctrl.solution
+    assert qp._objective is not None
+    ref = 0.5 * x @ (qp.P @ x) + qp.q @ x + qp.cost_constant
+    assert qp.objective(x) == pytest.approx(ref, rel=1e-13) and info.cost == pytest.approx(ref, rel=1e-13)
 
 
 def test_a_kernel_that_fails_leaves_the_numpy_path_with_a_warning(robot, monkeypatch):

@@ -185,3 +185,20 @@ def test_a_screened_linearisation_is_infeasible_and_judged_again_for_a_new_state
     assert qp.excluded_start() is None
     qp.solve()
     assert solves == [1] and not qp._rows_pending  # the written rows handed over, then solved
+
+
+@pytest.mark.parametrize("method", ["granularity", "single_rmpc"])
+def test_flat_shifted_positions_and_obstacle_products_are_the_per_group_ones(robot, method):
+    """The shifted linearisation points gathered flat are the per-group shifted points flattened, bit for bit, for
+    every shift (beyond the plan's end too); the obstacle rows' products from their entries are ``(A x)`` of them."""
+    from granmpc.study.paper import study_controller
+
+    ctrl = study_controller(robot, method, "paper")
+    ctrl.step(robot.initial_state, 0)
+    qp, x = ctrl.qp, ctrl.solution
+    for shift in (1, 2, 5, qp.horizon.length + 3):
+        np.testing.assert_array_equal(qp.shifted_flat_positions(x, shift), qp.flatten(qp.shifted_positions(x, shift)))
+    rng = np.random.default_rng(2)
+    y = rng.normal(size=x.size)
+    np.testing.assert_allclose(qp._obstacle_products(y), (qp.A @ y)[qp._obstacle_row_ids], rtol=1e-14, atol=1e-13)
+    assert qp._obstacle_rows_linearised_only

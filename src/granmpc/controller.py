@@ -248,7 +248,7 @@ class Controller:
         self.qp.set_initial_state(x0)
         warm = None
         if self._x is not None:
-            points = self.qp.shifted_positions(self._x, self._since_plan + 1)
+            points = self.qp.shifted_flat_positions(self._x, self._since_plan + 1)
             if self.shift_warm_start and self._since_plan == 0:
                 # the one-step shift matches only a plan made at the previous step (not after a fallback)
                 warm = self.qp.shift(self._x)
@@ -323,7 +323,7 @@ class Controller:
         ranked = sorted((c, i) for i, c in near.items() if c <= sc.reach)
         return [by_id[i] for _, i in ranked[: sc.max_obstacles]]
 
-    def _choose_side(self, x0, k: int, res: SCPResult, start: list[np.ndarray]) -> SCPResult:
+    def _choose_side(self, x0, k: int, res: SCPResult, start: list[np.ndarray] | np.ndarray) -> SCPResult:
         """Run the iterations from a start on each side of each nearby obstacle; keep the cheapest plan.
 
         The incumbent (``res``, from the shifted plan or the cold start) is replaced only by a plan cheaper

@@ -118,6 +118,7 @@ class ShiftTables:
                 table[int(t)] = cols  # later segments overwrite the shared boundary step
         self.tables = [by_obstacle[id(ob.source)] for ob in groups]
         self.columns: dict[int, list[np.ndarray]] = {}
+        self.flat: dict[int, tuple[np.ndarray, ...]] = {}
 
     def points(self, x: np.ndarray, shift: int) -> list[np.ndarray]:
         if shift not in self.columns:
@@ -125,6 +126,21 @@ class ShiftTables:
                                    zip(self.groups, self.tables)]
         return [x[cols] + beyond[:, None] * (x[last] - x[before])
                 for cols, beyond, last, before in self.columns[shift]]
+
+    def flat_points(self, x: np.ndarray, shift: int) -> np.ndarray:
+        """:meth:`points` flat (every group's ``(m, d)`` points raveled, one group after the other), in three
+        gathers: the same numbers."""
+        if shift not in self.flat:
+            self.points(x, shift)  # the per-group tables
+            parts = self.columns[shift]
+            cat = (lambda xs: np.concatenate(xs)) if parts else (lambda xs: np.zeros(0))
+            self.flat[shift] = (
+                cat([c.ravel() for c, _, _, _ in parts]).astype(int),
+                cat([np.repeat(b, c.shape[1]) for c, b, _, _ in parts]),
+                cat([np.tile(la, c.shape[0]) for c, _, la, _ in parts]).astype(int),
+                cat([np.tile(be, c.shape[0]) for c, _, _, be in parts]).astype(int))
+        cols, beyond, last, before = self.flat[shift]
+        return x[cols] + beyond * (x[last] - x[before])
 
     def _columns(self, ob, table: dict[int, np.ndarray], shift: int):
         """Columns of the shifted positions, steps beyond the plan's end, and the last two planned positions."""

@@ -177,6 +177,14 @@ class HorizonQP:
         self._obstacle_ids = np.concatenate([ob.entry_ids.ravel() for ob in self.obstacle_rows] or [np.zeros(0, int)])
         self._obstacle_row_ids = np.concatenate([ob.rows for ob in self.obstacle_rows] or [np.zeros(0, int)])
         self._obstacle_values = np.zeros(self._obstacle_ids.size)
+        # each obstacle entry's column and row (among the obstacle rows): their products without the whole A x
+        at = np.full(R.count, -1)
+        at[self._obstacle_row_ids] = np.arange(self._obstacle_row_ids.size)
+        entry_cols = np.repeat(np.arange(self.A.shape[1]), np.diff(self.A.indptr))
+        self._obstacle_entry_cols = entry_cols[self._obstacle_ids]
+        self._obstacle_entry_rows = at[self.A.indices[self._obstacle_ids]]
+        self._obstacle_rows_linearised_only = bool(np.all(self._obstacle_entry_rows >= 0) and np.count_nonzero(
+            np.isin(self.A.indices, self._obstacle_row_ids)) == self._obstacle_ids.size)
         self._obstacle_upper = np.zeros(self._obstacle_row_ids.size)
         self._value_slices = _slices([ob.entry_ids.size for ob in self.obstacle_rows])
         self._upper_slices = _slices([ob.rows.size for ob in self.obstacle_rows])
@@ -368,6 +376,10 @@ class HorizonQP:
         velocity held, see :class:`~granmpc.qp.obstacles.ShiftTables`)."""
         return self._shifted.points(x, shift)
 
+    def shifted_flat_positions(self, x: np.ndarray, shift: int) -> np.ndarray:
+        """:meth:`shifted_positions` flat (as :meth:`flatten` gives them)."""
+        return self._shifted.flat_points(x, shift)
+
     def cold_positions(self, x0: np.ndarray, guess: dict | None = None) -> list[np.ndarray]:
         """Linearisation points without a previous plan: ``guess[coordinates]`` (a (k, d) trajectory over the
         horizon's steps) where given, else every predicted position at the measured one."""
@@ -412,11 +424,18 @@ class HorizonQP:
             return True
         if y is None or y.size != self.n_constraints:  # no multipliers to confirm it: do not claim it
             return False
-        left = self.u[rows] - (self.A @ x)[rows]
+        left = self.u[rows] - self._obstacle_products(x)
         if left.min() <= slack:
             return False
         gradient = float(np.abs(self.P @ x + self.q).max(initial=0.0))
         return bool(np.abs(y[rows]).max() <= dual * gradient)
+
+    def _obstacle_products(self, x: np.ndarray) -> np.ndarray:
+        """``(A x)`` of the obstacle rows: from their linearised entries alone where those are all their non-zeros."""
+        if not self._obstacle_rows_linearised_only:
+            return (self.A @ x)[self._obstacle_row_ids]
+        entries = self.A.data[self._obstacle_ids] * x[self._obstacle_entry_cols]
+        return np.bincount(self._obstacle_entry_rows, entries, minlength=self._obstacle_row_ids.size)
 
     def objective(self, x: np.ndarray) -> float:
         """Cost of eq. ``modifiedocp`` at ``x`` (including the constant terms)."""
