@@ -20,6 +20,8 @@ def test_bench_json_shape_small():
     for c in out["cases"] + out["reference"]:
         assert KEYS <= set(c) and c["steps"] == 3
         assert 0 < c["median_step_s"] <= c["p95_step_s"] <= c["p99_step_s"]
+    for c in out["cases"]:  # how many steps fell back is part of every case
+        assert c["fallback_steps"] == 0 and c["median_planned_step_s"] == pytest.approx(c["median_step_s"])
     # problem sizes grow with N; the coarse tail is smaller than the detailed one
     size = {(c["method"], c["N"]): c["n_variables"] for c in out["cases"]}
     assert size["granularity", 16] - size["granularity", 12] == 4 * 4  # 4 coarse steps of (z, c): 2 + 2
@@ -50,3 +52,20 @@ def test_bench_cli_json_and_errors(tmp_path, capsys):
         assert main(["bench", *argv]) == 2
         err = capsys.readouterr().err.strip()
         assert err.startswith("granmpc: error:") and needle in err and "\n" not in err
+
+
+def test_bench_counts_the_steps_that_fell_back():
+    """A case's statistics say how many steps made no plan of their own and give the median of the planned ones,
+    and the table names such cases (from the numbers, not fixed text)."""
+    from granmpc.study.bench import _stats
+
+    st = _stats([1e-3, 2e-3, 9e-3, 3e-3], [2, 2, 0, 2], [5, 5, 0, 5], {"n_variables": 1, "n_constraints": 1, "nnz": 1},
+                [True, True, False, True])
+    assert st["fallback_steps"] == 1 and st["median_planned_step_s"] == pytest.approx(2e-3)
+    assert st["median_step_s"] == pytest.approx(2.5e-3)
+    assert _stats([1e-3], [0], [0], {}, [False])["median_planned_step_s"] is None
+    case = {"method": "granularity", "solver": "auto", "N": 40, **st}
+    out = {"cases": [case], "reference": [], "ratio_granularity_vs_single": {}, "rpi_seconds": 0.0,
+           "peak_rss_mb": 1.0}
+    text = format_bench(out)
+    assert "granularity auto N=40: 1/4, 2.000 ms" in text and "1/4" in text.splitlines()[1]

@@ -49,12 +49,20 @@ def _check_arguments(horizons, steps: int, episodes: int) -> list[int]:
     return horizons
 
 
-def _stats(times, sqp, qpi, sizes: dict) -> dict:
+def _stats(times, sqp, qpi, sizes: dict, planned=None) -> dict:
+    """Step-time statistics; with ``planned`` (per step: whether it made a plan of its own) also how many steps
+    fell back and the median of the planned steps alone (a closed loop that falls back, e.g. a single start caught
+    behind an obstacle, runs the last-resort QP at every step)."""
     t = np.asarray(times)
-    return {"median_step_s": float(np.median(t)), "p95_step_s": float(np.percentile(t, 95)),
-            "p99_step_s": float(np.percentile(t, 99)), "mean_step_s": float(t.mean()),
-            "sqp_iterations": float(np.mean(sqp)), "qp_iterations": float(np.mean(qpi)), **sizes,
-            "steps": int(t.size)}
+    out = {"median_step_s": float(np.median(t)), "p95_step_s": float(np.percentile(t, 95)),
+           "p99_step_s": float(np.percentile(t, 99)), "mean_step_s": float(t.mean()),
+           "sqp_iterations": float(np.mean(sqp)), "qp_iterations": float(np.mean(qpi)), **sizes,
+           "steps": int(t.size)}
+    if planned is not None:
+        ok = np.asarray(planned, dtype=bool)
+        out["fallback_steps"] = int(np.count_nonzero(~ok))
+        out["median_planned_step_s"] = float(np.median(t[ok])) if ok.any() else None
+    return out
 
 
 def _sizes(problem) -> dict:
@@ -78,7 +86,7 @@ def _controllers(scen, N: int, names, mode: str, tt, sqp_max_iterations: int, si
 def _episodes(scen, ctrls: dict, steps: int, episodes: int, recorded, bar):
     """Interleaved closed loops; returns per case the step times and iterations, and the states ``recorded`` saw."""
     det = scen.models["detailed"]
-    data = {c: {"t": [], "sqp": [], "qp": []} for c in ctrls}
+    data = {c: {"t": [], "sqp": [], "qp": [], "planned": []} for c in ctrls}
     visited = []
     for ep in range(episodes):
         xs = {c: scen.initial_state.copy() for c in ctrls}
@@ -94,6 +102,7 @@ def _episodes(scen, ctrls: dict, steps: int, episodes: int, recorded, bar):
                 data[c]["t"].append(time.perf_counter() - s0)
                 data[c]["sqp"].append(info.sqp_iterations)
                 data[c]["qp"].append(info.qp_iterations)
+                data[c]["planned"].append(info.feasible)
                 xs[c] = det.A @ xs[c] + det.B @ u + rng[c].uniform(det.disturbance.lower, det.disturbance.upper)
             bar.update(1)
     return data, visited
@@ -146,7 +155,7 @@ def _horizon(scen, N: int, names, tightening, tt, loop: tuple, bar, reference_st
     steps, episodes, sqp_max_iterations, side_choice = loop
     ctrls, peak = _controllers(scen, N, names, tightening, tt, sqp_max_iterations, side_choice)
     data, visited = _episodes(scen, ctrls, steps, episodes, names[0], bar)
-    cases = [{"method": c[0], "N": N, "solver": c[1], **_stats(d["t"], d["sqp"], d["qp"], _sizes(ctrls[c].qp)),
+    cases = [{"method": c[0], "N": N, "solver": c[1], **_stats(d["t"], d["sqp"], d["qp"], _sizes(ctrls[c].qp), d["planned"]),
               "setup_peak_memory_mb": peak[c] / 2**20} for c, d in data.items()]
     if reference_steps == -1:
         return cases, []
@@ -243,11 +252,18 @@ def _states(states, progress: bool) -> list[dict]:
 def format_bench(out: dict) -> str:
     """Plain-text table of a bench result."""
     lines = [f"{'method':<14}{'solver':<8}{'N':>5}{'median ms':>11}{'p95 ms':>9}{'p99 ms':>9}{'SCP it':>8}"
-             f"{'QP it':>8}{'vars':>7}{'rows':>7}"]
+             f"{'QP it':>8}{'vars':>7}{'rows':>7}{'fallback':>10}"]
     for c in out["cases"] + out["reference"]:
         lines.append(f"{c['method']:<14}{c['solver']:<8}{c['N']:>5}{1e3 * c['median_step_s']:>11.3f}"
                      f"{1e3 * c['p95_step_s']:>9.2f}{1e3 * c['p99_step_s']:>9.2f}{c['sqp_iterations']:>8.2f}"
-                     f"{c['qp_iterations']:>8.1f}{c['n_variables']:>7}{c['n_constraints']:>7}")
+                     f"{c['qp_iterations']:>8.1f}{c['n_variables']:>7}{c['n_constraints']:>7}"
+                     + (f"{c['fallback_steps']:>5}/{c['steps']:<4}" if "fallback_steps" in c else ""))
+    fell = [c for c in out["cases"] if c.get("fallback_steps")]
+    if fell:
+        lines.append("steps without a plan of their own (fallback or last resort), and the median of the planned ones: "
+                     + "; ".join(f"{c['method']} {c['solver']} N={c['N']}: {c['fallback_steps']}/{c['steps']}"
+                                 + (f", {1e3 * c['median_planned_step_s']:.3f} ms" if c["median_planned_step_s"]
+                                    is not None else "") for c in fell))
     lines.append("ratio granularity / single R+SMPC (medians): "
                  + ", ".join(f"N={k}: {v:.3f}" for k, v in out["ratio_granularity_vs_single"].items()))
     if out.get("speedup_vs_reference"):
