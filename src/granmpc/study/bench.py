@@ -155,7 +155,8 @@ def _horizon(scen, N: int, names, tightening, tt, loop: tuple, bar, reference_st
     steps, episodes, sqp_max_iterations, side_choice = loop
     ctrls, peak = _controllers(scen, N, names, tightening, tt, sqp_max_iterations, side_choice)
     data, visited = _episodes(scen, ctrls, steps, episodes, names[0], bar)
-    cases = [{"method": c[0], "N": N, "solver": c[1], **_stats(d["t"], d["sqp"], d["qp"], _sizes(ctrls[c].qp), d["planned"]),
+    cases = [{"method": c[0], "N": N, "solver": c[1],
+              **_stats(d["t"], d["sqp"], d["qp"], _sizes(ctrls[c].qp), d["planned"]),
               "setup_peak_memory_mb": peak[c] / 2**20} for c, d in data.items()]
     if reference_steps == -1:
         return cases, []
