@@ -273,3 +273,27 @@ def test_the_first_step_screen_skips_only_infeasible_qps(robot, solver, monkeypa
     assert screened and all(status is QPStatus.INFEASIBLE for status in screened)
     assert sum(infeasible) >= 0.5 * len(infeasible)
 
+
+
+@pytest.mark.skipif(__import__("granmpc._jit", fromlist=["kernel_choice"]).kernel_choice() != "numba",
+                    reason="the one-pass block needs numba")
+def test_the_re_linearised_rows_in_one_pass_equal_the_separate_updates(robot):
+    """DAQP's one-pass hand-over of the obstacle rows (coefficients, their product with the basis, the new upper
+    bounds and both shifted bounds) leaves the back-end exactly as the separate matrix and bound updates do: a
+    closed loop with each gives the same inputs, costs and active-set iterations, bit for bit."""
+    from granmpc.solvers.base import QPBackend
+
+    ctrl = study_controller(robot, "granularity", "paper", solver="daqp")
+    twin = study_controller(robot, "granularity", "paper", solver="daqp")
+    qp, be, be2 = ctrl.qp, ctrl.qp.backend, twin.qp.backend
+    assert be._block(qp._obstacle_ids, qp._obstacle_row_ids) is not None  # the one-pass path is the one taken
+    be2.update_rows = lambda *a: QPBackend.update_rows(be2, *a)  # the twin: separate updates
+    det, x, rng = robot.models["detailed"], robot.initial_state.copy(), np.random.default_rng(5)
+    for k in range(30):
+        u1, i1 = ctrl.step(x, k)
+        u2, i2 = twin.step(x, k)
+        np.testing.assert_array_equal(u1, u2)
+        assert (i1.cost, i1.qp_iterations, i1.side_candidates) == (i2.cost, i2.qp_iterations, i2.side_candidates)
+        for name in ("_Ain", "_G", "_offset", "_hi", "_hi_out", "_lo_out"):
+            np.testing.assert_array_equal(getattr(be, name), getattr(be2, name), err_msg=name)
+        x = det.A @ x + det.B @ u1 + rng.uniform(det.disturbance.lower, det.disturbance.upper)

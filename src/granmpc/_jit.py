@@ -14,7 +14,7 @@ import warnings
 
 import numpy as np
 
-__all__ = ["kernel_choice", "compiled", "works", "CSCResidual", "CSCQuadratic", "SparseRowProduct"]
+__all__ = ["kernel_choice", "compiled", "works", "CSCResidual", "CSCQuadratic", "SparseRowProduct", "RowBlock"]
 
 _NUMBA = None
 _CACHE: dict = {}
@@ -117,6 +117,44 @@ class SparseRowProduct:
 
     def __call__(self, S: np.ndarray, T: np.ndarray, v: np.ndarray, out: np.ndarray, out_v: np.ndarray) -> None:
         self.kernel(self.rows, self.cols, S, T, v, out, out_v)
+
+
+class RowBlock:
+    """The re-linearised rows of the condensed QP in one compiled pass: a block of consecutive inequality rows whose
+    non-zeros lie at known (row, column) places gets its new coefficients, its product with the basis ``T`` and the
+    particular solution ``v`` (as :class:`SparseRowProduct`), its new upper bounds and both shifted bounds
+    ``min(u - S v, inf)``, ``max(l - S v, -inf)`` (as the back-end's own NumPy path computes them)."""
+
+    def __init__(self, rows: np.ndarray, cols: np.ndarray, kernel):
+        self.rows, self.cols, self.kernel = np.ascontiguousarray(rows), np.ascontiguousarray(cols), kernel
+
+    @classmethod
+    def of(cls, rows: np.ndarray, cols: np.ndarray) -> RowBlock | None:
+        kernel = compiled(_row_block)
+        return None if kernel is None else cls(rows, cols, kernel)
+
+    def __call__(self, values, upper, T, v, S, out, out_v, hi, lo, hi_out, lo_out, infinity: float) -> None:
+        self.kernel(self.rows, self.cols, values, upper, T, v, S, out, out_v, hi, lo, hi_out, lo_out, infinity)
+
+
+def _row_block(rows, cols, values, upper, T, v, S, out, out_v, hi, lo, hi_out, lo_out,
+               infinity):  # pragma: no cover - compiled by numba
+    for e in range(rows.size):
+        S[rows[e], cols[e]] = values[e]
+    out[:, :] = 0.0  # the product as _sparse_rows computes it
+    out_v[:] = 0.0
+    for e in range(rows.size):
+        r, c = rows[e], cols[e]
+        a = S[r, c]
+        out_v[r] += a * v[c]
+        for j in range(T.shape[1]):
+            out[r, j] += a * T[c, j]
+    for i in range(upper.size):
+        hi[i] = upper[i]
+        h = hi[i] - out_v[i]
+        hi_out[i] = h if h < infinity else infinity
+        lw = lo[i] - out_v[i]
+        lo_out[i] = lw if lw > -infinity else -infinity
 
 
 def _residual(indptr, indices, data, x, lower, upper, Ax):  # pragma: no cover - compiled by numba

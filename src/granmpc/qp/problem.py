@@ -271,8 +271,8 @@ class HorizonQP:
 
     def _hand_rows(self) -> None:
         if self._obstacle_values.size:
-            self.backend.update_matrix(self._obstacle_ids, self._obstacle_values)
-            self.backend.update_bounds(self._obstacle_row_ids, upper=self._obstacle_upper)
+            self.backend.update_rows(self._obstacle_ids, self._obstacle_values, self._obstacle_row_ids,
+                                     self._obstacle_upper)
         self._rows_pending = False
 
     @property

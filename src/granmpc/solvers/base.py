@@ -76,6 +76,12 @@ class QPBackend(ABC):
     def update_matrix(self, ids: np.ndarray, values: np.ndarray) -> None:
         """New values of the non-zeros ``A.data[ids]`` of the set-up matrix (same pattern)."""
 
+    def update_rows(self, ids: np.ndarray, values: np.ndarray, rows: np.ndarray, upper: np.ndarray) -> None:
+        """New values of the entries ``ids`` and new upper bounds of the rows ``rows`` together (the re-linearised
+        rows; a back-end may do both in one pass)."""
+        self.update_matrix(ids, values)
+        self.update_bounds(rows, upper=upper)
+
     @abstractmethod
     def solve(self) -> QPResult:
         """Solve with the current numbers."""

@@ -35,7 +35,7 @@ import time
 import numpy as np
 import scipy.sparse as sp
 
-from .._jit import SparseRowProduct, works
+from .._jit import RowBlock, SparseRowProduct, works
 from ..errors import ValidationError
 from ..settings import SolverName
 from .base import QPBackend, QPResult, QPStatus
@@ -91,6 +91,8 @@ class DAQPBackend(QPBackend):
         self._dirty: np.ndarray | None = None  # inequality rows whose coefficients changed since the last solve
         self._splits: dict = {}
         self._positions: dict = {}
+        self._blocks: dict = {}
+        self._block_written = False  # update_rows wrote a block's coefficients, products and shifted bounds
         self._new_b = self._new_bounds = False
         self._lam_ok: np.ndarray | None = None  # multipliers of the last solved QP (its active set)
         self._refresh_offsets()
@@ -176,6 +178,7 @@ class DAQPBackend(QPBackend):
         self._place(matrix_ids)
         for rows in bound_rows:
             self._split(rows)
+            self._block(matrix_ids, rows)
 
     def update_matrix(self, ids, values):
         hit = self._place(ids)
@@ -185,6 +188,37 @@ class DAQPBackend(QPBackend):
         else:
             self._product = None
             self._dirty = np.union1d(np.arange(self._in.size)[self._dirty], np.arange(self._in.size)[hit[2]])
+
+    def update_rows(self, ids, values, rows, upper):
+        """The re-linearised rows in one compiled pass (:class:`~granmpc._jit.RowBlock`) where they are one block of
+        inequality rows handed over whole and in order; else as :meth:`update_matrix` and :meth:`update_bounds`."""
+        block = self._block(ids, rows)
+        if block is None or self._dirty is not None:
+            return super().update_rows(ids, values, rows, upper)
+        kernel, sl = block
+        kernel(values, upper, self._T, self._xp, self._Ain[sl], self._G[sl], self._offset[sl], self._hi[sl],
+               self._lo[sl], self._hi_out[sl], self._lo_out[sl], INFINITY)
+        self._block_written = True
+
+    def _block(self, ids: np.ndarray, rows: np.ndarray):
+        """``(kernel, rows' slice)`` for :meth:`update_rows` (cached per array pair), or ``None``."""
+        key = (id(ids), id(rows))
+        hit = self._blocks.get(key)
+        if hit is not None and hit[0] is ids and hit[1] is rows:
+            return hit[2]
+        place, block = self._place(ids), None
+        slots = self._slot[rows]
+        if isinstance(place[2], slice) and place[3] is not None and not np.isin(rows, self._eq).any():
+            sl = place[2]
+            if slots.size == sl.stop - sl.start and np.array_equal(slots, np.arange(sl.start, sl.stop)):
+                kernel = RowBlock.of(self._entry_row[ids] - sl.start, self._entry_col[ids])
+                if kernel is not None and works(kernel, np.zeros(ids.size), self._hi[sl].copy(), self._T, self._xp,
+                                                self._Ain[sl].copy(), np.empty_like(self._G[sl]),
+                                                np.empty(slots.size), np.empty(slots.size), self._lo[sl].copy(),
+                                                np.empty(slots.size), np.empty(slots.size), INFINITY):
+                    block = (kernel, sl)  # (loaded now, on copies, not inside a timed step)
+        self._blocks[key] = (ids, rows, block)
+        return block
 
     def warm_start(self, x: np.ndarray) -> None:
         """Ignored: DAQP starts from the working set of its previous solve, which is the better guess."""
@@ -205,6 +239,9 @@ class DAQPBackend(QPBackend):
                 self._offset[rows] = changed @ self._xp
             changes["A"] = self._G
             self._new_bounds = True
+        if self._block_written:  # (update_rows) the block's rows and shifted bounds are written already
+            changes["A"], self._block_written = self._G, False
+            changes["bupper"], changes["blower"] = self._hi_out, self._lo_out
         if self._new_b:
             self._refresh_offsets()
             changes["f"] = self._f
