@@ -128,25 +128,3 @@ def _random_polygon(rng, k):
     H = np.stack([np.cos(ang), np.sin(ang)], axis=1)
     return Polytope(H, rng.uniform(0.5, 1.5, k))
 
-
-def test_box_membership_is_the_polytopes():
-    """A box's membership by comparisons gives the answer of its polytope rows, points on and just off the boundary,
-    infinite bounds included; a point of the wrong size is refused."""
-    rng = np.random.default_rng(0)
-    for _ in range(300):
-        n = int(rng.integers(1, 5))
-        lo = rng.normal(size=n)
-        hi = lo + np.abs(rng.normal(size=n))
-        if rng.random() < 0.3:
-            lo[0] = -np.inf
-        if rng.random() < 0.3:
-            hi[-1] = np.inf
-        box = Box(lo, hi)
-        poly = Polytope(box.H, box.h)
-        X = 2 * rng.normal(size=(8, n))
-        X[0] = np.where(np.isfinite(hi), hi, 0.0) + 1e-9 * rng.choice([-1.0, 1.0], size=n)
-        X[1] = np.where(np.isfinite(lo), lo, 0.0)
-        np.testing.assert_array_equal(box.contains(X), poly.contains(X))
-        assert [box.contains(x) for x in X] == [poly.contains(x) for x in X]
-    with pytest.raises(DimensionError, match="points must have 2 coordinates"):
-        Box([0, 0], [1, 1]).contains([0.5, 0.5, 0.5])

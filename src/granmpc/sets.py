@@ -173,15 +173,6 @@ class Box(Polytope):
             raise ValidationError(f"half_widths must be non-negative; got {w}")
         return cls(-w, w)
 
-    def contains(self, points, tol: float = 1e-9) -> np.ndarray | bool:
-        """Whether each point (row) lies in the box, up to ``tol`` (as :meth:`Polytope.contains`, by comparisons)."""
-        x = np.asarray(points, dtype=float)
-        if x.ndim not in (1, 2) or x.shape[-1] != self.dim:
-            raise DimensionError(f"points must have {self.dim} coordinates (a vector or one point per row); got"
-                                 f" shape {x.shape}")
-        ok = np.all((x <= self.h[: self.dim] + tol) & (-x <= self.h[self.dim:] + tol), axis=-1)
-        return bool(ok) if x.ndim == 1 else ok
-
     @property
     def lower(self) -> np.ndarray:
         return -self.h[self.dim:]
