@@ -52,7 +52,10 @@ def main(argv=None) -> None:
         "linearise + checked solve (HorizonQP.solve)": lambda: (qp.linearise(pts, k), qp.solve()),
         "residual check": lambda: qp.residual(res.x),
         "objective": lambda: qp.objective(res.x),
-        "set_initial_state": lambda: qp.set_initial_state(x),
+        "set_initial_state (the same state again)": lambda: qp.set_initial_state(x),
+        "shifted points, per group then flattened": lambda: qp.flatten(qp.shifted_positions(res.x, 1)),
+        "shifted points, flat": lambda: qp.shifted_flat_positions(res.x, 1),
+        "does an obstacle row bind (obstacles_unbound)": lambda: qp.obstacles_unbound(res.x, res.y, 1e-6, 1e-3),
     }
     be = qp.backend
     if hasattr(be, "model"):  # DAQP: its own update (a changed matrix) and solve
