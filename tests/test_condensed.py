@@ -274,7 +274,6 @@ def test_the_first_step_screen_skips_only_infeasible_qps(robot, solver, monkeypa
     assert sum(infeasible) >= 0.5 * len(infeasible)
 
 
-
 @pytest.mark.skipif(__import__("granmpc._jit", fromlist=["kernel_choice"]).kernel_choice() != "numba",
                     reason="the one-pass block needs numba")
 def test_the_re_linearised_rows_in_one_pass_equal_the_separate_updates(robot):
@@ -288,6 +287,14 @@ def test_the_re_linearised_rows_in_one_pass_equal_the_separate_updates(robot):
     qp, be, be2 = ctrl.qp, ctrl.qp.backend, twin.qp.backend
     assert be._block(qp._obstacle_ids, qp._obstacle_row_ids) is not None  # the one-pass path is the one taken
     be2.update_rows = lambda *a: QPBackend.update_rows(be2, *a)  # the twin: separate updates
+    kernel, _ = be._block(qp._obstacle_ids, qp._obstacle_row_ids)
+    calls, run = [0], kernel.kernel
+
+    def counted(*a):
+        calls[0] += 1
+        return run(*a)
+
+    kernel.kernel = counted
     det, x, rng = robot.models["detailed"], robot.initial_state.copy(), np.random.default_rng(5)
     for k in range(30):
         u1, i1 = ctrl.step(x, k)
@@ -297,3 +304,4 @@ def test_the_re_linearised_rows_in_one_pass_equal_the_separate_updates(robot):
         for name in ("_Ain", "_G", "_offset", "_hi", "_hi_out", "_lo_out"):
             np.testing.assert_array_equal(getattr(be, name), getattr(be2, name), err_msg=name)
         x = det.A @ x + det.B @ u1 + rng.uniform(det.disturbance.lower, det.disturbance.upper)
+    assert calls[0] >= 30  # the one-pass path ran (at least one re-linearisation per step)

@@ -157,10 +157,24 @@ def test_the_last_resort_keeps_its_pattern_and_not_one_calls_numbers(robot):
     assert fresh.input is not None
     np.testing.assert_allclose(again.input, fresh.input, rtol=0, atol=1e-12)
     assert again.slack == pytest.approx(fresh.slack, abs=1e-12)
-    # its obstacle rows are the obstacles' halfspaces at the points of this call, moved by the tube's margin
+    # each obstacle row acts on the step's position columns and that step's slack only: n·p - s, checked from the
+    # assembled matrix against random vectors, not from the pattern's own bookkeeping of where the normals went
     pat = used._pattern()
     traj = used._braking(x, *used.rest_point(x))
     data, _, hi, _ = used._numbers(pat, x, k, [traj[:, i] for i in used.index], *used.rest_point(x))
+    import scipy.sparse as sp
+
+    A = sp.csc_matrix((data, pat.A.indices, pat.A.indptr), shape=pat.A.shape)
+    xc, _, _, soc, n_cols = used._columns()
+    rng = np.random.default_rng(0)
+    for _ in range(3):
+        y = rng.normal(size=n_cols)
+        Ay = A @ y
+        for j, (ob, idx) in enumerate(zip(used.obstacles, used.index)):
+            n, c = ob.supporting_halfspaces(traj[1:, idx], k + 1 + np.arange(used.steps))
+            want = np.einsum("ij,ij->i", n, y[xc[1:][:, idx]]) - y[soc[:, j]]
+            np.testing.assert_allclose(Ay[pat.ob_rows[:, j]], want, rtol=1e-12, atol=1e-12)
+    # and their bounds are the obstacles' halfspaces at the points of this call, moved by the tube's margin
     for j, (ob, margin) in enumerate(zip(used.obstacles, used.margins)):
         n, c = ob.supporting_halfspaces(traj[1:, used.index[j]], k + 1 + np.arange(used.steps))
         np.testing.assert_array_equal(data[pat.ob_ids[j]], n)

@@ -108,6 +108,8 @@ def test_residual_and_sparse_row_product_equal_numpy():
     q = rng.normal(size=30)
     quad = _jit.CSCQuadratic.of(P, q, 2.5)
     assert quad(x) == pytest.approx(0.5 * x @ (P @ x) + q @ x + 2.5, rel=1e-13)
+    with pytest.raises(ValueError, match=r"x must have shape \(30,\)"):
+        quad(x[:29])
 
 
 def test_the_qp_objective_is_the_compiled_one_and_equals_numpy(robot):

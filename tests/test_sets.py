@@ -127,4 +127,3 @@ def _random_polygon(rng, k):
     ang = np.sort(rng.uniform(0, 2 * np.pi, k))
     H = np.stack([np.cos(ang), np.sin(ang)], axis=1)
     return Polytope(H, rng.uniform(0.5, 1.5, k))
-

@@ -99,6 +99,8 @@ class CSCQuadratic:
 
     def __call__(self, x: np.ndarray) -> float:
         P = self.P
+        if x.shape != (P.shape[1],):  # (the kernel reads without bounds checks)
+            raise ValueError(f"x must have shape ({P.shape[1]},); got {x.shape}")
         return float(self.kernel(P.indptr, P.indices, P.data, self.q, x)) + self.constant
 
 
@@ -152,9 +154,9 @@ def _row_block(rows, cols, values, upper, T, v, S, out, out_v, hi, lo, hi_out, l
     for i in range(upper.size):
         hi[i] = upper[i]
         h = hi[i] - out_v[i]
-        hi_out[i] = h if h < infinity else infinity
+        hi_out[i] = infinity if h >= infinity else h  # (a NaN stays NaN, as with np.minimum)
         lw = lo[i] - out_v[i]
-        lo_out[i] = lw if lw > -infinity else -infinity
+        lo_out[i] = -infinity if lw <= -infinity else lw
 
 
 def _residual(indptr, indices, data, x, lower, upper, Ax):  # pragma: no cover - compiled by numba

@@ -183,7 +183,8 @@ class LastResort:
                 # its solutions then differ by up to 3e-5 on this badly scaled problem; the two set-ups more cost
                 # about 1 ms per call, measured)
                 backend = make_backend(self.solver)
-                backend.setup(pat.P, q, sp.csc_matrix((data, pat.A.indices, pat.A.indptr), shape=pat.A.shape), lo, hi)
+                A = sp.csc_matrix((data, pat.A.indices.copy(), pat.A.indptr.copy()), shape=pat.A.shape)
+                backend.setup(pat.P.copy(), q, A, lo, hi)  # (copies: a back-end may tidy its matrices in place)
                 res = backend.solve()
             except Exception as exc:  # the last resort must not raise either
                 return LastResortResult(None, np.inf, f"last-resort QP raised {type(exc).__name__}: {exc}")
