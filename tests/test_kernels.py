@@ -135,5 +135,6 @@ def test_a_kernel_that_fails_leaves_the_numpy_path_with_a_warning(robot, monkeyp
         ctrl = study_controller(robot, "granularity", "paper")
     assert ctrl.qp._fused is None and ctrl.qp._residual is None and ctrl.qp.backend._positions
     assert all(hit[3] is None for hit in ctrl.qp.backend._positions.values())
-    u, info = ctrl.step(robot.initial_state, 0)
-    assert info.feasible
+    with pytest.warns(RuntimeWarning, match="compiled kernel failed"):  # the side choice's push, at its first use
+        u, info = ctrl.step(robot.initial_state, 0)
+    assert info.feasible and ctrl._frames._kernel is None

@@ -14,7 +14,8 @@ import warnings
 
 import numpy as np
 
-__all__ = ["kernel_choice", "compiled", "works", "CSCResidual", "CSCQuadratic", "SparseRowProduct", "RowBlock"]
+__all__ = ["kernel_choice", "compiled", "works", "CSCResidual", "CSCQuadratic", "SparseRowProduct", "RowBlock",
+           "max_abs_difference", "compiled_push"]
 
 _NUMBA = None
 _CACHE: dict = {}
@@ -58,6 +59,41 @@ def works(call, *args) -> bool:
                       " (GRANMPC_KERNEL=numpy silences this)", RuntimeWarning, stacklevel=3)
         return False
     return True
+
+
+def max_abs_difference():
+    """A function ``(a, b) -> max |a - b|`` (0 for empty vectors): compiled, or NumPy's (the same number)."""
+    kernel = compiled(_max_abs_difference)
+    if kernel is not None and works(kernel, np.zeros(2), np.ones(2)):
+        return kernel
+    return lambda a, b: float(np.abs(a - b).max(initial=0.0))
+
+
+def _max_abs_difference(a, b):  # pragma: no cover - compiled by numba
+    worst = 0.0
+    for i in range(a.size):
+        worst = max(worst, abs(a[i] - b[i]))
+    return worst
+
+
+def compiled_push():
+    """The side choice's push of one obstacle's points (:meth:`~granmpc.sides.FlatFrames.push`, bit for bit its NumPy
+    operations) compiled, or ``None`` on the NumPy path."""
+    kernel = compiled(_pushed)
+    if kernel is None:
+        return None
+    z = np.zeros(2)
+    return kernel if works(kernel, z, z, np.ones(2), np.array([0]), np.array([True]), 1, 0.1, np.empty(2)) else None
+
+
+def _pushed(flat, C, E, mine, on_axis, sign, clearance, out):  # pragma: no cover - compiled by numba
+    out[:] = flat
+    for t in range(mine.size):
+        i = mine[t]
+        r = flat[i] - C[i]
+        if on_axis[t]:
+            r = sign * max(sign * r, clearance * E[i])
+        out[i] = C[i] + r
 
 
 class CSCResidual:

@@ -26,6 +26,7 @@ from functools import cached_property
 
 import numpy as np
 
+from ._jit import max_abs_difference
 from ._validate import as_vector
 from .errors import ValidationError
 from .fallback import LastResort
@@ -199,6 +200,7 @@ class Controller:
             entry[2].append(ob.steps)
         self._side_columns = [(o, np.vstack(c), np.concatenate(t)) for o, c, t in by_obstacle.values()]
         self._flat_frames: FlatFrames | None = None  # built at the first side choice (frames may run LPs)
+        self._difference = max_abs_difference()  # how far the linearisation points moved (compiled where it can)
         self.reset()
 
     # ------------------------------------------------------------------ properties
@@ -398,12 +400,12 @@ class Controller:
                 out.message = res.message
                 break
             new = qp.flat_positions(res.x)
-            moved = float(np.abs(new - points).max(initial=0.0))
+            moved = self._difference(new, points)
             out.solution, out.residual, out.duals, points = res.x, res.residual, res.y, new
             if moved <= self.sqp_tolerance:
                 out.status = Status.OPTIMAL
                 break
-            if known and any(float(np.abs(new - ep).max(initial=0.0)) <= self.sqp_tolerance for ep in known):
+            if known and any(self._difference(new, ep) <= self.sqp_tolerance for ep in known):
                 out.status, out.joined = Status.OPTIMAL, True
                 break
         return out

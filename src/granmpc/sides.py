@@ -38,6 +38,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ._jit import compiled_push
 from .constraints import Obstacle
 from .errors import ValidationError
 
@@ -188,7 +189,8 @@ class FlatFrames:
             self.c0[sl], self.v[sl], self.ext[sl] = np.tile(c0, st.size), np.tile(v, st.size), np.tile(ext, st.size)
         self.point_starts = np.cumsum([0] + [d for c, d in zip(counts, dims) for _ in range(c)])[:-1]
         self.group_points = np.cumsum([0] + counts)  # each group's first point (its index among all points)
-        self._masks: dict = {}
+        self._masks: dict = {}  # per (obstacle, axis): the entries it moves (the obstacle kept: its id stays its)
+        self._kernel = compiled_push()
 
     def at(self, k: int) -> tuple[np.ndarray, np.ndarray]:
         """Centres and half-extents at every entry for the horizon starting at absolute step ``k``."""
@@ -222,10 +224,16 @@ class FlatFrames:
             for (_, _, src), sl in zip(self.groups, self.entries):
                 if src is source:
                     mine[sl] = True
-            self._masks[key] = (mine, mine & (self.axis == axis))
-        mine, on_axis = self._masks[key]
+            at = np.flatnonzero(mine)
+            self._masks[key] = (source, mine, mine & (self.axis == axis), at, (self.axis[at] == axis))
+        _, mine, on_axis, at, at_axis = self._masks[key]
+        if self._kernel is not None:  # the same operations, in one compiled pass
+            out = np.empty_like(flat)
+            self._kernel(flat, C, E, at, at_axis, sign, clearance, out)
+            return out
         r = flat - C
         r[on_axis] = sign * np.maximum(sign * r[on_axis], clearance * E[on_axis])
         out = flat.copy()
         out[mine] = C[mine] + r[mine]
         return out
+
