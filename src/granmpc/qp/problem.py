@@ -186,6 +186,9 @@ class HorizonQP:
         self._obstacle_rows_linearised_only = bool(np.all(self._obstacle_entry_rows >= 0) and np.count_nonzero(
             np.isin(self.A.indices, self._obstacle_row_ids)) == self._obstacle_ids.size)
         self._obstacle_upper = np.zeros(self._obstacle_row_ids.size)
+        ids = self._obstacle_row_ids  # the obstacle rows are usually consecutive: their bounds then written as a view
+        consecutive = ids.size > 0 and bool(np.all(np.diff(ids) == 1))
+        self._obstacle_row_span = slice(int(ids[0]), int(ids[-1]) + 1) if consecutive else ids
         self._value_slices = _slices([ob.entry_ids.size for ob in self.obstacle_rows])
         self._upper_slices = _slices([ob.rows.size for ob in self.obstacle_rows])
         self._fused = FusedRows.of(self.obstacle_rows)
@@ -233,7 +236,7 @@ class HorizonQP:
                 values[vs] = n.ravel()
                 upper[us] = c
         self.A.data[self._obstacle_ids] = values
-        self.u[self._obstacle_row_ids] = upper
+        self.u[self._obstacle_row_span] = upper
         return values, upper
 
     def set_initial_state(self, x0: np.ndarray) -> None:

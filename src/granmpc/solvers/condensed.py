@@ -95,6 +95,7 @@ class DAQPBackend(QPBackend):
         self._block_written = False  # update_rows wrote a block's coefficients, products and shifted bounds
         self._new_b = self._new_bounds = False
         self._lam_ok: np.ndarray | None = None  # multipliers of the last solved QP (its active set)
+        self._offset = None  # (allocated by the first refresh, then written in place)
         self._refresh_offsets()
         self._build_model()
 
@@ -112,7 +113,9 @@ class DAQPBackend(QPBackend):
         """``x_p``, the linear cost and the bound offsets for the current right-hand side ``b``."""
         self._xp = self._pinv @ self._b
         self._f = self._TtP @ self._xp + self._Ttq
-        self._offset = self._Ain @ self._xp
+        if self._offset is None:
+            self._offset = np.empty(self._Ain.shape[0])
+        np.matmul(self._Ain, self._xp, out=self._offset)  # in place: the one-pass block holds views of it
         # the objective's part that does not depend on v (so the result's objective is the sparse QP's)
         self._constant = float(0.5 * self._xp @ (self._P @ self._xp) + self._q @ self._xp)
 
@@ -195,13 +198,12 @@ class DAQPBackend(QPBackend):
         block = self._block(ids, rows)
         if block is None or self._dirty is not None:
             return super().update_rows(ids, values, rows, upper)
-        kernel, sl = block
-        kernel(values, upper, self._T, self._xp, self._Ain[sl], self._G[sl], self._offset[sl], self._hi[sl],
-               self._lo[sl], self._hi_out[sl], self._lo_out[sl], INFINITY)
+        kernel, views = block
+        kernel(values, upper, self._T, self._xp, *views, INFINITY)
         self._block_written = True
 
     def _block(self, ids: np.ndarray, rows: np.ndarray):
-        """``(kernel, rows' slice)`` for :meth:`update_rows` (cached per array pair), or ``None``."""
+        """``(kernel, views of the rows' block)`` for :meth:`update_rows` (cached per array pair), or ``None``."""
         key = (id(ids), id(rows))
         hit = self._blocks.get(key)
         if hit is not None and hit[0] is ids and hit[1] is rows:
@@ -216,7 +218,10 @@ class DAQPBackend(QPBackend):
                                                 self._Ain[sl].copy(), np.empty_like(self._G[sl]),
                                                 np.empty(slots.size), np.empty(slots.size), self._lo[sl].copy(),
                                                 np.empty(slots.size), np.empty(slots.size), INFINITY):
-                    block = (kernel, sl)  # (loaded now, on copies, not inside a timed step)
+                    # (loaded now, on copies, not inside a timed step); the block's views, made once: the arrays
+                    # they view are written in place, never replaced
+                    block = (kernel, (self._Ain[sl], self._G[sl], self._offset[sl], self._hi[sl], self._lo[sl],
+                                      self._hi_out[sl], self._lo_out[sl]))
         self._blocks[key] = (ids, rows, block)
         return block
 
