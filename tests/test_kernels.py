@@ -138,3 +138,27 @@ def test_a_kernel_that_fails_leaves_the_numpy_path_with_a_warning(robot, monkeyp
     with pytest.warns(RuntimeWarning, match="compiled kernel failed"):  # the side choice's push, at its first use
         u, info = ctrl.step(robot.initial_state, 0)
     assert info.feasible and ctrl._frames._kernel is None
+
+
+def test_the_convergence_measure_and_the_push_equal_numpy():
+    """How far the linearisation points moved (compiled) is NumPy's ``max |a - b|``, 0 for no points; the compiled
+    push of one obstacle's points is its NumPy operations bit for bit."""
+    rng = np.random.default_rng(7)
+    diff = _jit.max_abs_difference()
+    for n in (0, 1, 5, 168):
+        a, b = rng.normal(size=n), rng.normal(size=n)
+        assert diff(a, b) == float(np.abs(a - b).max(initial=0.0))
+    push = _jit.compiled_push()
+    assert push is not None
+    flat, C, E = rng.normal(size=12), rng.normal(size=12), rng.uniform(0.5, 2.0, size=12)
+    at = np.array([2, 3, 4, 5, 8, 9])
+    on_axis = np.array([True, False, True, False, True, False])
+    for sign in (1, -1):
+        r = flat - C
+        idx = at[on_axis]
+        r[idx] = sign * np.maximum(sign * r[idx], 0.3 * E[idx])
+        want = flat.copy()
+        want[at] = C[at] + r[at]
+        out = np.empty(12)
+        push(flat, C, E, at, on_axis, sign, 0.3, out)
+        np.testing.assert_array_equal(out, want)
