@@ -72,7 +72,9 @@ def max_abs_difference():
 def _max_abs_difference(a, b):  # pragma: no cover - compiled by numba
     worst = 0.0
     for i in range(a.size):
-        worst = max(worst, abs(a[i] - b[i]))
+        d = abs(a[i] - b[i])
+        if not d <= worst:  # (a NaN stays NaN, as in NumPy's max)
+            worst = d
     return worst
 
 

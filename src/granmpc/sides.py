@@ -236,4 +236,3 @@ class FlatFrames:
         out = flat.copy()
         out[mine] = C[mine] + r[mine]
         return out
-

@@ -120,25 +120,27 @@ class ShiftTables:
         self.columns: dict[int, list[np.ndarray]] = {}
         self.flat: dict[int, tuple[np.ndarray, ...]] = {}
 
-    def points(self, x: np.ndarray, shift: int) -> list[np.ndarray]:
+    def _tables(self, shift: int) -> list:
+        """Per group: the columns, the steps beyond the plan's end, its last two planned positions (once a shift)."""
         if shift not in self.columns:
             self.columns[shift] = [self._columns(ob, table, shift) for ob, table in
                                    zip(self.groups, self.tables)]
+        return self.columns[shift]
+
+    def points(self, x: np.ndarray, shift: int) -> list[np.ndarray]:
         return [x[cols] + beyond[:, None] * (x[last] - x[before])
-                for cols, beyond, last, before in self.columns[shift]]
+                for cols, beyond, last, before in self._tables(shift)]
 
     def flat_points(self, x: np.ndarray, shift: int) -> np.ndarray:
         """:meth:`points` flat (every group's ``(m, d)`` points raveled, one group after the other), in three
         gathers: the same numbers."""
         if shift not in self.flat:
-            self.points(x, shift)  # the per-group tables
-            parts = self.columns[shift]
-            cat = (lambda xs: np.concatenate(xs)) if parts else (lambda xs: np.zeros(0))
+            parts = self._tables(shift)
             self.flat[shift] = (
-                cat([c.ravel() for c, _, _, _ in parts]).astype(int),
-                cat([np.repeat(b, c.shape[1]) for c, b, _, _ in parts]),
-                cat([np.tile(la, c.shape[0]) for c, _, la, _ in parts]).astype(int),
-                cat([np.tile(be, c.shape[0]) for c, _, _, be in parts]).astype(int))
+                np.concatenate([c.ravel() for c, _, _, _ in parts] or [np.zeros(0, int)]),
+                np.concatenate([np.repeat(b, c.shape[1]) for c, b, _, _ in parts] or [np.zeros(0)]),
+                np.concatenate([np.tile(la, c.shape[0]) for c, _, la, _ in parts] or [np.zeros(0, int)]),
+                np.concatenate([np.tile(be, c.shape[0]) for c, _, _, be in parts] or [np.zeros(0, int)]))
         cols, beyond, last, before = self.flat[shift]
         return x[cols] + beyond * (x[last] - x[before])
 

@@ -32,6 +32,7 @@ from ..settings import (
     choice,
 )
 from ..solvers import SOLUTION_PRESENT, QPBackend, QPResult, QPStatus, make_backend
+from ..solvers.base import as_slice, entry_coordinates
 from ..tightening import RobustTightening
 from . import assemble
 from .kernels import FusedRows
@@ -180,15 +181,13 @@ class HorizonQP:
         # each obstacle entry's column and row (among the obstacle rows): their products without the whole A x
         at = np.full(R.count, -1)
         at[self._obstacle_row_ids] = np.arange(self._obstacle_row_ids.size)
-        entry_cols = np.repeat(np.arange(self.A.shape[1]), np.diff(self.A.indptr))
+        entry_rows, entry_cols = entry_coordinates(self.A)
         self._obstacle_entry_cols = entry_cols[self._obstacle_ids]
-        self._obstacle_entry_rows = at[self.A.indices[self._obstacle_ids]]
+        self._obstacle_entry_rows = at[entry_rows[self._obstacle_ids]]
         self._obstacle_rows_linearised_only = bool(np.all(self._obstacle_entry_rows >= 0) and np.count_nonzero(
             np.isin(self.A.indices, self._obstacle_row_ids)) == self._obstacle_ids.size)
         self._obstacle_upper = np.zeros(self._obstacle_row_ids.size)
-        ids = self._obstacle_row_ids  # the obstacle rows are usually consecutive: their bounds then written as a view
-        consecutive = ids.size > 0 and bool(np.all(np.diff(ids) == 1))
-        self._obstacle_row_span = slice(int(ids[0]), int(ids[-1]) + 1) if consecutive else ids
+        self._obstacle_row_span = as_slice(self._obstacle_row_ids)  # (usually consecutive: bounds written as a view)
         self._value_slices = _slices([ob.entry_ids.size for ob in self.obstacle_rows])
         self._upper_slices = _slices([ob.rows.size for ob in self.obstacle_rows])
         self._fused = FusedRows.of(self.obstacle_rows)

@@ -22,7 +22,7 @@ import scipy.sparse as sp
 
 from ..settings import SolverName
 
-__all__ = ["QPStatus", "SOLUTION_PRESENT", "QPResult", "QPBackend"]
+__all__ = ["QPStatus", "SOLUTION_PRESENT", "QPResult", "QPBackend", "as_slice", "entry_coordinates"]
 
 
 class QPStatus(StrEnum):
@@ -118,3 +118,16 @@ class ChangeTracker:
 
     def clear(self) -> None:
         self.changed_l = self.changed_u = self.changed_A = False
+
+
+def as_slice(idx: np.ndarray) -> np.ndarray | slice:
+    """``idx`` as a slice when it is a contiguous increasing range (indexing then gives views), else itself."""
+    if idx.size and idx[-1] - idx[0] + 1 == idx.size and np.all(np.diff(idx) == 1):
+        return slice(int(idx[0]), int(idx[-1]) + 1)
+    return idx
+
+
+def entry_coordinates(A: sp.csc_matrix) -> tuple[np.ndarray, np.ndarray]:
+    """Row and column of every entry of ``A.data`` (CSC order)."""
+    cols = np.repeat(np.arange(A.shape[1]), np.diff(A.indptr))
+    return A.indices.astype(np.int64), cols

@@ -38,7 +38,7 @@ import scipy.sparse as sp
 from .._jit import RowBlock, SparseRowProduct, works
 from ..errors import ValidationError
 from ..settings import SolverName
-from .base import QPBackend, QPResult, QPStatus
+from .base import QPBackend, QPResult, QPStatus, as_slice, entry_coordinates
 
 __all__ = ["DAQPBackend", "DEFAULT_SETTINGS", "INFINITY"]
 
@@ -75,7 +75,7 @@ class DAQPBackend(QPBackend):
         Ae = A[self._eq].toarray()
         self._N, self._pinv = _null_space(Ae)
         self._Ain = A[self._in].toarray()  # inequality rows (dense: coefficients are written in place)
-        rows, cols = _coordinates(A)
+        rows, cols = entry_coordinates(A)
         self._entry_row, self._entry_col = self._slot[rows], cols  # of every A.data entry, in the blocks
         self._entry_eq = eq[rows]
         Pd = sp.csc_matrix(P)
@@ -135,7 +135,7 @@ class DAQPBackend(QPBackend):
         is_eq = np.isin(rows, self._eq)
         e, g = np.flatnonzero(is_eq), np.flatnonzero(~is_eq)
         # (positions, slots) in each block; contiguous ones as slices, so that reading and writing them are views
-        split = (_as_slice(e), _as_slice(self._slot[rows[e]]), _as_slice(g), _as_slice(self._slot[rows[g]]))
+        split = (as_slice(e), as_slice(self._slot[rows[e]]), as_slice(g), as_slice(self._slot[rows[g]]))
         self._splits[id(rows)] = (rows, split)
         return split
 
@@ -276,13 +276,6 @@ class DAQPBackend(QPBackend):
                         message="" if status is QPStatus.SOLVED else f"DAQP exit flag {int(flag)}")
 
 
-def _as_slice(idx: np.ndarray) -> np.ndarray | slice:
-    """``idx`` as a slice when it is a contiguous increasing range (indexing then gives views), else itself."""
-    if idx.size and idx[-1] - idx[0] + 1 == idx.size and np.all(np.diff(idx) == 1):
-        return slice(int(idx[0]), int(idx[-1]) + 1)
-    return idx
-
-
 def _changed(kept: np.ndarray, at, new: np.ndarray, of) -> bool:
     """Whether ``new[of]`` differs from ``kept[at]`` (nothing to compare: no change)."""
     a, b = kept[at], new[of]
@@ -327,9 +320,3 @@ def _inverse_factor(H: np.ndarray) -> np.ndarray:
         raise ValidationError(f"DAQP back-end: the reduced cost is ill-conditioned (condition of its factor"
                               f" {cond:.3g} > 1e7, e.g. lifting variables of the tube set); use solver 'piqp'")
     return sla.solve_triangular(R, np.eye(R.shape[0]), lower=False)
-
-
-def _coordinates(A: sp.csc_matrix) -> tuple[np.ndarray, np.ndarray]:
-    """Row and column of every entry of ``A.data`` (CSC order)."""
-    cols = np.repeat(np.arange(A.shape[1]), np.diff(A.indptr))
-    return A.indices.astype(np.int64), cols
