@@ -1,5 +1,7 @@
 """The compiled obstacle rows against each group's own NumPy methods (which the kernel must reproduce)."""
 
+import warnings
+
 import numpy as np
 import pytest
 
@@ -135,9 +137,11 @@ def test_a_kernel_that_fails_leaves_the_numpy_path_with_a_warning(robot, monkeyp
         ctrl = study_controller(robot, "granularity", "paper")
     assert ctrl.qp._fused is None and ctrl.qp._residual is None and ctrl.qp.backend._positions
     assert all(hit[3] is None for hit in ctrl.qp.backend._positions.values())
-    with pytest.warns(RuntimeWarning, match="compiled kernel failed"):  # the side choice's push, at its first use
+    assert ctrl._flat_frames._kernel is None  # the side choice's push too, at set-up
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # (nothing left to warn about inside a step)
         u, info = ctrl.step(robot.initial_state, 0)
-    assert info.feasible and ctrl._frames._kernel is None
+    assert info.feasible
 
 
 def test_the_convergence_measure_and_the_push_equal_numpy():
@@ -162,3 +166,20 @@ def test_the_convergence_measure_and_the_push_equal_numpy():
         out = np.empty(12)
         push(flat, C, E, at, on_axis, sign, 0.3, out)
         np.testing.assert_array_equal(out, want)
+
+
+@pytest.mark.parametrize("method", ["granularity", "single_rmpc"])
+def test_a_closed_loop_loads_no_kernel_after_the_set_up(robot, method, monkeypatch):
+    """Every compiled kernel a step calls is loaded (with the argument types the step passes: a row block of an
+    F-ordered matrix is a strided array to numba) while the controller is set up, not inside a timed step: fresh
+    dispatchers, then a 12-step closed loop with the side choice adds no signature to any of them."""
+    monkeypatch.setattr(_jit, "_CACHE", {})
+    ctrl = study_controller(robot, method, "paper")
+    assert ctrl.side_choice is not None and ctrl._flat_frames is not None  # (built at set-up)
+    loaded = {f.__name__: len(d.signatures) for f, d in _jit._CACHE.items()}
+    assert {"_row_block", "_pushed", "_quadratic"} <= set(loaded)
+    det, x, rng = robot.models["detailed"], robot.initial_state.copy(), np.random.default_rng(0)
+    for k in range(12):
+        u, _ = ctrl.step(x, k)
+        x = det.A @ x + det.B @ u + rng.uniform(det.disturbance.lower, det.disturbance.upper)
+    assert {f.__name__: len(d.signatures) for f, d in _jit._CACHE.items()} == loaded

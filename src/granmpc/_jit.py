@@ -14,8 +14,8 @@ import warnings
 
 import numpy as np
 
-__all__ = ["kernel_choice", "compiled", "works", "CSCResidual", "CSCQuadratic", "SparseRowProduct", "RowBlock",
-           "max_abs_difference", "compiled_push"]
+__all__ = ["kernel_choice", "compiled", "works", "scratch_like", "CSCResidual", "CSCQuadratic", "SparseRowProduct",
+           "RowBlock", "max_abs_difference", "compiled_push"]
 
 _NUMBA = None
 _CACHE: dict = {}
@@ -59,6 +59,18 @@ def works(call, *args) -> bool:
                       " (GRANMPC_KERNEL=numpy silences this)", RuntimeWarning, stacklevel=3)
         return False
     return True
+
+
+def scratch_like(a: np.ndarray) -> np.ndarray:
+    """A copy of ``a`` with the same memory layout as numba types it (C, F or strided), so that a warm-up call
+    on scratch arrays loads the very signature a later call on ``a`` itself needs."""
+    if a.flags.c_contiguous:
+        return np.array(a, order="C")
+    if a.flags.f_contiguous:
+        return np.array(a, order="F")
+    wide = np.empty(a.shape[:-1] + (2 * a.shape[-1],), dtype=a.dtype)[..., ::2]  # strided, as a row block of an
+    wide[...] = a  # F-ordered matrix is
+    return wide
 
 
 def max_abs_difference():

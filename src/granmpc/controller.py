@@ -199,7 +199,9 @@ class Controller:
             entry[1].append(ob.cols)
             entry[2].append(ob.steps)
         self._side_columns = [(o, np.vstack(c), np.concatenate(t)) for o, c, t in by_obstacle.values()]
-        self._flat_frames: FlatFrames | None = None  # built at the first side choice (frames may run LPs)
+        # the side choice's frames (they may run LPs, and load a compiled kernel): built here when it is on, not in
+        # the first step; else at its first use
+        self._flat_frames = self._new_frames() if self.side_choice is not None and self.qp.obstacle_rows else None
         self._difference = max_abs_difference()  # how far the linearisation points moved (compiled where it can)
         self.reset()
 
@@ -309,10 +311,13 @@ class Controller:
         """The side of every obstacle the plan in the QP solution ``x`` (a step at ``k``) passes on."""
         return {o.name: side_label(o, x[cols], k + steps) for o, cols, steps in self._side_columns}
 
+    def _new_frames(self) -> FlatFrames:
+        return FlatFrames([(ob.geometry, ob.steps, ob.source) for ob in self.qp.obstacle_rows])
+
     @property
     def _frames(self) -> FlatFrames:
         if self._flat_frames is None:
-            self._flat_frames = FlatFrames([(ob.geometry, ob.steps, ob.source) for ob in self.qp.obstacle_rows])
+            self._flat_frames = self._new_frames()
         return self._flat_frames
 
     def _near_obstacles(self, flat: np.ndarray, frames: tuple[np.ndarray, np.ndarray]) -> list:

@@ -35,7 +35,7 @@ import time
 import numpy as np
 import scipy.sparse as sp
 
-from .._jit import RowBlock, SparseRowProduct, works
+from .._jit import RowBlock, SparseRowProduct, scratch_like, works
 from ..errors import ValidationError
 from ..settings import SolverName
 from .base import QPBackend, QPResult, QPStatus, as_slice, entry_coordinates
@@ -214,14 +214,12 @@ class DAQPBackend(QPBackend):
             sl = place[2]
             if slots.size == sl.stop - sl.start and np.array_equal(slots, np.arange(sl.start, sl.stop)):
                 kernel = RowBlock.of(self._entry_row[ids] - sl.start, self._entry_col[ids])
+                # the block's views, made once: the arrays they view are written in place, never replaced
+                views = (self._Ain[sl], self._G[sl], self._offset[sl], self._hi[sl], self._lo[sl], self._hi_out[sl],
+                         self._lo_out[sl])
                 if kernel is not None and works(kernel, np.zeros(ids.size), self._hi[sl].copy(), self._T, self._xp,
-                                                self._Ain[sl].copy(), np.empty_like(self._G[sl]),
-                                                np.empty(slots.size), np.empty(slots.size), self._lo[sl].copy(),
-                                                np.empty(slots.size), np.empty(slots.size), INFINITY):
-                    # (loaded now, on copies, not inside a timed step); the block's views, made once: the arrays
-                    # they view are written in place, never replaced
-                    block = (kernel, (self._Ain[sl], self._G[sl], self._offset[sl], self._hi[sl], self._lo[sl],
-                                      self._hi_out[sl], self._lo_out[sl]))
+                                                *map(scratch_like, views), INFINITY):
+                    block = (kernel, views)  # (loaded now, on scratch copies laid out as the views, not in a step)
         self._blocks[key] = (ids, rows, block)
         return block
 
