@@ -2,6 +2,7 @@
 
 import json
 
+import numpy as np
 import pytest
 
 from granmpc.cli import main
@@ -20,8 +21,9 @@ def test_bench_json_shape_small():
     for c in out["cases"] + out["reference"]:
         assert KEYS <= set(c) and c["steps"] == 3
         assert 0 < c["median_step_s"] <= c["p95_step_s"] <= c["p99_step_s"]
-    for c in out["cases"]:  # how many steps fell back is part of every case
+    for c in out["cases"]:  # how many steps fell back, and the CPU time, are part of every case
         assert c["fallback_steps"] == 0 and c["median_planned_step_s"] == pytest.approx(c["median_step_s"])
+        assert 0 < c["median_cpu_step_s"] <= c["p99_cpu_step_s"] and 0 <= c["preempted_steps"] <= c["steps"]
     # problem sizes grow with N; the coarse tail is smaller than the detailed one
     size = {(c["method"], c["N"]): c["n_variables"] for c in out["cases"]}
     assert size["granularity", 16] - size["granularity", 12] == 4 * 4  # 4 coarse steps of (z, c): 2 + 2
@@ -69,3 +71,23 @@ def test_bench_counts_the_steps_that_fell_back():
            "peak_rss_mb": 1.0}
     text = format_bench(out)
     assert "granularity auto N=40: 1/4, 2.000 ms" in text and "1/4" in text.splitlines()[1]
+
+
+def test_bench_separates_the_steps_the_machine_took_away():
+    """With each step's CPU time, a case gives the CPU-time median and p99 and counts the steps whose wall time
+    exceeds their CPU time by more than a millisecond (descheduled); the table shows the CPU p99 and names them."""
+    from granmpc.study.bench import PREEMPTED_S, _stats
+
+    wall = [1e-3, 1.1e-3, 5.4e-3, 1.2e-3, 1.0e-3]
+    cpu = [1e-3, 1.1e-3, 1.3e-3, 1.2e-3, 1.0e-3 - 0.5 * PREEMPTED_S]  # the third lost 4.1 ms, the last none
+    st = _stats(wall, [2] * 5, [5] * 5, {"n_variables": 1, "n_constraints": 1, "nnz": 1}, [True] * 5, cpu)
+    assert st["preempted_steps"] == 1
+    assert st["median_cpu_step_s"] == pytest.approx(1.1e-3)
+    assert st["p99_cpu_step_s"] == pytest.approx(float(np.percentile(cpu, 99)))
+    assert st["p99_step_s"] > 5e-3 > 1.3e-3 >= st["p99_cpu_step_s"]
+    out = {"cases": [{"method": "granularity", "solver": "auto", "N": 20, **st}], "reference": [],
+           "ratio_granularity_vs_single": {}, "rpi_seconds": 0.0, "peak_rss_mb": 1.0}
+    text = format_bench(out)
+    assert "CPU p99" in text.splitlines()[0] and f"{1e3 * st['p99_cpu_step_s']:.2f}" in text.splitlines()[1]
+    assert "descheduled" in text and "granularity auto N=20: 1/5" in text
+    assert "descheduled" not in format_bench({**out, "cases": [{**out["cases"][0], "preempted_steps": 0}]})

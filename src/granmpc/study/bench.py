@@ -49,15 +49,25 @@ def _check_arguments(horizons, steps: int, episodes: int) -> list[int]:
     return horizons
 
 
-def _stats(times, sqp, qpi, sizes: dict, planned=None) -> dict:
-    """Step-time statistics; with ``planned`` (per step: whether it made a plan of its own) also how many steps
-    fell back and the median of the planned steps alone (a closed loop that falls back, e.g. a single start caught
-    behind an obstacle, runs the last-resort QP at every step)."""
+#: a step whose wall time exceeds its CPU time by more than this was descheduled (the machine, not the controller)
+PREEMPTED_S = 1e-3
+
+
+def _stats(times, sqp, qpi, sizes: dict, planned=None, cpu=None) -> dict:
+    """Step-time statistics (wall clock); with ``planned`` (per step: whether it made a plan of its own) also how
+    many steps fell back and the median of the planned steps alone (a closed loop that falls back, e.g. a single
+    start caught behind an obstacle, runs the last-resort QP at every step); with ``cpu`` (per step: the process's
+    CPU time) also its median and p99 and how many steps lost more than :data:`PREEMPTED_S` to the operating system
+    (on a shared machine a few descheduled steps set the wall-clock p99 of a short run)."""
     t = np.asarray(times)
     out = {"median_step_s": float(np.median(t)), "p95_step_s": float(np.percentile(t, 95)),
            "p99_step_s": float(np.percentile(t, 99)), "mean_step_s": float(t.mean()),
            "sqp_iterations": float(np.mean(sqp)), "qp_iterations": float(np.mean(qpi)), **sizes,
            "steps": int(t.size)}
+    if cpu is not None:
+        c = np.asarray(cpu)
+        out.update(median_cpu_step_s=float(np.median(c)), p99_cpu_step_s=float(np.percentile(c, 99)),
+                   preempted_steps=int(np.count_nonzero(t - c > PREEMPTED_S)))
     if planned is not None:
         ok = np.asarray(planned, dtype=bool)
         out["fallback_steps"] = int(np.count_nonzero(~ok))
@@ -86,7 +96,7 @@ def _controllers(scen, N: int, names, mode: str, tt, sqp_max_iterations: int, si
 def _episodes(scen, ctrls: dict, steps: int, episodes: int, recorded, bar):
     """Interleaved closed loops; returns per case the step times and iterations, and the states ``recorded`` saw."""
     det = scen.models["detailed"]
-    data = {c: {"t": [], "sqp": [], "qp": [], "planned": []} for c in ctrls}
+    data = {c: {"t": [], "cpu": [], "sqp": [], "qp": [], "planned": []} for c in ctrls}
     visited = []
     for ep in range(episodes):
         xs = {c: scen.initial_state.copy() for c in ctrls}
@@ -97,9 +107,10 @@ def _episodes(scen, ctrls: dict, steps: int, episodes: int, recorded, bar):
             for c, ctrl in ctrls.items():
                 if ep == 0 and c == recorded:
                     visited.append((k, xs[c].copy()))
-                s0 = time.perf_counter()
+                s0, c0 = time.perf_counter(), time.process_time()
                 u, info = ctrl.step(xs[c], k)
                 data[c]["t"].append(time.perf_counter() - s0)
+                data[c]["cpu"].append(time.process_time() - c0)
                 data[c]["sqp"].append(info.sqp_iterations)
                 data[c]["qp"].append(info.qp_iterations)
                 data[c]["planned"].append(info.feasible)
@@ -156,7 +167,7 @@ def _horizon(scen, N: int, names, tightening, tt, loop: tuple, bar, reference_st
     ctrls, peak = _controllers(scen, N, names, tightening, tt, sqp_max_iterations, side_choice)
     data, visited = _episodes(scen, ctrls, steps, episodes, names[0], bar)
     cases = [{"method": c[0], "N": N, "solver": c[1],
-              **_stats(d["t"], d["sqp"], d["qp"], _sizes(ctrls[c].qp), d["planned"]),
+              **_stats(d["t"], d["sqp"], d["qp"], _sizes(ctrls[c].qp), d["planned"], d["cpu"]),
               "setup_peak_memory_mb": peak[c] / 2**20} for c, d in data.items()]
     if reference_steps == -1:
         return cases, []
@@ -252,13 +263,20 @@ def _states(states, progress: bool) -> list[dict]:
 
 def format_bench(out: dict) -> str:
     """Plain-text table of a bench result."""
-    lines = [f"{'method':<14}{'solver':<8}{'N':>5}{'median ms':>11}{'p95 ms':>9}{'p99 ms':>9}{'SCP it':>8}"
-             f"{'QP it':>8}{'vars':>7}{'rows':>7}{'fallback':>10}"]
+    lines = [f"{'method':<14}{'solver':<8}{'N':>5}{'median ms':>11}{'p95 ms':>9}{'p99 ms':>9}{'CPU p99':>9}"
+             f"{'SCP it':>8}{'QP it':>8}{'vars':>7}{'rows':>7}{'fallback':>10}"]
     for c in out["cases"] + out["reference"]:
+        cpu = f"{1e3 * c['p99_cpu_step_s']:>9.2f}" if "p99_cpu_step_s" in c else f"{'':>9}"
         lines.append(f"{c['method']:<14}{c['solver']:<8}{c['N']:>5}{1e3 * c['median_step_s']:>11.3f}"
-                     f"{1e3 * c['p95_step_s']:>9.2f}{1e3 * c['p99_step_s']:>9.2f}{c['sqp_iterations']:>8.2f}"
+                     f"{1e3 * c['p95_step_s']:>9.2f}{1e3 * c['p99_step_s']:>9.2f}{cpu}{c['sqp_iterations']:>8.2f}"
                      f"{c['qp_iterations']:>8.1f}{c['n_variables']:>7}{c['n_constraints']:>7}"
                      + (f"{c['fallback_steps']:>5}/{c['steps']:<4}" if "fallback_steps" in c else ""))
+    lost = [c for c in out["cases"] if c.get("preempted_steps")]
+    if lost:
+        lines.append(f"steps the operating system descheduled (wall time more than {1e3 * PREEMPTED_S:.0f} ms over the"
+                     " step's CPU time; 'CPU p99' leaves them out): "
+                     + "; ".join(f"{c['method']} {c['solver']} N={c['N']}: {c['preempted_steps']}/{c['steps']}"
+                                 for c in lost))
     fell = [c for c in out["cases"] if c.get("fallback_steps")]
     if fell:
         lines.append("steps without a plan of their own (fallback or last resort), and the median of the planned ones: "
