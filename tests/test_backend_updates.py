@@ -97,3 +97,29 @@ def test_backend_by_name_is_validated(robot):
     expected = "solver must be one of 'piqp', 'osqp', 'clarabel', 'daqp', 'auto'; got 'gurobi'"
     with pytest.raises(ValidationError, match=expected):
         Controller(robot.horizon("granularity"), robot.obstacles, solver="gurobi")
+
+
+def test_piqp_eliminates_both_row_blocks_by_default_and_names_a_wrong_kkt_solver(robot):
+    """PIQP's default KKT system is the one with the equality and inequality rows eliminated; the full one gives the
+    same closed-loop inputs (to 1e-6) and costs (to 1e-4 relative: a step that stops at its SCP iteration limit
+    carries PIQP's 1e-6 accuracy through ten linearisations, 1e-5 seen) over 6 steps; an unknown KKT solver name is an
+    error naming the setting and the names this PIQP has."""
+    import piqp
+
+    from granmpc.errors import ValidationError
+
+    h = robot.horizon("granularity")
+    cond = Controller(h, robot.obstacles, solver="piqp", side_choice=False)
+    full = Controller(h, robot.obstacles, solver="piqp", side_choice=False,
+                      solver_settings={"kkt_solver": "sparse_ldlt"})
+    assert cond.qp.backend.solver.settings.kkt_solver == piqp.KKTSolver.sparse_ldlt_cond
+    assert full.qp.backend.solver.settings.kkt_solver == piqp.KKTSolver.sparse_ldlt
+    x = robot.initial_state.copy()
+    det = robot.models["detailed"]
+    for k in range(6):
+        (u1, i1), (u2, i2) = cond.step(x, k), full.step(x, k)
+        np.testing.assert_allclose(u1, u2, atol=1e-6)
+        assert i1.feasible and i2.feasible and abs(i1.cost - i2.cost) <= 1e-4 * abs(i2.cost)
+        x = det.A @ x + det.B @ u1
+    with pytest.raises(ValidationError, match=r"solver_settings\['kkt_solver'\].*'cholesky'.*sparse_ldlt_cond"):
+        Controller(h, robot.obstacles, solver="piqp", solver_settings={"kkt_solver": "cholesky"})

@@ -20,9 +20,11 @@ from .base import QPBackend, QPResult, QPStatus
 __all__ = ["PIQPBackend", "DEFAULT_SETTINGS"]
 
 #: eps 1e-6 (absolute and relative) like the OSQP default; the constraint back-off covers it.
-#: Re-using the Ruiz preconditioner across the in-place updates saved ~10 % of the step time
-#: (docs/performance.md).
-DEFAULT_SETTINGS = dict(eps_abs=1e-6, eps_rel=1e-6, verbose=False, preconditioner_reuse_on_update=True)
+#: Re-using the Ruiz preconditioner across the in-place updates saved ~10 % of the step time; the KKT system with
+#: both the equality and the inequality rows eliminated (``sparse_ldlt_cond``, a name of ``piqp.KKTSolver``) another
+#: 0-10 % at N = 20...160, with the same inputs to 1e-7 (docs/performance.md).
+DEFAULT_SETTINGS = dict(eps_abs=1e-6, eps_rel=1e-6, verbose=False, preconditioner_reuse_on_update=True,
+                        kkt_solver="sparse_ldlt_cond")
 
 
 class PIQPBackend(QPBackend):
@@ -36,6 +38,7 @@ class PIQPBackend(QPBackend):
         except ImportError as exc:  # pragma: no cover - depends on the environment
             raise ValidationError("solver 'piqp' needs the package: pip install piqp") from exc
         self.settings = {**DEFAULT_SETTINGS, **settings}
+        self._given = set(settings)
 
     def setup(self, P, q, A, l, u):
         import piqp
@@ -65,6 +68,10 @@ class PIQPBackend(QPBackend):
         self._positions: dict = {}  # id(ids) -> (ids, positions in G.data)
         self.solver = piqp.SparseSolver()
         for k, v in self.settings.items():
+            if k == "kkt_solver" and isinstance(v, str):
+                v = _kkt_solver(piqp, v, given=k in self._given)
+                if v is None:  # (an older PIQP without it: its own default)
+                    continue
             setattr(self.solver.settings, k, v)
         self.solver.setup(sp.triu(sp.csc_matrix(P), format="csc"), np.asarray(q, dtype=float), self._Ae,
                           self._b, self._G, self._hl, self._hu)
@@ -128,3 +135,14 @@ class PIQPBackend(QPBackend):
         if hasattr(res, "z_u") and hasattr(res, "z_l"):
             y[self._iin] = np.asarray(res.z_u) - np.asarray(res.z_l)
         return QPResult(np.array(res.x), y, st, int(res.info.iter), float(res.info.primal_obj), dt)
+
+
+def _kkt_solver(piqp, name: str, given: bool):
+    """``piqp.KKTSolver.<name>``; where this PIQP lacks it, an error if the user asked for it, else ``None``."""
+    kinds = getattr(piqp, "KKTSolver", None)
+    member = getattr(kinds, name, None) if kinds is not None else None
+    if member is None and given:
+        have = sorted(getattr(kinds, "__members__", {}))
+        raise ValidationError(f"solver_settings['kkt_solver']: PIQP {getattr(piqp, '__version__', '?')} has no KKT"
+                              f" solver {name!r}; it has {have}")
+    return member
