@@ -99,14 +99,17 @@ def test_backend_by_name_is_validated(robot):
         Controller(robot.horizon("granularity"), robot.obstacles, solver="gurobi")
 
 
-def test_piqp_eliminates_both_row_blocks_by_default_and_names_a_wrong_kkt_solver(robot):
-    """PIQP's default KKT system is the one with the equality and inequality rows eliminated; the full one gives the
-    same closed-loop inputs (to 1e-6) and costs (to 1e-4 relative: a step that stops at its SCP iteration limit
-    carries PIQP's 1e-6 accuracy through ten linearisations, 1e-5 seen) over 6 steps; an unknown KKT solver name is an
-    error naming the setting and the names this PIQP has."""
+def test_piqp_chooses_its_kkt_system_by_fill_and_names_a_wrong_one(robot):
+    """PIQP eliminates the equality and inequality rows from its KKT system where that keeps it sparse (the robot's
+    QP, and its last resort) and keeps the full system where it would not (the chain with the exact tube set, whose
+    lifted generators all meet in ``x0 - x̄0 = G ξ``; the eliminated system would be 12× denser); a given
+    ``kkt_solver`` wins; both systems give the same closed-loop inputs (to 1e-6) and costs (to 1e-4 relative: a step
+    that stops at its SCP iteration limit carries PIQP's 1e-6 accuracy through ten linearisations, 1e-5 seen) over 6
+    steps; an unknown name is an error naming the setting and the names this PIQP has."""
     import piqp
 
     from granmpc.errors import ValidationError
+    from granmpc.study.chain import chain_controller
 
     h = robot.horizon("granularity")
     cond = Controller(h, robot.obstacles, solver="piqp", side_choice=False)
@@ -114,6 +117,9 @@ def test_piqp_eliminates_both_row_blocks_by_default_and_names_a_wrong_kkt_solver
                       solver_settings={"kkt_solver": "sparse_ldlt"})
     assert cond.qp.backend.solver.settings.kkt_solver == piqp.KKTSolver.sparse_ldlt_cond
     assert full.qp.backend.solver.settings.kkt_solver == piqp.KKTSolver.sparse_ldlt
+    assert cond.last_resort._pattern().settings == {"kkt_solver": "sparse_ldlt_cond"}
+    chain = chain_controller(4, tube_set="exact", solver="piqp", side_choice=False)
+    assert chain.qp.backend.solver.settings.kkt_solver == piqp.KKTSolver.sparse_ldlt
     x = robot.initial_state.copy()
     det = robot.models["detailed"]
     for k in range(6):

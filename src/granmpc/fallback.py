@@ -32,6 +32,7 @@ from .constraints import LinearRows
 from .horizon import Horizon
 from .settings import SolverName
 from .solvers import SOLUTION_PRESENT, make_backend
+from .solvers.piqp import kkt_choice
 
 __all__ = ["LastResort", "LastResortResult"]
 
@@ -138,8 +139,10 @@ class LastResort:
                   for i in range(M)]
         P = self._hessian(xc, uc, slack, n)
         per_obstacle = [np.array([ob_ids[i][j] for i in range(M)], dtype=int) for j in range(len(self.index))]
-        self._fixed = _Pattern(A, np.concatenate(lo), np.concatenate(hi), P, xc, uc, slack, x0_rows, ob_rows,
-                               per_obstacle)
+        lo, hi = np.concatenate(lo), np.concatenate(hi)
+        # PIQP's KKT solver chosen once for the pattern (the choice costs about a millisecond of sparse products)
+        settings = {"kkt_solver": kkt_choice(P, A, lo, hi)} if self.solver == SolverName.PIQP else {}
+        self._fixed = _Pattern(A, lo, hi, P, xc, uc, slack, x0_rows, ob_rows, per_obstacle, settings)
         return self._fixed
 
     def _numbers(self, pat: _Pattern, x0, k, points, xs, us):
@@ -182,7 +185,7 @@ class LastResort:
                 # a fresh back-end per QP (PIQP's update of the re-linearised rows keeps the first QP's scaling, and
                 # its solutions then differ by up to 3e-5 on this badly scaled problem; the two set-ups more cost
                 # about 1 ms per call, measured)
-                backend = make_backend(self.solver)
+                backend = make_backend(self.solver, **pat.settings)
                 A = sp.csc_matrix((data, pat.A.indices.copy(), pat.A.indptr.copy()), shape=pat.A.shape)
                 backend.setup(pat.P.copy(), q, A, lo, hi)  # (copies: a back-end may tidy its matrices in place)
                 res = backend.solve()
@@ -212,6 +215,7 @@ class _Pattern:
     x0_rows: np.ndarray
     ob_rows: np.ndarray  #: (steps, obstacles) the row of each obstacle's halfspace
     ob_ids: list  #: per obstacle, (steps, d) positions of its normals in ``A.data``
+    settings: dict  #: the back-end's settings for every QP of the pattern
 
 
 def _entry(A: sp.csc_matrix, row: int, col: int) -> int:

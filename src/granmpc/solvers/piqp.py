@@ -17,14 +17,20 @@ from ..errors import ValidationError
 from ..settings import SolverName
 from .base import QPBackend, QPResult, QPStatus
 
-__all__ = ["PIQPBackend", "DEFAULT_SETTINGS"]
+__all__ = ["PIQPBackend", "DEFAULT_SETTINGS", "CONDENSED_KKT_FILL", "kkt_choice"]
 
 #: eps 1e-6 (absolute and relative) like the OSQP default; the constraint back-off covers it.
-#: Re-using the Ruiz preconditioner across the in-place updates saved ~10 % of the step time; the KKT system with
-#: both the equality and the inequality rows eliminated (``sparse_ldlt_cond``, a name of ``piqp.KKTSolver``) another
-#: 0-10 % at N = 20...160, with the same inputs to 1e-7 (docs/performance.md).
-DEFAULT_SETTINGS = dict(eps_abs=1e-6, eps_rel=1e-6, verbose=False, preconditioner_reuse_on_update=True,
-                        kkt_solver="sparse_ldlt_cond")
+#: Re-using the Ruiz preconditioner across the in-place updates saved ~10 % of the step time
+#: (docs/performance.md).  ``kkt_solver`` (a name of ``piqp.KKTSolver``) is chosen per QP unless given: see
+#: :data:`CONDENSED_KKT_FILL`.
+DEFAULT_SETTINGS = dict(eps_abs=1e-6, eps_rel=1e-6, verbose=False, preconditioner_reuse_on_update=True)
+
+#: PIQP solves the KKT system with both row blocks eliminated (``sparse_ldlt_cond``: the matrix ``P + AᵀA + GᵀG``
+#: plus diagonals) when that matrix has at most this fraction of the non-zeros of the full KKT matrix, else the full
+#: one (``sparse_ldlt``).  Measured (``python benchmarks/piqp_kkt.py``, docs/performance.md): the robot's QPs have
+#: 0.34-0.47 and step 0-10 % faster eliminated; the chain's with the reduced tube set 0.84-1.23 and 10-85 % slower,
+#: with the exact one (the lifted generators of Z all coupled through ``x0 - x̄0 = G ξ``) 12-24 and 65-110× slower.
+CONDENSED_KKT_FILL = 0.6
 
 
 class PIQPBackend(QPBackend):
@@ -67,7 +73,10 @@ class PIQPBackend(QPBackend):
         self._splits: dict = {}  # id(rows) -> (rows, split), for the row arrays the QP hands over every step
         self._positions: dict = {}  # id(ids) -> (ids, positions in G.data)
         self.solver = piqp.SparseSolver()
-        for k, v in self.settings.items():
+        settings = {**self.settings}
+        if "kkt_solver" not in settings:
+            settings["kkt_solver"] = _fill_choice(P, self._Ae, self._G)
+        for k, v in settings.items():
             if k == "kkt_solver" and isinstance(v, str):
                 v = _kkt_solver(piqp, v, given=k in self._given)
                 if v is None:  # (an older PIQP without it: its own default)
@@ -146,3 +155,29 @@ def _kkt_solver(piqp, name: str, given: bool):
         raise ValidationError(f"solver_settings['kkt_solver']: PIQP {getattr(piqp, '__version__', '?')} has no KKT"
                               f" solver {name!r}; it has {have}")
     return member
+
+
+def _pattern(M) -> sp.csc_matrix:
+    """The sparsity pattern of ``M`` as ones (structural zeros, e.g. obstacle coefficients not yet written, count)."""
+    M = sp.csc_matrix(M)
+    return sp.csc_matrix((np.ones(M.nnz), M.indices.copy(), M.indptr.copy()), shape=M.shape)
+
+
+def kkt_choice(P, A, l, u) -> str:
+    """The KKT solver PIQP gets for the QP ``(P, A, l, u)`` (as handed to :meth:`PIQPBackend.setup`) unless one is
+    given: see :data:`CONDENSED_KKT_FILL`.  A caller that sets up QPs of one pattern again and again computes it once
+    and passes it as ``kkt_solver``."""
+    A = sp.csc_matrix(A)
+    l, u = np.asarray(l, dtype=float), np.asarray(u, dtype=float)
+    eq = np.isfinite(l) & (l == u)
+    return _fill_choice(P, A[eq], A[~eq])
+
+
+def _fill_choice(P, Ae, G) -> str:
+    """``"sparse_ldlt_cond"`` when ``P + AᵀA + GᵀG`` (upper triangle, diagonal included) has at most
+    :data:`CONDENSED_KKT_FILL` times the non-zeros of the full KKT matrix's upper triangle, else ``"sparse_ldlt"``."""
+    P, Ae, G = (_pattern(M) for M in (P, Ae, G))
+    n = P.shape[0]
+    eliminated = sp.triu(P + Ae.T @ Ae + G.T @ G + sp.eye(n), format="csc").nnz
+    full = sp.triu(P + sp.eye(n)).nnz + Ae.nnz + G.nnz + Ae.shape[0] + G.shape[0]
+    return "sparse_ldlt_cond" if eliminated <= CONDENSED_KKT_FILL * full else "sparse_ldlt"
