@@ -58,7 +58,8 @@ def _stats(times, sqp, qpi, sizes: dict, planned=None, cpu=None) -> dict:
     many steps fell back and the median of the planned steps alone (a closed loop that falls back, e.g. a single
     start caught behind an obstacle, runs the last-resort QP at every step); with ``cpu`` (per step: the process's
     CPU time) also its median and p99 and how many steps lost more than :data:`PREEMPTED_S` to the operating system
-    (on a shared machine a few descheduled steps set the wall-clock p99 of a short run)."""
+    (on a shared machine a few descheduled steps set the wall-clock p99 of a short run; the CPU time counts every
+    thread of the process, so with a multithreaded BLAS it can exceed the wall time and hide such a step)."""
     t = np.asarray(times)
     out = {"median_step_s": float(np.median(t)), "p95_step_s": float(np.percentile(t, 95)),
            "p99_step_s": float(np.percentile(t, 99)), "mean_step_s": float(t.mean()),
