@@ -31,7 +31,8 @@ def test_bench_json_shape_small():
     assert size["granularity", 16] < size["single_rsmpc", 16]
     assert set(out["ratio_granularity_vs_single"]) == {"12", "16"}
     assert set(out["speedup_vs_reference"]["granularity"]) == {"12", "16"}
-    assert all(r["successes"] == 3 for r in out["reference"])
+    assert all(r["successes"] == 3 and 0 < r["median_success_step_s"] for r in out["reference"])
+    assert set(out["speedup_vs_reference_all_solves"]["granularity"]) == {"12", "16"}
     # the reference's pinned settings and starting-point rule are part of the result
     assert out["reference_settings"] == {"solver": "ipopt", "ipopt": {"tol": 1e-8, "max_iter": 1000, "print_level": 0},
                                          "start": REFERENCE_START}
@@ -91,3 +92,34 @@ def test_bench_separates_the_steps_the_machine_took_away():
     assert "CPU p99" in text.splitlines()[0] and f"{1e3 * st['p99_cpu_step_s']:.2f}" in text.splitlines()[1]
     assert "descheduled" in text and "granularity auto N=20: 1/5" in text
     assert "descheduled" not in format_bench({**out, "cases": [{**out["cases"][0], "preempted_steps": 0}]})
+
+
+def test_the_reference_restarts_after_a_failure_and_counts_only_its_successes(monkeypatch, robot):
+    """A failed IPOPT solve is no warm start (the next one holds x0 again) and no reference: the row's
+    ``median_success_step_s`` and the speed-ups use the successful solves only (the median over all solves, failed
+    ones included, stays beside them)."""
+    pytest.importorskip("casadi", reason="the reference needs the 'nlp' extra")
+    from granmpc.solvers.reference import ReferenceNLP, ReferenceResult
+    from granmpc.study import bench as B
+
+    guesses, outcome = [], iter([True, False, False, True, True])
+    seconds = iter([0.010, 0.500, 0.400, 0.020, 0.030])
+
+    def fake_solve(self, state, k, initial_guess=None):
+        guesses.append(initial_guess)
+        return ReferenceResult(0.0, [], np.asarray(state), next(outcome), "", 5, next(seconds))
+
+    monkeypatch.setattr(ReferenceNLP, "solve", fake_solve)
+    visited = [(k, robot.initial_state) for k in range(5)]
+    row = B._reference_row(robot, 12, B.study_tightening(robot, "paper"), visited)
+    assert guesses[0] is None and guesses[1] is not None and guesses[1].success  # after a success: its solution
+    assert guesses[2] is None and guesses[3] is None  # after a failure: held at x0 again
+    assert guesses[4] is not None and guesses[4].success
+    assert row["successes"] == 3 and row["median_success_step_s"] == pytest.approx(0.020)
+    assert row["median_step_s"] == pytest.approx(0.030)
+    out = {"cases": [{"method": m, "N": 12, "solver": "auto", "median_step_s": 0.001, "mean_step_s": 0.001}
+                     for m in ("granularity", "single_rsmpc", "single_rmpc")],
+           "reference": [row], "solvers": ["auto"]}
+    B._summary(out, [12], True)
+    assert out["speedup_vs_reference"]["granularity"]["12"] == pytest.approx(20.0)
+    assert out["speedup_vs_reference_all_solves"]["granularity"]["12"] == pytest.approx(30.0)

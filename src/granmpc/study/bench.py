@@ -27,9 +27,11 @@ from .paper import study_controller, study_tightening
 
 __all__ = ["bench", "format_bench", "REFERENCE_START"]
 
-#: how the bench starts IPOPT at each visited state
+#: how the bench starts IPOPT at each visited state (a failed solve is no guess: from the one after it, IPOPT rarely
+#: recovered — at N = 20, 18 of 40 solves failed that way, and 14 of those 18 states solve from the held start)
 REFERENCE_START = ("first state: every state held at x0 (ReferenceNLP's default); then the reference's own"
-                   " previous solution shifted one step (last state and input repeated)")
+                   " previous solution shifted one step (last state and input repeated) when that solve succeeded,"
+                   " else every state held at x0 again")
 
 
 def _steps(method: str, N: int, Ns: int = 7) -> list[int]:
@@ -128,14 +130,15 @@ def _reference_row(scen, N: int, tt, visited) -> dict:
     # the controllers' tube: the published tightening, or the scenario's computed Z (its epsilon)
     robust = {j: tt or scen.tube(s.model.name) for j, s in enumerate(h.segments) if s.kind is SegmentKind.ROBUST}
     nlp = ReferenceNLP(h, scen.obstacles, tightening=robust)
-    times, iters, ok, prev = [], [], 0, None
+    times, iters, ok, prev = [], [], [], None
     for k, x in visited:
-        prev = nlp.solve(x, k, prev)
+        prev = nlp.solve(x, k, prev if prev is not None and prev.success else None)
         times.append(prev.seconds)
         iters.append(prev.iterations)
-        ok += int(prev.success)
+        ok.append(prev.success)
+    good = np.asarray(times)[np.asarray(ok, dtype=bool)]
     return {"method": "granularity", "N": N, "solver": "ipopt", **_stats(times, [1] * len(times), iters, _sizes(nlp)),
-            "successes": ok}
+            "successes": int(good.size), "median_success_step_s": float(np.median(good)) if good.size else None}
 
 
 def _summary(out: dict, horizons: list[int], reference: bool) -> None:
@@ -148,8 +151,11 @@ def _summary(out: dict, horizons: list[int], reference: bool) -> None:
     out["ratio_granularity_vs_single"] = {str(N): pick("granularity", N) / pick("single_rsmpc", N) for N in horizons}
     out["ratio_granularity_vs_single_mean"] = {
         str(N): pick("granularity", N, "mean_step_s") / pick("single_rsmpc", N, "mean_step_s") for N in horizons}
-    if refs:
+    if refs:  # against the reference's successful solves (a failed one is no reference), and against all of them
         out["speedup_vs_reference"] = {
+            str(m): {str(r["N"]): r["median_success_step_s"] / pick(m, r["N"]) for r in refs
+                     if r.get("median_success_step_s")} for m in METHODS}
+        out["speedup_vs_reference_all_solves"] = {
             str(m): {str(r["N"]): r["median_step_s"] / pick(m, r["N"]) for r in refs} for m in METHODS}
     else:
         out["speedup_vs_reference"] = {}
@@ -158,8 +164,12 @@ def _summary(out: dict, horizons: list[int], reference: bool) -> None:
     if len(horizons) >= 2:
         lx = np.log(horizons)
         out["exponent"] = {str(m): float(np.polyfit(lx, np.log([pick(m, N) for N in horizons]), 1)[0]) for m in METHODS}
+        good = [r["median_success_step_s"] for r in refs if r.get("median_success_step_s")]
+        if refs and len(good) == len(refs):  # (the reference's successful solves, as its speed-ups)
+            out["exponent"]["reference"] = float(np.polyfit(lx, np.log(good), 1)[0])
         if refs:
-            out["exponent"]["reference"] = float(np.polyfit(lx, np.log([r["median_step_s"] for r in refs]), 1)[0])
+            out["exponent"]["reference_all_solves"] = float(np.polyfit(lx, np.log([r["median_step_s"] for r in refs]),
+                                                                       1)[0])
 
 
 def _horizon(scen, N: int, names, tightening, tt, loop: tuple, bar, reference_steps: int | None):
@@ -286,9 +296,16 @@ def format_bench(out: dict) -> str:
                                     is not None else "") for c in fell))
     lines.append("ratio granularity / single R+SMPC (medians): "
                  + ", ".join(f"N={k}: {v:.3f}" for k, v in out["ratio_granularity_vs_single"].items()))
+    if out.get("reference"):
+        lines.append("IPOPT reference, successful solves: " + ", ".join(
+            f"N={r['N']}: {r['successes']}/{r['steps']}" + (f" (median {1e3 * r['median_success_step_s']:.1f} ms)"
+                                                           if r.get("median_success_step_s") else "")
+            for r in out["reference"]))
     if out.get("speedup_vs_reference"):
-        lines.append("speed-up vs IPOPT (granularity): "
-                     + ", ".join(f"N={k}: {v:.1f}x" for k, v in out["speedup_vs_reference"]["granularity"].items()))
+        every = out.get("speedup_vs_reference_all_solves", {}).get("granularity", {})
+        lines.append("speed-up vs IPOPT (granularity; against its successful solves, in brackets against all): "
+                     + ", ".join(f"N={k}: {v:.1f}x" + (f" ({every[k]:.1f}x)" if k in every else "")
+                                 for k, v in out["speedup_vs_reference"]["granularity"].items()))
     if "exponent" in out:
         lines.append("fitted exponent (median vs N): " + ", ".join(f"{k} {v:.2f}" for k, v in out["exponent"].items()))
     lines.append(f"Z: {out['rpi_seconds'] * 1e3:.1f} ms; peak RSS {out['peak_rss_mb']:.0f} MB"
@@ -331,10 +348,10 @@ def plot_bench(results: dict[str, dict], path) -> None:
                 ax.plot([c["N"] for c in rows], [1e3 * c["median_step_s"] for c in rows], ls=ls,
                         marker=marks.get(s, "o"), color=COLORS[m], mfc="none" if s != main else COLORS[m],
                         label=f"{LABELS[m]}, {s} ({label})")
-        if out["reference"]:
-            rows = sorted(out["reference"], key=lambda c: c["N"])
-            ax.plot([c["N"] for c in rows], [1e3 * c["median_step_s"] for c in rows], ls=ls, marker="x", color="k",
-                    label=f"IPOPT reference, granularity ({label})")
+        rows = sorted((c for c in out["reference"] if c.get("median_success_step_s")), key=lambda c: c["N"])
+        if rows:  # (its successful solves: a failed solve is no reference)
+            ax.plot([c["N"] for c in rows], [1e3 * c["median_success_step_s"] for c in rows], ls=ls, marker="x",
+                    color="k", label=f"IPOPT reference, granularity, successful solves ({label})")
     ax.set_xscale("log")
     ax.set_yscale("log")
     ax.set_xlabel("horizon N (Ns = 7)")
