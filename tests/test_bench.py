@@ -38,6 +38,23 @@ def test_bench_json_shape_small():
                                          "start": REFERENCE_START}
     assert all(r["qp_iterations"] > 0 and r["n_variables"] > 0 and r["nnz"] > 0 for r in out["reference"])
     assert "exponent" in out and "ratio granularity" in format_bench(out)
+    assert out["blas_threads"] == 1
+
+
+def test_the_bench_runs_blas_on_one_thread(monkeypatch):
+    """Set-up, closed loops and reference run with every BLAS library limited to one thread (its spinning workers
+    would share the cores with the timed steps), and the limit is lifted afterwards."""
+    from threadpoolctl import threadpool_info
+
+    from granmpc.study import bench as B
+
+    seen = {}
+    monkeypatch.setattr(B, "_bench", lambda *a: seen.setdefault("inside", [
+        lib["num_threads"] for lib in threadpool_info() if lib["user_api"] == "blas"]))
+    before = [lib["num_threads"] for lib in threadpool_info() if lib["user_api"] == "blas"]
+    B.bench((12,), steps=1, episodes=1, reference=False, progress=False)
+    assert seen["inside"] and set(seen["inside"]) == {1}
+    assert [lib["num_threads"] for lib in threadpool_info() if lib["user_api"] == "blas"] == before
 
 
 def test_bench_cli_json_and_errors(tmp_path, capsys):

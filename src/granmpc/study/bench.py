@@ -51,6 +51,8 @@ def _check_arguments(horizons, steps: int, episodes: int) -> list[int]:
     return horizons
 
 
+#: BLAS threads while the bench runs (see :func:`bench`)
+BLAS_THREADS = 1
 #: a step whose wall time exceeds its CPU time by more than this was descheduled (the machine, not the controller)
 PREEMPTED_S = 1e-3
 
@@ -215,7 +217,21 @@ def bench(horizons=(20, 40, 80, 160), steps: int = 40, episodes: int = 2, *, sol
     states : iterable of int
         State dimensions of the generated chain system (:mod:`granmpc.study.chain`): tube MPC with the
         exact and the reduced tube set, PIQP and ``auto``, 20 closed-loop steps each (``out["states"]``).
+
+    Everything runs with BLAS on one thread (``out["blas_threads"]``), as the study's workers do: OpenBLAS's
+    workers keep spinning for a while after a multithreaded call, so a loop started right after a set-up's large
+    products shared the 2 cores with them (19-25 of 240 steps at N = 20, p99 up to 3.3 ms against 2.2-2.35 ms);
+    the IPOPT reference takes the same time either way (docs/performance.md).
     """
+    from threadpoolctl import threadpool_limits
+
+    with threadpool_limits(limits=BLAS_THREADS, user_api="blas"):
+        return _bench(horizons, steps, episodes, solvers, tightening, reference, reference_steps, scenario,
+                      sqp_max_iterations, side_choice, states, progress)
+
+
+def _bench(horizons, steps, episodes, solvers, tightening, reference, reference_steps, scenario, sqp_max_iterations,
+           side_choice, states, progress) -> dict:
     from tqdm.auto import tqdm
 
     from ..solvers.reference import IPOPT_SETTINGS, have_casadi
@@ -240,7 +256,7 @@ def bench(horizons=(20, 40, 80, 160), steps: int = 40, episodes: int = 2, *, sol
     out = {"cases": cases, "reference": refs, "rpi_seconds": rpi_seconds, "states": sweep, "peak_rss_mb": _peak_mb(),
            "peak_rss_mb_horizons": horizons_peak, "solvers": list(solvers), "tightening": tightening, "steps": steps,
            "episodes": episodes, "sqp_max_iterations": sqp_max_iterations, "side_choice": bool(side_choice),
-           "obstacle_kernel": kernel_choice(),
+           "obstacle_kernel": kernel_choice(), "blas_threads": BLAS_THREADS,
            "reference_settings": {"solver": "ipopt", "ipopt": dict(IPOPT_SETTINGS), "start": REFERENCE_START}}
     _summary(out, horizons, reference)
     return out
