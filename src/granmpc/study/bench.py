@@ -220,8 +220,8 @@ def bench(horizons=(20, 40, 80, 160), steps: int = 40, episodes: int = 2, *, sol
 
     Everything runs with BLAS on one thread (``out["blas_threads"]``), as the study's workers do: OpenBLAS's
     workers keep spinning for a while after a multithreaded call, so a loop started right after a set-up's large
-    products shared the 2 cores with them (19-25 of 240 steps at N = 20, p99 up to 3.3 ms against 2.2-2.35 ms);
-    the IPOPT reference takes the same time either way (docs/performance.md).
+    products shared the 2 cores with them (11-25 of 240 steps at N = 20, none after a pause); the IPOPT reference
+    takes the same time either way (``benchmarks/blas_threads.py``, docs/performance.md).
     """
     from threadpoolctl import threadpool_limits
 
