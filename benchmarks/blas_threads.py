@@ -69,8 +69,9 @@ def reference(scen, tt, rounds: int) -> None:
                         row = B._reference_row(scen, N, tt, visited)
                 else:
                     row = B._reference_row(scen, N, tt, visited)
+                med = row["median_success_step_s"]
                 print(f"reference N={N}, BLAS threads {'default' if limit is None else limit}: successful solves"
-                      f" {row['successes']}/40, median {1e3 * row['median_success_step_s']:.1f} ms")
+                      f" {row['successes']}/40" + (f", median {1e3 * med:.1f} ms" if med else ""))
 
 
 def main() -> None:

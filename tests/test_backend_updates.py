@@ -118,8 +118,9 @@ def test_piqp_chooses_its_kkt_system_by_fill_and_names_a_wrong_one(robot):
     assert cond.qp.backend.solver.settings.kkt_solver == piqp.KKTSolver.sparse_ldlt_cond
     assert full.qp.backend.solver.settings.kkt_solver == piqp.KKTSolver.sparse_ldlt
     assert cond.last_resort._pattern().settings == {"kkt_solver": "sparse_ldlt_cond"}
-    chain = chain_controller(4, tube_set="exact", solver="piqp", side_choice=False)
-    assert chain.qp.backend.solver.settings.kkt_solver == piqp.KKTSolver.sparse_ldlt
+    for tube in ("exact", "reduced"):  # (fill 12.8 and 0.84: both keep the full system)
+        chain = chain_controller(4, tube_set=tube, solver="piqp", side_choice=False)
+        assert chain.qp.backend.solver.settings.kkt_solver == piqp.KKTSolver.sparse_ldlt
     x = robot.initial_state.copy()
     det = robot.models["detailed"]
     for k in range(6):
@@ -127,5 +128,29 @@ def test_piqp_chooses_its_kkt_system_by_fill_and_names_a_wrong_one(robot):
         np.testing.assert_allclose(u1, u2, atol=1e-6)
         assert i1.feasible and i2.feasible and abs(i1.cost - i2.cost) <= 1e-4 * abs(i2.cost)
         x = det.A @ x + det.B @ u1
-    with pytest.raises(ValidationError, match=r"solver_settings\['kkt_solver'\].*'cholesky'.*sparse_ldlt_cond"):
-        Controller(h, robot.obstacles, solver="piqp", solver_settings={"kkt_solver": "cholesky"})
+    for wrong in ("cholesky", "dense_cholesky", "sparse_multistage_parallel", "name"):  # (the last three: members or
+        with pytest.raises(ValidationError, match=rf"solver_settings\['kkt_solver'\].*'{wrong}'.*sparse_ldlt_cond"):
+            Controller(h, robot.obstacles, solver="piqp", solver_settings={"kkt_solver": wrong})  # attributes of
+            # piqp.KKTSolver that its sparse interface does not take)
+
+
+def test_the_fill_that_chooses_piqps_kkt_system_is_counted_from_the_patterns():
+    """The eliminated matrix's upper triangle counts structural zeros (coefficients not yet written) and the diagonal;
+    the full KKT matrix's upper triangle is P's with the diagonal, both row blocks and one diagonal entry per row.
+    A dense row couples every variable (the eliminated matrix is dense: full system); sparse rows do not."""
+    import scipy.sparse as sp
+
+    from granmpc.solvers.piqp import CONDENSED_KKT_FILL, _fill_choice, kkt_choice
+
+    n = 6
+    P = sp.eye(n, format="csc")
+    G = sp.csc_matrix((np.zeros(n), (np.zeros(n, int), np.arange(n))), shape=(1, n))  # one row, structural zeros
+    empty = sp.csc_matrix((0, n))
+    # eliminated: triu(P + GᵀG + I) = the dense upper triangle, 21; full: 6 + 0 + 6 + 0 + 1 = 13; 21 > 0.6 * 13
+    assert _fill_choice(P, empty, G) == "sparse_ldlt"
+    bands = sp.csc_matrix(sp.diags([np.ones(n - 1), -np.ones(n - 1)], [0, 1], shape=(n - 1, n)))
+    # eliminated: diagonal 6 + first off-diagonal 5 = 11; full: 6 + 10 + 5 = 21; 11 <= 0.6 * 21
+    assert 11 <= CONDENSED_KKT_FILL * 21 and _fill_choice(P, empty, bands) == "sparse_ldlt_cond"
+    A = sp.vstack([sp.csc_matrix(np.eye(1, n)), bands], format="csc")  # an equality row (l = u) and the band
+    l, u = np.r_[0.0, -np.ones(n - 1)], np.r_[0.0, np.ones(n - 1)]
+    assert kkt_choice(P, A, l, u) == "sparse_ldlt_cond"

@@ -140,3 +140,34 @@ def test_the_reference_restarts_after_a_failure_and_counts_only_its_successes(mo
     B._summary(out, [12], True)
     assert out["speedup_vs_reference"]["granularity"]["12"] == pytest.approx(20.0)
     assert out["speedup_vs_reference_all_solves"]["granularity"]["12"] == pytest.approx(30.0)
+
+
+def test_a_reference_that_solves_nothing_at_some_horizon(tmp_path):
+    """A horizon where IPOPT solved no state has no speed-up against successful solves ('none solved' in the table,
+    its all-solves figure beside), the reference's exponent is fitted over the horizons it solved (and says which),
+    and the figure draws only those."""
+    from granmpc.study.bench import _summary, plot_bench
+
+    def ref(N, ok, med):
+        return {"method": "granularity", "N": N, "solver": "ipopt", "median_step_s": 0.1 * N / 20, "p95_step_s": 1.0,
+                "p99_step_s": 1.0, "sqp_iterations": 1.0, "qp_iterations": 9.0, "n_variables": 1, "n_constraints": 1,
+                "steps": 4, "successes": ok, "median_success_step_s": med}
+
+    cases = [{"method": m, "N": N, "solver": "auto", "median_step_s": 1e-3 * N / 20, "mean_step_s": 1e-3 * N / 20,
+              "p95_step_s": 1e-3, "p99_step_s": 1e-3, "sqp_iterations": 2.0, "qp_iterations": 5.0, "n_variables": 1,
+              "n_constraints": 1, "steps": 4}
+             for m in ("granularity", "single_rsmpc", "single_rmpc") for N in (20, 40, 80)]
+    out = {"cases": cases, "reference": [ref(20, 3, 0.02), ref(40, 0, None), ref(80, 2, 0.08)], "solvers": ["auto"],
+           "rpi_seconds": 0.0, "peak_rss_mb": 1.0}
+    _summary(out, [20, 40, 80], True)
+    assert set(out["speedup_vs_reference"]["granularity"]) == {"20", "80"}
+    assert out["speedup_vs_reference_all_solves"]["granularity"]["40"] == pytest.approx(100.0)
+    assert out["reference_exponent_horizons"] == [20, 80]
+    assert out["exponent"]["reference"] == pytest.approx(1.0)  # 0.02 -> 0.08 over 20 -> 80
+    text = format_bench(out)
+    assert "N=40: none solved (100.0x)" in text and "N=20: 20.0x (100.0x)" in text
+    plot_bench({"side choice": out}, tmp_path / "b.png")
+    assert (tmp_path / "b.png").stat().st_size > 1000
+    none = {**out, "reference": [ref(20, 0, None)]}
+    _summary(none, [20], True)
+    assert none["speedup_vs_reference"]["granularity"] == {} and "none solved" in format_bench(none)

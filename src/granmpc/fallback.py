@@ -141,7 +141,8 @@ class LastResort:
         per_obstacle = [np.array([ob_ids[i][j] for i in range(M)], dtype=int) for j in range(len(self.index))]
         lo, hi = np.concatenate(lo), np.concatenate(hi)
         # PIQP's KKT solver chosen once for the pattern (the choice costs about a millisecond of sparse products)
-        settings = {"kkt_solver": kkt_choice(P, A, lo, hi)} if self.solver == SolverName.PIQP else {}
+        choice = kkt_choice(P, A, lo, hi) if self.solver in (SolverName.PIQP, SolverName.AUTO) else None
+        settings = {} if choice is None else {"kkt_solver": choice}
         self._fixed = _Pattern(A, lo, hi, P, xc, uc, slack, x0_rows, ob_rows, per_obstacle, settings)
         return self._fixed
 

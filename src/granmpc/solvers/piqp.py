@@ -17,7 +17,7 @@ from ..errors import ValidationError
 from ..settings import SolverName
 from .base import QPBackend, QPResult, QPStatus
 
-__all__ = ["PIQPBackend", "DEFAULT_SETTINGS", "CONDENSED_KKT_FILL", "kkt_choice"]
+__all__ = ["PIQPBackend", "DEFAULT_SETTINGS", "CONDENSED_KKT_FILL", "SPARSE_KKT_SOLVERS", "kkt_choice"]
 
 #: eps 1e-6 (absolute and relative) like the OSQP default; the constraint back-off covers it.
 #: Re-using the Ruiz preconditioner across the in-place updates saved ~10 % of the step time
@@ -28,9 +28,13 @@ DEFAULT_SETTINGS = dict(eps_abs=1e-6, eps_rel=1e-6, verbose=False, preconditione
 #: PIQP solves the KKT system with both row blocks eliminated (``sparse_ldlt_cond``: the matrix ``P + AᵀA + GᵀG``
 #: plus diagonals) when that matrix has at most this fraction of the non-zeros of the full KKT matrix, else the full
 #: one (``sparse_ldlt``).  Measured (``python benchmarks/piqp_kkt.py``, docs/performance.md): the robot's QPs have
-#: 0.34-0.47 and step 0-10 % faster eliminated; the chain's with the reduced tube set 0.84-1.23 and 10-85 % slower,
-#: with the exact one (the lifted generators of Z all coupled through ``x0 - x̄0 = G ξ``) 12-24 and 65-110× slower.
+#: 0.34-0.47 and step 4-10 % faster eliminated; the chain's with the reduced tube set 0.84 / 1.17 (4 / 12 states)
+#: and 11-13 % slower, with the exact one (the lifted generators of Z all coupled through ``x0 - x̄0 = G ξ``)
+#: 12.8 / 21.5 and 64 / 167× slower.
 CONDENSED_KKT_FILL = 0.6
+#: the KKT solvers of ``piqp.KKTSolver`` that PIQP's sparse interface accepts
+SPARSE_KKT_SOLVERS = ("sparse_ldlt", "sparse_ldlt_eq_cond", "sparse_ldlt_ineq_cond", "sparse_ldlt_cond",
+                      "sparse_multistage")
 
 
 class PIQPBackend(QPBackend):
@@ -74,7 +78,7 @@ class PIQPBackend(QPBackend):
         self._positions: dict = {}  # id(ids) -> (ids, positions in G.data)
         self.solver = piqp.SparseSolver()
         settings = {**self.settings}
-        if "kkt_solver" not in settings:
+        if "kkt_solver" not in settings and {"sparse_ldlt", "sparse_ldlt_cond"} <= set(_sparse_kkt_solvers(piqp)):
             settings["kkt_solver"] = _fill_choice(P, self._Ae, self._G)
         for k, v in settings.items():
             if k == "kkt_solver" and isinstance(v, str):
@@ -147,14 +151,20 @@ class PIQPBackend(QPBackend):
 
 
 def _kkt_solver(piqp, name: str, given: bool):
-    """``piqp.KKTSolver.<name>``; where this PIQP lacks it, an error if the user asked for it, else ``None``."""
-    kinds = getattr(piqp, "KKTSolver", None)
-    member = getattr(kinds, name, None) if kinds is not None else None
-    if member is None and given:
-        have = sorted(getattr(kinds, "__members__", {}))
-        raise ValidationError(f"solver_settings['kkt_solver']: PIQP {getattr(piqp, '__version__', '?')} has no KKT"
-                              f" solver {name!r}; it has {have}")
-    return member
+    """``piqp.KKTSolver.<name>`` where it is one the sparse interface accepts; else an error if the user asked for
+    it, or ``None`` (this PIQP keeps its own default)."""
+    have = _sparse_kkt_solvers(piqp)
+    if name in have:
+        return piqp.KKTSolver.__members__[name]
+    if given:
+        raise ValidationError(f"solver_settings['kkt_solver']: PIQP {getattr(piqp, '__version__', '?')} has no"
+                              f" sparse KKT solver {name!r}; it has {list(have)}")
+    return None
+
+
+def _sparse_kkt_solvers(piqp) -> tuple[str, ...]:
+    members = getattr(getattr(piqp, "KKTSolver", None), "__members__", {})
+    return tuple(n for n in SPARSE_KKT_SOLVERS if n in members)
 
 
 def _pattern(M) -> sp.csc_matrix:
@@ -163,10 +173,14 @@ def _pattern(M) -> sp.csc_matrix:
     return sp.csc_matrix((np.ones(M.nnz), M.indices.copy(), M.indptr.copy()), shape=M.shape)
 
 
-def kkt_choice(P, A, l, u) -> str:
+def kkt_choice(P, A, l, u) -> str | None:
     """The KKT solver PIQP gets for the QP ``(P, A, l, u)`` (as handed to :meth:`PIQPBackend.setup`) unless one is
-    given: see :data:`CONDENSED_KKT_FILL`.  A caller that sets up QPs of one pattern again and again computes it once
-    and passes it as ``kkt_solver``."""
+    given: see :data:`CONDENSED_KKT_FILL`; ``None`` where the installed PIQP has not both (it keeps its default).  A
+    caller that sets up QPs of one pattern again and again computes it once and passes it as ``kkt_solver``."""
+    import piqp
+
+    if not {"sparse_ldlt", "sparse_ldlt_cond"} <= set(_sparse_kkt_solvers(piqp)):
+        return None
     A = sp.csc_matrix(A)
     l, u = np.asarray(l, dtype=float), np.asarray(u, dtype=float)
     eq = np.isfinite(l) & (l == u)

@@ -166,9 +166,12 @@ def _summary(out: dict, horizons: list[int], reference: bool) -> None:
     if len(horizons) >= 2:
         lx = np.log(horizons)
         out["exponent"] = {str(m): float(np.polyfit(lx, np.log([pick(m, N) for N in horizons]), 1)[0]) for m in METHODS}
-        good = [r["median_success_step_s"] for r in refs if r.get("median_success_step_s")]
-        if refs and len(good) == len(refs):  # (the reference's successful solves, as its speed-ups)
-            out["exponent"]["reference"] = float(np.polyfit(lx, np.log(good), 1)[0])
+        solved = [r for r in refs if r.get("median_success_step_s")]  # (its successful solves, as its speed-ups)
+        if len(solved) >= 2:
+            out["exponent"]["reference"] = float(np.polyfit(np.log([r["N"] for r in solved]),
+                                                            np.log([r["median_success_step_s"] for r in solved]), 1)[0])
+            if len(solved) < len(refs):
+                out["reference_exponent_horizons"] = [r["N"] for r in solved]
         if refs:
             out["exponent"]["reference_all_solves"] = float(np.polyfit(lx, np.log([r["median_step_s"] for r in refs]),
                                                                        1)[0])
@@ -317,11 +320,12 @@ def format_bench(out: dict) -> str:
             f"N={r['N']}: {r['successes']}/{r['steps']}" + (f" (median {1e3 * r['median_success_step_s']:.1f} ms)"
                                                            if r.get("median_success_step_s") else "")
             for r in out["reference"]))
-    if out.get("speedup_vs_reference"):
-        every = out.get("speedup_vs_reference_all_solves", {}).get("granularity", {})
+    every = out.get("speedup_vs_reference_all_solves", {}).get("granularity", {})
+    if every:
+        solved = out.get("speedup_vs_reference", {}).get("granularity", {})
         lines.append("speed-up vs IPOPT (granularity; against its successful solves, in brackets against all): "
-                     + ", ".join(f"N={k}: {v:.1f}x" + (f" ({every[k]:.1f}x)" if k in every else "")
-                                 for k, v in out["speedup_vs_reference"]["granularity"].items()))
+                     + ", ".join(f"N={k}: " + (f"{solved[k]:.1f}x" if k in solved else "none solved")
+                                 + f" ({v:.1f}x)" for k, v in every.items()))
     if "exponent" in out:
         lines.append("fitted exponent (median vs N): " + ", ".join(f"{k} {v:.2f}" for k, v in out["exponent"].items()))
     lines.append(f"Z: {out['rpi_seconds'] * 1e3:.1f} ms; peak RSS {out['peak_rss_mb']:.0f} MB"
