@@ -4,8 +4,8 @@
     python benchmarks/blas_threads.py [--pause 1.0] [--rounds 2]
 
 *Steps*: the three methods at N = 20 with the side choice (the bench's controllers), set up, then -- after no pause
-or after ``--pause`` seconds -- two interleaved 40-step episodes; per step the wall time, the process's CPU time
-and the thread's.  Prints the median and p99 of the wall time and how many steps the process spent more than
+or after ``--pause`` seconds -- two interleaved 40-step episodes; per step the wall time and the process's CPU time.
+Prints the median and p99 of the wall time and how many steps the process spent more than
 0.5 ms of CPU beyond the wall time (another of its threads busy beside the step: OpenBLAS's workers spinning
 after the set-up's multithreaded products).  Run with the default BLAS threads to see it, with
 ``OPENBLAS_NUM_THREADS=1`` to see it vanish.
@@ -34,21 +34,9 @@ def steps(scen, tt, pause: float) -> None:
     names = [(str(m), "auto") for m in B.METHODS]
     ctrls, _ = B._controllers(scen, 20, names, B.TighteningMode.PAPER, tt, 10, side_choice=True)
     time.sleep(pause)
-    det = scen.models["detailed"]
-    wall, cpu = [], []
-    for ep in range(2):
-        xs = {c: scen.initial_state.copy() for c in ctrls}
-        rng = {c: np.random.default_rng(ep) for c in ctrls}
-        for c in ctrls.values():
-            c.reset()
-        for k in range(40):
-            for c, ctrl in ctrls.items():
-                w0, p0 = time.perf_counter(), time.process_time()
-                u, _ = ctrl.step(xs[c], k)
-                wall.append(time.perf_counter() - w0)
-                cpu.append(time.process_time() - p0)
-                xs[c] = det.A @ xs[c] + det.B @ u + rng[c].uniform(det.disturbance.lower, det.disturbance.upper)
-    w, p = 1e3 * np.asarray(wall), 1e3 * np.asarray(cpu)
+    data, _ = B._episodes(scen, ctrls, 40, 2, None, _Quiet())  # (the bench's interleaved loops)
+    w = 1e3 * np.concatenate([d["t"] for d in data.values()])
+    p = 1e3 * np.concatenate([d["cpu"] for d in data.values()])
     print(f"pause {pause:.1f} s: wall median {np.median(w):.3f} ms, p99 {np.percentile(w, 99):.2f} ms;"
           f" {int(np.sum(p > w + 0.5))} of {w.size} steps with another thread busy")
 

@@ -35,35 +35,24 @@ from granmpc.study.paper import study_controller
 from granmpc.study.scenario import load_scenario
 
 
+class _Quiet:
+    def update(self, n):
+        pass
+
+
 def closed_loops(scen, tt, N: int, kkts: list[str]) -> None:
-    det = scen.models["detailed"]
     ctrls = {(str(m), v): study_controller(scen, m, "paper", tightening=tt, solver="piqp", steps=B._steps(m, N),
                                            side_choice=False, solver_settings={"kkt_solver": v})
              for m in B.METHODS for v in kkts}
-    T = {c: [] for c in ctrls}
-    U = {c: [] for c in ctrls}
-    fell = dict.fromkeys(ctrls, 0)
-    for ep in range(2):
-        xs = {c: scen.initial_state.copy() for c in ctrls}
-        rng = {c: np.random.default_rng(ep) for c in ctrls}
-        for c in ctrls.values():
-            c.reset()
-        for k in range(40):
-            for c, ctrl in ctrls.items():
-                c0 = time.process_time()
-                u, info = ctrl.step(xs[c], k)
-                T[c].append(time.process_time() - c0)
-                U[c].append(u)
-                fell[c] += int(not info.feasible)
-                xs[c] = det.A @ xs[c] + det.B @ u + rng[c].uniform(det.disturbance.lower, det.disturbance.upper)
+    data, _ = B._episodes(scen, ctrls, 40, 2, None, _Quiet())  # (the bench's interleaved loops)
     for m in B.METHODS:
-        base = (str(m), kkts[0])
+        base = data[(str(m), kkts[0])]
         parts = []
         for v in kkts:
-            c = (str(m), v)
-            du = float(np.max(np.abs(np.array(U[c]) - np.array(U[base]))))
-            parts.append(f"{v} {1e3 * np.median(T[c]):.3f} ms (x{np.median(T[c]) / np.median(T[base]):.3f},"
-                         f" max|du| {du:.1e}, {fell[c]}/80 fallback)")
+            d = data[(str(m), v)]
+            du = float(np.max(np.abs(np.array(d["u"]) - np.array(base["u"]))))
+            parts.append(f"{v} {1e3 * np.median(d['cpu']):.3f} ms (x{np.median(d['cpu']) / np.median(base['cpu']):.3f},"
+                         f" max|du| {du:.1e}, {d['planned'].count(False)}/80 fallback)")
         print(f"N={N:<4}{m:<14}" + "; ".join(parts))
 
 

@@ -154,36 +154,45 @@ class CSCQuadratic:
         return float(self.kernel(P.indptr, P.indices, P.data, self.q, x)) + self.constant
 
 
-class SparseRowProduct:
-    """``(S @ T, S @ v)`` for a block of dense rows ``S`` whose non-zeros lie at known (row, column) places —
-    the changed obstacle rows of the condensed QP (``d`` entries each) times its basis ``T`` and the
-    particular solution ``v``."""
+class _AtEntries:
+    """A compiled kernel over a block of dense rows whose non-zeros lie at known (row, column) places."""
+
+    @staticmethod
+    def _function():  # pragma: no cover - each subclass names its kernel
+        raise NotImplementedError
 
     def __init__(self, rows: np.ndarray, cols: np.ndarray, kernel):
         self.rows, self.cols, self.kernel = np.ascontiguousarray(rows), np.ascontiguousarray(cols), kernel
 
     @classmethod
-    def of(cls, rows: np.ndarray, cols: np.ndarray) -> SparseRowProduct | None:
-        kernel = compiled(_sparse_rows)
+    def of(cls, rows: np.ndarray, cols: np.ndarray):
+        """The compiled kernel at these entries, or ``None`` (NumPy) when the kernels are off."""
+        kernel = compiled(cls._function())
         return None if kernel is None else cls(rows, cols, kernel)
+
+
+class SparseRowProduct(_AtEntries):
+    """``(S @ T, S @ v)`` for a block of dense rows ``S`` whose non-zeros lie at known (row, column) places —
+    the changed obstacle rows of the condensed QP (``d`` entries each) times its basis ``T`` and the
+    particular solution ``v``."""
+
+    @staticmethod
+    def _function():
+        return _sparse_rows
 
     def __call__(self, S: np.ndarray, T: np.ndarray, v: np.ndarray, out: np.ndarray, out_v: np.ndarray) -> None:
         self.kernel(self.rows, self.cols, S, T, v, out, out_v)
 
 
-class RowBlock:
+class RowBlock(_AtEntries):
     """The re-linearised rows of the condensed QP in one compiled pass: a block of consecutive inequality rows whose
     non-zeros lie at known (row, column) places gets its new coefficients, its product with the basis ``T`` and the
     particular solution ``v`` (as :class:`SparseRowProduct`), its new upper bounds and both shifted bounds
     ``min(u - S v, inf)``, ``max(l - S v, -inf)`` (as the back-end's own NumPy path computes them)."""
 
-    def __init__(self, rows: np.ndarray, cols: np.ndarray, kernel):
-        self.rows, self.cols, self.kernel = np.ascontiguousarray(rows), np.ascontiguousarray(cols), kernel
-
-    @classmethod
-    def of(cls, rows: np.ndarray, cols: np.ndarray) -> RowBlock | None:
-        kernel = compiled(_row_block)
-        return None if kernel is None else cls(rows, cols, kernel)
+    @staticmethod
+    def _function():
+        return _row_block
 
     def __call__(self, values, upper, T, v, S, out, out_v, hi, lo, hi_out, lo_out, infinity: float) -> None:
         self.kernel(self.rows, self.cols, values, upper, T, v, S, out, out_v, hi, lo, hi_out, lo_out, infinity)

@@ -78,7 +78,7 @@ class PIQPBackend(QPBackend):
         self._positions: dict = {}  # id(ids) -> (ids, positions in G.data)
         self.solver = piqp.SparseSolver()
         settings = {**self.settings}
-        if "kkt_solver" not in settings and {"sparse_ldlt", "sparse_ldlt_cond"} <= set(_sparse_kkt_solvers(piqp)):
+        if "kkt_solver" not in settings and _can_choose(piqp):
             settings["kkt_solver"] = _fill_choice(P, self._Ae, self._G)
         for k, v in settings.items():
             if k == "kkt_solver" and isinstance(v, str):
@@ -167,6 +167,11 @@ def _sparse_kkt_solvers(piqp) -> tuple[str, ...]:
     return tuple(n for n in SPARSE_KKT_SOLVERS if n in members)
 
 
+def _can_choose(piqp) -> bool:
+    """Whether this PIQP has both systems the fill choice picks from."""
+    return {"sparse_ldlt", "sparse_ldlt_cond"} <= set(_sparse_kkt_solvers(piqp))
+
+
 def _pattern(M) -> sp.csc_matrix:
     """The sparsity pattern of ``M`` as ones (structural zeros, e.g. obstacle coefficients not yet written, count)."""
     M = sp.csc_matrix(M)
@@ -179,7 +184,7 @@ def kkt_choice(P, A, l, u) -> str | None:
     caller that sets up QPs of one pattern again and again computes it once and passes it as ``kkt_solver``."""
     import piqp
 
-    if not {"sparse_ldlt", "sparse_ldlt_cond"} <= set(_sparse_kkt_solvers(piqp)):
+    if not _can_choose(piqp):
         return None
     A = sp.csc_matrix(A)
     l, u = np.asarray(l, dtype=float), np.asarray(u, dtype=float)

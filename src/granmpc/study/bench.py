@@ -99,9 +99,10 @@ def _controllers(scen, N: int, names, mode: str, tt, sqp_max_iterations: int, si
 
 
 def _episodes(scen, ctrls: dict, steps: int, episodes: int, recorded, bar):
-    """Interleaved closed loops; returns per case the step times and iterations, and the states ``recorded`` saw."""
+    """Interleaved closed loops; returns per case the step times (wall and CPU), iterations, whether each step made a
+    plan, the applied inputs, and the states ``recorded`` saw."""
     det = scen.models["detailed"]
-    data = {c: {"t": [], "cpu": [], "sqp": [], "qp": [], "planned": []} for c in ctrls}
+    data = {c: {"t": [], "cpu": [], "sqp": [], "qp": [], "planned": [], "u": []} for c in ctrls}
     visited = []
     for ep in range(episodes):
         xs = {c: scen.initial_state.copy() for c in ctrls}
@@ -119,6 +120,7 @@ def _episodes(scen, ctrls: dict, steps: int, episodes: int, recorded, bar):
                 data[c]["sqp"].append(info.sqp_iterations)
                 data[c]["qp"].append(info.qp_iterations)
                 data[c]["planned"].append(info.feasible)
+                data[c]["u"].append(u)
                 xs[c] = det.A @ xs[c] + det.B @ u + rng[c].uniform(det.disturbance.lower, det.disturbance.upper)
             bar.update(1)
     return data, visited
