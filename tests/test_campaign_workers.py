@@ -41,17 +41,20 @@ def _alive(pid: int) -> bool:
     return state != "Z"
 
 
-def _kill_busy_parent(cmd: list[str]) -> set[int]:
-    """Start ``cmd``, wait until its pool of two workers runs, SIGKILL it, and give the workers 10 s to end;
-    returns the workers' pids."""
+def _kill_busy_parent(cmd: list[str], runs: Path) -> set[int]:
+    """Start ``cmd``, wait until its pool of two workers runs and the first run file lies in ``runs`` (an event,
+    not a time: on a loaded machine the first run can take many seconds), SIGKILL it, and give the workers 10 s
+    to end; returns the workers' pids."""
     parent = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     workers: set[int] = set()
-    deadline = time.time() + 60
-    while time.time() < deadline and len(workers) < 2:
-        workers = _children(parent.pid)
-        time.sleep(0.2)
+    deadline = time.time() + 180
+    while time.time() < deadline and parent.poll() is None and (len(workers) < 2 or not any(runs.glob("*.parquet"))):
+        workers |= _children(parent.pid)
+        time.sleep(0.05)
+    if parent.poll() is not None:
+        pytest.fail(f"the campaign ended (exit {parent.returncode}) before it could be killed")
     assert len(workers) >= 2, "the pool did not start"
-    time.sleep(1.0)  # the workers are busy with runs
+    assert any(runs.glob("*.parquet")), "no run was finished within 180 s"
     os.kill(parent.pid, signal.SIGKILL)
     parent.wait()
     deadline = time.time() + 10
@@ -61,7 +64,7 @@ def _kill_busy_parent(cmd: list[str]) -> set[int]:
 
 
 def test_workers_die_with_a_killed_parent(tmp_path):
-    workers = _kill_busy_parent([sys.executable, "-c", SCRIPT, str(tmp_path)])
+    workers = _kill_busy_parent([sys.executable, "-c", SCRIPT, str(tmp_path)], tmp_path / "runs")
     assert not any(_alive(w) for w in workers), "workers outlived their killed parent"
 
 
@@ -82,6 +85,8 @@ def test_sweep_workers_die_with_a_killed_parent(tmp_path):
     """The same for ``granmpc sweep`` on local worker processes."""
     (tmp_path / "killme.toml").write_text(SWEEP)
     workers = _kill_busy_parent([sys.executable, "-m", "granmpc.cli", "sweep", str(tmp_path / "killme.toml"),
-                                 "--out", str(tmp_path / "out"), "--jobs", "2", "--quiet"])
+                                 "--out", str(tmp_path / "out"), "--jobs", "2", "--quiet"],
+                                tmp_path / "out" / "runs")
     assert not any(_alive(w) for w in workers), "sweep workers outlived their killed parent"
     assert any((tmp_path / "out" / "runs").glob("*.parquet")), "no run was finished before the kill"
+    assert sum(1 for _ in (tmp_path / "out" / "runs").glob("*.parquet")) < 80, "the sweep ended before the kill"
