@@ -54,6 +54,10 @@ def test_backend_receives_only_the_changed_rows_and_entries(robot, backend):
         assert info.feasible
         kinds = [c[0] for c in rec.calls]
         assert "setup" not in kinds  # never set up again on the hot path
+        x = det.A @ x + det.B @ u
+        if info.recovered:  # the fresh controller's first step ran side-choice starts through the recovery phase
+            assert k == 0  # (its elastic QPs go to a PIQP instance of their own, counted in sqp_iterations)
+            continue
         # the measured state: the bounds of the initial rows only, once per start (the step's and each
         # side-choice start's)
         first = rec.calls[0]
@@ -72,7 +76,6 @@ def test_backend_receives_only_the_changed_rows_and_entries(robot, backend):
         for b in bounds:
             assert np.array_equal(np.sort(b[1]), obstacle_rows) and not b[2] and b[3]
         assert len(obstacle_rows) < qp.n_constraints / 3
-        x = det.A @ x + det.B @ u
 
 
 def test_in_place_updates_give_the_same_solution_as_a_fresh_setup(robot):

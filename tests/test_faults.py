@@ -131,7 +131,9 @@ def test_last_resort_evades_the_moving_obstacle(robot, mode, steps):
     box = next(o for o in robot.obstacles if o is not ell)
     gaps = {}
     for last_resort in (True, False):
-        ctrl = study_controller(robot, "granularity", "paper", MARGIN, solver=Faulty(mode))
+        # (the recovery phase off: it has a PIQP instance of its own and can make a plan where every QP of the step
+        # was ruled out by the first-step screen before reaching the faulty back-end; this tests the last resort)
+        ctrl = study_controller(robot, "granularity", "paper", MARGIN, solver=Faulty(mode), recovery=False)
         if not last_resort:
             ctrl.last_resort.solver = "none"  # the last resort fails: the blind brake remains
         infos, states = _loop(robot, ctrl, x, k0, 30)

@@ -363,7 +363,9 @@ def test_the_literal_block_is_not_a_local_optimum(robot):
     for options in ({"side_choice": True}, {"side_choice": False, "cold_start": "above"}):
         lit = simulate_run(robot, study_controller(robot, "granularity", "paper-literal", **options),
                            method="granularity", seed=0)
-        assert not outcome(lit, robot)["passed"] and lit.infeasible_steps > 0, options
+        # (with the recovery phase no step lacks a plan: the robot waits behind the obstacle with plans of its own)
+        assert not outcome(lit, robot)["passed"], options
+        assert lit.fallback_steps == 0 or lit.infeasible_steps > 0, options
     with pytest.raises(ValueError, match="cold_start must be one of"):
         study_controller(robot, "granularity", cold_start="below")
 

@@ -240,10 +240,11 @@ def _cmd_reproduce(args) -> int:
         print(f"granmpc: {exc}", file=sys.stderr)
         return 130
     M = summary["methods"]
-    print(f"{'method':<14}{'runs':>6}{'passed':>8}{'collisions':>12}{'fallback':>10}{'before box':>12}"
+    print(f"{'method':<14}{'runs':>6}{'passed':>8}{'collisions':>12}{'fallback':>10}{'relaxed':>9}{'before box':>12}"
           f"{'mean ms':>10}{'cost':>9}")
     for m, x in M.items():
         print(f"{m:<14}{x['runs']:>6}{x['passed']:>8}{x['collisions']:>12}{x['fallback_steps']:>10}"
+              f"{x.get('relaxed_steps', 0):>9}"
               f"{x['stopped_before_box']:>12}{1e3 * x['mean_solve_time_s']:>10.2f}{x['mean_stage_cost']:>9.2f}")
     print(f"solve-time ratio granularity / single_rsmpc: {summary['solve_time_ratio']:.3f};"
           f" report: {args.out}/report.md")

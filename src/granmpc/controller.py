@@ -32,12 +32,15 @@ from .errors import ValidationError
 from .fallback import LastResort
 from .horizon import Horizon, SegmentKind, SegmentPlan
 from .qp import HorizonQP
+from .qp.elastic import ElasticQP, ElasticSolution
+from .recovery import Recovery, recover
 from .settings import (
     BACKOFF,
     DEFAULT_SOLVER,
     RPI_EPSILON,
     SQP_MAX_ITERATIONS,
     SQP_TOLERANCE,
+    STATE_RANGE,
     ChanceObstacles,
     EnlargementCoordinates,
     RobustObstacles,
@@ -47,7 +50,8 @@ from .settings import (
 from .sides import UNBOUND_DUAL, UNBOUND_SLACK, FlatFrames, SideChoice, side_label
 from .solvers import SOLUTION_PRESENT, QPBackend, QPStatus
 
-__all__ = ["Controller", "StepInfo", "Status", "SegmentPlan", "FEASIBLE_STATUSES", "FAILED_STATUSES"]
+__all__ = ["Controller", "StepInfo", "Status", "SegmentPlan", "FEASIBLE_STATUSES", "FAILED_STATUSES",
+           "RELAXED_STATUSES"]
 
 
 class Status(StrEnum):
@@ -59,6 +63,8 @@ class Status(StrEnum):
     FALLBACK = "fallback"  #: QP failed; shifted tail of the last feasible plan applied
     FALLBACK_EXHAUSTED = "fallback_exhausted"  #: QP failed, the last plan's robust part used up: last-resort QP
     NO_PLAN = "no_plan"  #: QP failed before any plan existed: last-resort QP (:mod:`granmpc.fallback`)
+    RELAXED = "relaxed"  #: a fresh plan that keeps every hard and robust row but violates a chance row (recovery)
+    OUT_OF_RANGE = "out_of_range"  #: the measured state is beyond :data:`~granmpc.settings.STATE_RANGE`: no QP
 
     @property
     def feasible(self) -> bool:
@@ -68,7 +74,9 @@ class Status(StrEnum):
 #: statuses of a step that applied a planned input
 FEASIBLE_STATUSES = frozenset({Status.OPTIMAL, Status.MAX_ITERATIONS, Status.STALLED})
 #: statuses of a step that applied a fallback input
-FAILED_STATUSES = frozenset({Status.FALLBACK, Status.FALLBACK_EXHAUSTED, Status.NO_PLAN})
+FAILED_STATUSES = frozenset({Status.FALLBACK, Status.FALLBACK_EXHAUSTED, Status.NO_PLAN, Status.OUT_OF_RANGE})
+#: statuses of a step that applied a fresh plan whose chance rows do not all hold (never counted as feasible)
+RELAXED_STATUSES = frozenset({Status.RELAXED})
 
 
 @dataclass
@@ -90,6 +98,10 @@ class StepInfo:
     saturated: bool = False  #: the input left U and was projected onto it (last resort; never on a planned step)
     side_candidates: int = 0  #: side-choice starts tried in this step (0: side choice off or nothing near)
     side_source: Callable[[], dict[str, str]] | None = field(default=None, repr=False)  #: computes ``sides``
+    recovered: bool = False  #: the recovery phase ran in this step (an infeasible linearisation on the way)
+    chance_violation: float = 0.0  #: relaxed plan: sum over violated chance rows of violation / sigma
+    largest_chance_slack: float = 0.0  #: relaxed plan: the largest violation / sigma of one chance row
+    implied_risk: float = 1.0  #: relaxed plan: smallest per-row probability Phi(Phi^-1(p) - s/sigma) (1: none violated)
 
     @property
     def feasible(self) -> bool:
@@ -127,6 +139,16 @@ class SCPResult:
     candidates: int = 0  #: side-choice starts tried
     joined: bool = False  #: the run reached a converged plan already known in this step, and stopped there
     duals: np.ndarray | None = None  #: the multipliers of the QP that gave ``solution``
+    recovered: bool = False  #: the run went through the recovery phase
+    violation: ElasticSolution | None = None  #: a relaxed plan's violations (status RELAXED)
+
+    def rank(self, cost: float) -> tuple:
+        """Order of plans: a plan meeting every row, then relaxed plans by chance violation, then none; then cost."""
+        if self.solution is None:
+            return (2, np.inf, np.inf)
+        if self.status is Status.RELAXED:
+            return (1, self.violation.chance_violation, cost)
+        return (0, 0.0, cost)
 
     def add_effort(self, other: SCPResult) -> None:
         self.sqp_iterations += other.sqp_iterations
@@ -157,6 +179,13 @@ class Controller:
         iterations from starts that pass each nearby obstacle on each side and keep the cheapest
         feasible plan (with hysteresis).  ``True``: the default settings; a dict: settings of
         :class:`~granmpc.sides.SideChoice`; ``False``: a single start.
+    recovery : bool, dict or Recovery
+        Where a linearisation leaves the QP without a solution, run the recovery phase
+        (:mod:`granmpc.recovery`: the obstacle and chance rows elastic, exact ℓ1 penalty) from it instead of
+        falling back, and run a fresh controller's side-choice starts through it.  ``True``: the defaults; a
+        dict: settings of :class:`~granmpc.recovery.Recovery` (``relaxed_plans``: whether a plan that keeps the
+        robust rows but not every chance row may be applied, status ``relaxed``); ``False``: off (the
+        iterations end at an infeasible linearisation, as before).
     """
 
     def __init__(self, horizon: Horizon, obstacles=(), *, tightening=None,
@@ -167,7 +196,7 @@ class Controller:
                  solver_settings: dict | None = None, sqp_tolerance: float = SQP_TOLERANCE,
                  sqp_max_iterations: int = SQP_MAX_ITERATIONS, initial_guess=None, backoff: float = BACKOFF,
                  shift_warm_start: bool = True, side_choice: bool | dict | SideChoice = True,
-                 tube_set: TubeSet | str = TubeSet.EXACT):
+                 tube_set: TubeSet | str = TubeSet.EXACT, recovery: bool | dict | Recovery = True):
         if not isinstance(horizon, Horizon):
             raise ValidationError(f"horizon must be a Horizon; got {type(horizon).__name__}")
         if not (sqp_tolerance > 0):
@@ -184,6 +213,8 @@ class Controller:
         self.initial_guess = initial_guess
         self.shift_warm_start = bool(shift_warm_start)
         self.side_choice = SideChoice.of(side_choice)
+        self.recovery = Recovery.of(recovery)
+        self._elastic: ElasticQP | None = None  # the recovery phase's QP, built at its first use
         # basis of the steady states {(x, u): x = A x + B u} of the measured model, for the fallbacks
         m = self.model
         _, sv, Vt = np.linalg.svd(np.hstack([m.A - np.eye(m.nx), m.B]))
@@ -235,6 +266,8 @@ class Controller:
         self._x: np.ndarray | None = None  # last successful QP solution
         self._plan: list[SegmentPlan] | None = None
         self._since_plan = 0  # steps since the plan was made
+        self._recovery_ran = False  # (per step) whether the recovery phase ran
+        self._fault = False  # (per step) whether a QP of the back-end failed by a fault (not infeasibility)
 
     # ------------------------------------------------------------------ the step
     def step(self, state, k: int = 0) -> tuple[np.ndarray, StepInfo]:
@@ -249,9 +282,21 @@ class Controller:
         t0 = time.perf_counter()
         x0 = as_vector(state, "state", size=self.model.nx)
         k = _step_index(k)
+        if np.abs(x0).max(initial=0.0) > STATE_RANGE:
+            u, info = self._out_of_range(x0)
+        else:
+            u, info = self._plan_step(x0, k)
+        u = self._admissible(u, info)
+        info.input, info.solve_time = u, time.perf_counter() - t0
+        return u, info
+
+    def _plan_step(self, x0: np.ndarray, k: int) -> tuple[np.ndarray, StepInfo]:
+        """The iterations from the shifted plan (or the cold start), the retry, the recovery, the side choice."""
         self.qp.set_initial_state(x0)
+        self._recovery_ran = self._fault = False
         warm = None
-        if self._x is not None:
+        fresh = self._x is None
+        if not fresh:
             points = self.qp.shifted_flat_positions(self._x, self._since_plan + 1)
             if self.shift_warm_start and self._since_plan == 0:
                 # the one-step shift matches only a plan made at the previous step (not after a fallback)
@@ -271,12 +316,82 @@ class Controller:
             again = self._iterate(self._cold_points(x0, k, use_guess=False), k, None)
             again.add_effort(res)
             res = again
+        if res.solution is None and res.qp_status is QPStatus.INFEASIBLE and self.recovery is not None:
+            # an infeasible linearisation (not a fault of the back-end, which stays a failed step)
+            res = self._recovered(x0, k, points, res)
         if self.side_choice is not None and self.qp.obstacle_rows:
-            res = self._choose_side(x0, k, res, points)
-        u, info = self._fallback(x0, k, res) if res.solution is None else self._accept(x0, k, res, retried)
-        u = self._admissible(u, info)
-        info.input, info.solve_time = u, time.perf_counter() - t0
-        return u, info
+            # a fresh controller, or one whose own start failed, runs the side choice's starts through the recovery
+            recover = self.recovery is not None and (fresh or res.recovered)
+            res = self._choose_side(x0, k, res, points, recover)
+        if res.status is Status.RELAXED and not self.recovery.relaxed_plans:
+            res.solution, res.message = None, "only a relaxed plan was found (relaxed plans are off)"
+        return self._fallback(x0, k, res) if res.solution is None else self._accept(x0, k, res, retried)
+
+    def _out_of_range(self, x0: np.ndarray) -> tuple[np.ndarray, StepInfo]:
+        """A state beyond :data:`STATE_RANGE`: no QP is solved; the tube feedback toward the nearest steady state
+        (projected onto ``U`` by the step)."""
+        if self._plan is not None:
+            self._since_plan += 1
+        with np.errstate(all="ignore"):
+            xs, us = self.rest_point(np.clip(x0, -STATE_RANGE, STATE_RANGE))
+            u = us - self.model.gain @ (x0 - xs)
+        u = np.nan_to_num(u, nan=0.0, posinf=STATE_RANGE, neginf=-STATE_RANGE)
+        i = int(np.argmax(np.abs(x0)))
+        msg = (f"state {self.model.state_names[i]} = {x0[i]:.3g} is beyond the range {STATE_RANGE:g} the QP can"
+               f" represent: no QP solved; tube feedback toward the nearest steady state")
+        return u, StepInfo(Status.OUT_OF_RANGE, u, 0.0, 0, 0, QPStatus.ERROR, plan=self._plan or [],
+                           fallback_steps=self._since_plan if self._plan else 1, message=msg)
+
+    # ------------------------------------------------------------------ the recovery phase
+    def _recover_from(self, x0: np.ndarray, k: int, points, candidate: bool = False) -> SCPResult:
+        """The recovery phase from ``points`` (``candidate``: a side-choice start); the ordinary iterations from where
+        it reaches zero slack."""
+        qp = self.qp
+        if self._fault:  # the back-end failed in this step: its failed QPs stay failed steps, as without recovery
+            return SCPResult(None, None, QPStatus.ERROR, 0, 0, message="no recovery after a fault of the back-end")
+        self._recovery_ran = True
+        if self._elastic is None:
+            self._elastic = ElasticQP(qp)
+        rc = self.recovery
+        run = recover(qp, self._elastic, rc, qp.flatten(points), k, None, self.sqp_tolerance, self._difference,
+                      rc.candidate_iterations if candidate else rc.iterations)
+        if run.feasible:
+            qp.set_initial_state(x0)  # a fresh attempt, as at the start of the step
+            r = self._iterate(run.points, k, run.best.x)
+            if r.solution is None and r.qp_status is QPStatus.INFEASIBLE:
+                # (at the back-end's tolerance) the elastic plan meets every row: a plan of its own linearisation;
+                # a fault of the back-end stays a failed run
+                r = SCPResult(run.best.x, Status.STALLED, QPStatus.SOLVED, r.sqp_iterations, r.qp_iterations,
+                              residual=run.best.robust_violation)
+        elif run.best is not None:
+            r = SCPResult(run.best.x, Status.RELAXED, QPStatus.SOLVED, 0, 0, residual=run.best.robust_violation,
+                          violation=run.best)
+        else:
+            r = SCPResult(None, None, QPStatus.INFEASIBLE, 0, 0,
+                          message="the recovery phase reached no plan that keeps every robust row")
+        r.sqp_iterations += run.sqp_iterations
+        r.qp_iterations += run.qp_iterations
+        r.recovered = True
+        return r
+
+    def _recovered(self, x0: np.ndarray, k: int, points, failed: SCPResult) -> SCPResult:
+        """The recovery phase from the step's own start, then (for a controller with a plan) from the cold start;
+        the best plan of them (:meth:`SCPResult.rank`), with the effort of all."""
+        starts = [points] if self._x is None else [points, self._cold_points(x0, k, use_guess=False)]
+        best, total = failed, SCPResult(None, None, failed.qp_status, 0, 0)
+        total.add_effort(failed)
+        for pts in starts:
+            r = self._recover_from(x0, k, pts)
+            total.add_effort(r)
+            if self._rank(r) < self._rank(best):
+                best = r
+            if best.solution is not None and best.status is not Status.RELAXED:
+                break
+        best.sqp_iterations, best.qp_iterations, best.recovered = total.sqp_iterations, total.qp_iterations, True
+        return best
+
+    def _rank(self, r: SCPResult) -> tuple:
+        return r.rank(self.qp.objective(r.solution) if r.solution is not None else np.inf)
 
     def _admissible(self, u: np.ndarray, info: StepInfo) -> np.ndarray:
         """``u`` itself when it lies in the measured model's input set ``U``, else its projection onto ``U``
@@ -298,12 +413,20 @@ class Controller:
         self._since_plan = 0
         x_nom0, nu0 = self.qp.nominal_start(best)
         u = -self.model.gain @ x0 + nu0
+        msg = "re-linearised from the cold start after an infeasible first attempt" if retried else ""
         info = StepInfo(res.status, u, 0.0, res.sqp_iterations, res.qp_iterations,
                         res.qp_status, cost=self.qp.objective(best), nominal_state=x_nom0, plan=self._plan,
-                        residual=res.residual,
-                        message="re-linearised from the cold start after an infeasible first attempt" if retried
-                        else "", side_candidates=res.candidates,
-                        side_source=lambda: self.sides(best, k))
+                        residual=res.residual, message=msg, side_candidates=res.candidates,
+                        side_source=lambda: self.sides(best, k), recovered=self._recovery_ran)
+        if res.recovered:
+            info.message = "; ".join(m for m in (msg, "an infeasible linearisation recovered (elastic rows)") if m)
+        if res.status is Status.RELAXED:
+            v = res.violation
+            info.chance_violation, info.largest_chance_slack, info.implied_risk = (
+                v.chance_violation, v.largest_chance_slack, v.implied_risk)
+            info.message = (f"relaxed plan: every robust row holds; chance rows violated by {v.chance_violation:.3g}"
+                            f" standard deviations in all (largest {v.largest_chance_slack:.3g}; smallest implied"
+                            f" per-row probability {v.implied_risk:.3g})")
         return u, info
 
     # ------------------------------------------------------------------ the side choice
@@ -330,11 +453,14 @@ class Controller:
         ranked = sorted((c, i) for i, c in near.items() if c <= sc.reach)
         return [by_id[i] for _, i in ranked[: sc.max_obstacles]]
 
-    def _choose_side(self, x0, k: int, res: SCPResult, start: list[np.ndarray] | np.ndarray) -> SCPResult:
-        """Run the iterations from a start on each side of each nearby obstacle; keep the cheapest plan.
+    def _choose_side(self, x0, k: int, res: SCPResult, start: list[np.ndarray] | np.ndarray,
+                     recover: bool = False) -> SCPResult:
+        """Run the iterations from a start on each side of each nearby obstacle; keep the best plan.
 
-        The incumbent (``res``, from the shifted plan or the cold start) is replaced only by a plan cheaper
-        by more than the hysteresis; the effort of every run is counted in the result.
+        Plans are ordered by :meth:`SCPResult.rank` (every row met, then relaxed by chance violation; then cost).
+        The incumbent (``res``, from the shifted plan or the cold start) is replaced only by a better plan, of equal
+        rank by a cost lower by more than the hysteresis; the effort of every run is counted in the result.
+        ``recover``: a start whose linearisation is infeasible goes through the recovery phase.
         """
         qp, sc = self.qp, self.side_choice
         if res.status in (Status.OPTIMAL, Status.MAX_ITERATIONS) and res.qp_status is QPStatus.SOLVED and \
@@ -347,7 +473,7 @@ class Controller:
         # enlarged obstacle is larger than the obstacle itself); the frames once per step
         frames = self._frames.at(k)
         flat = qp.flat_positions(res.solution) if res.solution is not None else qp.flatten(start)
-        best, best_cost, tried = None, np.inf, 0
+        best, best_rank, tried = None, (3, np.inf, np.inf), 0
         # the positions of this step's converged plans: a start whose iterate reaches one of them within the
         # convergence tolerance would repeat that plan's last iterations, so it stops there (``_iterate``)
         known = [qp.flat_positions(res.solution)] if res.status is Status.OPTIMAL else []
@@ -363,18 +489,21 @@ class Controller:
                     started.add(key)
                     qp.set_initial_state(x0)  # a fresh attempt, as at the start of the step
                     r = self._iterate(pts, k, res.solution, known)  # the incumbent as primal guess
+                    if recover and r.solution is None and r.qp_status is QPStatus.INFEASIBLE:
+                        r.add_effort(rr := self._recover_from(x0, k, pts, candidate=True))
+                        r = rr if rr.solution is not None else r
                     tried += 1
                     res.add_effort(r)
                     if r.joined or r.solution is None:
                         continue  # a plan already weighed (or none)
                     if r.status is Status.OPTIMAL:
                         known.append(qp.flat_positions(r.solution))
-                    if (cost := qp.objective(r.solution)) < best_cost:
-                        best, best_cost = r, cost
-        incumbent = qp.objective(res.solution) if res.solution is not None else np.inf
+                    if (rank := self._rank(r)) < best_rank:
+                        best, best_rank = r, rank
         chosen = res
-        if best is not None and best_cost < incumbent - sc.hysteresis * abs(incumbent):
+        if best is not None and _better(best_rank, self._rank(res), sc.hysteresis):
             best.sqp_iterations, best.qp_iterations = res.sqp_iterations, res.qp_iterations
+            best.recovered = best.recovered or res.recovered
             chosen = best
         chosen.candidates = tried
         return chosen
@@ -403,6 +532,7 @@ class Controller:
             if res.status not in SOLUTION_PRESENT:
                 out.status = Status.STALLED if out.solution is not None else None
                 out.message = res.message
+                self._fault = self._fault or res.status in (QPStatus.ERROR, QPStatus.VIOLATED)
                 break
             new = qp.flat_positions(res.x)
             moved = self._difference(new, points)
@@ -449,7 +579,8 @@ class Controller:
             why = "no earlier plan" if seg is None else f"plan of k={k - i} used up"
             u, msg = self._last_resort(x0, k, f"QP {qs} and {why}")
         info = StepInfo(status, u, 0.0, res.sqp_iterations, res.qp_iterations, res.qp_status,
-                        plan=self._plan or [], fallback_steps=self._since_plan if self._plan else 1, message=msg)
+                        plan=self._plan or [], fallback_steps=self._since_plan if self._plan else 1, message=msg,
+                        recovered=self._recovery_ran)
         return u, info
 
     def _last_resort(self, x0, k, why: str) -> tuple[np.ndarray, str]:
@@ -460,6 +591,16 @@ class Controller:
         xs, us = self.rest_point(x0)
         brake = us - self.model.gain @ (x0 - xs)
         return brake, f"{why}; {lr.message}: tube feedback to the nearest steady state (brake)"
+
+
+def _better(a: tuple, b: tuple, hysteresis: float) -> bool:
+    """Whether the plan of rank ``a`` replaces one of rank ``b`` (:meth:`SCPResult.rank`): a better class, a relaxed
+    plan of clearly smaller chance violation, or the same class and a cost lower by more than the hysteresis."""
+    if a[0] != b[0]:
+        return a[0] < b[0]
+    if a[0] == 1 and abs(a[1] - b[1]) > 1e-6 * (1.0 + abs(b[1])):
+        return a[1] < b[1]
+    return a[2] < b[2] - hysteresis * abs(b[2])
 
 
 def _step_index(k) -> int:

@@ -32,7 +32,7 @@ import numpy as np
 
 from ._validate import as_vector
 from .constraints import LinearRows
-from .controller import FAILED_STATUSES, Controller, SegmentPlan
+from .controller import FAILED_STATUSES, RELAXED_STATUSES, Controller, SegmentPlan
 from .errors import ValidationError
 from .sets import Box
 from .settings import VIOLATION_TOLERANCE, choice
@@ -57,6 +57,7 @@ BANG_BANG_PERIOD = 5
 
 
 _FAILED = [str(s) for s in FAILED_STATUSES]  # np.isin needs a sequence, not a set
+_RELAXED = [str(s) for s in RELAXED_STATUSES]
 
 
 class StepCounts:
@@ -69,6 +70,12 @@ class StepCounts:
     def fallback_steps(self) -> int:
         """Steps without a feasible plan: the controller applied its fallback input."""
         return int(np.isin(self.status, _FAILED).sum())
+
+    @property
+    def relaxed_steps(self) -> int:
+        """Steps that applied a relaxed plan (every robust row kept, not every chance row): neither a fallback step
+        nor a feasible one."""
+        return int(np.isin(self.status, _RELAXED).sum())
 
     @property
     def infeasible_steps(self) -> int:

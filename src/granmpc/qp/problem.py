@@ -156,8 +156,7 @@ class HorizonQP:
         tube_rows = R.count  # the initial set and its lifting weights: exact, never backed off
         assemble.dynamics(R, hz, lay)
         assemble.projections(R, hz, lay)
-        for j in range(len(hz.segments)):
-            assemble.bounds(R, hz, lay, assemble.segment_bounds(hz, j, self.tightening, self.covariances), j)
+        self._segment_bounds(R)
         self.obstacle_rows: list[ObstacleRows] = obstacle_rows(R, hz, lay, self.obstacles, self.tightening,
                                                                self.covariances, mode, coords,
                                                                self.chance_obstacles)
@@ -201,6 +200,26 @@ class HorizonQP:
         # valid numbers for the rows that change per step: x0 = 0, obstacles linearised at the origin
         self._write_initial(np.zeros(hz.segments[0].model.nx))
         self._write_obstacles([np.zeros(ob.cols.shape) for ob in self.obstacle_rows], 0)
+
+    def _segment_bounds(self, R: assemble.Rows) -> None:
+        """The tightened bounds of every segment; the stochastic segments' chance-tightened state rows recorded
+        (``chance_bound_rows``: the rows and each one's standard deviation ``√(nᵀ Σ_k n)``; ``chance_bound_segments``)
+        for the recovery phase (:mod:`granmpc.qp.elastic`)."""
+        hz, lay = self.horizon, self.layout
+        rows, sigma, segments = [], [], []
+        for j, s in enumerate(hz.segments):
+            b = assemble.segment_bounds(hz, j, self.tightening, self.covariances)
+            first = R.count
+            assemble.bounds(R, hz, lay, b, j)
+            if s.kind is SegmentKind.STOCHASTIC and b.X.count:  # the state rows come first, X.count per step
+                count = lay.x_cols[j].shape[0] * b.X.count
+                rows.append(first + np.arange(count))
+                var = np.einsum("rj,kjl,rl->kr", b.X.N, self.covariances[j], b.X.N)
+                sigma.append(np.sqrt(np.maximum(var, 0.0)).ravel())
+                segments.append(np.full(count, j))
+        self.chance_bound_rows = (np.concatenate(rows or [np.zeros(0, int)]).astype(np.int64),
+                                  np.concatenate(sigma or [np.zeros(0)]))
+        self.chance_bound_segments = np.concatenate(segments or [np.zeros(0, int)]).astype(np.int64)
 
     # ------------------------------------------------------------------ sizes
     @property
@@ -270,6 +289,18 @@ class HorizonQP:
             return False
         self._hand_rows()
         return True
+
+    @property
+    def obstacle_entry_ids(self) -> np.ndarray:
+        """The places in ``A.data`` of every obstacle row's coefficients (what a linearisation changes)."""
+        return self._obstacle_ids
+
+    def write_rows(self, points: list[np.ndarray] | np.ndarray, k: int) -> None:
+        """Write the obstacle rows linearised at ``points`` into the QP's own matrix and bounds without screening
+        them or handing them to the back-end (the recovery phase reads them; the next solve hands them over)."""
+        self._write_obstacles(points, k)
+        self._excluded = None
+        self._rows_pending = True
 
     def _hand_rows(self) -> None:
         if self._obstacle_values.size:

@@ -130,12 +130,17 @@ class PIQPBackend(QPBackend):
         self._G.data[pos] = values
         self._changed.add("G")
 
+    def update_cost(self, q: np.ndarray) -> None:
+        """A new linear cost term ``q`` (the recovery phase's growing penalty)."""
+        self._c = np.asarray(q, dtype=float)
+        self._changed.add("c")
+
     def solve(self) -> QPResult:
         import piqp
 
         if self._changed:
-            data = {"b": self._b, "h_l": self._hl, "h_u": self._hu, "G": self._G}
-            self.solver.update(**{k: data[k] for k in ("b", "h_l", "h_u", "G") if k in self._changed})
+            data = {"b": self._b, "h_l": self._hl, "h_u": self._hu, "G": self._G, "c": getattr(self, "_c", None)}
+            self.solver.update(**{k: data[k] for k in ("c", "b", "h_l", "h_u", "G") if k in self._changed})
             self._changed.clear()
         t0 = time.perf_counter()
         status = self.solver.solve()

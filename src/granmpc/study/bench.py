@@ -19,6 +19,7 @@ import tracemalloc
 import numpy as np
 
 from .._jit import kernel_choice
+from ..controller import RELAXED_STATUSES
 from ..errors import ValidationError
 from ..horizon import SegmentKind
 from ..settings import DEFAULT_SOLVER, RPI_EPSILON, SQP_MAX_ITERATIONS
@@ -57,13 +58,16 @@ BLAS_THREADS = 1
 PREEMPTED_S = 1e-3
 
 
-def _stats(times, sqp, qpi, sizes: dict, planned=None, cpu=None) -> dict:
+def _stats(times, sqp, qpi, sizes: dict, planned=None, cpu=None, status=None, recovered=None) -> dict:
     """Step-time statistics (wall clock); with ``planned`` (per step: whether it made a plan of its own) also how
     many steps fell back and the median of the planned steps alone (a closed loop that falls back, e.g. a single
     start caught behind an obstacle, runs the last-resort QP at every step); with ``cpu`` (per step: the process's
     CPU time) also its median and p99 and how many steps lost more than :data:`PREEMPTED_S` to the operating system
     (on a shared machine a few descheduled steps set the wall-clock p99 of a short run; the CPU time counts every
-    thread of the process, so with a multithreaded BLAS it can exceed the wall time and hide such a step)."""
+    thread of the process, so with a multithreaded BLAS it can exceed the wall time and hide such a step); with
+    ``status`` and ``recovered`` (per step) the relaxed steps (counted apart from the fallback steps, never as
+    planned) and the steps that went through the recovery phase, with their median and p99 and the median of the
+    others."""
     t = np.asarray(times)
     out = {"median_step_s": float(np.median(t)), "p95_step_s": float(np.percentile(t, 95)),
            "p99_step_s": float(np.percentile(t, 99)), "mean_step_s": float(t.mean()),
@@ -75,8 +79,17 @@ def _stats(times, sqp, qpi, sizes: dict, planned=None, cpu=None) -> dict:
                    preempted_steps=int(np.count_nonzero(t - c > PREEMPTED_S)))
     if planned is not None:
         ok = np.asarray(planned, dtype=bool)
-        out["fallback_steps"] = int(np.count_nonzero(~ok))
+        relaxed = np.isin(np.asarray(status, dtype=str), [str(s) for s in RELAXED_STATUSES]) if status is not None \
+            else np.zeros(t.size, dtype=bool)
+        out["fallback_steps"] = int(np.count_nonzero(~ok & ~relaxed))
+        out["relaxed_steps"] = int(np.count_nonzero(relaxed))
         out["median_planned_step_s"] = float(np.median(t[ok])) if ok.any() else None
+    if recovered is not None:
+        rec = np.asarray(recovered, dtype=bool)
+        out["recovered_steps"] = int(np.count_nonzero(rec))
+        out["median_recovery_step_s"] = float(np.median(t[rec])) if rec.any() else None
+        out["p99_recovery_step_s"] = float(np.percentile(t[rec], 99)) if rec.any() else None
+        out["median_unrecovered_step_s"] = float(np.median(t[~rec])) if (~rec).any() else None
     return out
 
 
@@ -102,7 +115,8 @@ def _episodes(scen, ctrls: dict, steps: int, episodes: int, recorded, bar):
     """Interleaved closed loops; returns per case the step times (wall and CPU), iterations, whether each step made a
     plan, the applied inputs, and the states ``recorded`` saw."""
     det = scen.models["detailed"]
-    data = {c: {"t": [], "cpu": [], "sqp": [], "qp": [], "planned": [], "u": []} for c in ctrls}
+    data = {c: {"t": [], "cpu": [], "sqp": [], "qp": [], "planned": [], "u": [], "status": [], "recovered": []}
+            for c in ctrls}
     visited = []
     for ep in range(episodes):
         xs = {c: scen.initial_state.copy() for c in ctrls}
@@ -120,6 +134,8 @@ def _episodes(scen, ctrls: dict, steps: int, episodes: int, recorded, bar):
                 data[c]["sqp"].append(info.sqp_iterations)
                 data[c]["qp"].append(info.qp_iterations)
                 data[c]["planned"].append(info.feasible)
+                data[c]["status"].append(str(info.status))
+                data[c]["recovered"].append(info.recovered)
                 data[c]["u"].append(u)
                 xs[c] = det.A @ xs[c] + det.B @ u + rng[c].uniform(det.disturbance.lower, det.disturbance.upper)
             bar.update(1)
@@ -185,7 +201,8 @@ def _horizon(scen, N: int, names, tightening, tt, loop: tuple, bar, reference_st
     ctrls, peak = _controllers(scen, N, names, tightening, tt, sqp_max_iterations, side_choice)
     data, visited = _episodes(scen, ctrls, steps, episodes, names[0], bar)
     cases = [{"method": c[0], "N": N, "solver": c[1],
-              **_stats(d["t"], d["sqp"], d["qp"], _sizes(ctrls[c].qp), d["planned"], d["cpu"]),
+              **_stats(d["t"], d["sqp"], d["qp"], _sizes(ctrls[c].qp), d["planned"], d["cpu"], d["status"],
+                      d["recovered"]),
               "setup_peak_memory_mb": peak[c] / 2**20} for c, d in data.items()]
     if reference_steps == -1:
         return cases, []
@@ -293,6 +310,25 @@ def _states(states, progress: bool) -> list[dict]:
         return state_sweep(states, progress=bar)
 
 
+def _recovery_lines(cases: list[dict]) -> list[str]:
+    """The table's sentences on relaxed steps and on steps through the recovery phase (from the cases' counts)."""
+    lines = []
+    relaxed = [c for c in cases if c.get("relaxed_steps")]
+    if relaxed:
+        lines.append("relaxed steps (a fresh plan that keeps every robust row but not every chance row; not counted as"
+                     " planned): " + "; ".join(f"{c['method']} {c['solver']} N={c['N']}: {c['relaxed_steps']}/"
+                                               f"{c['steps']}" for c in relaxed))
+    rec = [c for c in cases if c.get("recovered_steps")]
+    if rec:
+        lines.append("steps through the recovery phase (an infeasible linearisation on the way), their median and p99,"
+                     " and the median of the other steps: "
+                     + "; ".join(f"{c['method']} {c['solver']} N={c['N']}: {c['recovered_steps']}/{c['steps']},"
+                                 f" {1e3 * c['median_recovery_step_s']:.2f} / {1e3 * c['p99_recovery_step_s']:.2f} ms"
+                                 + (f", others {1e3 * c['median_unrecovered_step_s']:.3f} ms"
+                                    if c["median_unrecovered_step_s"] is not None else "") for c in rec))
+    return lines
+
+
 def format_bench(out: dict) -> str:
     """Plain-text table of a bench result."""
     lines = [f"{'method':<14}{'solver':<8}{'N':>5}{'median ms':>11}{'p95 ms':>9}{'p99 ms':>9}{'CPU p99':>9}"
@@ -309,6 +345,7 @@ def format_bench(out: dict) -> str:
                      " step's CPU time; 'CPU p99' leaves them out): "
                      + "; ".join(f"{c['method']} {c['solver']} N={c['N']}: {c['preempted_steps']}/{c['steps']}"
                                  for c in lost))
+    lines += _recovery_lines(out["cases"])
     fell = [c for c in out["cases"] if c.get("fallback_steps")]
     if fell:
         lines.append("steps without a plan of their own (fallback or last resort), and the median of the planned ones: "

@@ -193,11 +193,12 @@ def run_episode(scenario, method: str, *, seed: int = 0, steps: int | None = Non
     viol = violations(run.states, scenario, method)
     robust = [s for s in ctrl.horizon.segments if s.kind is SegmentKind.ROBUST]
     summary = {"method": method, "seed": seed, "steps": run.steps, "reached_target": bool(run.reached_target),
-               "fallback_steps": int(run.fallback_steps),
+               "fallback_steps": int(run.fallback_steps), "relaxed_steps": int(run.relaxed_steps),
                "steps_violating_a_true_constraint": int(np.any(np.column_stack(list(viol.values())) > 0,
                                                                axis=1).sum()),
                "median_step_ms": float(1e3 * np.median(run.solve_time)), "wall_s": wall,
                "robust_segments": len(robust), "files": [str(f) for f in made]}
     log(f"{method}: {run.steps} steps, reached target: {run.reached_target}, fallback steps:"
-        f" {run.fallback_steps}, median step {summary['median_step_ms']:.2f} ms; wrote {', '.join(map(str, made))}")
+        f" {run.fallback_steps}, relaxed steps: {run.relaxed_steps},"
+        f" median step {summary['median_step_ms']:.2f} ms; wrote {', '.join(map(str, made))}")
     return summary

@@ -126,7 +126,8 @@ def outcome(run, scenario) -> dict:
         "stopped_before_box": bool(not overtook and left_of_box), "final_position": p[-1].tolist(),
         "obstacle_side": side_label(ob, p, np.arange(len(p))) if ob is not None else "",
         "steps_waiting_before_box": _steps_waiting(run, p, box),
-        "infeasible_steps": run.infeasible_steps, "fallback_steps": run.fallback_steps, "steps": T,
+        "infeasible_steps": run.infeasible_steps, "fallback_steps": run.fallback_steps,
+        "relaxed_steps": run.relaxed_steps, "steps": T,
         "padded_cost": _padded_cost(run, scenario),
     }
 

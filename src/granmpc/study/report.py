@@ -159,14 +159,18 @@ def _passing_rows(summary: dict, extra: dict) -> list[tuple]:
     rows = []
     for name, key in (("Granularity R+SMPC", "granularity"), ("Single-model R+SMPC", "single_rsmpc")):
         m = summary["methods"][key]
-        ok = m["passed"] == m["runs"] and m["fallback_steps"] == 0 and m["collisions"] == 0
+        relaxed = m.get("relaxed_steps", 0)
+        ok = m["passed"] == m["runs"] and m["fallback_steps"] == 0 and relaxed == 0 and m["collisions"] == 0
         why = "" if ok else _join([f"{m['runs'] - m['passed']} runs did not pass." if m["passed"] < m["runs"] else "",
                                    _fallback_text(m, summary["solver"]),
                                    f"{m['collisions']} runs collided ({', '.join(m['collision_with'])})."
                                    if m["collisions"] else "",
+                                   f"{relaxed} steps applied a relaxed plan (every robust row kept, a chance row"
+                                   " violated)." if relaxed else "",
                                    "See the margin sweep." if "sweep" in extra and m["infeasible_steps"] else ""])
         rows.append((f"{name} passes the moving obstacle in all runs without feasibility issues",
                      "100 of 100", f"{m['passed']} of {m['runs']} passed; {m['fallback_steps']} fallback steps,"
+                     f" {relaxed} relaxed steps,"
                      f" {m['infeasible_steps']} infeasible QPs, {m['collisions']} collisions", _yes(ok), why))
     return rows
 
@@ -481,9 +485,9 @@ def _header(summary: dict, scen, extra: dict, config: StudyConfig) -> list[str]:
 def _summary_section(summary: dict) -> list[str]:
     M = summary["methods"]
     head = ["method", "runs", "passed", "collisions", "inputs outside U", "infeasible QPs", "fallback steps",
-            "stopped before box", "mean solve [ms]", "median solve [ms]", "mean stage cost"]
+            "relaxed steps", "stopped before box", "mean solve [ms]", "median solve [ms]", "mean stage cost"]
     rows = [[m, M[m]["runs"], M[m]["passed"], M[m]["collisions"], M[m]["input_violation_steps"],
-             M[m]["infeasible_steps"], M[m]["fallback_steps"],
+             M[m]["infeasible_steps"], M[m]["fallback_steps"], M[m].get("relaxed_steps", 0),
              M[m]["stopped_before_box"], f"{1e3 * M[m]['mean_solve_time_s']:.2f}",
              f"{1e3 * M[m]['median_solve_time_s']:.2f}", f"{M[m]['mean_stage_cost']:.2f}"] for m in METHODS]
     return ["## Summary (`summary.json`)", "", _table(head, rows), "",
@@ -501,9 +505,11 @@ def _other_modes_section(summary: dict, extra: dict) -> list[str]:
         for m in METHODS:
             x = S["methods"][m]
             rows.append([mode, m, x["runs"], x["passed"], x["collisions"], x["input_violation_steps"],
-                         x["fallback_steps"], x["stopped_before_box"], _ways(x), f"{x['mean_stage_cost']:.2f}"])
+                         x["fallback_steps"], x.get("relaxed_steps", 0), x["stopped_before_box"], _ways(x),
+                         f"{x['mean_stage_cost']:.2f}"])
     return ["## Other tightening modes, and a single start of the iterations", "",
             _table(["tightening", "method", "runs", "passed", "collisions", "inputs outside U", "fallback steps",
+                    "relaxed steps",
                     "stopped before box", "way past the obstacle", "mean stage cost"], rows), ""]
 
 

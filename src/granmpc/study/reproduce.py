@@ -74,6 +74,7 @@ def _method_summary(runs, outs) -> dict:
         "infeasible_steps": int(sum(o["infeasible_steps"] for o in outs)),
         "runs_with_infeasible": int(sum(o["infeasible_steps"] > 0 for o in outs)),
         "fallback_steps": int(sum(o["fallback_steps"] for o in outs)),
+        "relaxed_steps": int(sum(o.get("relaxed_steps", 0) for o in outs)),
         "mean_solve_time_s": float(times.mean()) if times.size else float("nan"),
         "median_solve_time_s": float(np.median(times)) if times.size else float("nan"),
         "mean_stage_cost": float(np.nanmean(costs)) if costs.size else float("nan"),

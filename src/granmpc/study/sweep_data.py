@@ -10,7 +10,7 @@ __all__ = ["tidy_runs", "point_summary", "write_outputs"]
 
 #: the per-point columns of ``points.csv``
 POINT_COLUMNS = ("runs", "pass_rate", "collisions", "input_violation_steps", "violation_rate", "mean_cost",
-                 "step_ms_p50", "step_ms_p95", "step_ms_p99", "fallback_steps")
+                 "step_ms_p50", "step_ms_p95", "step_ms_p99", "fallback_steps", "relaxed_steps")
 
 
 def _row(spec, run, out: dict, scen, sweep, point: dict) -> dict:
@@ -27,7 +27,8 @@ def _row(spec, run, out: dict, scen, sweep, point: dict) -> dict:
     row.update({"passed": out["passed"], "collision": out["collision"], "input_violations": out["input_violations"],
                 "violation_rate": float(broken[1:].mean()) if broken.size > 1 else 0.0,
                 "mean_cost": float(np.mean(out["padded_cost"])), "steps": out["steps"],
-                "fallback_steps": out["fallback_steps"], "infeasible_steps": out["infeasible_steps"],
+                "fallback_steps": out["fallback_steps"], "relaxed_steps": out["relaxed_steps"],
+                "infeasible_steps": out["infeasible_steps"],
                 "obstacle_side": out["obstacle_side"],
                 "step_ms_median": float(1e3 * np.median(t)) if t.size else float("nan"),
                 "step_ms_p95": float(1e3 * np.percentile(t, 95)) if t.size else float("nan"), "key": spec.key})
@@ -66,7 +67,8 @@ def point_summary(frame, times: dict, sweep):
                      "input_violation_steps": int(g["input_violations"].sum()),
                      "violation_rate": float(g["violation_rate"].mean()), "mean_cost": float(g["mean_cost"].mean()),
                      "step_ms_p50": float(np.median(t)), "step_ms_p95": float(np.percentile(t, 95)),
-                     "step_ms_p99": float(np.percentile(t, 99)), "fallback_steps": int(g["fallback_steps"].sum())})
+                     "step_ms_p99": float(np.percentile(t, 99)), "fallback_steps": int(g["fallback_steps"].sum()),
+                     "relaxed_steps": int(g["relaxed_steps"].sum())})
     return pd.DataFrame(rows)
 
 

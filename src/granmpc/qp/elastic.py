@@ -1,0 +1,203 @@
+"""The elastic QP of the recovery phase: the linearised and chance rows of a :class:`HorizonQP` made soft.
+
+When a linearisation of the obstacle rows leaves the QP of eq. ``modifiedocp`` without a solution (a
+start on the wrong side of an obstacle, a plan whose stochastic tail runs through a gap that the robust
+tightening closes once those steps become robust), the sequential-convex iterations have nothing to
+continue from.  The recovery phase solves instead the same QP with an exact ℓ1 penalty on the rows that
+come from linearising a non-convex or stochastic constraint, and re-linearises at its solution with a
+growing penalty — the penalty convex–concave procedure of Lipp & Boyd (2016, *Variations and extension
+of the convex–concave procedure*, Optim. Eng. 17, Algorithm 3.1) applied to the reverse-convex obstacle
+rows, whose supporting halfspaces are the convex–concave procedure's linearisations:
+
+* **hard** (as in the QP): the dynamics, the projections, the initial set ``x0 - x̄0 ∈ Z``, the
+  tightened state, input and rate rows of the robust segments, the input rows of the stochastic ones;
+* **robust obstacle rows** (eq. ``tightcons``): ``nᵀ y - s <= c``, ``s >= 0``, weight ``robust_weight · τ``
+  per unit of position;
+* **chance rows** (the stochastic segments' obstacle rows, eq. ``probeq``, and their state rows,
+  eq. ``probeq_analytic``): ``nᵀ y - σ s <= c`` with ``σ = √(nᵀ Σ_k n)`` the row's standard deviation, so
+  that ``s`` is the violation in standard deviations, weight ``τ``.
+
+The weights order the priorities (hard rows, then robust obstacle rows, then chance rows, then cost) as far
+as an exact penalty can: ``robust_weight`` is far above the chance rows' weight, which grows with ``τ`` until
+it exceeds every multiplier of the QP (then a feasible linearisation gives a zero-slack solution: the
+penalty is exact).  Any solution meets every hard row; one with zero robust slack meets every robust row,
+so the tube's guarantee for the robust segments holds for it whatever its chance slacks.
+
+Each solve goes to a fresh PIQP instance (an interior point method takes the LP-like penalty terms well
+and needs no positive definite Hessian); the recovery phase is the rare path, so its set-up is not
+amortised.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.special import ndtr
+
+from ..horizon import SegmentKind
+from ..settings import RESIDUAL_TOLERANCE, SolverName
+from ..solvers import SOLUTION_PRESENT, QPStatus, make_backend
+
+__all__ = ["ElasticQP", "ElasticSolution", "SIGMA_FLOOR", "SLACK_REGULARISATION"]
+
+#: a chance row's standard deviation is taken at least this large (a row with no spread would make a violation free)
+SIGMA_FLOOR = 1e-6
+#: quadratic weight on the slacks (keeps the elastic QP strictly convex in them)
+SLACK_REGULARISATION = 1e-6
+
+
+@dataclass
+class ElasticSolution:
+    """One solve of the elastic QP."""
+
+    x: np.ndarray | None  #: the QP's variables (no slacks); ``None`` when the solve failed
+    status: QPStatus
+    iterations: int
+    robust_violation: float  #: largest violation of a robust row (position units; <= backoff: every robust row holds)
+    chance_violation: float  #: sum over chance rows of violation / sigma
+    largest_chance_slack: float  #: the largest violation / sigma of one chance row
+    implied_risk: float  #: the smallest per-row probability Phi(Phi^-1(p) - s / sigma) of a violated chance row
+    message: str = ""
+
+    def robust_feasible(self, backoff: float) -> bool:
+        return self.x is not None and self.robust_violation <= backoff + RESIDUAL_TOLERANCE
+
+    def feasible(self, backoff: float) -> bool:
+        """Every row of the QP holds (each row as the QP's own solve checks it: up to the back-off)."""
+        return self.robust_feasible(backoff) and self.chance_violation == 0.0
+
+
+class ElasticQP:
+    """The elastic form of a :class:`~granmpc.qp.HorizonQP` (see the module docstring).
+
+    Parameters
+    ----------
+    qp : HorizonQP
+        The QP whose rows it reads at every solve (its current linearisation and initial bounds).
+    robust_weight : float
+        Weight of a robust obstacle row's slack relative to a chance row's at the same ``τ``.
+    """
+
+    def __init__(self, qp, robust_weight: float = 1e3):
+        self.qp = qp
+        self.robust_weight = float(robust_weight)
+        n, m = qp.n_variables, qp.n_constraints
+        hz = qp.horizon
+        robust_rows, chance_groups = [], []
+        for g, ob in enumerate(qp.obstacle_rows):
+            if ob.kind is SegmentKind.ROBUST:
+                robust_rows.append(ob.rows)
+            else:
+                chance_groups.append(g)
+        self.robust_rows = np.concatenate(robust_rows or [np.zeros(0, int)]).astype(np.int64)
+        # the chance obstacle rows: their sigma changes with the linearisation
+        self._chance_groups = chance_groups
+        self.chance_obstacle_rows = np.concatenate(
+            [qp.obstacle_rows[g].rows for g in chance_groups] or [np.zeros(0, int)]).astype(np.int64)
+        # the stochastic segments' state rows: fixed normals, fixed sigma (two-sided)
+        fixed_rows, fixed_sigma = qp.chance_bound_rows
+        self.chance_bound_rows = fixed_rows
+        self._fixed_sigma = np.maximum(fixed_sigma, SIGMA_FLOOR)
+        upper_rows = [self.robust_rows, self.chance_obstacle_rows,
+                      fixed_rows[np.isfinite(qp.u[fixed_rows])]]
+        lower_rows = fixed_rows[np.isfinite(qp.l[fixed_rows])]
+        self._upper = np.concatenate(upper_rows)
+        self._lower = lower_rows
+        self._n_robust = self.robust_rows.size
+        self._n_chance_ob = self.chance_obstacle_rows.size
+        rows = np.concatenate([self._upper, self._lower])
+        ns = rows.size
+        self.n, self.m, self.ns = n, m, ns
+        self._slack_rows = rows
+        self._sign = np.concatenate([-np.ones(self._upper.size), np.ones(self._lower.size)])
+        self._risk = {int(r): hz.segment_risk(ob.segment) for ob in qp.obstacle_rows for r in ob.rows}
+        self._fixed_risk = np.array([hz.segment_risk(j) for j in qp.chance_bound_segments], dtype=float)
+        self._indptr = np.concatenate([qp.A.indptr, qp.A.nnz + 2 * np.arange(1, ns + 1)])
+        self._indices = np.concatenate([qp.A.indices, np.column_stack([rows, m + np.arange(ns)]).ravel()])
+        self._P = sp.block_diag([qp.P, sp.identity(ns, format="csc") * SLACK_REGULARISATION], format="csc")
+        self._backend = None
+        # what changes between solves: the obstacle rows' entries (their places in A.data, the same in the elastic
+        # matrix: its slack columns come after the QP's) and the slacks' coefficients
+        self._obstacle_ids = qp.obstacle_entry_ids
+        self._changing = np.concatenate([self._obstacle_ids, qp.A.nnz + 2 * np.arange(ns)]).astype(np.int64)
+        self._all_rows = np.arange(m + ns)
+
+    # ------------------------------------------------------------------ the current sigmas
+    def _sigmas(self) -> np.ndarray:
+        """The standard deviation of every slack's row at the current linearisation (1 for robust rows)."""
+        qp = self.qp
+        parts = [np.ones(self._n_robust)]
+        for g in self._chance_groups:
+            ob = qp.obstacle_rows[g]
+            normals = qp.A.data[ob.entry_ids]  # (k, d): the cut's unit normals
+            cov = ob.margin.covariances
+            parts.append(np.sqrt(np.maximum(np.einsum("ij,ijk,ik->i", normals, cov, normals), 0.0)))
+        fixed = self._fixed_sigma
+        up = np.isfinite(qp.u[self.chance_bound_rows])
+        lo = np.isfinite(qp.l[self.chance_bound_rows])
+        parts += [fixed[up], fixed[lo]]
+        return np.maximum(np.concatenate(parts), SIGMA_FLOOR)
+
+    def solve(self, tau: float, warm: np.ndarray | None = None) -> ElasticSolution:
+        """Solve the elastic QP with the chance rows' weight ``tau`` at the QP's current rows and bounds.
+
+        The PIQP instance is set up at the first solve and afterwards handed only what changes: the obstacle rows'
+        coefficients, the chance slacks' ``σ``, every row's bounds, the penalty."""
+        qp = self.qp
+        n, m, ns = self.n, self.m, self.ns
+        sigma = self._sigmas()
+        coef = self._sign * np.where(np.arange(ns) < self._n_robust, 1.0, sigma)
+        weight = np.where(np.arange(ns) < self._n_robust, self.robust_weight * tau, tau)
+        q = np.concatenate([qp.q, weight])
+        l = np.concatenate([qp.l, np.zeros(ns)])
+        u = np.concatenate([qp.u, np.full(ns, np.inf)])
+        try:
+            if self._backend is None:
+                data = np.concatenate([qp.A.data, np.column_stack([coef, np.ones(ns)]).ravel()])
+                A = sp.csc_matrix((data, self._indices, self._indptr), shape=(m + ns, n + ns))
+                backend = make_backend(SolverName.PIQP)
+                backend.setup(self._P, q, A, l, u)
+                self._backend = backend
+            else:
+                backend = self._backend
+                backend.update_matrix(self._changing, np.concatenate([qp.A.data[self._obstacle_ids], coef]))
+                backend.update_bounds(self._all_rows, lower=l, upper=u)
+                backend.update_cost(q)
+            if warm is not None:
+                backend.warm_start(np.concatenate([warm, np.zeros(ns)]))
+            res = backend.solve()
+        except Exception as exc:  # a back-end fault is a failed solve; the next one sets up afresh
+            self._backend = None
+            return ElasticSolution(None, QPStatus.ERROR, 0, np.inf, np.inf, np.inf, 0.0,
+                                   f"elastic QP: PIQP raised {type(exc).__name__}: {exc}")
+        if res.status not in SOLUTION_PRESENT or not np.isfinite(res.x).all():
+            return ElasticSolution(None, res.status if res.status not in SOLUTION_PRESENT else QPStatus.ERROR,
+                                   res.iterations, np.inf, np.inf, np.inf, 0.0, f"elastic QP: {res.message}")
+        return self.measure(res.x[:n], res.status, res.iterations, sigma)
+
+    def measure(self, x: np.ndarray, status: QPStatus = QPStatus.SOLVED, iterations: int = 0,
+                sigma: np.ndarray | None = None) -> ElasticSolution:
+        """How far ``x`` violates the QP's current rows: the hard rows (returned as ``robust_violation`` when larger
+        than the robust rows' violation: either way the plan is not robust-feasible), the robust and the chance
+        rows."""
+        qp = self.qp
+        sigma = self._sigmas() if sigma is None else sigma
+        Ax = qp.A @ x
+        over = np.maximum(Ax - qp.u, 0.0)
+        under = np.maximum(qp.l - Ax, 0.0)
+        soft = np.zeros(self.m, dtype=bool)
+        soft[self._slack_rows] = True
+        hard = float(max(over[~soft].max(initial=0.0), under[~soft].max(initial=0.0)))
+        robust = float(over[self.robust_rows].max(initial=0.0))
+        viol = np.concatenate([over[self._upper], under[self._lower]])[self._n_robust:] / sigma[self._n_robust:]
+        viol = np.where(viol * sigma[self._n_robust:] <= qp.backoff + RESIDUAL_TOLERANCE, 0.0, viol)
+        risks = np.concatenate([[self._risk[int(r)] for r in self.chance_obstacle_rows],
+                                self._fixed_risk[np.isfinite(qp.u[self.chance_bound_rows])],
+                                self._fixed_risk[np.isfinite(qp.l[self.chance_bound_rows])]])
+        from ..tightening import quantile
+
+        implied = [float(ndtr(quantile(p) - s)) for p, s in zip(risks, viol) if s > 0]
+        return ElasticSolution(x, status, iterations, max(hard, robust), float(viol.sum()),
+                               float(viol.max(initial=0.0)), min(implied, default=1.0))
