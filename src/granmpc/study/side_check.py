@@ -21,7 +21,8 @@ import numpy as np
 from ..horizon import SegmentPlan
 from .paper import study_controller, study_tightening
 
-__all__ = ["GUESSES", "guesses", "recorded_states", "check_states", "StateCheck"]
+__all__ = ["GUESSES", "guesses", "recorded_states", "check_states", "StateCheck", "FreshCheck", "fresh_states",
+           "check_fresh", "FRESH_SEEDS", "FRESH_STEPS"]
 
 #: the multi-start guesses of the reference NLP
 GUESSES = ("above", "below", "behind", "random 1", "random 2")
@@ -129,6 +130,82 @@ def check_states(scenario, method: str, states, side_choice: bool, seed: int = 0
                     best, name = ref.objective, g
         out.append(StateCheck(method, side_choice, k, info.cost, best if ok else np.nan, name,
                               "; ".join(f"{o}: {s}" for o, s in info.sides.items()), ok))
+    return out
+
+
+#: the rule of the fresh-controller check: the closed loops of these seeds (the study's controller, ``d`` uniform on D),
+#: at these steps (before, beside and after the moving obstacle): 9 states per run, 27 per method
+FRESH_SEEDS = (3, 4, 5)
+FRESH_STEPS = tuple(range(2, 29, 3))
+#: a plan is feasible for the reference when every one of its exact constraints holds to this (``>= -tol``)
+FRESH_CONSTRAINT_TOL = 1e-6
+
+
+@dataclass
+class FreshCheck:
+    """A controller made fresh at a recorded state, asked for one step, against the reference's best start."""
+
+    method: str
+    seed: int
+    k: int
+    status: str  #: the fresh controller's status
+    cost: float  #: its plan priced by the reference's objective (nan: no plan of its own)
+    feasible: bool  #: its plan meets every exact constraint of the reference (FRESH_CONSTRAINT_TOL)
+    best: float  #: the best reference cost over the starts (nan: none converged)
+    best_guess: str
+    converged: int
+
+    @property
+    def within(self) -> float:
+        """``cost / best - 1`` (inf: no plan, or one the reference's constraints reject)."""
+        if not (self.feasible and np.isfinite(self.cost)):
+            return np.inf
+        return self.cost / self.best - 1.0
+
+
+def fresh_states(scenario, method: str, seed: int, steps=FRESH_STEPS, **options) -> list[tuple[int, np.ndarray]]:
+    """``(k, x)`` of the study controller's closed loop (seed ``seed``) at the given steps."""
+    ctrl = study_controller(scenario, method, "paper", **options)
+    model, D = ctrl.model, ctrl.model.disturbance
+    rng = np.random.default_rng(seed)
+    x, out = scenario.initial_state.copy(), []
+    for k in range(max(steps) + 1):
+        if k in steps:
+            out.append((k, x.copy()))
+        u, _ = ctrl.step(x, k)
+        x = model.A @ x + model.B @ u + rng.uniform(D.lower, D.upper)
+    return out
+
+
+def check_fresh(scenario, method: str, states, seed: int = 0, **options) -> list[FreshCheck]:
+    """At each ``(k, x)``: a controller made there (the study's, ``options`` passed on) for one step, its plan priced
+    and checked by the reference NLP (:meth:`~granmpc.solvers.reference.ReferenceNLP.objective`,
+    :meth:`~granmpc.solvers.reference.ReferenceNLP.constraint_values`), against the best reference run over the
+    starts of :func:`guesses` and the reference's own held start — none of them built from the controller."""
+    from ..solvers.reference import ReferenceNLP
+
+    tt = study_tightening(scenario, "paper")
+    out = []
+    nlp = None
+    for k, x in states:
+        ctrl = study_controller(scenario, method, "paper", tightening=tt, **options)
+        if nlp is None:
+            robust = {j: tt for j, s in enumerate(ctrl.horizon.segments) if s.kind == "robust"}
+            nlp = ReferenceNLP(ctrl.horizon, scenario.obstacles, tightening=robust)
+        _, info = ctrl.step(x, k)
+        planned = info.feasible
+        cost = nlp.objective(info.plan) if planned else np.nan
+        ok = planned and min(nlp.constraint_values(info.plan, k, x).values()) >= -FRESH_CONSTRAINT_TOL
+        best, name, conv = np.inf, "", 0
+        starts = {**guesses(scenario, ctrl.horizon, x, k, seed), "hold": None}
+        for g, plan in starts.items():
+            ref = nlp.solve(x, k, plan)
+            if ref.success:
+                conv += 1
+                if ref.objective < best:
+                    best, name = ref.objective, g
+        out.append(FreshCheck(method, seed, k, str(info.status), cost, bool(ok), best if conv else np.nan, name,
+                              conv))
     return out
 
 

@@ -1,0 +1,54 @@
+"""Fresh controllers at recorded closed-loop states against the multi-start reference NLP.
+
+    python benchmarks/fresh_controllers.py [--off] [--tolerance 0.01]
+
+At the states of :data:`granmpc.study.side_check.FRESH_SEEDS` x :data:`~granmpc.study.side_check.FRESH_STEPS`
+(the study controller's own closed loops, three methods, 81 states), a controller is made fresh and asked for one
+step; its plan is priced and checked by the reference NLP, against the best IPOPT run over the starts above, below,
+behind, two random walks and the held state.  ``--off``: the same with the recovery phase off (the iterations as
+they were before it).  Prints the share within the tolerance and every state outside it, computed from the run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+
+from granmpc.study.scenario import load_scenario
+from granmpc.study.side_check import FRESH_SEEDS, check_fresh, fresh_states
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--off", action="store_true", help="the recovery phase off")
+    ap.add_argument("--tolerance", type=float, default=0.01)
+    a = ap.parse_args()
+    robot = load_scenario("robot_paper")
+    opts = {"recovery": False} if a.off else {}
+    t0 = time.perf_counter()
+    rows = []
+    for method in ("granularity", "single_rsmpc", "single_rmpc"):
+        for seed in FRESH_SEEDS:
+            rows += check_fresh(robot, method, fresh_states(robot, method, seed), seed, **opts)
+    ref = [r for r in rows if np.isfinite(r.best)]
+    good = [r for r in ref if r.within <= a.tolerance]
+    missing = [r for r in ref if not r.feasible]
+    print(f"recovery {'off' if a.off else 'on'}: {len(good)} of {len(ref)} states within {100 * a.tolerance:g} % of"
+          f" the best reference start ({100 * len(good) / max(len(ref), 1):.1f} %); {len(missing)} without a plan"
+          f" the reference's constraints accept; {len(rows) - len(ref)} states where no reference start converged"
+          f" [{time.perf_counter() - t0:.0f} s]")
+    statuses: dict[str, int] = {}
+    for r in rows:
+        statuses[r.status] = statuses.get(r.status, 0) + 1
+    print("statuses of the fresh steps: " + ", ".join(f"{k} {v}" for k, v in sorted(statuses.items())))
+    for r in ref:
+        if r.within > a.tolerance:
+            print(f"  {r.method:13s} seed {r.seed} k = {r.k:2d}: {r.status:16s} cost {r.cost:9.2f} vs {r.best:9.2f}"
+                  f" ({r.best_guess}); " + ("+{:.2f} %".format(100 * r.within) if np.isfinite(r.within) else
+                                            "no plan the reference accepts"))
+
+
+if __name__ == "__main__":
+    main()
