@@ -46,7 +46,7 @@ def main() -> None:
     for r in ref:
         if r.within > a.tolerance:
             print(f"  {r.method:13s} seed {r.seed} k = {r.k:2d}: {r.status:16s} cost {r.cost:9.2f} vs {r.best:9.2f}"
-                  f" ({r.best_guess}); " + ("+{:.2f} %".format(100 * r.within) if np.isfinite(r.within) else
+                  f" ({r.best_guess}); " + (f"+{100 * r.within:.2f} %" if np.isfinite(r.within) else
                                             "no plan the reference accepts"))
 
 

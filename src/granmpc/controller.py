@@ -324,7 +324,8 @@ class Controller:
             recover = self.recovery is not None and (fresh or res.recovered)
             res = self._choose_side(x0, k, res, points, recover)
         if res.status is Status.RELAXED and not self.recovery.relaxed_plans:
-            res.solution, res.message = None, "only a relaxed plan was found (relaxed plans are off)"
+            res.solution, res.qp_status = None, QPStatus.INFEASIBLE
+            res.message = "no plan keeps every chance row; a relaxed one was found, but relaxed plans are off"
         return self._fallback(x0, k, res) if res.solution is None else self._accept(x0, k, res, retried)
 
     def _out_of_range(self, x0: np.ndarray) -> tuple[np.ndarray, StepInfo]:
@@ -403,7 +404,7 @@ class Controller:
         v = _project(U, u)
         info.saturated = True
         info.message = (info.message + "; " if info.message else "") + (
-            f"input {np.round(u, 4).tolist()} outside U: projected onto U, {np.round(v, 4).tolist()}")
+            f"input {_numbers(u)} outside U: projected onto U, {_numbers(v)}")
         return v
 
     def _accept(self, x0, k, res: SCPResult, retried: bool) -> tuple[np.ndarray, StepInfo]:
@@ -601,6 +602,11 @@ def _better(a: tuple, b: tuple, hysteresis: float) -> bool:
     if a[0] == 1 and abs(a[1] - b[1]) > 1e-6 * (1.0 + abs(b[1])):
         return a[1] < b[1]
     return a[2] < b[2] - hysteresis * abs(b[2])
+
+
+def _numbers(v: np.ndarray) -> str:
+    """A short list of numbers for a message (4 significant digits; any magnitude, no overflow)."""
+    return "[" + ", ".join(f"{float(x):.4g}" for x in v) + "]"
 
 
 def _step_index(k) -> int:

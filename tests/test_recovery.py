@@ -1,0 +1,138 @@
+"""The recovery phase (elastic rows, penalty convex-concave procedure), relaxed plans and out-of-range states."""
+
+import numpy as np
+import pytest
+
+from granmpc import FAILED_STATUSES, NotFiniteError, Status
+from granmpc.controller import RELAXED_STATUSES
+from granmpc.qp.elastic import ElasticQP
+from granmpc.recovery import Recovery
+from granmpc.settings import STATE_RANGE
+from granmpc.solvers.reference import ReferenceNLP, have_casadi
+from granmpc.study.bench import _steps
+from granmpc.study.paper import study_controller, study_tightening
+from granmpc.study.scenario import load_scenario
+
+
+def _pass_state(robot, k: int = 14, seed: int = 3):
+    ctrl = study_controller(robot, "granularity")
+    det, x, rng = robot.models["detailed"], robot.initial_state.copy(), np.random.default_rng(seed)
+    for j in range(k):
+        u, _ = ctrl.step(x, j)
+        x = det.A @ x + det.B @ u + rng.uniform(det.disturbance.lower, det.disturbance.upper)
+    return x
+
+
+# ---------------------------------------------------------------------------------------------- out of range
+@pytest.mark.parametrize("name", ["robot_paper", "vehicle_overtaking"])
+def test_no_exception_for_any_finite_state(name):
+    """Any finite state gets a status: beyond STATE_RANGE the named status out_of_range and an input in U (measured
+    before: ZeroDivisionError at (1e200, 0, 0, 0) on both systems); non-finite states keep raising."""
+    scen = load_scenario(name)
+    method = next(iter(scen.methods))
+    ctrl = scen.controller(method)
+    U = ctrl.horizon.segments[0].input_set
+    nx = ctrl.model.nx
+    for magnitude in (1e11, 1e13, 1e100, 1e200, 1e300, 1.7e308):
+        for i in range(nx):
+            for sign in (1, -1):
+                x = np.zeros(nx)
+                x[i] = sign * magnitude
+                ctrl.reset()
+                u, info = ctrl.step(x, 3)
+                assert np.all(np.isfinite(u)) and U.contains(u, tol=1e-9), (magnitude, i, u)
+                if magnitude > STATE_RANGE:
+                    assert info.status is Status.OUT_OF_RANGE and info.status in FAILED_STATUSES
+                    assert ctrl.model.state_names[i] in info.message
+    with pytest.raises(NotFiniteError):
+        ctrl.step(np.full(nx, np.nan), 0)
+
+
+# ---------------------------------------------------------------------------------------------- the elastic QP
+def test_the_elastic_penalty_is_exact_at_a_feasible_linearisation(robot):
+    """At the linearisation of a converged plan the elastic QP with a large penalty has zero slack and the QP's own
+    optimum (an exact penalty: Lipp & Boyd 2016); its measure of the QP's solution finds no violated row."""
+    ctrl = study_controller(robot, "granularity", side_choice=False, solver="piqp")
+    x = _pass_state(robot)
+    ctrl.step(x, 14)
+    _, info = ctrl.step(x, 14)  # a second step at the same state: its linearisation is the converged plan's
+    qp, sol = ctrl.qp, ctrl.solution
+    el = ElasticQP(qp)
+    at = el.measure(sol)
+    assert at.robust_violation <= qp.backoff and at.chance_violation == 0.0 and at.feasible(qp.backoff)
+    res = el.solve(1e4)
+    assert res.feasible(qp.backoff)
+    assert qp.objective(res.x) == pytest.approx(qp.objective(sol), rel=1e-5)
+
+
+def test_recovery_settings_are_checked():
+    with pytest.raises(ValueError, match="iterations"):
+        Recovery(iterations=0)
+    with pytest.raises(ValueError, match="growth"):
+        Recovery(growth=0.5)
+    with pytest.raises(ValueError, match="allowed keys"):
+        Recovery.of({"iteration": 3})
+    assert Recovery.of(False) is None and Recovery.of(True) == Recovery()
+
+
+# ---------------------------------------------------------------------------------------------- relaxed plans
+@pytest.mark.skipif(not have_casadi(), reason="checks the plan with the reference NLP (extra granmpc[nlp])")
+def test_a_relaxed_plan_keeps_every_robust_row(robot):
+    """At p = 0.9999 a fresh controller mid-pass finds no plan that keeps every chance row: it returns a relaxed plan
+    (never counted as feasible) that meets the reference's exact robust, hard and initial constraints, and reports
+    the violation in standard deviations and the implied per-row probability; with relaxed plans off the step is a
+    failed one."""
+    x = _pass_state(robot)
+    scen = robot.with_overrides([("scenario.risk", 0.9999)])
+    ctrl = study_controller(scen, "granularity")
+    _, info = ctrl.step(x, 14)
+    assert info.status is Status.RELAXED and info.status in RELAXED_STATUSES and not info.feasible
+    assert info.chance_violation > 0 and 0 < info.largest_chance_slack <= info.chance_violation
+    assert 0.5 < info.implied_risk < 0.9999 and "relaxed plan" in info.message
+    tt = study_tightening(scen, "paper")
+    robust = {j: tt for j, s in enumerate(ctrl.horizon.segments) if s.kind == "robust"}
+    values = ReferenceNLP(ctrl.horizon, scen.obstacles, tightening=robust).constraint_values(info.plan, 14, x)
+    first = {name: v for name, v in values.items() if name.endswith("[0]") or "[0] " in name or name == "initial"}
+    assert {"state[0]", "initial", "dynamics[0]"} <= set(first) and any(n.startswith("obstacle[0]") for n in first)
+    assert min(first.values()) >= -1e-6, first  # the robust segment: every row holds
+    assert min(v for n, v in values.items() if n.startswith("obstacle[1]")) < 0  # a chance row does not
+    off = study_controller(scen, "granularity", recovery={"relaxed_plans": False})
+    _, info = off.step(x, 14)
+    assert info.status in FAILED_STATUSES and "relaxed plans are off" in info.message
+
+
+# ---------------------------------------------------------------------------------------------- the iterations
+def test_where_no_recovery_runs_the_iterations_are_bit_for_bit_the_same(robot):
+    """Two controllers with the same first plan (made without the recovery), one with the recovery phase from then on:
+    at every step where it did not run, the same input to the last bit."""
+    on, off = (study_controller(robot, "granularity", recovery=False) for _ in range(2))
+    det, rng = robot.models["detailed"], np.random.default_rng(7)
+    x = robot.initial_state.copy()
+    u0, _ = on.step(x, 0)
+    assert np.array_equal(u0, off.step(x, 0)[0])
+    on.recovery = Recovery()
+    x = det.A @ x + det.B @ u0 + rng.uniform(det.disturbance.lower, det.disturbance.upper)
+    for k in range(1, 40):
+        u, info = on.step(x, k)
+        v, _ = off.step(x, k)
+        assert not info.recovered and np.array_equal(u, v), k
+        x = det.A @ x + det.B @ u + rng.uniform(det.disturbance.lower, det.disturbance.upper)
+
+
+def test_a_long_stochastic_segment_no_longer_strands_the_controller(robot):
+    """Granularity R+SMPC at N = 40 (Ns = 7, Nl = 33), the bench's episode 0: 30 of 40 steps fell back before (the
+    plan kept its stochastic points in a gap the robust tightening closes); now every step has a fresh plan."""
+    det = robot.models["detailed"]
+    counts = {}
+    for recovery in (True, False):
+        ctrl = study_controller(robot, "granularity", steps=_steps("granularity", 40), recovery=recovery)
+        x, rng = robot.initial_state.copy(), np.random.default_rng(0)
+        fell = relaxed = 0
+        for k in range(40):
+            u, info = ctrl.step(x, k)
+            fell += info.status in FAILED_STATUSES
+            relaxed += info.status in RELAXED_STATUSES
+            x = det.A @ x + det.B @ u + rng.uniform(det.disturbance.lower, det.disturbance.upper)
+        counts[recovery] = (fell, relaxed)
+    assert counts[True] == (0, 0), counts
+    assert counts[False][0] > 10, counts
