@@ -7,7 +7,9 @@ The earlier commit's ``src/`` is exported with ``git archive`` into a temporary 
 ``granmpc bench`` runs from there (``PYTHONPATH``), alternating with the current code round by round
 (old, new, new, old, ...) so that a drift of the machine's speed hits both alike.  Prints the median
 step time per (method, N, solver) of both — the median over the rounds of each round's median — and
-their ratio; ``--out`` writes the JSON.  Run from the project root.
+their ratio; where the current code reports it, also the median of its steps that did not run the recovery phase
+(``median_unrecovered_step_s``: the steps whose work both versions share) and its ratio to the old median, and the
+median and p99 of the recovery steps; ``--out`` writes the JSON.  Run from the project root.
 """
 
 from __future__ import annotations
@@ -68,12 +70,27 @@ def main() -> int:
             return float(np.median([c["median_step_s"] for res in runs[label] for c in res["cases"]
                                     if (c["method"], c["N"], c["solver"]) == key]))
 
-        rows.append({"method": key[0], "N": key[1], "solver": key[2], "old_median_s": med("old"),
-                     "new_median_s": med("new"), "ratio_new_over_old": med("new") / med("old")})
-    print(f"{'method':<14}{'N':>5}{'solver':>8}{'old ms':>10}{'new ms':>10}{'new/old':>9}")
+        def newest(field, key=key):
+            vals = [c.get(field) for res in runs["new"] for c in res["cases"]
+                    if (c["method"], c["N"], c["solver"]) == key]
+            vals = [v for v in vals if v is not None]
+            return float(np.median(vals)) if vals else float("nan")
+
+        row = {"method": key[0], "N": key[1], "solver": key[2], "old_median_s": med("old"),
+               "new_median_s": med("new"), "ratio_new_over_old": med("new") / med("old"),
+               "new_unrecovered_median_s": newest("median_unrecovered_step_s"),
+               "new_recovery_median_s": newest("median_recovery_step_s"),
+               "new_recovery_p99_s": newest("p99_recovery_step_s"), "recovered_steps": newest("recovered_steps")}
+        row["ratio_unrecovered_over_old"] = row["new_unrecovered_median_s"] / row["old_median_s"]
+        rows.append(row)
+    print(f"{'method':<14}{'N':>5}{'solver':>8}{'old ms':>10}{'new ms':>10}{'new/old':>9}{'new, no recovery':>18}"
+          f"{'ratio':>7}{'recovery steps: n, median, p99 ms':>36}")
     for r in rows:
         print(f"{r['method']:<14}{r['N']:>5}{r['solver']:>8}{1e3 * r['old_median_s']:>10.3f}"
-              f"{1e3 * r['new_median_s']:>10.3f}{r['ratio_new_over_old']:>9.3f}")
+              f"{1e3 * r['new_median_s']:>10.3f}{r['ratio_new_over_old']:>9.3f}"
+              f"{1e3 * r['new_unrecovered_median_s']:>18.3f}{r['ratio_unrecovered_over_old']:>7.3f}"
+              f"{r['recovered_steps']:>14.0f}{1e3 * r['new_recovery_median_s']:>11.2f}"
+              f"{1e3 * r['new_recovery_p99_s']:>11.2f}")
     if args.out:
         Path(args.out).write_text(json.dumps({"rev": args.rev, "rounds": args.rounds, "steps": args.steps,
                                               "episodes": args.episodes, "rows": rows}, indent=2))
