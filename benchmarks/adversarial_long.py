@@ -9,7 +9,8 @@ bang-bang, the push towards the nearest true constraint, the push of the tube er
 scenario's start and from random starts whose first QP is feasible (seeded).  Counts per method: runs,
 steps, steps violating a true constraint (road, |v| <= 3, the ellipse a = b = 1, the box grown by the
 robot radius), steps whose applied input leaves |u| <= 3, planned steps whose next real state leaves
-x_nom_1 + Z (to 1e-9 beyond the accepted QP accuracy), fallback steps.  Run from the project root.
+x_nom_1 + Z (to 1e-9 beyond the accepted QP accuracy; relaxed plans included), fallback steps, relaxed steps.
+Run from the project root.
 """
 
 from __future__ import annotations
@@ -50,7 +51,8 @@ def _job(args) -> Counter:
                 e = loop.states[k + 1] - plan[0].states[1]
                 c["tube"] += int(np.any(Zp.H @ e > Zp.h + BACKOFF + RESIDUAL_TOLERANCE + 1e-9))
         c["fallback"] += loop.fallback_steps
-        failed = ~np.isin(loop.status, ("optimal", "max_iterations", "stalled"))
+        c["relaxed"] += loop.relaxed_steps
+        failed = ~np.isin(loop.status, ("optimal", "max_iterations", "stalled", "relaxed"))
         for qs in loop.qp_status[failed]:
             c[f"fallback after QP {qs}"] += 1
     return c
@@ -70,7 +72,7 @@ def main() -> None:
     by = {m: Counter() for m in METHODS}
     for (m, *_), c in zip(jobs, results):
         by[m].update(c)
-    keys = ("runs", "steps", "true constraint", "inputs outside U", "tube", "fallback")
+    keys = ("runs", "steps", "true constraint", "inputs outside U", "tube", "fallback", "relaxed")
     print(f"side choice: {'on' if args.side_choice else 'off'}; {len(ADVERSARIES)} adversaries x {args.starts} starts"
           f" per method; {time.perf_counter() - t0:.0f} s wall on {args.jobs} workers\n")
     print("| method | " + " | ".join(keys) + " |")

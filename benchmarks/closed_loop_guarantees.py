@@ -44,14 +44,14 @@ def main() -> None:
     robot = load_scenario("robot_paper")
     X = robot.sets["detailed"][0]
     print("| p | disturbance | runs | steps | steps violating a true constraint | inputs outside U |"
-          " fallback steps | reached the target |")
-    print("|---|---|---|---|---|---|---|---|")
+          " fallback steps | relaxed steps | reached the target |")
+    print("|---|---|---|---|---|---|---|---|---|")
     for p in RISKS:
         ctrl = controller(robot, p)
         stop = robot.stop_at_target(ctrl.model)
         for mode in DisturbanceMode:
             seeds = range(args.seeds if mode is DisturbanceMode.UNIFORM else args.adversary_seeds)
-            runs = steps = bad = u_out = fallback = reached = 0
+            runs = steps = bad = u_out = fallback = relaxed = reached = 0
             for seed in seeds:
                 loop = simulate(ctrl, robot.initial_state, args.steps, seed=seed, disturbance=mode, stop=stop)
                 v = true_violations(loop.states, ctrl.model, ctrl.obstacles, X)
@@ -60,8 +60,10 @@ def main() -> None:
                 bad += int(np.any(np.column_stack(list(v.values())) > 0, axis=1).sum())
                 u_out += int(np.any(np.abs(loop.inputs) > 3 + 1e-9, axis=1).sum())
                 fallback += loop.fallback_steps
+                relaxed += loop.relaxed_steps
                 reached += int(loop.stopped)
-            print(f"| {p} | {mode} | {runs} | {steps} | {bad} | {u_out} | {fallback} | {reached} / {runs} |")
+            print(f"| {p} | {mode} | {runs} | {steps} | {bad} | {u_out} | {fallback} | {relaxed}"
+                  f" | {reached} / {runs} |")
 
 
 if __name__ == "__main__":

@@ -1,6 +1,9 @@
 """Why a granularity closed loop makes no plan at a step (the robot at long horizons, N >= 40, by default).
 
-    python benchmarks/long_horizon_trap.py [--N 40] [--seed 0] [--side-choice] [--solver auto]
+    python benchmarks/long_horizon_trap.py [--N 40] [--seed 0] [--side-choice] [--solver auto] [--no-recovery]
+
+With the recovery phase (the default) every step of these episodes makes a plan; ``--no-recovery`` shows the trap
+the recovery phase removes.
 
 Runs the bench's closed loop (episode ``seed``) until the first step without a plan of its own, then
 reports from that run's data: whether that step's QP (linearised at the shifted plan, as the step does)
@@ -85,9 +88,12 @@ def main(argv=None) -> None:
     ap.add_argument("--steps", type=int, default=40)
     ap.add_argument("--side-choice", action="store_true")
     ap.add_argument("--solver", default="auto")
+    ap.add_argument("--no-recovery", action="store_true",
+                    help="the recovery phase off (the iterations end at an infeasible linearisation, as before it)")
     a = ap.parse_args(argv)
     scen = load_scenario("robot_paper")
     ctrl = study_controller(scen, "granularity", "paper", steps=[7, a.N - 7], solver=a.solver,
+                            recovery=not a.no_recovery,
                             side_choice=a.side_choice)
     k, x, info, last = _first_fallback(scen, ctrl, a.steps, a.seed)
     head = f"N = {a.N}, episode {a.seed}, side choice {'on' if a.side_choice else 'off'}"

@@ -60,6 +60,11 @@ _FAILED = [str(s) for s in FAILED_STATUSES]  # np.isin needs a sequence, not a s
 _RELAXED = [str(s) for s in RELAXED_STATUSES]
 
 
+def _fresh(info) -> bool:
+    """Whether the step applied a plan of its own (feasible, or relaxed: every robust row kept)."""
+    return info.feasible or info.status in RELAXED_STATUSES
+
+
 class StepCounts:
     """Counts over a record's per-step ``status`` and ``qp_status`` arrays (shared by the study's records)."""
 
@@ -263,8 +268,8 @@ class _Recorder:
                                                               info.qp_iterations, info.residual)
         self.status[k] = str(info.status)
         self.qp_status[k] = str(info.qp_status)
-        if self.record_plans:  # a fallback step's plan is an old one: not this step's plan
-            self.plans.append(list(info.plan) if info.feasible else [])
+        if self.record_plans:  # a fallback step's plan is an old one: not this step's plan (a relaxed one is fresh)
+            self.plans.append(list(info.plan) if _fresh(info) else [])
 
     def result(self, n: int, seed: int, mode: DisturbanceMode, model, stopped: bool) -> ClosedLoop:
         return ClosedLoop(
@@ -321,7 +326,7 @@ def simulate(controller: Controller, initial_state, steps: int, *, seed: int = 0
         e = x - cost.reference
         rec.step(k, u, info, float(e @ cost.Q @ e + u @ cost.R @ u))
         if adversary is not None:
-            d = adversary(x, rec.Xn[k] if info.feasible else None, k, D)
+            d = adversary(x, rec.Xn[k] if _fresh(info) else None, k, D)
         else:
             d = rng.uniform(D.lower, D.upper)
         rec.D[k] = d
