@@ -136,3 +136,21 @@ def test_a_long_stochastic_segment_no_longer_strands_the_controller(robot):
         counts[recovery] = (fell, relaxed)
     assert counts[True] == (0, 0), counts
     assert counts[False][0] > 10, counts
+
+
+# ---------------------------------------------------------------------------------------------- the counters
+def test_relaxed_steps_are_counted_apart_and_never_as_feasible():
+    """Every counter counts relaxed steps apart from the fallback steps: the record's, the bench's, the sweep's."""
+    from granmpc.simulate import StepCounts
+    from granmpc.study.bench import _stats
+    from granmpc.study.sweep_data import POINT_COLUMNS
+
+    statuses = ["optimal", "relaxed", "fallback", "no_plan", "out_of_range", "relaxed", "stalled"]
+    rec = StepCounts()
+    rec.status, rec.qp_status = np.array(statuses), np.array(["solved"] * len(statuses))
+    assert (rec.fallback_steps, rec.relaxed_steps) == (3, 2)
+    assert not Status.RELAXED.feasible and Status.RELAXED not in FAILED_STATUSES
+    planned = [Status(s).feasible for s in statuses]
+    out = _stats([1e-3] * 7, [1] * 7, [1] * 7, {}, planned, None, statuses, [False, True] + [False] * 5)
+    assert (out["fallback_steps"], out["relaxed_steps"], out["recovered_steps"]) == (3, 2, 1)
+    assert "relaxed_steps" in POINT_COLUMNS and "fallback_steps" in POINT_COLUMNS
