@@ -47,8 +47,9 @@ METHODS = tuple(Method)
 #: QP back-end of the study: the library's default (with the side choice the outcomes do not depend on it)
 STUDY_SOLVER = DEFAULT_SOLVER
 #: Robust ellipse margin (semi-axis - 1) of ``--tightening paper``: the margin nearest the published 1.10 at
-#: which both R+SMPC methods pass in every run without a fallback step, measured by the margin sweep with
-#: both back-ends (README, "Where the paper's numbers lead"; ``closest_passing_margin`` in every report).
+#: which both R+SMPC methods passed in every run without a fallback step, measured by the margin sweep with
+#: both back-ends before the recovery phase (with it the rule gives 0.9; kept at 0.7 so that the study's main part
+#: stays comparable: README, "Where the paper's numbers lead"; ``closest_passing_margin`` in every report).
 DEFAULT_ELLIPSE_MARGIN = 0.7
 #: Robust ellipse margins of the sweep (the published one is appended, the computed one prepended)
 SWEEP_MARGINS = (0.15, 0.2, 0.25, 0.3, 0.35, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0)
