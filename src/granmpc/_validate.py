@@ -66,3 +66,21 @@ def check_probability(p: float, name: str = "risk") -> float:
         raise ValidationError(f"{name} must satisfy 0.5 < {name} < 1 (probability of satisfying each"
                               f" chance constraint); got {value}")
     return value
+
+
+def settings_of(cls, value, name: str):
+    """A frozen settings dataclass from a user's value: ``True`` the defaults, ``False``/``None`` off (``None``), a dict
+    its fields (an unknown key is an error naming the allowed ones), an instance itself."""
+    if value is None or value is False:
+        return None
+    if value is True:
+        return cls()
+    if isinstance(value, cls):
+        return value
+    if isinstance(value, dict):
+        unknown = sorted(set(value) - set(cls.__dataclass_fields__))
+        if unknown:
+            raise ValidationError(f"{name}: unknown setting {unknown[0]!r}; allowed keys: "
+                                  f"{sorted(cls.__dataclass_fields__)}")
+        return cls(**value)
+    raise ValidationError(f"{name} must be True, False, a dict of settings or a {cls.__name__}; got {value!r}")

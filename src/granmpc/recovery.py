@@ -24,6 +24,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ._validate import settings_of
 from .errors import ValidationError
 from .qp.elastic import ElasticQP, ElasticSolution
 
@@ -73,18 +74,7 @@ class Recovery:
     @classmethod
     def of(cls, value) -> Recovery | None:
         """``True``: the defaults; ``False``/``None``: off; a dict: settings; an instance: itself."""
-        if value is None or value is False:
-            return None
-        if value is True:
-            return cls()
-        if isinstance(value, cls):
-            return value
-        if isinstance(value, dict):
-            try:
-                return cls(**value)
-            except TypeError as exc:
-                raise ValidationError(f"recovery: {exc}; allowed keys: {sorted(cls.__dataclass_fields__)}") from None
-        raise ValidationError(f"recovery must be a bool, a dict or a Recovery; got {type(value).__name__}")
+        return settings_of(cls, value, "recovery")
 
 
 @dataclass

@@ -39,6 +39,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ._jit import compiled_push
+from ._validate import settings_of
 from .constraints import Obstacle
 from .errors import ValidationError
 
@@ -96,15 +97,7 @@ class SideChoice:
     @classmethod
     def of(cls, value) -> SideChoice | None:
         """``True``/``None``-like values to settings: ``True`` the defaults, ``False``/``None`` off."""
-        if value is None or value is False:
-            return None
-        if value is True:
-            return cls()
-        if isinstance(value, cls):
-            return value
-        if isinstance(value, dict):
-            return cls(**value)
-        raise ValidationError(f"side_choice must be True, False, a dict of settings or a SideChoice; got {value!r}")
+        return settings_of(cls, value, "side_choice")
 
 
 def closeness(obstacle: Obstacle, points: np.ndarray, steps: np.ndarray) -> np.ndarray:
