@@ -22,6 +22,7 @@ import dataclasses
 import numpy as np
 
 from granmpc import Controller
+from granmpc.options import controller_keywords
 from granmpc.simulate import DisturbanceMode, simulate, true_violations
 from granmpc.study.paper import study_tightening
 from granmpc.study.scenario import load_scenario
@@ -32,7 +33,7 @@ RISKS = (0.8, 0.9, 0.99)
 def controller(robot, p: float) -> Controller:
     h = dataclasses.replace(robot.horizon("granularity"), risk=p)
     return Controller(h, robot.obstacles, tightening={0: study_tightening(robot, "paper")}, solver="piqp",
-                      **robot.tightening)
+                      **controller_keywords(robot.tightening))
 
 
 def main() -> None:

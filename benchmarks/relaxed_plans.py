@@ -1,4 +1,4 @@
-"""Whether a relaxed plan may be applied (``Controller(recovery={"relaxed_plans": ...})``): closed loops both ways.
+"""Whether a relaxed plan may be applied (``Iterations(recovery={"relaxed_plans": ...})``): closed loops both ways.
 
     python benchmarks/relaxed_plans.py [--risks 0.99,0.999,0.9999] [--seeds 5] [--switch 14] [--steps 100]
 

@@ -23,6 +23,7 @@ from granmpc import (
     Controller,
     Cost,
     EllipseObstacle,
+    Formulation,
     GaussianModel,
     Horizon,
     LinearModel,
@@ -71,7 +72,7 @@ def controller() -> Controller:
     slow = EllipseObstacle([18.0, 0.0], [4.5, 1.8], velocity=[6.0, 0.0], dt=DT, name="slow car",
                            coordinates=("s", "d"))
     # the exact tube of the coupled 5-state model has 532 generators; the certified invariant Z' has 53
-    return Controller(horizon, [slow], tube_set="reduced")
+    return Controller(horizon, [slow], formulation=Formulation(tube_set="reduced"))
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from granmpc import Controller
+from granmpc import Controller, Iterations
 from granmpc.solvers import OSQPBackend, PIQPBackend, make_backend
 from granmpc.solvers.base import QPBackend
 
@@ -115,8 +115,8 @@ def test_piqp_chooses_its_kkt_system_by_fill_and_names_a_wrong_one(robot):
     from granmpc.study.chain import chain_controller
 
     h = robot.horizon("granularity")
-    cond = Controller(h, robot.obstacles, solver="piqp", side_choice=False)
-    full = Controller(h, robot.obstacles, solver="piqp", side_choice=False,
+    cond = Controller(h, robot.obstacles, solver="piqp", iterations=Iterations(side_choice=False))
+    full = Controller(h, robot.obstacles, solver="piqp", iterations=Iterations(side_choice=False),
                       solver_settings={"kkt_solver": "sparse_ldlt"})
     assert cond.qp.backend.solver.settings.kkt_solver == piqp.KKTSolver.sparse_ldlt_cond
     assert full.qp.backend.solver.settings.kkt_solver == piqp.KKTSolver.sparse_ldlt

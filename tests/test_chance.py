@@ -38,6 +38,7 @@ import pytest
 
 from granmpc import Controller, Status
 from granmpc.horizon import SegmentKind
+from granmpc.options import controller_keywords
 from granmpc.study.paper import study_controller, study_tightening
 
 RISKS = (0.8, 0.9, 0.99)
@@ -196,7 +197,7 @@ def controller(robot, p: float, form: str = "gradient") -> Controller:
     """
     h = dataclasses.replace(robot.horizon("granularity"), risk=p)
     return Controller(h, robot.obstacles, tightening={0: study_tightening(robot, "paper")}, solver="piqp",
-                      chance_obstacles=form, side_choice=False, **robot.tightening)
+                      **controller_keywords({**robot.tightening, "chance_obstacles": form, "side_choice": False}))
 
 
 def closed_loop(ctrl: Controller, x0, k0: int, steps: int, seed: int):

@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 
+from granmpc import Iterations
 from granmpc.errors import ValidationError
 from granmpc.invariant import minimal_rpi
 from granmpc.reduced import parallelotope_certificate, reduced_rpi, support_ratio
@@ -209,8 +210,8 @@ def test_auto_falls_back_to_piqp_where_daqp_refuses_the_condensed_qp():
     m = LinearModel(A, B, np.array([[3.0, 2.5]]), ("p", "v"), ("a",), "di", disturbance=Box.symmetric([0.0, 0.01]))
     seg = Segment(m, 10, "robust", Cost(np.diag([0.0, 1.0]), np.eye(1)), Box([-10, -2], [10, 2]), Box([-5], [5]))
     with pytest.raises(ValidationError, match="not positive definite"):
-        Controller(Horizon([seg], []), solver="daqp", side_choice=False)
-    ctrl = Controller(Horizon([seg], []), solver="auto", side_choice=False)
+        Controller(Horizon([seg], []), solver="daqp", iterations=Iterations(side_choice=False))
+    ctrl = Controller(Horizon([seg], []), solver="auto", iterations=Iterations(side_choice=False))
     assert ctrl.qp.backend.name == SolverName.PIQP
     u, info = ctrl.step(np.array([1.0, 0.5]), 0)
     assert info.feasible

@@ -14,6 +14,7 @@ from granmpc import (
     Box,
     Controller,
     Cost,
+    Formulation,
     GaussianModel,
     Horizon,
     HullSum,
@@ -78,7 +79,7 @@ def test_zonotope_lifting_of_a_coupled_tube():
     m = LinearModel(A, B, K, disturbance=Box.symmetric([0.01, 0.01, 0.01]))
     X, U = Box([-1, -1, -1], [1, 1, 1]), Box([-5], [5])
     cost = Cost(np.eye(3), 0.1 * np.eye(1), [0.5, 0, 0])
-    ctrl = Controller(Horizon([Segment(m, 8, "robust", cost, X, U)]), backoff=0.0)
+    ctrl = Controller(Horizon([Segment(m, 8, "robust", cost, X, U)]), formulation=Formulation(backoff=0.0))
     Z = ctrl.Z
     assert isinstance(Z, Zonotope) and Z.to_polytope() is None  # the lifted form is the one exercised
     assert ctrl.qp.layout.lift_cols.size == Z.order
@@ -96,7 +97,7 @@ def test_hull_lifting_of_a_polytopic_disturbance_with_rate_tightening():
     m = LinearModel(A, B, K, disturbance=D)
     X, U, rate = Box([-1, -2], [1, 2]), Box([-4], [4]), Box([-0.5], [0.5])
     cost = Cost(np.diag([1.0, 0.1]), 0.01 * np.eye(1), [0.8, 0])
-    ctrl = Controller(Horizon([Segment(m, 10, "robust", cost, X, U, rate)]), backoff=0.0)
+    ctrl = Controller(Horizon([Segment(m, 10, "robust", cost, X, U, rate)]), formulation=Formulation(backoff=0.0))
     assert isinstance(ctrl.Z, HullSum)
     x0 = np.array([-0.5, 0.0])
     value, xr, ur = _robust_reference(m, ctrl.Z, X, U, rate, cost, 10, x0)
@@ -112,7 +113,7 @@ def test_stochastic_first_segment_starts_at_the_measured_state():
     Xi, V = Box([-np.inf, -0.5], [np.inf, 0.6]), Box([-2, -2], [2, 2])
     cost = Cost(np.eye(2), 0.1 * np.eye(2), [3.0, 1.0])
     N, p = 12, 0.9
-    ctrl = Controller(Horizon([Segment(m, N, "stochastic", cost, Xi, V)], risk=p), backoff=0.0)
+    ctrl = Controller(Horizon([Segment(m, N, "stochastic", cost, Xi, V)], risk=p), formulation=Formulation(backoff=0.0))
     x0 = np.array([0.0, 0.0])
     # independent: the covariance recursion and the quantile written out
     Phi = m.A - m.B @ m.gain

@@ -6,9 +6,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from granmpc import BoxObstacle, Controller, EllipseObstacle, SideChoice
+from granmpc import BoxObstacle, Controller, EllipseObstacle, Formulation, Iterations, SideChoice
 from granmpc.errors import ValidationError
 from granmpc.sides import closeness, pushed, side_label
+
+TANGENT = Formulation(chance_obstacles="tangent")
 
 README = Path(__file__).resolve().parents[1] / "README.md"
 ELL = EllipseObstacle([0.0, 0.0], [1.0, 2.0], velocity=[1.0, 0.0], dt=1.0, coordinates=("a", "b"))
@@ -56,8 +58,8 @@ def test_the_single_start_stays_behind_and_the_side_choice_passes():
     """From rest straight behind the moving obstacle the single start converges behind it (the halfspace normal
     is horizontal there); the side choice finds the plan over the top, about 5 % cheaper."""
     ctrl = _readme_controller()
-    single = Controller(ctrl.horizon, ctrl.obstacles, side_choice=False, chance_obstacles="tangent")
-    chosen = Controller(ctrl.horizon, ctrl.obstacles, chance_obstacles="tangent")
+    single = Controller(ctrl.horizon, ctrl.obstacles, formulation=TANGENT, iterations=Iterations(side_choice=False))
+    chosen = Controller(ctrl.horizon, ctrl.obstacles, formulation=TANGENT)
     _, a = single.step(np.zeros(4), 0)
     _, b = chosen.step(np.zeros(4), 0)
     assert a.sides == {"ellipse": "-px"} and a.side_candidates == 0
@@ -69,7 +71,8 @@ def test_the_single_start_stays_behind_and_the_side_choice_passes():
 def test_hysteresis_keeps_the_incumbent():
     """A candidate must be cheaper by more than the hysteresis: at 10 % the single start's plan is kept."""
     ctrl = _readme_controller()
-    lazy = Controller(ctrl.horizon, ctrl.obstacles, chance_obstacles="tangent", side_choice={"hysteresis": 0.1})
+    lazy = Controller(ctrl.horizon, ctrl.obstacles, formulation=TANGENT,
+                      iterations=Iterations(side_choice={"hysteresis": 0.1}))
     _, info = lazy.step(np.zeros(4), 0)
     assert info.sides == {"ellipse": "-px"} and info.side_candidates == 4
 
@@ -240,6 +243,6 @@ def test_a_controller_without_side_choice_needs_no_obstacle_frames(robot):
     from granmpc import PolytopeObstacle
 
     wall = PolytopeObstacle([[0.0, 1.0]], [-3.0], name="wall", coordinates=("px", "py"))
-    ctrl = Controller(robot.horizon("single_rmpc"), [wall], side_choice=False, solver="daqp")
+    ctrl = Controller(robot.horizon("single_rmpc"), [wall], iterations=Iterations(side_choice=False), solver="daqp")
     u, info = ctrl.step(robot.initial_state, 0)
     assert info.feasible and np.all(np.isfinite(u))

@@ -10,7 +10,15 @@ The paper's robot study lives in :mod:`granmpc.study`, which this package never 
 """
 
 from .constraints import BoxObstacle, EllipseObstacle, LinearRows, PolytopeObstacle
-from .controller import FAILED_STATUSES, FEASIBLE_STATUSES, Controller, SegmentPlan, Status, StepInfo
+from .controller import (
+    FAILED_STATUSES,
+    FEASIBLE_STATUSES,
+    RELAXED_STATUSES,
+    Controller,
+    SegmentPlan,
+    Status,
+    StepInfo,
+)
 from .errors import (
     DimensionError,
     DisturbanceTooLargeError,
@@ -23,7 +31,9 @@ from .errors import (
 from .horizon import Cost, Horizon, Segment, SegmentKind
 from .invariant import RPIResult, minimal_rpi
 from .models import GaussianModel, LinearModel, Projection, derived_noise_cov, lqr_gain
+from .options import Formulation, Iterations
 from .qp import HorizonQP
+from .recovery import Recovery
 from .sets import Box, HullSum, Polytope, Zonotope
 from .settings import ChanceObstacles, EnlargementCoordinates, RobustObstacles, SolverName
 from .sides import SideChoice
@@ -37,7 +47,8 @@ __all__ = [
     "EllipseObstacle", "BoxObstacle", "PolytopeObstacle", "LinearRows",
     "Cost", "Segment", "SegmentKind", "Horizon", "HorizonQP", "RobustTightening",
     "Controller", "StepInfo", "Status", "FEASIBLE_STATUSES", "FAILED_STATUSES", "SegmentPlan",
-    "SolverName", "RobustObstacles", "ChanceObstacles", "EnlargementCoordinates", "SideChoice",
+    "SolverName", "RobustObstacles", "ChanceObstacles", "EnlargementCoordinates", "SideChoice", "Formulation",
+    "Iterations", "Recovery", "RELAXED_STATUSES",
     "ValidationError", "DimensionError", "NotFiniteError", "StabilityError", "DisturbanceTooLargeError",
     "ScenarioError", "SolverError",
 ]

@@ -31,23 +31,16 @@ from ._validate import as_vector
 from .errors import ValidationError
 from .fallback import LastResort
 from .horizon import Horizon, SegmentKind, SegmentPlan
+from .options import Formulation, Iterations, from_keywords
 from .qp import HorizonQP
 from .qp.elastic import ElasticQP, ElasticSolution
-from .recovery import Recovery, recover
+from .recovery import recover
 from .settings import (
-    BACKOFF,
     DEFAULT_SOLVER,
-    RPI_EPSILON,
-    SQP_MAX_ITERATIONS,
-    SQP_TOLERANCE,
     STATE_RANGE,
-    ChanceObstacles,
-    EnlargementCoordinates,
-    RobustObstacles,
     SolverName,
-    TubeSet,
 )
-from .sides import UNBOUND_DUAL, UNBOUND_SLACK, FlatFrames, SideChoice, side_label
+from .sides import UNBOUND_DUAL, UNBOUND_SLACK, FlatFrames, side_label
 from .solvers import SOLUTION_PRESENT, QPBackend, QPStatus
 
 __all__ = ["Controller", "StepInfo", "Status", "SegmentPlan", "FEASIBLE_STATUSES", "FAILED_STATUSES",
@@ -162,58 +155,40 @@ class Controller:
     ----------
     horizon : Horizon
     obstacles : sequence of Obstacle
+    formulation : Formulation or dict, optional
+        How the QP is written (:class:`~granmpc.options.Formulation`: obstacle modes, tube set, epsilon, back-off).
+    iterations : Iterations or dict, optional
+        How each step iterates (:class:`~granmpc.options.Iterations`: tolerance, cap, warm start, side choice,
+        recovery phase and relaxed plans).
     tightening : dict {segment index: RobustTightening}, optional
         Override of the tube sets (default: computed from each robust model's disturbance).
-    robust_obstacles, enlargement_coordinates, chance_obstacles, epsilon, backoff, solver, solver_settings, tube_set
-        See :class:`~granmpc.qp.HorizonQP`; defaults in :mod:`granmpc.settings`.
-    sqp_tolerance : float
-        Stop when the predicted positions move less than this (∞-norm, in position units).
-    sqp_max_iterations : int
+    solver, solver_settings
+        The QP back-end, see :class:`~granmpc.qp.HorizonQP`; default :data:`~granmpc.settings.DEFAULT_SOLVER`.
     initial_guess : callable (k, x0, horizon_length) -> dict or None, optional
         Cold-start linearisation positions by obstacle coordinates; default: hold the current position.
-    shift_warm_start : bool
-        Seed the QP with the previous solution shifted one step (else: the back-end's own warm
-        start).  The obstacle linearisation is always shifted.
-    side_choice : bool, dict or SideChoice
-        Choose each obstacle's side globally (:mod:`granmpc.sides`): besides the usual start, run the
-        iterations from starts that pass each nearby obstacle on each side and keep the cheapest
-        feasible plan (with hysteresis).  ``True``: the default settings; a dict: settings of
-        :class:`~granmpc.sides.SideChoice`; ``False``: a single start.
-    recovery : bool, dict or Recovery
-        Where a linearisation leaves the QP without a solution, run the recovery phase
-        (:mod:`granmpc.recovery`: the obstacle and chance rows elastic, exact ℓ1 penalty) from it instead of
-        falling back, and run a fresh controller's side-choice starts through it.  ``True``: the defaults; a
-        dict: settings of :class:`~granmpc.recovery.Recovery` (``relaxed_plans``: whether a plan that keeps the
-        robust rows but not every chance row may be applied, status ``relaxed``); ``False``: off (the
-        iterations end at an infeasible linearisation, as before).
+    **deprecated
+        The flat keywords of earlier versions (``tube_set=``, ``sqp_max_iterations=``, ``side_choice=``, ...,
+        :data:`~granmpc.options.DEPRECATED_KEYWORDS`), mapped onto the two groups with a ``DeprecationWarning``.
     """
 
-    def __init__(self, horizon: Horizon, obstacles=(), *, tightening=None,
-                 robust_obstacles: RobustObstacles | str = RobustObstacles.SUPPORT,
-                 enlargement_coordinates: EnlargementCoordinates | str = EnlargementCoordinates.STATE,
-                 chance_obstacles: ChanceObstacles | str = ChanceObstacles.GRADIENT,
-                 epsilon: float = RPI_EPSILON, solver: SolverName | str | QPBackend = DEFAULT_SOLVER,
-                 solver_settings: dict | None = None, sqp_tolerance: float = SQP_TOLERANCE,
-                 sqp_max_iterations: int = SQP_MAX_ITERATIONS, initial_guess=None, backoff: float = BACKOFF,
-                 shift_warm_start: bool = True, side_choice: bool | dict | SideChoice = True,
-                 tube_set: TubeSet | str = TubeSet.EXACT, recovery: bool | dict | Recovery = True):
+    def __init__(self, horizon: Horizon, obstacles=(), *, formulation: Formulation | dict | None = None,
+                 iterations: Iterations | dict | None = None, tightening=None,
+                 solver: SolverName | str | QPBackend = DEFAULT_SOLVER, solver_settings: dict | None = None,
+                 initial_guess=None, **deprecated):
         if not isinstance(horizon, Horizon):
             raise ValidationError(f"horizon must be a Horizon; got {type(horizon).__name__}")
-        if not (sqp_tolerance > 0):
-            raise ValidationError(f"sqp_tolerance must be positive; got {sqp_tolerance}")
-        if int(sqp_max_iterations) < 1:
-            raise ValidationError(f"sqp_max_iterations must be at least 1; got {sqp_max_iterations}")
+        self.formulation, self.iterations = from_keywords(deprecated, formulation, iterations, warn=True)
         self.horizon = horizon
-        self.qp = HorizonQP(horizon, obstacles, tightening=tightening, robust_obstacles=robust_obstacles,
-                            enlargement_coordinates=enlargement_coordinates, chance_obstacles=chance_obstacles,
-                            epsilon=epsilon, backoff=backoff, tube_set=tube_set,
-                            solver=solver, solver_settings=solver_settings)
-        self.sqp_tolerance = float(sqp_tolerance)
-        self.sqp_max_iterations = int(sqp_max_iterations)
+        self.qp = HorizonQP(horizon, obstacles, tightening=tightening, solver=solver, solver_settings=solver_settings,
+                            **self.formulation.qp_keywords())
+        its = self.iterations
+        # the resolved settings the step reads (the option objects are their source)
+        self.sqp_tolerance = float(its.scp_tolerance)
+        self.sqp_max_iterations = int(its.scp_max_iterations)
         self.initial_guess = initial_guess
-        self.shift_warm_start = bool(shift_warm_start)
-        self.side_choice = SideChoice.of(side_choice)
-        self.recovery = Recovery.of(recovery)
+        self.shift_warm_start = its.shift_warm_start
+        self.side_choice = its.side_choice
+        self.recovery = its.recovery
         self._elastic: ElasticQP | None = None  # the recovery phase's QP, built at its first use
         # basis of the steady states {(x, u): x = A x + B u} of the measured model, for the fallbacks
         m = self.model
@@ -344,9 +319,10 @@ class Controller:
                            fallback_steps=self._since_plan if self._plan else 1, message=msg)
 
     # ------------------------------------------------------------------ the recovery phase
-    def _recover_from(self, x0: np.ndarray, k: int, points, candidate: bool = False) -> SCPResult:
+    def _recover_from(self, x0: np.ndarray, k: int, points, candidate: bool = False,
+                      known: list | None = None) -> SCPResult:
         """The recovery phase from ``points`` (``candidate``: a side-choice start); the ordinary iterations from where
-        it reaches zero slack."""
+        it reaches zero slack (``known``: this step's converged plans, where they stop as ``joined``)."""
         qp = self.qp
         if self._fault:  # the back-end failed in this step: its failed QPs stay failed steps, as without recovery
             return SCPResult(None, None, QPStatus.ERROR, 0, 0, message="no recovery after a fault of the back-end")
@@ -358,7 +334,7 @@ class Controller:
                       rc.candidate_iterations if candidate else rc.iterations)
         if run.feasible:
             qp.set_initial_state(x0)  # a fresh attempt, as at the start of the step
-            r = self._iterate(run.points, k, run.best.x)
+            r = self._iterate(run.points, k, run.best.x, known)
             if r.solution is None and r.qp_status is QPStatus.INFEASIBLE:
                 # (at the back-end's tolerance) the elastic plan meets every row: a plan of its own linearisation;
                 # a fault of the back-end stays a failed run
@@ -491,7 +467,7 @@ class Controller:
                     qp.set_initial_state(x0)  # a fresh attempt, as at the start of the step
                     r = self._iterate(pts, k, res.solution, known)  # the incumbent as primal guess
                     if recover and r.solution is None and r.qp_status is QPStatus.INFEASIBLE:
-                        r.add_effort(rr := self._recover_from(x0, k, pts, candidate=True))
+                        r.add_effort(rr := self._recover_from(x0, k, pts, True, known))
                         r = rr if rr.solution is not None else r
                     tried += 1
                     res.add_effort(r)

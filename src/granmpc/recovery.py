@@ -33,7 +33,7 @@ __all__ = ["Recovery", "RecoveryRun"]
 
 @dataclass(frozen=True)
 class Recovery:
-    """Settings of the recovery phase (``Controller(recovery=...)``).
+    """Settings of the recovery phase (``Iterations(recovery=...)``, :mod:`granmpc.options`).
 
     Parameters
     ----------

@@ -65,7 +65,7 @@ UNBOUND_DUAL = 1e-3
 
 @dataclass(frozen=True)
 class SideChoice:
-    """Settings of the side choice (``Controller(side_choice=...)``).
+    """Settings of the side choice (``Iterations(side_choice=...)``, :mod:`granmpc.options`).
 
     Parameters
     ----------

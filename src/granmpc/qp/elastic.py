@@ -34,7 +34,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import scipy.sparse as sp
-from scipy.special import ndtr
+from scipy.special import ndtr, ndtri
 
 from ..horizon import SegmentKind
 from ..settings import RESIDUAL_TOLERANCE, SolverName
@@ -112,8 +112,15 @@ class ElasticQP:
         self.n, self.m, self.ns = n, m, ns
         self._slack_rows = rows
         self._sign = np.concatenate([-np.ones(self._upper.size), np.ones(self._lower.size)])
-        self._risk = {int(r): hz.segment_risk(ob.segment) for ob in qp.obstacle_rows for r in ob.rows}
-        self._fixed_risk = np.array([hz.segment_risk(j) for j in qp.chance_bound_segments], dtype=float)
+        # per chance slack (in the order of the slacks after the robust ones): Phi^-1(p) of its segment's risk
+        obstacle_risk = [hz.segment_risk(ob.segment) for g in chance_groups for ob in [qp.obstacle_rows[g]]
+                         for _ in ob.rows]
+        fixed_risk = np.array([hz.segment_risk(j) for j in qp.chance_bound_segments], dtype=float)
+        risks = np.concatenate([np.asarray(obstacle_risk, dtype=float), fixed_risk[np.isfinite(qp.u[fixed_rows])],
+                                fixed_risk[np.isfinite(qp.l[fixed_rows])]])
+        self._quantiles = ndtri(risks)
+        self._hard = np.ones(m, dtype=bool)
+        self._hard[rows] = False
         self._indptr = np.concatenate([qp.A.indptr, qp.A.nnz + 2 * np.arange(1, ns + 1)])
         self._indices = np.concatenate([qp.A.indices, np.column_stack([rows, m + np.arange(ns)]).ravel()])
         self._P = sp.block_diag([qp.P, sp.identity(ns, format="csc") * SLACK_REGULARISATION], format="csc")
@@ -187,17 +194,11 @@ class ElasticQP:
         Ax = qp.A @ x
         over = np.maximum(Ax - qp.u, 0.0)
         under = np.maximum(qp.l - Ax, 0.0)
-        soft = np.zeros(self.m, dtype=bool)
-        soft[self._slack_rows] = True
-        hard = float(max(over[~soft].max(initial=0.0), under[~soft].max(initial=0.0)))
+        hard = float(max(over[self._hard].max(initial=0.0), under[self._hard].max(initial=0.0)))
         robust = float(over[self.robust_rows].max(initial=0.0))
         viol = np.concatenate([over[self._upper], under[self._lower]])[self._n_robust:] / sigma[self._n_robust:]
         viol = np.where(viol * sigma[self._n_robust:] <= qp.backoff + RESIDUAL_TOLERANCE, 0.0, viol)
-        risks = np.concatenate([[self._risk[int(r)] for r in self.chance_obstacle_rows],
-                                self._fixed_risk[np.isfinite(qp.u[self.chance_bound_rows])],
-                                self._fixed_risk[np.isfinite(qp.l[self.chance_bound_rows])]])
-        from ..tightening import quantile
-
-        implied = [float(ndtr(quantile(p) - s)) for p, s in zip(risks, viol) if s > 0]
+        violated = viol > 0
+        implied = ndtr(self._quantiles[violated] - viol[violated])
         return ElasticSolution(x, status, iterations, max(hard, robust), float(viol.sum()),
-                               float(viol.max(initial=0.0)), min(implied, default=1.0))
+                               float(viol.max(initial=0.0)), float(implied.min(initial=1.0)))

@@ -19,6 +19,7 @@ from ..controller import Controller
 from ..errors import ValidationError
 from ..horizon import Cost, Horizon, Segment
 from ..models import LinearModel
+from ..options import controller_keywords
 from ..sets import Box
 
 __all__ = ["chain_model", "chain_controller", "chain_start", "state_sweep", "CHAIN_STEPS", "SWEEP_CASES"]
@@ -53,7 +54,7 @@ def chain_controller(n_states: int, **options) -> Controller:
     X = Box(np.r_[np.full(m, -5.0), np.full(m, -2.0)], np.r_[np.full(m, 5.0), np.full(m, 2.0)])
     U = Box.symmetric(np.full(m, 3.0))
     seg = Segment(model, CHAIN_STEPS, "robust", Cost(np.eye(n_states), 0.1 * np.eye(m)), X, U)
-    return Controller(Horizon([seg], []), **options)
+    return Controller(Horizon([seg], []), **controller_keywords(options))
 
 
 def chain_start(n_states: int) -> np.ndarray:

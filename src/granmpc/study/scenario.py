@@ -156,9 +156,10 @@ class Scenario:
     def controller(self, method: str, steps: list[int] | None = None, **options):
         """A :class:`~granmpc.controller.Controller` for ``method`` with the scenario's tightening settings."""
         from ..controller import Controller
+        from ..options import controller_keywords
 
-        opts = {**self.tightening, **options}
-        return Controller(self.horizon(method, steps), self.obstacles, **opts)
+        return Controller(self.horizon(method, steps), self.obstacles, **controller_keywords({**self.tightening,
+                                                                                             **options}))
 
     def with_overrides(self, overrides) -> Scenario:
         """A copy with values replaced at dotted key paths (:func:`set_key`), validated like a file.

@@ -1,0 +1,184 @@
+"""The controller's options in two frozen groups: how the QP is written, and how each step iterates.
+
+* :class:`Formulation` — the QP of eq. ``modifiedocp`` (:class:`~granmpc.qp.HorizonQP`): how robust segments
+  tighten an obstacle, how stochastic segments write its chance constraint, which invariant set is the tube
+  ``Z`` and how accurately it is computed, the back-off of the rows.
+* :class:`Iterations` — the sequential convex programming (SCP) of one step (:class:`~granmpc.controller.Controller`):
+  its tolerance and iteration cap, the warm start, the side choice (:class:`~granmpc.sides.SideChoice`) and the
+  recovery phase with its relaxed plans (:class:`~granmpc.recovery.Recovery`).
+
+``Controller(horizon, obstacles, formulation=Formulation(tube_set="reduced"),
+iterations=Iterations(side_choice=False))``.
+The flat keywords of earlier versions (``Controller(tube_set=..., sqp_max_iterations=..., side_choice=...)``) are
+deprecated aliases for one version (:func:`from_keywords` maps them, with a ``DeprecationWarning`` from the
+controller); scenario files and the command line map onto the groups without a warning.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from dataclasses import dataclass, fields, replace
+
+from .errors import ValidationError
+from .recovery import Recovery
+from .settings import (
+    BACKOFF,
+    RPI_EPSILON,
+    SQP_MAX_ITERATIONS,
+    SQP_TOLERANCE,
+    ChanceObstacles,
+    EnlargementCoordinates,
+    RobustObstacles,
+    TubeSet,
+    choice,
+)
+from .sides import SideChoice
+
+__all__ = ["Formulation", "Iterations", "from_keywords", "controller_keywords", "DEPRECATED_KEYWORDS"]
+
+
+@dataclass(frozen=True)
+class Formulation:
+    """How the QP of eq. ``modifiedocp`` is written (see :class:`~granmpc.qp.HorizonQP` for each choice).
+
+    Parameters
+    ----------
+    robust_obstacles : RobustObstacles
+        ``"support"`` (default: the supporting halfspace moved by ``h_{CZ}(n)``) or ``"enlarge"`` (the paper's
+        enlarged obstacle, Section 4.1).
+    enlargement_coordinates : EnlargementCoordinates
+        What ``max ||z||`` measures in ``"enlarge"`` mode.
+    chance_obstacles : ChanceObstacles
+        ``"gradient"`` (default, eq. ``probeq``) or ``"tangent"``.
+    tube_set : TubeSet
+        ``"exact"`` (default: the minimal RPI set's outer approximation) or ``"reduced"`` (a certified ``Z' ⊇ Z``).
+    epsilon : float
+        Accuracy of the computed invariant sets.
+    backoff : float
+        Extra tightening of every inequality row but the initial set's, against solver inaccuracy.
+    """
+
+    robust_obstacles: RobustObstacles = RobustObstacles.SUPPORT
+    enlargement_coordinates: EnlargementCoordinates = EnlargementCoordinates.STATE
+    chance_obstacles: ChanceObstacles = ChanceObstacles.GRADIENT
+    tube_set: TubeSet = TubeSet.EXACT
+    epsilon: float = RPI_EPSILON
+    backoff: float = BACKOFF
+
+    def __post_init__(self):
+        for name, enum in (("robust_obstacles", RobustObstacles), ("enlargement_coordinates", EnlargementCoordinates),
+                           ("chance_obstacles", ChanceObstacles), ("tube_set", TubeSet)):
+            object.__setattr__(self, name, choice(enum, getattr(self, name), f"formulation.{name}"))
+        if not _number(self.epsilon) or not self.epsilon > 0:
+            raise ValidationError(f"formulation.epsilon must be a positive number; got {self.epsilon!r}")
+        if not _number(self.backoff) or not self.backoff >= 0:
+            raise ValidationError(f"formulation.backoff must be a non-negative number; got {self.backoff!r}")
+
+    def qp_keywords(self) -> dict:
+        """The keywords of :class:`~granmpc.qp.HorizonQP` this formulation sets."""
+        return {f.name: getattr(self, f.name) for f in fields(self)}
+
+
+@dataclass(frozen=True)
+class Iterations:
+    """How the sequential convex programming of one step runs (:class:`~granmpc.controller.Controller`).
+
+    Parameters
+    ----------
+    scp_tolerance : float
+        Stop when the predicted positions move less than this (∞-norm, in position units).
+    scp_max_iterations : int
+        Iterations per start (10: converged; 1: real-time iteration).
+    shift_warm_start : bool
+        Seed the QP with the previous solution shifted one step (the obstacle linearisation is always shifted).
+    side_choice : bool, dict or SideChoice
+        The global choice of each obstacle's side (:mod:`granmpc.sides`); ``False``: a single start.
+    recovery : bool, dict or Recovery
+        The recovery phase after an infeasible linearisation and its relaxed plans (:mod:`granmpc.recovery`);
+        ``False``: the iterations end there.
+    """
+
+    scp_tolerance: float = SQP_TOLERANCE
+    scp_max_iterations: int = SQP_MAX_ITERATIONS
+    shift_warm_start: bool = True
+    side_choice: SideChoice | None = SideChoice()
+    recovery: Recovery | None = Recovery()
+
+    def __post_init__(self):
+        if not _number(self.scp_tolerance) or not self.scp_tolerance > 0:
+            raise ValidationError(f"iterations.scp_tolerance must be a positive number; got {self.scp_tolerance!r}")
+        n = self.scp_max_iterations
+        if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+            try:
+                ok = not isinstance(n, bool) and float(n) == int(n) and int(n) >= 1
+            except (TypeError, ValueError, OverflowError):
+                ok = False
+            if not ok:
+                raise ValidationError(f"iterations.scp_max_iterations must be an integer of at least 1; got {n!r}")
+            object.__setattr__(self, "scp_max_iterations", int(n))
+        if not isinstance(self.shift_warm_start, bool):
+            raise ValidationError(f"iterations.shift_warm_start must be True or False; got {self.shift_warm_start!r}")
+        object.__setattr__(self, "side_choice", SideChoice.of(self.side_choice))
+        object.__setattr__(self, "recovery", Recovery.of(self.recovery))
+
+
+#: the flat keywords of earlier versions: name -> (group, field)
+DEPRECATED_KEYWORDS = {
+    **{f.name: ("formulation", f.name) for f in fields(Formulation)},
+    "sqp_tolerance": ("iterations", "scp_tolerance"), "sqp_max_iterations": ("iterations", "scp_max_iterations"),
+    "shift_warm_start": ("iterations", "shift_warm_start"), "side_choice": ("iterations", "side_choice"),
+    "recovery": ("iterations", "recovery"),
+}
+
+
+def from_keywords(flat: dict, formulation: Formulation | dict | None = None,
+                  iterations: Iterations | dict | None = None, *, warn: bool = False,
+                  stacklevel: int = 3) -> tuple[Formulation, Iterations]:
+    """The two groups from their objects (or dicts of their fields) and flat keywords of earlier versions (see
+    :data:`DEPRECATED_KEYWORDS`), which override the objects' fields; ``warn``: a ``DeprecationWarning`` per flat
+    keyword.  An unknown keyword is an error that names the groups' fields."""
+    form = _group(Formulation, formulation, "formulation")
+    its = _group(Iterations, iterations, "iterations")
+    changes: dict[str, dict] = {"formulation": {}, "iterations": {}}
+    for key, value in flat.items():
+        if key not in DEPRECATED_KEYWORDS:
+            allowed = sorted(DEPRECATED_KEYWORDS)
+            raise ValidationError(f"unknown controller option {key!r}; the options are formulation=Formulation(...) and"
+                                  f" iterations=Iterations(...) (flat, deprecated: {allowed})")
+        group, name = DEPRECATED_KEYWORDS[key]
+        if warn:
+            cls = "Formulation" if group == "formulation" else "Iterations"
+            warnings.warn(f"Controller({key}=...) is deprecated; use Controller({group}=granmpc.{cls}({name}=...))",
+                          DeprecationWarning, stacklevel=stacklevel)
+        changes[group][name] = value
+    return replace(form, **changes["formulation"]), replace(its, **changes["iterations"])
+
+
+def controller_keywords(options: dict) -> dict:
+    """Keywords for :class:`~granmpc.controller.Controller` from a mapping that may hold the flat option names (a
+    scenario file's ``[tightening]`` table, the study's and the command line's options): those go into the two
+    groups, without a warning (they are this mapping's vocabulary, not a call of the deprecated keywords); the
+    controller's own keywords pass unchanged."""
+    opts = dict(options)
+    flat = {k: opts.pop(k) for k in list(opts) if k in DEPRECATED_KEYWORDS}
+    form, its = from_keywords(flat, opts.pop("formulation", None), opts.pop("iterations", None))
+    return {**opts, "formulation": form, "iterations": its}
+
+
+def _group(cls, value, name: str):
+    if value is None:
+        return cls()
+    if isinstance(value, cls):
+        return value
+    if isinstance(value, dict):
+        unknown = sorted(set(value) - {f.name for f in fields(cls)})
+        if unknown:
+            raise ValidationError(f"{name}: unknown option {unknown[0]!r}; allowed:"
+                                  f" {sorted(f.name for f in fields(cls))}")
+        return cls(**value)
+    raise ValidationError(f"{name} must be a {cls.__name__} or a dict of its fields; got {type(value).__name__}")
+
+
+def _number(v) -> bool:
+    return not isinstance(v, bool) and isinstance(v, (int, float)) and math.isfinite(v)

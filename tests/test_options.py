@@ -1,0 +1,55 @@
+"""The controller's options in two groups (Formulation, Iterations); the flat keywords of earlier versions are
+deprecated aliases that still work."""
+
+import numpy as np
+import pytest
+
+from granmpc import Controller, Formulation, Iterations, Recovery, SideChoice
+from granmpc.errors import ValidationError
+from granmpc.options import DEPRECATED_KEYWORDS, controller_keywords
+from granmpc.settings import ChanceObstacles, TubeSet
+
+
+def test_the_groups_validate_and_convert():
+    f = Formulation(tube_set="reduced", chance_obstacles="tangent", backoff=0)
+    assert f.tube_set is TubeSet.REDUCED and f.chance_obstacles is ChanceObstacles.TANGENT
+    assert f.qp_keywords()["backoff"] == 0
+    i = Iterations(scp_max_iterations=1.0, side_choice=False, recovery={"relaxed_plans": False})
+    assert i.scp_max_iterations == 1 and i.side_choice is None and i.recovery == Recovery(relaxed_plans=False)
+    assert Iterations().side_choice == SideChoice() and Iterations().recovery == Recovery()
+    for bad, what in ((dict(tube_set="round"), "formulation.tube_set"), (dict(epsilon=0), "formulation.epsilon"),
+                      (dict(backoff=float("nan")), "formulation.backoff")):
+        with pytest.raises(ValidationError, match=what):
+            Formulation(**bad)
+    for bad, what in ((dict(scp_tolerance=-1), "scp_tolerance"), (dict(scp_max_iterations=0), "scp_max_iterations"),
+                      (dict(scp_max_iterations=2.5), "scp_max_iterations"), (dict(shift_warm_start=1), "shift"),
+                      (dict(side_choice="yes"), "side_choice"), (dict(recovery={"iteration": 2}), "allowed keys")):
+        with pytest.raises(ValidationError, match=what):
+            Iterations(**bad)
+
+
+def test_the_flat_keywords_are_deprecated_aliases(robot):
+    """Every flat keyword of earlier versions warns, names its new place, and sets the same option."""
+    h = robot.horizon("single_rmpc")
+    new = Controller(h, robot.obstacles, formulation=Formulation(backoff=2e-4),
+                     iterations=Iterations(scp_max_iterations=3, side_choice=False, recovery=False))
+    with pytest.warns(DeprecationWarning) as caught:
+        old = Controller(h, robot.obstacles, backoff=2e-4, sqp_max_iterations=3, side_choice=False, recovery=False)
+    messages = [str(w.message) for w in caught]
+    assert len(messages) == 4 and "use Controller(iterations=granmpc.Iterations(scp_max_iterations=...))" in \
+        "".join(messages) and "use Controller(formulation=granmpc.Formulation(backoff=...))" in "".join(messages)
+    assert old.formulation == new.formulation and old.iterations == new.iterations
+    assert (old.sqp_max_iterations, old.side_choice, old.recovery, old.qp.backoff) == (3, None, None, 2e-4)
+    x = robot.initial_state
+    assert np.array_equal(old.step(x, 0)[0], new.step(x, 0)[0])
+    assert set(DEPRECATED_KEYWORDS) >= {"tube_set", "epsilon", "sqp_tolerance", "shift_warm_start", "recovery"}
+    with pytest.raises(ValidationError, match="unknown controller option 'sqp_tol'"):
+        Controller(h, robot.obstacles, sqp_tol=1e-3)
+
+
+def test_scenario_files_and_the_study_map_onto_the_groups_without_a_warning(robot):
+    """A scenario's [tightening] table and the study's options use the flat names as their own vocabulary."""
+    kw = controller_keywords({"epsilon": 1e-4, "robust_obstacles": "support", "side_choice": False, "solver": "piqp"})
+    assert kw["formulation"].epsilon == 1e-4 and kw["iterations"].side_choice is None and kw["solver"] == "piqp"
+    ctrl = robot.controller("granularity", sqp_max_iterations=2)  # the warnings filter turns a warning into an error
+    assert ctrl.iterations.scp_max_iterations == 2
