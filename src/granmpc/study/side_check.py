@@ -141,6 +141,9 @@ FRESH_STEPS = tuple(range(2, 29, 3))
 FRESH_CONSTRAINT_TOL = 1e-6
 
 
+_NLPS: dict = {}
+
+
 @dataclass
 class FreshCheck:
     """A controller made fresh at a recorded state, asked for one step, against the reference's best start."""
@@ -186,12 +189,13 @@ def check_fresh(scenario, method: str, states, seed: int = 0, **options) -> list
 
     tt = study_tightening(scenario, "paper")
     out = []
-    nlp = None
+    key = (scenario.content_hash, method)
+    nlp = _NLPS.get(key)
     for k, x in states:
         ctrl = study_controller(scenario, method, "paper", tightening=tt, **options)
-        if nlp is None:
+        if nlp is None:  # one reference NLP per (scenario, method) and process: its build is the slow part
             robust = {j: tt for j, s in enumerate(ctrl.horizon.segments) if s.kind == "robust"}
-            nlp = ReferenceNLP(ctrl.horizon, scenario.obstacles, tightening=robust)
+            nlp = _NLPS[key] = ReferenceNLP(ctrl.horizon, scenario.obstacles, tightening=robust)
         _, info = ctrl.step(x, k)
         planned = info.feasible
         cost = nlp.objective(info.plan) if planned else np.nan
