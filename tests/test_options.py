@@ -22,7 +22,7 @@ def test_the_groups_validate_and_convert():
         with pytest.raises(ValidationError, match=what):
             Formulation(**bad)
     for bad, what in ((dict(scp_tolerance=-1), "scp_tolerance"), (dict(scp_max_iterations=0), "scp_max_iterations"),
-                      (dict(scp_max_iterations=2.5), "scp_max_iterations"), (dict(shift_warm_start=1), "shift"),
+                      (dict(scp_max_iterations=2.5), "scp_max_iterations"), (dict(shift_warm_start="yes"), "shift"),
                       (dict(side_choice="yes"), "side_choice"), (dict(recovery={"iteration": 2}), "allowed keys")):
         with pytest.raises(ValidationError, match=what):
             Iterations(**bad)
@@ -53,3 +53,19 @@ def test_scenario_files_and_the_study_map_onto_the_groups_without_a_warning(robo
     assert kw["formulation"].epsilon == 1e-4 and kw["iterations"].side_choice is None and kw["solver"] == "piqp"
     ctrl = robot.controller("granularity", sqp_max_iterations=2)  # the warnings filter turns a warning into an error
     assert ctrl.iterations.scp_max_iterations == 2
+
+
+def test_numpy_numbers_are_accepted_and_explicit_groups_win_over_the_scenario():
+    """NumPy scalars are numbers (as the flat keywords always took them); a group object passed to a scenario's
+    controller replaces the scenario's own settings, a flat option changes one field of them."""
+    from granmpc.study.scenario import load_scenario
+
+    i = Iterations(scp_tolerance=np.float32(1e-3), scp_max_iterations=np.int64(4), shift_warm_start=np.True_)
+    assert (i.scp_max_iterations, i.shift_warm_start) == (4, True) and isinstance(i.scp_tolerance, float)
+    assert Formulation(epsilon=np.float32(1e-4)).epsilon == pytest.approx(1e-4)
+    car = load_scenario("vehicle_overtaking")
+    assert car.tightening.get("tube_set") == "reduced"
+    assert car.controller("granularity").formulation.tube_set is TubeSet.REDUCED
+    explicit = car.controller("granularity", formulation=Formulation(tube_set="exact"))
+    assert explicit.formulation.tube_set is TubeSet.EXACT
+    assert car.controller("granularity", backoff=2e-4).formulation == Formulation(tube_set="reduced", backoff=2e-4)

@@ -68,6 +68,10 @@ def test_the_elastic_penalty_is_exact_at_a_feasible_linearisation(robot):
 def test_recovery_settings_are_checked():
     with pytest.raises(ValueError, match="iterations"):
         Recovery(iterations=0)
+    for bad in ({"iterations": 3.5}, {"candidate_iterations": "2"}, {"relaxed_plans": "no"}, {"growth": "2"}):
+        with pytest.raises(ValueError, match=next(iter(bad))):
+            Recovery(**bad)
+    assert Recovery(iterations=np.int64(4), candidate_iterations=2.0).iterations == 4
     with pytest.raises(ValueError, match="growth"):
         Recovery(growth=0.5)
     with pytest.raises(ValueError, match="allowed keys"):

@@ -84,3 +84,22 @@ def settings_of(cls, value, name: str):
                                   f"{sorted(cls.__dataclass_fields__)}")
         return cls(**value)
     raise ValidationError(f"{name} must be True, False, a dict of settings or a {cls.__name__}; got {value!r}")
+
+
+def is_real(v) -> bool:
+    """A real number (Python or NumPy), not a bool."""
+    import numbers
+
+    return isinstance(v, numbers.Real) and not isinstance(v, (bool, np.bool_))
+
+
+def is_bool(v) -> bool:
+    """``True``/``False`` (Python or NumPy)."""
+    return isinstance(v, (bool, np.bool_))
+
+
+def positive_integer(v, name: str) -> int:
+    """``v`` as an ``int`` >= 1 (an integral float or NumPy integer too), else an error naming ``name``."""
+    if is_real(v) and np.isfinite(v) and float(v) == int(v) and int(v) >= 1:
+        return int(v)
+    raise ValidationError(f"{name} must be an integer of at least 1; got {v!r}")

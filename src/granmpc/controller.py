@@ -326,9 +326,11 @@ class Controller:
         qp = self.qp
         if self._fault:  # the back-end failed in this step: its failed QPs stay failed steps, as without recovery
             return SCPResult(None, None, QPStatus.ERROR, 0, 0, message="no recovery after a fault of the back-end")
-        self._recovery_ran = True
         if self._elastic is None:
             self._elastic = ElasticQP(qp)
+        if self._elastic.ns == 0:  # no row to relax: the QP itself is infeasible, nothing to recover
+            return SCPResult(None, None, QPStatus.INFEASIBLE, 0, 0, message="no obstacle or chance row to relax")
+        self._recovery_ran = True
         rc = self.recovery
         run = recover(qp, self._elastic, rc, qp.flatten(points), k, None, self.sqp_tolerance, self._difference,
                       rc.candidate_iterations if candidate else rc.iterations)
@@ -467,8 +469,12 @@ class Controller:
                     qp.set_initial_state(x0)  # a fresh attempt, as at the start of the step
                     r = self._iterate(pts, k, res.solution, known)  # the incumbent as primal guess
                     if recover and r.solution is None and r.qp_status is QPStatus.INFEASIBLE:
-                        r.add_effort(rr := self._recover_from(x0, k, pts, True, known))
-                        r = rr if rr.solution is not None else r
+                        rr = self._recover_from(x0, k, pts, True, known)
+                        if rr.solution is not None:
+                            rr.add_effort(r)  # (the failed start's iterations too)
+                            r = rr
+                        else:
+                            r.add_effort(rr)
                     tried += 1
                     res.add_effort(r)
                     if r.joined or r.solution is None:

@@ -20,6 +20,7 @@ import math
 import warnings
 from dataclasses import dataclass, fields, replace
 
+from ._validate import is_bool, is_real, positive_integer
 from .errors import ValidationError
 from .recovery import Recovery
 from .settings import (
@@ -74,6 +75,8 @@ class Formulation:
             raise ValidationError(f"formulation.epsilon must be a positive number; got {self.epsilon!r}")
         if not _number(self.backoff) or not self.backoff >= 0:
             raise ValidationError(f"formulation.backoff must be a non-negative number; got {self.backoff!r}")
+        object.__setattr__(self, "epsilon", float(self.epsilon))
+        object.__setattr__(self, "backoff", float(self.backoff))
 
     def qp_keywords(self) -> dict:
         """The keywords of :class:`~granmpc.qp.HorizonQP` this formulation sets."""
@@ -108,17 +111,12 @@ class Iterations:
     def __post_init__(self):
         if not _number(self.scp_tolerance) or not self.scp_tolerance > 0:
             raise ValidationError(f"iterations.scp_tolerance must be a positive number; got {self.scp_tolerance!r}")
-        n = self.scp_max_iterations
-        if isinstance(n, bool) or not isinstance(n, int) or n < 1:
-            try:
-                ok = not isinstance(n, bool) and float(n) == int(n) and int(n) >= 1
-            except (TypeError, ValueError, OverflowError):
-                ok = False
-            if not ok:
-                raise ValidationError(f"iterations.scp_max_iterations must be an integer of at least 1; got {n!r}")
-            object.__setattr__(self, "scp_max_iterations", int(n))
-        if not isinstance(self.shift_warm_start, bool):
+        object.__setattr__(self, "scp_tolerance", float(self.scp_tolerance))
+        object.__setattr__(self, "scp_max_iterations",
+                           positive_integer(self.scp_max_iterations, "iterations.scp_max_iterations"))
+        if not (is_bool(self.shift_warm_start) or self.shift_warm_start in (0, 1)):
             raise ValidationError(f"iterations.shift_warm_start must be True or False; got {self.shift_warm_start!r}")
+        object.__setattr__(self, "shift_warm_start", bool(self.shift_warm_start))
         object.__setattr__(self, "side_choice", SideChoice.of(self.side_choice))
         object.__setattr__(self, "recovery", Recovery.of(self.recovery))
 
@@ -155,15 +153,19 @@ def from_keywords(flat: dict, formulation: Formulation | dict | None = None,
     return replace(form, **changes["formulation"]), replace(its, **changes["iterations"])
 
 
-def controller_keywords(options: dict) -> dict:
+def controller_keywords(options: dict, base: dict | None = None) -> dict:
     """Keywords for :class:`~granmpc.controller.Controller` from a mapping that may hold the flat option names (a
     scenario file's ``[tightening]`` table, the study's and the command line's options): those go into the two
     groups, without a warning (they are this mapping's vocabulary, not a call of the deprecated keywords); the
-    controller's own keywords pass unchanged."""
+    controller's own keywords pass unchanged.  ``base``: the keywords these options refine (a scenario's own): a
+    group object given in ``options`` replaces the base's, a flat option changes one field of it."""
     opts = dict(options)
+    base = dict(base or {})
     flat = {k: opts.pop(k) for k in list(opts) if k in DEPRECATED_KEYWORDS}
-    form, its = from_keywords(flat, opts.pop("formulation", None), opts.pop("iterations", None))
-    return {**opts, "formulation": form, "iterations": its}
+    form = opts.pop("formulation", None) or base.pop("formulation", None)
+    its = opts.pop("iterations", None) or base.pop("iterations", None)
+    form, its = from_keywords(flat, form, its)
+    return {**base, **opts, "formulation": form, "iterations": its}
 
 
 def _group(cls, value, name: str):
@@ -181,4 +183,4 @@ def _group(cls, value, name: str):
 
 
 def _number(v) -> bool:
-    return not isinstance(v, bool) and isinstance(v, (int, float)) and math.isfinite(v)
+    return is_real(v) and math.isfinite(v)

@@ -24,7 +24,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ._validate import settings_of
+from ._validate import is_bool, is_real, positive_integer, settings_of
 from .errors import ValidationError
 from .qp.elastic import ElasticQP, ElasticSolution
 
@@ -61,12 +61,15 @@ class Recovery:
 
     def __post_init__(self):
         for name in ("iterations", "candidate_iterations"):
-            if isinstance(getattr(self, name), bool) or int(getattr(self, name)) < 1:
-                raise ValidationError(f"recovery {name} must be an integer of at least 1; got {getattr(self, name)!r}")
+            object.__setattr__(self, name, positive_integer(getattr(self, name), f"recovery {name}"))
         for name in ("initial_weight", "growth", "max_weight", "robust_weight"):
             v = getattr(self, name)
-            if not (np.isfinite(v) and v > 0):
+            if not (is_real(v) and np.isfinite(v) and v > 0):
                 raise ValidationError(f"recovery {name} must be a positive number; got {v!r}")
+            object.__setattr__(self, name, float(v))
+        if not is_bool(self.relaxed_plans):
+            raise ValidationError(f"recovery relaxed_plans must be True or False; got {self.relaxed_plans!r}")
+        object.__setattr__(self, "relaxed_plans", bool(self.relaxed_plans))
         if self.growth < 1 or self.max_weight < self.initial_weight:
             raise ValidationError(f"recovery needs growth >= 1 and max_weight >= initial_weight; got growth"
                                   f" {self.growth}, initial_weight {self.initial_weight}, max_weight {self.max_weight}")

@@ -23,9 +23,11 @@ it exceeds every multiplier of the QP (then a feasible linearisation gives a zer
 penalty is exact).  Any solution meets every hard row; one with zero robust slack meets every robust row,
 so the tube's guarantee for the robust segments holds for it whatever its chance slacks.
 
-Each solve goes to a fresh PIQP instance (an interior point method takes the LP-like penalty terms well
-and needs no positive definite Hessian); the recovery phase is the rare path, so its set-up is not
-amortised.
+The QP goes to a PIQP instance of its own (an interior point method takes the LP-like penalty terms well
+and needs no positive definite Hessian), set up at the first solve and afterwards handed only the changed
+numbers.  The robust rows' weight per unit of position is ``robust_weight · τ / min(1, σ_min)`` with ``σ_min`` the
+smallest chance row's standard deviation (at least :data:`ROBUST_SIGMA_FLOOR`), so that a robust row stays
+``robust_weight`` times dearer than any chance row per unit of position.
 """
 
 from __future__ import annotations
@@ -40,10 +42,13 @@ from ..horizon import SegmentKind
 from ..settings import RESIDUAL_TOLERANCE, SolverName
 from ..solvers import SOLUTION_PRESENT, QPStatus, make_backend
 
-__all__ = ["ElasticQP", "ElasticSolution", "SIGMA_FLOOR", "SLACK_REGULARISATION"]
+__all__ = ["ElasticQP", "ElasticSolution", "SIGMA_FLOOR", "ROBUST_SIGMA_FLOOR", "SLACK_REGULARISATION"]
 
 #: a chance row's standard deviation is taken at least this large (a row with no spread would make a violation free)
 SIGMA_FLOOR = 1e-6
+#: the robust rows' weight follows the smallest chance row's standard deviation down to this (beyond it the
+#: weights would spoil the QP's conditioning)
+ROBUST_SIGMA_FLOOR = 1e-3
 #: quadratic weight on the slacks (keeps the elastic QP strictly convex in them)
 SLACK_REGULARISATION = 1e-6
 
@@ -156,7 +161,9 @@ class ElasticQP:
         n, m, ns = self.n, self.m, self.ns
         sigma = self._sigmas()
         coef = self._sign * np.where(np.arange(ns) < self._n_robust, 1.0, sigma)
-        weight = np.where(np.arange(ns) < self._n_robust, self.robust_weight * tau, tau)
+        chance_sigma = sigma[self._n_robust:]
+        scale = 1.0 / min(1.0, max(float(chance_sigma.min(initial=1.0)), ROBUST_SIGMA_FLOOR))
+        weight = np.where(np.arange(ns) < self._n_robust, self.robust_weight * tau * scale, tau)
         q = np.concatenate([qp.q, weight])
         l = np.concatenate([qp.l, np.zeros(ns)])
         u = np.concatenate([qp.u, np.full(ns, np.inf)])

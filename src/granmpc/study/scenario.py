@@ -158,8 +158,8 @@ class Scenario:
         from ..controller import Controller
         from ..options import controller_keywords
 
-        return Controller(self.horizon(method, steps), self.obstacles, **controller_keywords({**self.tightening,
-                                                                                             **options}))
+        return Controller(self.horizon(method, steps), self.obstacles,
+                          **controller_keywords(options, base=controller_keywords(self.tightening)))
 
     def with_overrides(self, overrides) -> Scenario:
         """A copy with values replaced at dotted key paths (:func:`set_key`), validated like a file.
