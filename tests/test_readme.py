@@ -23,4 +23,7 @@ def test_readme_closed_loop_example_runs(tmp_path, monkeypatch):
     ns: dict = {}
     exec(compile(code, "README.md", "exec"), ns)  # noqa: S102 - the README's own example
     assert ns["loop"].steps == 100 and ns["run"].reached_target
+    fields = re.search(r"# ClosedLoop: (.*)", code).group(1).split(", ")  # the fields the comment names exist
+    assert fields and all(hasattr(ns["loop"], f) for f in fields), fields
+    assert ns["loop"].fallback_steps == 0 and ns["loop"].relaxed_steps == 0
     assert (tmp_path / "run.parquet").stat().st_size > 1000
