@@ -75,6 +75,12 @@ def settings_of(cls, value, name: str):
         return None
     if value is True:
         return cls()
+    return from_fields(cls, value, name, "True, False, a dict of settings or")
+
+
+def from_fields(cls, value, name: str, also: str = "a dict of its fields or"):
+    """An instance of the dataclass ``cls`` itself, or one built from a dict of its fields (an unknown key is an
+    error naming the allowed ones); anything else is an error naming ``name`` and what it may be (``also``)."""
     if isinstance(value, cls):
         return value
     if isinstance(value, dict):
@@ -83,7 +89,7 @@ def settings_of(cls, value, name: str):
             raise ValidationError(f"{name}: unknown setting {unknown[0]!r}; allowed keys: "
                                   f"{sorted(cls.__dataclass_fields__)}")
         return cls(**value)
-    raise ValidationError(f"{name} must be True, False, a dict of settings or a {cls.__name__}; got {value!r}")
+    raise ValidationError(f"{name} must be {also} a {cls.__name__}; got {value!r}")
 
 
 def is_real(v) -> bool:

@@ -20,7 +20,7 @@ import math
 import warnings
 from dataclasses import dataclass, fields, replace
 
-from ._validate import is_bool, is_real, positive_integer
+from ._validate import from_fields, is_bool, is_real, positive_integer
 from .errors import ValidationError
 from .recovery import Recovery
 from .settings import (
@@ -169,17 +169,7 @@ def controller_keywords(options: dict, base: dict | None = None) -> dict:
 
 
 def _group(cls, value, name: str):
-    if value is None:
-        return cls()
-    if isinstance(value, cls):
-        return value
-    if isinstance(value, dict):
-        unknown = sorted(set(value) - {f.name for f in fields(cls)})
-        if unknown:
-            raise ValidationError(f"{name}: unknown option {unknown[0]!r}; allowed:"
-                                  f" {sorted(f.name for f in fields(cls))}")
-        return cls(**value)
-    raise ValidationError(f"{name} must be a {cls.__name__} or a dict of its fields; got {type(value).__name__}")
+    return cls() if value is None else from_fields(cls, value, name)
 
 
 def _number(v) -> bool:
