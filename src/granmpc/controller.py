@@ -95,6 +95,7 @@ class StepInfo:
     chance_violation: float = 0.0  #: relaxed plan: sum over violated chance rows of violation / sigma
     largest_chance_slack: float = 0.0  #: relaxed plan: the largest violation / sigma of one chance row
     implied_risk: float = 1.0  #: relaxed plan: smallest per-row probability Phi(Phi^-1(p) - s/sigma) (1: none violated)
+    handover_slack: float = 0.0  #: the hand-over rows' largest violation (0: met or none; Formulation.handover)
 
     @property
     def feasible(self) -> bool:
@@ -196,7 +197,7 @@ class Controller:
         rank = int(np.sum(sv > 1e-10 * max(1.0, sv.max(initial=0.0))))
         self._rest_basis = Vt[rank:].T
         first = [(ob.geometry, ob.margin if ob.kind is SegmentKind.ROBUST else None)
-                 for ob in self.qp.obstacle_rows if ob.segment == 0]
+                 for ob in self.qp.obstacle_rows if ob.segment == 0 and not ob.handover]
         self.last_resort = LastResort(horizon, first, self.rest_point)
         # per obstacle: the position columns and horizon steps of all its row groups (for the plan's sides)
         by_obstacle: dict[int, list] = {}
@@ -394,9 +395,10 @@ class Controller:
         u = -self.model.gain @ x0 + nu0
         msg = "re-linearised from the cold start after an infeasible first attempt" if retried else ""
         info = StepInfo(res.status, u, 0.0, res.sqp_iterations, res.qp_iterations,
-                        res.qp_status, cost=self.qp.objective(best), nominal_state=x_nom0, plan=self._plan,
-                        residual=res.residual, message=msg, side_candidates=res.candidates,
-                        side_source=lambda: self.sides(best, k), recovered=self._recovery_ran)
+                        res.qp_status, cost=self.qp.objective(best) - self.qp.handover_penalty(best),
+                        nominal_state=x_nom0, plan=self._plan, residual=res.residual, message=msg,
+                        side_candidates=res.candidates, side_source=lambda: self.sides(best, k),
+                        recovered=self._recovery_ran, handover_slack=self.qp.handover_slack(best))
         if res.recovered:
             info.message = "; ".join(m for m in (msg, "an infeasible linearisation recovered (elastic rows)") if m)
         if res.status is Status.RELAXED:

@@ -50,6 +50,9 @@ class SegmentPlan:
     steps: np.ndarray  #: absolute time steps of the states
     states: np.ndarray  #: (N_j + 1, n_x) nominal states (x_nom or z)
     inputs: np.ndarray  #: (N_j, n_u) nominal inputs (u_nom = -K x_nom + nu, or v = -K_c z + c)
+    #: with the hand-over (a robust segment followed by a stochastic one): the detailed extension x_nom_{N_j + 1}
+    handover_state: np.ndarray | None = None
+    handover_input: np.ndarray | None = None  #: ... and its input u_nom_{N_j} = -K x_nom_{N_j} + nu_{N_j}
 
 
 @dataclass(frozen=True, eq=False)

@@ -58,6 +58,11 @@ class Formulation:
         Accuracy of the computed invariant sets.
     backoff : float
         Extra tightening of every inequality row but the initial set's, against solver inaccuracy.
+    handover : bool
+        The soft hand-over rows (default off; not in the paper's problem): each robust segment followed by a
+        stochastic one also plans its detailed extension ``x̄_{Ns+1} = Phi x̄_Ns + B nu_Ns`` admissible under the
+        robust rows of that step, so that the shifted plan keeps every robust row at the next step
+        (``docs/guarantees.md``).
     """
 
     robust_obstacles: RobustObstacles = RobustObstacles.SUPPORT
@@ -66,6 +71,7 @@ class Formulation:
     tube_set: TubeSet = TubeSet.EXACT
     epsilon: float = RPI_EPSILON
     backoff: float = BACKOFF
+    handover: bool = False
 
     def __post_init__(self):
         for name, enum in (("robust_obstacles", RobustObstacles), ("enlargement_coordinates", EnlargementCoordinates),
@@ -75,6 +81,9 @@ class Formulation:
             raise ValidationError(f"formulation.epsilon must be a positive number; got {self.epsilon!r}")
         if not _number(self.backoff) or not self.backoff >= 0:
             raise ValidationError(f"formulation.backoff must be a non-negative number; got {self.backoff!r}")
+        if not is_bool(self.handover):
+            raise ValidationError(f"formulation.handover must be true or false; got {self.handover!r}")
+        object.__setattr__(self, "handover", bool(self.handover))
         object.__setattr__(self, "epsilon", float(self.epsilon))
         object.__setattr__(self, "backoff", float(self.backoff))
 

@@ -13,7 +13,8 @@ from .errors import ValidationError
 __all__ = ["SolverName", "RobustObstacles", "ChanceObstacles", "EnlargementCoordinates", "DEFAULT_SOLVER",
            "CONDENSED_LIMIT", "FIXED_ROWS_CONDENSED_LIMIT", "RPI_EPSILON", "BACKOFF", "SQP_TOLERANCE",
            "SQP_MAX_ITERATIONS", "RESIDUAL_TOLERANCE",
-           "SCREEN_TOLERANCE", "LIFT_REGULARISATION", "TubeSet", "VIOLATION_TOLERANCE", "STATE_RANGE", "choice"]
+           "SCREEN_TOLERANCE", "LIFT_REGULARISATION", "HANDOVER_PENALTY", "TubeSet", "VIOLATION_TOLERANCE",
+           "STATE_RANGE", "choice"]
 
 
 class SolverName(StrEnum):
@@ -83,6 +84,9 @@ SQP_TOLERANCE = 1e-3
 SQP_MAX_ITERATIONS = 10
 #: regularisation of variables the cost leaves free: the lifting of x0 - x_nom_0 in Z, the extra nu_Ns
 LIFT_REGULARISATION = 1e-8
+#: weight of the hand-over's slack per unit of violation, in units of the cost Hessian's largest diagonal entry
+#: (an exact penalty: above the multipliers of the hand-over rows wherever they can be met)
+HANDOVER_PENALTY = 1e3
 #: a measured state with a coordinate beyond this magnitude is out of range (status ``out_of_range``, no QP): its
 #: squares (1e24) leave no significant digit of unit-scale bounds in the QP's float64 numbers
 STATE_RANGE = 1e12

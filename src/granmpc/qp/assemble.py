@@ -17,12 +17,12 @@ from ..constraints import LinearRows
 from ..errors import ValidationError
 from ..horizon import Horizon, SegmentKind
 from ..sets import HullSum, Polytope, Zonotope
-from ..settings import LIFT_REGULARISATION
+from ..settings import HANDOVER_PENALTY, LIFT_REGULARISATION
 from ..tightening import ChanceMargin, RobustTightening, check_fit, quantile
 from .layout import Layout
 
 __all__ = ["Entries", "Rows", "InitialForm", "InitialSet", "initial_set", "paired_facets", "cost", "dynamics",
-           "projections", "bounds"]
+           "projections", "bounds", "handover_rows"]
 
 
 class Entries:
@@ -247,6 +247,16 @@ def cost(horizon: Horizon, layout: Layout) -> tuple[sp.csc_matrix, np.ndarray, f
     const += float(last.reference @ last.terminal @ last.reference)
     if layout.lift_cols.size:
         Pb.add(layout.lift_cols, layout.lift_cols, 2 * LIFT_REGULARISATION)
+    if layout.hand_overs:
+        # the hand-over's slack: an exact penalty (its weight, in units of the Hessian's largest diagonal entry,
+        # above the rows' multipliers) with a quadratic term that keeps the Hessian positive definite
+        P0 = Pb.summed((layout.n_variables, layout.n_variables))
+        scale = float(max(np.abs(P0.diagonal()).max(initial=0.0), 1.0))
+        for h in layout.hand_overs:
+            q[h.slack_col] = HANDOVER_PENALTY * scale
+            Pb.add([h.slack_col], [h.slack_col], 2 * scale)
+            if h.own_input:  # nu_Ns only enters the hand-over rows: a regularisation, as for the lifting
+                Pb.add(h.u_cols, h.u_cols, 2 * LIFT_REGULARISATION)
     return Pb.summed((layout.n_variables, layout.n_variables)), q, const
 
 
@@ -353,3 +363,48 @@ def bounds(R: Rows, horizon: Horizon, layout: Layout, b: SegmentBounds, j: int) 
         for (xa, ua), (xb, ub) in zip(steps[:-1], steps[1:]):
             r = R.add(b.rate.count, b.rate_lower, b.rate_upper)
             R.block(r[0], np.concatenate([xb, ub, xa, ua]), np.hstack([-N @ K, N, N @ K, -N]))
+
+
+def handover_rows(R: Rows, horizon: Horizon, layout: Layout, tightening: dict[int, RobustTightening]) -> np.ndarray:
+    """The soft hand-over rows of every robust segment followed by a stochastic one; returns the slacks' rows.
+
+    The detailed extension ``x̄_{Ns+1} = Phi x̄_Ns + B nu_Ns`` (an equality), and with one slack ``s >= 0`` per
+    segment the robust rows of that step: ``x̄_{Ns+1}`` in the tightened ``X``, ``ū_Ns = -K x̄_Ns + nu_Ns`` in the
+    tightened ``U`` and its rate from ``ū_{Ns-1}`` in the tightened rate set (eq. ``tightcons``), each side of a
+    row moved by ``s`` (its obstacle rows, in :func:`~granmpc.qp.obstacles.obstacle_rows`, likewise).  What the
+    next step's robust segment inherits when the shifted plan moves one step on.
+    """
+    slack_rows = []
+    for h in layout.hand_overs:
+        j = h.segment
+        m = horizon.segments[j].model
+        K, xe, ue = m.gain, layout.x_cols[j][-1], h.u_cols
+        r = R.add(m.nx, 0.0, 0.0)
+        R.block(r[0], h.x_cols, np.eye(m.nx))
+        R.block(r[0], xe, -m.Phi)
+        R.block(r[0], ue, -m.B)
+        b = segment_bounds(horizon, j, tightening, {})
+        _soft(R, h.x_cols, b.X.N, b.x_lower[-1], b.x_upper[-1], h.slack_col)
+        _soft(R, np.concatenate([xe, ue]), np.hstack([-b.U.N @ K, b.U.N]), b.u_lower, b.u_upper, h.slack_col)
+        if b.rate.count:
+            N = b.rate.N
+            xa, ua = layout.x_cols[j][-2], layout.u_cols[j][-1]
+            _soft(R, np.concatenate([xe, ue, xa, ua]), np.hstack([-N @ K, N, N @ K, -N]), b.rate_lower,
+                  b.rate_upper, h.slack_col)
+        s = R.add(1, 0.0, np.inf)
+        R.entries.add(s, [h.slack_col], 1.0)
+        slack_rows.append(s)
+    return np.concatenate(slack_rows or [np.zeros(0, int)]).astype(np.int64)
+
+
+def _soft(R: Rows, cols: np.ndarray, M: np.ndarray, lower: np.ndarray, upper: np.ndarray, slack: int) -> None:
+    """Rows ``lower - s <= M y`` and ``M y - s <= upper`` (only the finite sides)."""
+    M = np.atleast_2d(M)
+    for sign, bound in ((1.0, upper), (-1.0, -np.asarray(lower, dtype=float))):
+        bound = np.broadcast_to(np.asarray(bound, dtype=float), (M.shape[0],))
+        keep = np.isfinite(bound)
+        if not keep.any():
+            continue
+        r = R.add(int(keep.sum()), -np.inf, bound[keep])
+        R.block(r[0], cols, sign * M[keep])
+        R.entries.add(r, np.full(r.size, slack), -1.0)

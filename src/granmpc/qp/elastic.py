@@ -92,6 +92,8 @@ class ElasticQP:
         hz = qp.horizon
         robust_rows, chance_groups = [], []
         for g, ob in enumerate(qp.obstacle_rows):
+            if ob.handover:  # soft already (the hand-over's own slack)
+                continue
             if ob.kind is SegmentKind.ROBUST:
                 robust_rows.append(ob.rows)
             else:

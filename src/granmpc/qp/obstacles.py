@@ -43,6 +43,7 @@ class ObstacleRows:
     steps: np.ndarray  #: step offsets within the horizon (k,)
     margin: Callable[[np.ndarray], np.ndarray]  #: normals (k, d) -> margins (k,)
     first_order: bool = False  #: linearise the obstacle's function g (paper eq. probeq), not its tangent
+    handover: bool = False  #: the soft row of a robust segment's hand-over (its detailed extension, one step)
 
     def halfspaces(self, points: np.ndarray, k: int, backoff: float) -> tuple[np.ndarray, np.ndarray]:
         """Normals (k, d) and upper bounds (k,) of the rows linearised at ``points``, absolute step ``k``."""
@@ -82,6 +83,33 @@ def obstacle_rows(R: Rows, horizon: Horizon, layout: Layout, obstacles, tighteni
                 geometry, margin = o, ChanceMargin(quantile(horizon.segment_risk(j)), Sp)
                 first_order = chance is ChanceObstacles.GRADIENT
             out.append(ObstacleRows(j, s.kind, geometry, o, r, ids, cols, start + np.arange(k), margin, first_order))
+    out += _handover_rows(R, horizon, layout, obstacles, tightening, mode, coordinates)
+    return out
+
+
+def _handover_rows(R: Rows, horizon: Horizon, layout: Layout, obstacles, tightening: dict[int, RobustTightening],
+                   mode: RobustObstacles, coordinates: EnlargementCoordinates) -> list[ObstacleRows]:
+    """The robust obstacle rows of each hand-over's extension ``x̄_{Ns+1}``, softened by its slack.
+
+    They come after every other group, so that the shift tables take ``x̄_{Ns+1}`` (not the stochastic
+    segment's point) as the position at step ``Ns + 1``: the next step's robust segment linearises there.
+    """
+    out = []
+    for h in layout.hand_overs:
+        j = h.segment
+        m = horizon.segments[j].model
+        for o in obstacles:
+            if not set(o.coordinates) <= set(m.state_names):
+                continue
+            idx = m.state_index(o.coordinates, "obstacle coordinates")
+            cols = h.x_cols[idx][None, :]
+            r = R.add(1, -np.inf, np.inf)
+            ids = R.entries.add(np.repeat(r, len(idx)), cols.ravel(), 1.0).reshape(1, len(idx))
+            R.entries.add(r, [h.slack_col], -1.0)
+            geometry, margin = _robust(tightening[j], o, idx, np.eye(m.nx)[idx], mode, coordinates)
+            step = horizon.starts[j] + horizon.segments[j].steps + 1
+            out.append(ObstacleRows(j, SegmentKind.ROBUST, geometry, o, r, ids, cols, np.array([step]), margin,
+                                    handover=True))
     return out
 
 

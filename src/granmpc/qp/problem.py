@@ -71,6 +71,11 @@ class HorizonQP:
         parallelotope behind a few exact Minkowski terms), with far fewer generators to lift in the
         initial constraint (for large systems); every tightening then uses ``Z'``.  Ignored for
         segments whose tightening is given.
+    handover : bool
+        Add, for every robust segment followed by a stochastic one, the soft hand-over rows
+        (:func:`~granmpc.qp.assemble.handover_rows`): the detailed extension ``x̄_{Ns+1} = Phi x̄_Ns + B nu_Ns``
+        admissible under the robust rows of step ``Ns + 1``, with one exactly penalised slack
+        (:data:`~granmpc.settings.HANDOVER_PENALTY`).  Not in the paper's problem; default off.
     backoff : float
         Every inequality row except those of the initial set ``x0 - x_nom_0 in Z`` is tightened by
         this much more, so that a QP solution accurate to ``backoff`` still satisfies the
@@ -90,7 +95,8 @@ class HorizonQP:
                  chance_obstacles: ChanceObstacles | str = ChanceObstacles.GRADIENT,
                  epsilon: float = RPI_EPSILON, backoff: float = BACKOFF,
                  solver: SolverName | str | QPBackend = DEFAULT_SOLVER,
-                 solver_settings: dict | None = None, tube_set: TubeSet | str = TubeSet.EXACT):
+                 solver_settings: dict | None = None, tube_set: TubeSet | str = TubeSet.EXACT,
+                 handover: bool = False):
         self.horizon = horizon
         self.obstacles = tuple(obstacles)
         for i, o in enumerate(self.obstacles):
@@ -108,7 +114,7 @@ class HorizonQP:
             for j, s in enumerate(horizon.segments) if s.kind is SegmentKind.ROBUST}
         self.covariances = _covariances(horizon)
         self.initial = assemble.initial_set(horizon, self.tightening)
-        self.layout = Layout.of(horizon, self.initial.lift_size)
+        self.layout = Layout.of(horizon, self.initial.lift_size, bool(handover))
         self.P, self.q, self.cost_constant = assemble.cost(horizon, self.layout)
         self._assemble_rows(mode, coords)
         if isinstance(solver, QPBackend):
@@ -157,6 +163,7 @@ class HorizonQP:
         assemble.dynamics(R, hz, lay)
         assemble.projections(R, hz, lay)
         self._segment_bounds(R)
+        slack_rows = assemble.handover_rows(R, hz, lay, self.tightening)
         self.obstacle_rows: list[ObstacleRows] = obstacle_rows(R, hz, lay, self.obstacles, self.tightening,
                                                                self.covariances, mode, coords,
                                                                self.chance_obstacles)
@@ -172,6 +179,7 @@ class HorizonQP:
         inequality[:tube_rows] = False
         self.u[inequality & np.isfinite(self.u)] -= self.backoff
         self.l[inequality & np.isfinite(self.l)] += self.backoff
+        self.l[slack_rows] = 0.0  # the hand-over's slack is a variable, not a row to back off
         for ob in self.obstacle_rows:
             ob.entry_ids = position[ob.entry_ids]
         self._obstacle_ids = np.concatenate([ob.entry_ids.ravel() for ob in self.obstacle_rows] or [np.zeros(0, int)])
@@ -469,6 +477,19 @@ class HorizonQP:
             return (self.A @ x)[self._obstacle_row_ids]
         entries = self.A.data[self._obstacle_ids] * x[self._obstacle_entry_cols]
         return np.bincount(self._obstacle_entry_rows, entries, minlength=self._obstacle_row_ids.size)
+
+    def handover_slack(self, x: np.ndarray) -> float:
+        """The largest slack of the hand-over rows in ``x`` (0 when it met them all, or has none)."""
+        cols = [h.slack_col for h in self.layout.hand_overs]
+        return float(np.max(x[cols], initial=0.0)) if cols else 0.0
+
+    def handover_penalty(self, x: np.ndarray) -> float:
+        """The hand-over slacks' part of :meth:`objective` at ``x`` (0 without a hand-over)."""
+        cols = np.array([h.slack_col for h in self.layout.hand_overs], dtype=int)
+        if cols.size == 0:
+            return 0.0
+        s = x[cols]
+        return float(self.q[cols] @ s + 0.5 * self.P.diagonal()[cols] @ (s * s))
 
     def objective(self, x: np.ndarray) -> float:
         """Cost of eq. ``modifiedocp`` at ``x`` (including the constant terms)."""

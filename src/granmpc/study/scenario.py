@@ -49,7 +49,7 @@ _OBSTACLE = {"ellipse": {"kind", "name", "center", "velocity", "semi_axes", "coo
              "polytope": {"kind", "name", "H", "h", "coordinates"}}
 _METHOD = {"segments", "description"}
 _SEGMENT = {"model", "steps", "kind", "risk"}
-_TIGHTENING = {"epsilon", "robust_obstacles", "enlargement_coordinates", "tube_set"}
+_TIGHTENING = {"epsilon", "robust_obstacles", "enlargement_coordinates", "tube_set", "handover"}
 _PAPER = {"input_max", "velocity_max", "py_bounds", "ellipse_axes", "box", "step_time_s", "time_ratio"}
 
 
@@ -366,6 +366,8 @@ def _tightening(t: dict, src: str) -> dict:
                       ("tube_set", TubeSet)):
         if key in t and t[key] not in {str(m) for m in enum}:
             raise ScenarioError(f"{src}: 'tightening.{key}' must be one of {[str(m) for m in enum]}; got {t[key]!r}")
+    if "handover" in t and not isinstance(t["handover"], bool):
+        raise ScenarioError(f"{src}: 'tightening.handover' must be true or false; got {t['handover']!r}")
     return t
 
 
