@@ -91,7 +91,8 @@ def main(argv=None) -> None:
     removes = "removes" if non["fallback"] == 0 < nof["fallback"] else "does not remove"
     print(f"Without the recovery phase the hand-over {removes} the trap ({nof['fallback']} fallback steps off,"
           f" {non['fallback']} on); with it, fallback steps {off['fallback']} off and {on['fallback']} on, stranding"
-          f" plans {off['stranded']} off and {on['stranded']} on, closed-loop cost {100 * (on['cost'] / off['cost'] - 1):+.2f} % and median step time"
+          f" plans {off['stranded']} off and {on['stranded']} on, closed-loop cost"
+          f" {100 * (on['cost'] / off['cost'] - 1):+.2f} % and median step time"
           f" {np.median(on['times']) / np.median(off['times']):.2f}x with the hand-over.")
 
 
