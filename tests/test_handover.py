@@ -58,3 +58,35 @@ def test_the_hand_over_is_off_by_default_and_reported_zero_without_it(robot):
     assert ctrl.formulation.handover is False
     _, info = ctrl.step(robot.initial_state, 0)
     assert info.handover_slack == 0.0 and info.plan[0].handover_state is None
+
+
+@pytest.mark.parametrize("solver", ["daqp", "piqp", "osqp"])
+def test_every_back_end_plans_the_same_extension(robot, solver):
+    """The hand-over's rows and slack on each back-end (DAQP takes the condensed QP, its Hessian kept definite)."""
+    ref = study_controller(robot, "granularity", "paper", formulation=Formulation(handover=True), solver="piqp")
+    ctrl = study_controller(robot, "granularity", "paper", formulation=Formulation(handover=True), solver=solver)
+    x = np.array([4.0, 1.0, 0.3, 0.2])
+    _, a = ref.step(x, 10)
+    _, b = ctrl.step(x, 10)
+    assert a.feasible and b.feasible and a.handover_slack == pytest.approx(0.0, abs=1e-6)
+    ra, rb = a.plan[0], b.plan[0]
+    det = robot.models["detailed"]
+    assert np.allclose(rb.handover_state, det.A @ rb.states[-1] + det.B @ rb.handover_input, atol=1e-5)
+    assert np.allclose(ra.states, rb.states, atol=2e-3) and b.cost == pytest.approx(a.cost, rel=1e-4)
+
+
+def test_chains_and_the_vehicle_run_with_the_hand_over():
+    """A robust segment before two stochastic ones gets one hand-over; the vehicle (another system) keeps its rows."""
+    from granmpc.simulate import simulate
+    from granmpc.study.scenario import load_scenario
+
+    robot = load_scenario("robot_paper")
+    chain = robot.controller("three_level", formulation=Formulation(handover=True))
+    assert [h.segment for h in chain.qp.layout.hand_overs] == [0]
+    loop = simulate(chain, robot.initial_state, 40, seed=0)
+    assert loop.fallback_steps == 0
+    car = load_scenario("vehicle_overtaking")
+    ctrl = car.controller(next(iter(car.methods)), formulation=Formulation(handover=True))
+    assert ctrl.qp.layout.hand_overs
+    loop = simulate(ctrl, car.initial_state, 30, seed=1)
+    assert loop.fallback_steps == 0 and loop.relaxed_steps == 0
