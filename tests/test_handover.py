@@ -43,7 +43,7 @@ def test_the_shifted_plan_keeps_every_robust_row_when_the_hand_over_held(robot, 
             continue
         checked += 1
         worst = max(worst, shifted_violation(robot, Z, x, u, info.plan, k))
-    assert checked >= 55  # the hand-over rows held at (nearly) every step (58 of 60 when measured)
+    assert checked >= 55  # the hand-over rows held at (nearly) every step (59 of 60 when measured)
     assert worst <= TOLERANCE, worst
 
 
