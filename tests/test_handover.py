@@ -90,3 +90,17 @@ def test_chains_and_the_vehicle_run_with_the_hand_over():
     assert ctrl.qp.layout.hand_overs
     loop = simulate(ctrl, car.initial_state, 30, seed=1)
     assert loop.fallback_steps == 0 and loop.relaxed_steps == 0
+
+
+def test_a_scenario_file_turns_the_hand_over_on_and_a_wrong_value_is_named(tmp_path):
+    from granmpc.errors import ScenarioError
+    from granmpc.study.scenario import load_scenario, scenario_path
+
+    text = scenario_path("robot_paper").read_text()
+    on = tmp_path / "on.toml"
+    on.write_text(text.replace('enlargement_coordinates = "state"', 'enlargement_coordinates = "state"\nhandover = true'))
+    assert load_scenario(on).controller("granularity").qp.layout.hand_overs
+    bad = tmp_path / "bad.toml"
+    bad.write_text(text.replace('enlargement_coordinates = "state"', 'enlargement_coordinates = "state"\nhandover = 1'))
+    with pytest.raises(ScenarioError, match="'tightening.handover' must be true or false; got 1"):
+        load_scenario(bad)
