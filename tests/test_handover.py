@@ -97,10 +97,11 @@ def test_a_scenario_file_turns_the_hand_over_on_and_a_wrong_value_is_named(tmp_p
     from granmpc.study.scenario import load_scenario, scenario_path
 
     text = scenario_path("robot_paper").read_text()
+    anchor = 'enlargement_coordinates = "state"'
     on = tmp_path / "on.toml"
-    on.write_text(text.replace('enlargement_coordinates = "state"', 'enlargement_coordinates = "state"\nhandover = true'))
+    on.write_text(text.replace(anchor, anchor + "\nhandover = true"))
     assert load_scenario(on).controller("granularity").qp.layout.hand_overs
     bad = tmp_path / "bad.toml"
-    bad.write_text(text.replace('enlargement_coordinates = "state"', 'enlargement_coordinates = "state"\nhandover = 1'))
+    bad.write_text(text.replace(anchor, anchor + "\nhandover = 1"))
     with pytest.raises(ScenarioError, match="'tightening.handover' must be true or false; got 1"):
         load_scenario(bad)
