@@ -56,7 +56,7 @@ def test_backend_receives_only_the_changed_rows_and_entries(robot, backend):
         assert "setup" not in kinds  # never set up again on the hot path
         x = det.A @ x + det.B @ u
         if info.recovered:  # the fresh controller's first step ran side-choice starts through the recovery phase
-            assert k == 0  # (its elastic QPs go to a PIQP instance of their own, counted in sqp_iterations)
+            assert k == 0  # (its elastic QPs go to a PIQP instance of their own, counted in scp_iterations)
             continue
         # the measured state: the bounds of the initial rows only, once per start (the step's and each
         # side-choice start's)
@@ -65,7 +65,7 @@ def test_backend_receives_only_the_changed_rows_and_entries(robot, backend):
         initial = [c for c in rec.calls if c[0] == "bounds" and np.array_equal(c[1], qp.initial_rows)]
         assert len(initial) == 1 + info.side_candidates and all(c[2] and c[3] for c in initial)
         iterations = kinds.count("solve")
-        assert iterations == info.sqp_iterations
+        assert iterations == info.scp_iterations
         # per sequential-convex iteration: the obstacle coefficients and the obstacle upper bounds
         matrix = [c for c in rec.calls if c[0] == "matrix"]
         bounds = [c for c in rec.calls if c[0] == "bounds" and not np.array_equal(c[1], qp.initial_rows)]

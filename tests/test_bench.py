@@ -8,7 +8,7 @@ import pytest
 from granmpc.cli import main
 from granmpc.study.bench import REFERENCE_START, bench, format_bench
 
-KEYS = {"method", "N", "median_step_s", "p95_step_s", "p99_step_s", "sqp_iterations", "qp_iterations",
+KEYS = {"method", "N", "median_step_s", "p95_step_s", "p99_step_s", "scp_iterations", "qp_iterations",
         "n_variables", "n_constraints"}
 
 
@@ -67,7 +67,7 @@ def test_bench_cli_json_and_errors(tmp_path, capsys):
     assert printed == json.loads(f.read_text()) and printed["reference"] == []
     assert "skipped" in printed["reference_note"]
     for argv, needle in ((["--horizons", "5"], "must be integers > 7"), (["--horizons", "a,b"], "comma-separated"),
-                         (["--solvers", "gurobi"], "gurobi"), (["--sqp-iterations", "0"], "at least 1"),
+                         (["--solvers", "gurobi"], "gurobi"), (["--scp-iterations", "0"], "at least 1"),
                          (["--plot", str(tmp_path / "no" / "b.png")], "--plot: the folder")):
         assert main(["bench", *argv]) == 2
         err = capsys.readouterr().err.strip()
@@ -150,11 +150,11 @@ def test_a_reference_that_solves_nothing_at_some_horizon(tmp_path):
 
     def ref(N, ok, med):
         return {"method": "granularity", "N": N, "solver": "ipopt", "median_step_s": 0.1 * N / 20, "p95_step_s": 1.0,
-                "p99_step_s": 1.0, "sqp_iterations": 1.0, "qp_iterations": 9.0, "n_variables": 1, "n_constraints": 1,
+                "p99_step_s": 1.0, "scp_iterations": 1.0, "qp_iterations": 9.0, "n_variables": 1, "n_constraints": 1,
                 "steps": 4, "successes": ok, "median_success_step_s": med}
 
     cases = [{"method": m, "N": N, "solver": "auto", "median_step_s": 1e-3 * N / 20, "mean_step_s": 1e-3 * N / 20,
-              "p95_step_s": 1e-3, "p99_step_s": 1e-3, "sqp_iterations": 2.0, "qp_iterations": 5.0, "n_variables": 1,
+              "p95_step_s": 1e-3, "p99_step_s": 1e-3, "scp_iterations": 2.0, "qp_iterations": 5.0, "n_variables": 1,
               "n_constraints": 1, "steps": 4}
              for m in ("granularity", "single_rsmpc", "single_rmpc") for N in (20, 40, 80)]
     out = {"cases": cases, "reference": [ref(20, 3, 0.02), ref(40, 0, None), ref(80, 2, 0.08)], "solvers": ["auto"],

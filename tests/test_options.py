@@ -39,7 +39,7 @@ def test_the_flat_keywords_are_deprecated_aliases(robot):
     assert len(messages) == 4 and "use Controller(iterations=granmpc.Iterations(scp_max_iterations=...))" in \
         "".join(messages) and "use Controller(formulation=granmpc.Formulation(backoff=...))" in "".join(messages)
     assert old.formulation == new.formulation and old.iterations == new.iterations
-    assert (old.sqp_max_iterations, old.side_choice, old.recovery, old.qp.backoff) == (3, None, None, 2e-4)
+    assert (old.scp_max_iterations, old.side_choice, old.recovery, old.qp.backoff) == (3, None, None, 2e-4)
     x = robot.initial_state
     assert np.array_equal(old.step(x, 0)[0], new.step(x, 0)[0])
     assert set(DEPRECATED_KEYWORDS) >= {"tube_set", "epsilon", "sqp_tolerance", "shift_warm_start", "recovery"}
@@ -69,3 +69,22 @@ def test_numpy_numbers_are_accepted_and_explicit_groups_win_over_the_scenario():
     explicit = car.controller("granularity", formulation=Formulation(tube_set="exact"))
     assert explicit.formulation.tube_set is TubeSet.EXACT
     assert car.controller("granularity", backoff=2e-4).formulation == Formulation(tube_set="reduced", backoff=2e-4)
+
+
+def test_the_iterations_are_named_scp_everywhere_and_the_former_names_warn(robot, capsys):
+    """One name per concept: the step's record, the closed loop and the bench's flag say ``scp``; the former
+    ``sqp`` names still work, with a warning (the attribute) or as an alias (the flag)."""
+    import json
+
+    from granmpc.cli import main
+
+    ctrl = robot.controller("granularity")
+    _, info = ctrl.step(robot.initial_state, 0)
+    assert info.scp_iterations >= 1
+    with pytest.warns(DeprecationWarning, match="StepInfo.scp_iterations"):
+        assert info.sqp_iterations == info.scp_iterations
+    for flag in ("--scp-iterations", "--sqp-iterations"):
+        assert main(["bench", "--json", "--quiet", "--no-reference", "--horizons", "20", "--steps", "2",
+                     "--episodes", "1", flag, "1"]) == 0
+        out = json.loads(capsys.readouterr().out)
+        assert out["scp_max_iterations"] == 1 and "sqp_max_iterations" not in out

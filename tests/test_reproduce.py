@@ -489,3 +489,21 @@ def test_damaged_or_foreign_run_files_are_rejected_and_recomputed(tmp_path):
     assert sorted(p.name for p in (tmp_path / "rejected").iterdir()) == sorted(f.name for f in (a, b, c))
     for r1, r2 in zip(good, load_runs(tmp_path, specs)):
         np.testing.assert_array_equal(r1.states, r2.states)
+
+
+def test_run_files_of_earlier_versions_read_their_iteration_column(tmp_path, short_run):
+    """Files written before the iterations' column was named ``scp_iterations`` (``sqp_iterations``) still read, by
+    both readers, as the same record; the former attribute name warns."""
+    import pyarrow.parquet as pq
+
+    from granmpc.study.results import run_from_table
+
+    table = short_run.to_table()
+    old = table.rename_columns(["sqp_iterations" if c == "scp_iterations" else c for c in table.column_names])
+    pq.write_table(old, tmp_path / "old.parquet")
+    for back in (run_from_table(pq.read_table(tmp_path / "old.parquet")),
+                 Run.from_frame(pd.read_parquet(tmp_path / "old.parquet"))):
+        _same_run(back, short_run)
+        assert "sqp_iterations" not in back.labels
+    with pytest.warns(DeprecationWarning, match="scp_iterations"):
+        assert np.array_equal(short_run.sqp_iterations, short_run.scp_iterations)

@@ -65,7 +65,7 @@ def test_the_single_start_stays_behind_and_the_side_choice_passes():
     assert a.sides == {"ellipse": "-px"} and a.side_candidates == 0
     assert "+py" in b.sides["ellipse"].split() and b.side_candidates == 4  # 2 sides x 2 axes of one obstacle
     assert b.cost < 0.96 * a.cost
-    assert b.sqp_iterations > a.sqp_iterations  # every start's effort is counted
+    assert b.scp_iterations > a.scp_iterations  # every start's effort is counted
 
 
 def test_hysteresis_keeps_the_incumbent():
@@ -115,7 +115,7 @@ def test_a_start_that_reaches_a_known_plan_stops_and_changes_nothing(robot, monk
             u, info = ctrl.step(x, k)
             inputs.append(u)
             costs.append(info.cost)
-            qps += info.sqp_iterations
+            qps += info.scp_iterations
             x = det.A @ x + det.B @ u + rng.uniform(det.disturbance.lower, det.disturbance.upper)
         return np.array(inputs), np.array(costs), qps
 
@@ -147,7 +147,7 @@ def test_no_candidate_runs_when_no_obstacle_binds_the_incumbent_and_nothing_chan
             u, info = ctrl.step(x, k)
             inputs.append(u)
             costs.append(info.cost)
-            qps += info.sqp_iterations
+            qps += info.scp_iterations
             skipped += info.side_candidates == 0
             x = det.A @ x + det.B @ u + rng.uniform(det.disturbance.lower, det.disturbance.upper)
         return np.array(inputs), np.array(costs), qps, skipped

@@ -28,7 +28,7 @@ import numpy as np
 
 from . import __version__
 from .errors import ValidationError
-from .settings import DEFAULT_SOLVER, SQP_MAX_ITERATIONS, SolverName, choice
+from .settings import DEFAULT_SOLVER, SCP_MAX_ITERATIONS, SolverName, choice
 from .simulate import DisturbanceMode
 
 __all__ = ["main"]
@@ -94,9 +94,9 @@ def _bench_parser(sub) -> None:
     b.add_argument("--no-reference", action="store_true", help="skip the IPOPT reference")
     b.add_argument("--reference-steps", type=int, default=None, help="reference solves per horizon (default: all"
                    " steps of episode 0)")
-    b.add_argument("--sqp-iterations", type=int, default=SQP_MAX_ITERATIONS,
-                   help=f"sequential-convex iterations per step (default {SQP_MAX_ITERATIONS} = converged;"
-                   " 1 = real-time iteration)")
+    b.add_argument("--scp-iterations", "--sqp-iterations", dest="scp_iterations", type=int,
+                   default=SCP_MAX_ITERATIONS, help=f"sequential-convex iterations per step (default"
+                   f" {SCP_MAX_ITERATIONS} = converged; 1 = real-time iteration; --sqp-iterations: its former name)")
     b.add_argument("--single-start", action="store_true", help="controllers without the side choice")
     b.add_argument("--states", default="", help="state dimensions of the generated chain system (tube MPC,"
                    " exact and reduced tube set), comma-separated even numbers, e.g. 4,12,20")
@@ -196,7 +196,7 @@ def _cmd_step(args) -> int:
     out = {"method": args.method, "k": args.k, "state": np.round(x, 6).tolist(), "status": info.status,
            "input": np.round(u, 6).tolist(), "sides": info.sides,
            "nominal_state": None if info.nominal_state is None else np.round(info.nominal_state, 6).tolist(),
-           "cost": info.cost, "sqp_iterations": info.sqp_iterations, "qp_iterations": info.qp_iterations,
+           "cost": info.cost, "scp_iterations": info.scp_iterations, "qp_iterations": info.qp_iterations,
            "solve_time_s": info.solve_time, "residual": info.residual,
            "n_variables": ctrl.qp.n_variables, "n_constraints": ctrl.qp.n_constraints}
     if args.json:
@@ -282,8 +282,8 @@ def _cmd_bench(args) -> int:
     except ValueError:
         raise ValidationError(f"--horizons must be comma-separated integers; got {args.horizons!r}") from None
     solvers = tuple(s.strip() for s in args.solvers.split(",") if s.strip())
-    if args.sqp_iterations < 1:
-        raise ValidationError(f"--sqp-iterations must be at least 1; got {args.sqp_iterations}")
+    if args.scp_iterations < 1:
+        raise ValidationError(f"--scp-iterations must be at least 1; got {args.scp_iterations}")
     if args.steps < 1:
         raise ValidationError(f"--steps must be at least 1; got {args.steps}")
     if not solvers:
@@ -300,7 +300,7 @@ def _cmd_bench(args) -> int:
         if path and not os.path.isdir(os.path.dirname(os.path.abspath(path))):
             raise ValidationError(f"{option}: the folder {os.path.dirname(path)!r} does not exist")
     out = bench(horizons, args.steps, args.episodes, solvers=solvers, reference=not args.no_reference,
-                reference_steps=args.reference_steps, sqp_max_iterations=args.sqp_iterations,
+                reference_steps=args.reference_steps, scp_max_iterations=args.scp_iterations,
                 side_choice=not args.single_start, states=states, progress=not (args.quiet or args.json))
     text = json.dumps(out, indent=2)
     if args.out:

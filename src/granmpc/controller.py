@@ -4,7 +4,7 @@ At every step the controller solves eq. ``modifiedocp`` by sequential convex pro
 obstacle constraints are replaced by supporting halfspaces at the current iterate
 (:mod:`granmpc.constraints`), the QP (:class:`~granmpc.qp.HorizonQP`, which owns its back-end)
 is solved with in-place updated numbers, and the halfspaces are re-linearised at the new solution
-until the predicted positions move less than ``sqp_tolerance`` or ``sqp_max_iterations`` is
+until the predicted positions move less than ``scp_tolerance`` or ``scp_max_iterations`` is
 reached.  Every QP solution is feasible for the true non-convex constraints, so the plan of any
 completed iteration is safe.
 
@@ -19,6 +19,7 @@ input against the predicted obstacles with inputs in ``U``.
 from __future__ import annotations
 
 import time
+import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from enum import StrEnum
@@ -79,7 +80,7 @@ class StepInfo:
     status: Status
     input: np.ndarray
     solve_time: float  #: wall time of the whole step, seconds
-    sqp_iterations: int
+    scp_iterations: int
     qp_iterations: int
     qp_status: QPStatus
     cost: float = float("nan")  #: optimal cost of eq. modifiedocp (nan on failure)
@@ -100,6 +101,13 @@ class StepInfo:
     @property
     def feasible(self) -> bool:
         return self.status in FEASIBLE_STATUSES
+
+    @property
+    def sqp_iterations(self) -> int:
+        """Deprecated name of :attr:`scp_iterations` (the iterations are sequential convex programming)."""
+        warnings.warn("StepInfo.sqp_iterations is deprecated; use StepInfo.scp_iterations", DeprecationWarning,
+                      stacklevel=2)
+        return self.scp_iterations
 
     @cached_property
     def sides(self) -> dict[str, str]:
@@ -126,7 +134,7 @@ class SCPResult:
     solution: np.ndarray | None  #: the last QP solution (``None``: the first QP had none)
     status: Status | None
     qp_status: QPStatus
-    sqp_iterations: int
+    scp_iterations: int
     qp_iterations: int
     message: str = ""  #: what the last failed QP reported
     residual: float = float("nan")  #: largest row violation of ``solution`` (computed by the QP's solve)
@@ -145,7 +153,7 @@ class SCPResult:
         return (0, 0.0, cost)
 
     def add_effort(self, other: SCPResult) -> None:
-        self.sqp_iterations += other.sqp_iterations
+        self.scp_iterations += other.scp_iterations
         self.qp_iterations += other.qp_iterations
 
 
@@ -184,8 +192,8 @@ class Controller:
                             **self.formulation.qp_keywords())
         its = self.iterations
         # the resolved settings the step reads (the option objects are their source)
-        self.sqp_tolerance = float(its.scp_tolerance)
-        self.sqp_max_iterations = int(its.scp_max_iterations)
+        self.scp_tolerance = float(its.scp_tolerance)
+        self.scp_max_iterations = int(its.scp_max_iterations)
         self.initial_guess = initial_guess
         self.shift_warm_start = its.shift_warm_start
         self.side_choice = its.side_choice
@@ -333,7 +341,7 @@ class Controller:
             return SCPResult(None, None, QPStatus.INFEASIBLE, 0, 0, message="no obstacle or chance row to relax")
         self._recovery_ran = True
         rc = self.recovery
-        run = recover(qp, self._elastic, rc, qp.flatten(points), k, None, self.sqp_tolerance, self._difference,
+        run = recover(qp, self._elastic, rc, qp.flatten(points), k, None, self.scp_tolerance, self._difference,
                       rc.candidate_iterations if candidate else rc.iterations)
         if run.feasible:
             qp.set_initial_state(x0)  # a fresh attempt, as at the start of the step
@@ -341,7 +349,7 @@ class Controller:
             if r.solution is None and r.qp_status is QPStatus.INFEASIBLE:
                 # (at the back-end's tolerance) the elastic plan meets every row: a plan of its own linearisation;
                 # a fault of the back-end stays a failed run
-                r = SCPResult(run.best.x, Status.STALLED, QPStatus.SOLVED, r.sqp_iterations, r.qp_iterations,
+                r = SCPResult(run.best.x, Status.STALLED, QPStatus.SOLVED, r.scp_iterations, r.qp_iterations,
                               residual=run.best.robust_violation)
         elif run.best is not None:
             r = SCPResult(run.best.x, Status.RELAXED, QPStatus.SOLVED, 0, 0, residual=run.best.robust_violation,
@@ -349,7 +357,7 @@ class Controller:
         else:
             r = SCPResult(None, None, QPStatus.INFEASIBLE, 0, 0,
                           message="the recovery phase reached no plan that keeps every robust row")
-        r.sqp_iterations += run.sqp_iterations
+        r.scp_iterations += run.scp_iterations
         r.qp_iterations += run.qp_iterations
         r.recovered = True
         return r
@@ -367,7 +375,7 @@ class Controller:
                 best = r
             if best.solution is not None and best.status is not Status.RELAXED:
                 break
-        best.sqp_iterations, best.qp_iterations, best.recovered = total.sqp_iterations, total.qp_iterations, True
+        best.scp_iterations, best.qp_iterations, best.recovered = total.scp_iterations, total.qp_iterations, True
         return best
 
     def _rank(self, r: SCPResult) -> tuple:
@@ -394,7 +402,7 @@ class Controller:
         x_nom0, nu0 = self.qp.nominal_start(best)
         u = -self.model.gain @ x0 + nu0
         msg = "re-linearised from the cold start after an infeasible first attempt" if retried else ""
-        info = StepInfo(res.status, u, 0.0, res.sqp_iterations, res.qp_iterations,
+        info = StepInfo(res.status, u, 0.0, res.scp_iterations, res.qp_iterations,
                         res.qp_status, cost=self.qp.objective(best) - self.qp.handover_penalty(best),
                         nominal_state=x_nom0, plan=self._plan, residual=res.residual, message=msg,
                         side_candidates=res.candidates, side_source=lambda: self.sides(best, k),
@@ -487,7 +495,7 @@ class Controller:
                         best, best_rank = r, rank
         chosen = res
         if best is not None and _better(best_rank, self._rank(res), sc.hysteresis):
-            best.sqp_iterations, best.qp_iterations = res.sqp_iterations, res.qp_iterations
+            best.scp_iterations, best.qp_iterations = res.scp_iterations, res.qp_iterations
             best.recovered = best.recovered or res.recovered
             chosen = best
         chosen.candidates = tried
@@ -498,13 +506,13 @@ class Controller:
         """Sequential-convex iterations from the linearisation ``points`` (per group, or flat).
 
         ``known``: the positions of this step's converged plans; an iterate whose positions lie within
-        ``sqp_tolerance`` of one of them ends the run as ``joined`` (its next linearisation would be that plan's
+        ``scp_tolerance`` of one of them ends the run as ``joined`` (its next linearisation would be that plan's
         last one, up to the tolerance the iterations stop at).
         """
         qp = self.qp
         out = SCPResult(None, Status.MAX_ITERATIONS, QPStatus.SOLVED, 0, 0)
         points = qp.flatten(points)  # every group's points in one vector: one comparison per iteration
-        for _ in range(self.sqp_max_iterations):
+        for _ in range(self.scp_max_iterations):
             if not qp.linearise(points, k):  # certainly infeasible: as an infeasible QP, without the solve
                 out.status = Status.STALLED if out.solution is not None else None
                 out.qp_status, out.message = QPStatus.INFEASIBLE, qp.exclusion
@@ -512,7 +520,7 @@ class Controller:
             res = qp.solve(warm)
             warm = None
             out.qp_iterations += res.iterations
-            out.sqp_iterations += 1
+            out.scp_iterations += 1
             out.qp_status = res.status
             if res.status not in SOLUTION_PRESENT:
                 out.status = Status.STALLED if out.solution is not None else None
@@ -522,10 +530,10 @@ class Controller:
             new = qp.flat_positions(res.x)
             moved = self._difference(new, points)
             out.solution, out.residual, out.duals, points = res.x, res.residual, res.y, new
-            if moved <= self.sqp_tolerance:
+            if moved <= self.scp_tolerance:
                 out.status = Status.OPTIMAL
                 break
-            if known and any(self._difference(new, ep) <= self.sqp_tolerance for ep in known):
+            if known and any(self._difference(new, ep) <= self.scp_tolerance for ep in known):
                 out.status, out.joined = Status.OPTIMAL, True
                 break
         return out
@@ -563,7 +571,7 @@ class Controller:
             status = Status.NO_PLAN if seg is None else Status.FALLBACK_EXHAUSTED
             why = "no earlier plan" if seg is None else f"plan of k={k - i} used up"
             u, msg = self._last_resort(x0, k, f"QP {qs} and {why}")
-        info = StepInfo(status, u, 0.0, res.sqp_iterations, res.qp_iterations, res.qp_status,
+        info = StepInfo(status, u, 0.0, res.scp_iterations, res.qp_iterations, res.qp_status,
                         plan=self._plan or [], fallback_steps=self._since_plan if self._plan else 1, message=msg,
                         recovered=self._recovery_ran)
         return u, info

@@ -26,8 +26,8 @@ from .recovery import Recovery
 from .settings import (
     BACKOFF,
     RPI_EPSILON,
-    SQP_MAX_ITERATIONS,
-    SQP_TOLERANCE,
+    SCP_MAX_ITERATIONS,
+    SCP_TOLERANCE,
     ChanceObstacles,
     EnlargementCoordinates,
     RobustObstacles,
@@ -111,8 +111,8 @@ class Iterations:
         ``False``: the iterations end there.
     """
 
-    scp_tolerance: float = SQP_TOLERANCE
-    scp_max_iterations: int = SQP_MAX_ITERATIONS
+    scp_tolerance: float = SCP_TOLERANCE
+    scp_max_iterations: int = SCP_MAX_ITERATIONS
     shift_warm_start: bool = True
     side_choice: SideChoice | None = SideChoice()
     recovery: Recovery | None = Recovery()

@@ -87,7 +87,7 @@ class RecoveryRun:
     points: np.ndarray  #: the linearisation points at its end (flat)
     best: ElasticSolution | None  #: the last robust-feasible solution (``None``: none reached)
     feasible: bool  #: ``best`` meets every row: the ordinary iterations take over at ``points``
-    sqp_iterations: int
+    scp_iterations: int
     qp_iterations: int
 
 

@@ -11,8 +11,8 @@ from enum import StrEnum
 from .errors import ValidationError
 
 __all__ = ["SolverName", "RobustObstacles", "ChanceObstacles", "EnlargementCoordinates", "DEFAULT_SOLVER",
-           "CONDENSED_LIMIT", "FIXED_ROWS_CONDENSED_LIMIT", "RPI_EPSILON", "BACKOFF", "SQP_TOLERANCE",
-           "SQP_MAX_ITERATIONS", "RESIDUAL_TOLERANCE",
+           "CONDENSED_LIMIT", "FIXED_ROWS_CONDENSED_LIMIT", "RPI_EPSILON", "BACKOFF", "SCP_TOLERANCE", "SQP_TOLERANCE",
+           "SCP_MAX_ITERATIONS", "SQP_MAX_ITERATIONS", "RESIDUAL_TOLERANCE",
            "SCREEN_TOLERANCE", "LIFT_REGULARISATION", "HANDOVER_PENALTY", "TubeSet", "VIOLATION_TOLERANCE",
            "STATE_RANGE", "choice"]
 
@@ -79,9 +79,11 @@ RESIDUAL_TOLERANCE = 1e-7
 #: admissible initial nominal state by more than this (above every back-end's own feasibility tolerance)
 SCREEN_TOLERANCE = 1e-6
 #: sequential-convex iterations stop when the predicted positions move less than this (inf-norm)
-SQP_TOLERANCE = 1e-3
+SCP_TOLERANCE = 1e-3
 #: sequential-convex iterations per step (10: converged; 1: real-time iteration)
-SQP_MAX_ITERATIONS = 10
+SCP_MAX_ITERATIONS = 10
+#: the former names of the two above (deprecated; the iterations are sequential convex programming)
+SQP_TOLERANCE, SQP_MAX_ITERATIONS = SCP_TOLERANCE, SCP_MAX_ITERATIONS
 #: regularisation of variables the cost leaves free: the lifting of x0 - x_nom_0 in Z, the extra nu_Ns
 LIFT_REGULARISATION = 1e-8
 #: weight of the hand-over's slack per unit of violation, in units of the cost Hessian's largest diagonal entry

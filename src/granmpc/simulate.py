@@ -24,6 +24,7 @@ first segment's cost, solve time, iterations, statuses and (optionally) the plan
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from enum import StrEnum
@@ -72,6 +73,13 @@ class StepCounts:
     qp_status: np.ndarray
 
     @property
+    def sqp_iterations(self) -> np.ndarray:
+        """Deprecated name of ``scp_iterations`` (the iterations are sequential convex programming)."""
+        warnings.warn(f"{type(self).__name__}.sqp_iterations is deprecated; use .scp_iterations", DeprecationWarning,
+                      stacklevel=2)
+        return self.scp_iterations
+
+    @property
     def fallback_steps(self) -> int:
         """Steps without a feasible plan: the controller applied its fallback input."""
         return int(np.isin(self.status, _FAILED).sum())
@@ -102,7 +110,7 @@ class ClosedLoop(StepCounts):
     nominal: np.ndarray  #: (T, n_x) optimal initial nominal state x_nom_0* (nan on failure)
     stage_cost: np.ndarray  #: (T,) l(x_k, u_k) = ||x_k - r||_Q + ||u_k||_R of the first segment's cost
     solve_time: np.ndarray  #: (T,) seconds of Controller.step
-    sqp_iterations: np.ndarray
+    scp_iterations: np.ndarray
     qp_iterations: np.ndarray
     status: np.ndarray  #: (T,) Status values (str)
     qp_status: np.ndarray  #: (T,) QPStatus values (str) of the step's last QP
@@ -254,7 +262,7 @@ class _Recorder:
     def __init__(self, T: int, nx: int, nu: int, record_plans: bool):
         self.X = np.empty((T + 1, nx))
         self.U, self.D, self.Xn = np.empty((T, nu)), np.empty((T, nx)), np.empty((T, nx))
-        self.cost, self.time, self.sqp, self.qp, self.res = (np.empty(T) for _ in range(5))
+        self.cost, self.time, self.scp, self.qp, self.res = (np.empty(T) for _ in range(5))
         self.status = np.empty(T, dtype=object)
         self.qp_status = np.empty(T, dtype=object)
         self.plans: list[list[SegmentPlan]] = []
@@ -264,7 +272,7 @@ class _Recorder:
         self.U[k] = u
         self.Xn[k] = info.nominal_state if info.nominal_state is not None else np.nan
         self.cost[k] = stage_cost
-        self.time[k], self.sqp[k], self.qp[k], self.res[k] = (info.solve_time, info.sqp_iterations,
+        self.time[k], self.scp[k], self.qp[k], self.res[k] = (info.solve_time, info.scp_iterations,
                                                               info.qp_iterations, info.residual)
         self.status[k] = str(info.status)
         self.qp_status[k] = str(info.qp_status)
@@ -276,7 +284,7 @@ class _Recorder:
             seed=int(seed), disturbance_mode=mode, state_names=tuple(model.state_names),
             input_names=tuple(model.input_names), states=self.X[: n + 1], inputs=self.U[:n],
             disturbances=self.D[:n], nominal=self.Xn[:n], stage_cost=self.cost[:n], solve_time=self.time[:n],
-            sqp_iterations=self.sqp[:n].astype(int), qp_iterations=self.qp[:n].astype(int),
+            scp_iterations=self.scp[:n].astype(int), qp_iterations=self.qp[:n].astype(int),
             status=self.status[:n].astype(str), qp_status=self.qp_status[:n].astype(str), residual=self.res[:n],
             plans=self.plans, stopped=stopped)
 

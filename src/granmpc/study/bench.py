@@ -22,7 +22,9 @@ from .._jit import kernel_choice
 from ..controller import RELAXED_STATUSES
 from ..errors import ValidationError
 from ..horizon import SegmentKind
-from ..settings import DEFAULT_SOLVER, RPI_EPSILON, SQP_MAX_ITERATIONS
+from ..options import Iterations
+from ..settings import DEFAULT_SOLVER, RPI_EPSILON, SCP_MAX_ITERATIONS
+from ..sides import SideChoice
 from .config import DEFAULT_SCENARIO, METHODS, TighteningMode
 from .paper import study_controller, study_tightening
 
@@ -58,7 +60,7 @@ BLAS_THREADS = 1
 PREEMPTED_S = 1e-3
 
 
-def _stats(times, sqp, qpi, sizes: dict, planned=None, cpu=None, status=None, recovered=None) -> dict:
+def _stats(times, scp, qpi, sizes: dict, planned=None, cpu=None, status=None, recovered=None) -> dict:
     """Step-time statistics (wall clock); with ``planned`` (per step: whether it made a plan of its own) also how
     many steps fell back and the median of the planned steps alone (a closed loop that falls back, e.g. a single
     start caught behind an obstacle, runs the last-resort QP at every step); with ``cpu`` (per step: the process's
@@ -71,7 +73,7 @@ def _stats(times, sqp, qpi, sizes: dict, planned=None, cpu=None, status=None, re
     t = np.asarray(times)
     out = {"median_step_s": float(np.median(t)), "p95_step_s": float(np.percentile(t, 95)),
            "p99_step_s": float(np.percentile(t, 99)), "mean_step_s": float(t.mean()),
-           "sqp_iterations": float(np.mean(sqp)), "qp_iterations": float(np.mean(qpi)), **sizes,
+           "scp_iterations": float(np.mean(scp)), "qp_iterations": float(np.mean(qpi)), **sizes,
            "steps": int(t.size)}
     if cpu is not None:
         c = np.asarray(cpu)
@@ -99,13 +101,14 @@ def _sizes(problem) -> dict:
             "nnz": int(problem.nnz)}
 
 
-def _controllers(scen, N: int, names, mode: str, tt, sqp_max_iterations: int, side_choice: bool = True):
+def _controllers(scen, N: int, names, mode: str, tt, scp_max_iterations: int, side_choice: bool = True):
     """The controllers of every (method, solver) case at horizon ``N`` and their set-up peak memory."""
     ctrls, peak = {}, {}
     for c in names:
         tracemalloc.start()
         ctrls[c] = study_controller(scen, c[0], mode, tightening=tt, solver=c[1], steps=_steps(c[0], N),
-                                    sqp_max_iterations=sqp_max_iterations, side_choice=side_choice)
+                                    iterations=Iterations(scp_max_iterations=scp_max_iterations,
+                                                          side_choice=SideChoice() if side_choice else None))
         peak[c] = tracemalloc.get_traced_memory()[1]
         tracemalloc.stop()
     return ctrls, peak
@@ -115,7 +118,7 @@ def _episodes(scen, ctrls: dict, steps: int, episodes: int, recorded, bar):
     """Interleaved closed loops; returns per case the step times (wall and CPU), iterations, whether each step made a
     plan, the applied inputs, and the states ``recorded`` saw."""
     det = scen.models["detailed"]
-    data = {c: {"t": [], "cpu": [], "sqp": [], "qp": [], "planned": [], "u": [], "status": [], "recovered": []}
+    data = {c: {"t": [], "cpu": [], "scp": [], "qp": [], "planned": [], "u": [], "status": [], "recovered": []}
             for c in ctrls}
     visited = []
     for ep in range(episodes):
@@ -131,7 +134,7 @@ def _episodes(scen, ctrls: dict, steps: int, episodes: int, recorded, bar):
                 u, info = ctrl.step(xs[c], k)
                 data[c]["t"].append(time.perf_counter() - s0)
                 data[c]["cpu"].append(time.process_time() - c0)
-                data[c]["sqp"].append(info.sqp_iterations)
+                data[c]["scp"].append(info.scp_iterations)
                 data[c]["qp"].append(info.qp_iterations)
                 data[c]["planned"].append(info.feasible)
                 data[c]["status"].append(str(info.status))
@@ -197,11 +200,11 @@ def _summary(out: dict, horizons: list[int], reference: bool) -> None:
 
 def _horizon(scen, N: int, names, tightening, tt, loop: tuple, bar, reference_steps: int | None):
     """The cases of one horizon ``N`` and, unless ``reference_steps == -1``, its reference row."""
-    steps, episodes, sqp_max_iterations, side_choice = loop
-    ctrls, peak = _controllers(scen, N, names, tightening, tt, sqp_max_iterations, side_choice)
+    steps, episodes, scp_max_iterations, side_choice = loop
+    ctrls, peak = _controllers(scen, N, names, tightening, tt, scp_max_iterations, side_choice)
     data, visited = _episodes(scen, ctrls, steps, episodes, names[0], bar)
     cases = [{"method": c[0], "N": N, "solver": c[1],
-              **_stats(d["t"], d["sqp"], d["qp"], _sizes(ctrls[c].qp), d["planned"], d["cpu"], d["status"],
+              **_stats(d["t"], d["scp"], d["qp"], _sizes(ctrls[c].qp), d["planned"], d["cpu"], d["status"],
                       d["recovered"]),
               "setup_peak_memory_mb": peak[c] / 2**20} for c, d in data.items()]
     if reference_steps == -1:
@@ -211,7 +214,7 @@ def _horizon(scen, N: int, names, tightening, tt, loop: tuple, bar, reference_st
 
 def bench(horizons=(20, 40, 80, 160), steps: int = 40, episodes: int = 2, *, solvers=(DEFAULT_SOLVER,),
           tightening: str = TighteningMode.PAPER, reference: bool = True, reference_steps: int | None = None,
-          scenario: str = DEFAULT_SCENARIO, sqp_max_iterations: int = SQP_MAX_ITERATIONS,
+          scenario: str = DEFAULT_SCENARIO, scp_max_iterations: int = SCP_MAX_ITERATIONS,
           side_choice: bool = True, states=(), progress: bool = True) -> dict:
     """Run the benchmark; returns the JSON object of ``granmpc bench --json``.
 
@@ -230,7 +233,7 @@ def bench(horizons=(20, 40, 80, 160), steps: int = 40, episodes: int = 2, *, sol
     reference_steps : int, optional
         Solve the reference at every step of the first ``reference_steps`` steps of episode 0
         (default: all steps of episode 0).
-    sqp_max_iterations : int
+    scp_max_iterations : int
         Sequential-convex iterations per step (10: converged, the library default; 1: real-time
         iteration — every QP solution is feasible for the true constraints, optimality is reached
         over the steps).
@@ -249,10 +252,10 @@ def bench(horizons=(20, 40, 80, 160), steps: int = 40, episodes: int = 2, *, sol
 
     with threadpool_limits(limits=BLAS_THREADS, user_api="blas"):
         return _bench(horizons, steps, episodes, solvers, tightening, reference, reference_steps, scenario,
-                      sqp_max_iterations, side_choice, states, progress)
+                      scp_max_iterations, side_choice, states, progress)
 
 
-def _bench(horizons, steps, episodes, solvers, tightening, reference, reference_steps, scenario, sqp_max_iterations,
+def _bench(horizons, steps, episodes, solvers, tightening, reference, reference_steps, scenario, scp_max_iterations,
            side_choice, states, progress) -> dict:
     from tqdm.auto import tqdm
 
@@ -269,7 +272,7 @@ def _bench(horizons, steps, episodes, solvers, tightening, reference, reference_
                dynamic_ncols=True)
     cases, refs = [], []
     for N in horizons:
-        case, ref = _horizon(scen, N, names, tightening, tt, (steps, episodes, sqp_max_iterations, side_choice),
+        case, ref = _horizon(scen, N, names, tightening, tt, (steps, episodes, scp_max_iterations, side_choice),
                              bar, reference_steps if do_ref else -1)
         cases += case
         refs += ref
@@ -277,7 +280,7 @@ def _bench(horizons, steps, episodes, solvers, tightening, reference, reference_
     horizons_peak, sweep = _peak_mb(), _states(states, progress)  # (in this order: the peak before the sweep)
     out = {"cases": cases, "reference": refs, "rpi_seconds": rpi_seconds, "states": sweep, "peak_rss_mb": _peak_mb(),
            "peak_rss_mb_horizons": horizons_peak, "solvers": list(solvers), "tightening": tightening, "steps": steps,
-           "episodes": episodes, "sqp_max_iterations": sqp_max_iterations, "side_choice": bool(side_choice),
+           "episodes": episodes, "scp_max_iterations": scp_max_iterations, "side_choice": bool(side_choice),
            "obstacle_kernel": kernel_choice(), "blas_threads": BLAS_THREADS,
            "reference_settings": {"solver": "ipopt", "ipopt": dict(IPOPT_SETTINGS), "start": REFERENCE_START}}
     _summary(out, horizons, reference)
@@ -336,7 +339,7 @@ def format_bench(out: dict) -> str:
     for c in out["cases"] + out["reference"]:
         cpu = f"{1e3 * c['p99_cpu_step_s']:>9.2f}" if "p99_cpu_step_s" in c else f"{'':>9}"
         lines.append(f"{c['method']:<14}{c['solver']:<8}{c['N']:>5}{1e3 * c['median_step_s']:>11.3f}"
-                     f"{1e3 * c['p95_step_s']:>9.2f}{1e3 * c['p99_step_s']:>9.2f}{cpu}{c['sqp_iterations']:>8.2f}"
+                     f"{1e3 * c['p95_step_s']:>9.2f}{1e3 * c['p99_step_s']:>9.2f}{cpu}{c['scp_iterations']:>8.2f}"
                      f"{c['qp_iterations']:>8.1f}{c['n_variables']:>7}{c['n_constraints']:>7}"
                      + (f"{c['fallback_steps']:>5}/{c['steps']:<4}" if "fallback_steps" in c else ""))
     lost = [c for c in out["cases"] if c.get("preempted_steps")]

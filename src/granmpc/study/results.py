@@ -20,9 +20,16 @@ __all__ = ["Run", "simulate_run", "plan_positions", "run_from_table", "PLAN_KIND
 
 #: the three plan columns of a run file, in this order
 PLAN_KINDS = ("robust_plan", "robust_prediction", "stochastic_plan")
-_STEP_COLUMNS = ("k", "stage_cost", "solve_time_s", "sqp_iterations", "qp_iterations", "status", "qp_status",
+_STEP_COLUMNS = ("k", "stage_cost", "solve_time_s", "scp_iterations", "qp_iterations", "status", "qp_status",
                  "residual")
 _META_COLUMNS = ("method", "seed", "disturbance_mode", "reached_target")
+#: columns of earlier versions, read as their new names (``sqp_iterations``: ``scp_iterations``)
+_FORMER_COLUMNS = ("sqp_iterations",)
+
+
+def _iterations_column(columns) -> str:
+    """The column of the sequential-convex iterations (its former name in files of earlier versions)."""
+    return "scp_iterations" if "scp_iterations" in columns else "sqp_iterations"
 
 
 @dataclass
@@ -40,7 +47,7 @@ class Run(StepCounts):
     nominal: np.ndarray  #: (T, n_x) optimal initial nominal state x_nom_0* (nan on failure)
     stage_cost: np.ndarray  #: (T,) l(x_k, u_k) = ||x_k - x_ref||_Q + ||u_k||_R (paper Section 4.2)
     solve_time: np.ndarray  #: (T,) seconds of Controller.step
-    sqp_iterations: np.ndarray
+    scp_iterations: np.ndarray
     qp_iterations: np.ndarray
     status: np.ndarray  #: (T,) Status strings
     qp_status: np.ndarray  #: (T,) QPStatus of the step's last QP
@@ -72,7 +79,7 @@ class Run(StepCounts):
         return cls(method=method, seed=loop.seed, disturbance_mode=str(loop.disturbance_mode),
                    state_names=loop.state_names, input_names=loop.input_names, states=loop.states,
                    inputs=loop.inputs, disturbances=loop.disturbances, nominal=loop.nominal,
-                   stage_cost=loop.stage_cost, solve_time=loop.solve_time, sqp_iterations=loop.sqp_iterations,
+                   stage_cost=loop.stage_cost, solve_time=loop.solve_time, scp_iterations=loop.scp_iterations,
                    qp_iterations=loop.qp_iterations, status=loop.status, qp_status=loop.qp_status,
                    residual=loop.residual, robust_plans=rob, robust_predictions=pred, stochastic_plans=sto,
                    reached_target=loop.stopped, labels=dict(labels or {}), coordinates=tuple(coordinates))
@@ -109,7 +116,7 @@ class Run(StepCounts):
             cols[f"nominal_{n}"] = arr(np.r_[self.nominal[:, i], pad])
         cols["stage_cost"] = arr(np.r_[self.stage_cost, pad])
         cols["solve_time_s"] = arr(np.r_[self.solve_time, pad])
-        cols["sqp_iterations"] = arr(np.r_[self.sqp_iterations, -1].astype(np.int64))
+        cols["scp_iterations"] = arr(np.r_[self.scp_iterations, -1].astype(np.int64))
         cols["qp_iterations"] = arr(np.r_[self.qp_iterations, -1].astype(np.int64))
         cols["status"] = arr([str(v) for v in self.status] + ["end"], pa.large_string())
         cols["qp_status"] = arr([str(v) for v in self.qp_status] + ["end"], pa.large_string())
@@ -141,7 +148,7 @@ class Run(StepCounts):
             parts = [df[f"{name}_{c}"].iloc[:T] for c in coordinates]
             plans[name] = [np.column_stack([np.asarray(a, float) for a in row]) for row in zip(*parts)]
         first = df.iloc[0]
-        known = {*_STEP_COLUMNS, *_META_COLUMNS, *state_names, *input_names}
+        known = {*_STEP_COLUMNS, *_FORMER_COLUMNS, *_META_COLUMNS, *state_names, *input_names}
         known |= {f"{p}_{n}" for p in ("d", "nominal") for n in state_names}
         known |= {f"{p}_{c}" for p in PLAN_KINDS for c in coordinates}
         labels = {c: (first[c].item() if hasattr(first[c], "item") else first[c]) for c in df.columns
@@ -154,7 +161,8 @@ class Run(StepCounts):
             disturbances=df[[f"d_{n}" for n in state_names]].to_numpy(float)[:T],
             nominal=df[[f"nominal_{n}" for n in state_names]].to_numpy(float)[:T],
             stage_cost=df["stage_cost"].to_numpy(float)[:T], solve_time=df["solve_time_s"].to_numpy(float)[:T],
-            sqp_iterations=df["sqp_iterations"].to_numpy()[:T], qp_iterations=df["qp_iterations"].to_numpy()[:T],
+            scp_iterations=df[_iterations_column(df.columns)].to_numpy()[:T],
+            qp_iterations=df["qp_iterations"].to_numpy()[:T],
             status=df["status"].to_numpy()[:T].astype(str), qp_status=df["qp_status"].to_numpy()[:T].astype(str),
             residual=df["residual"].to_numpy(float)[:T],
             robust_plans=plans["robust_plan"], robust_predictions=plans["robust_prediction"],
@@ -178,7 +186,7 @@ def run_from_table(table) -> Run:
         return np.column_stack([num(n) for n in names]) if names else np.zeros((T + 1, 0))
 
     plans = {name: _plan_column(table, name, coordinates, T) for name in PLAN_KINDS}
-    known = {*_STEP_COLUMNS, *_META_COLUMNS, *state_names, *input_names}
+    known = {*_STEP_COLUMNS, *_FORMER_COLUMNS, *_META_COLUMNS, *state_names, *input_names}
     known |= {f"{p}_{n}" for p in ("d", "nominal") for n in state_names}
     known |= {f"{p}_{c}" for p in PLAN_KINDS for c in coordinates}
     first = {c: _scalar(table.column(c)) for c in table.column_names if c not in known or c in _META_COLUMNS}
@@ -187,7 +195,7 @@ def run_from_table(table) -> Run:
         state_names=state_names, input_names=input_names, states=block(state_names),
         inputs=block(input_names)[:T], disturbances=block([f"d_{n}" for n in state_names])[:T],
         nominal=block([f"nominal_{n}" for n in state_names])[:T], stage_cost=num("stage_cost")[:T],
-        solve_time=num("solve_time_s")[:T], sqp_iterations=num("sqp_iterations", None)[:T],
+        solve_time=num("solve_time_s")[:T], scp_iterations=num(_iterations_column(table.column_names), None)[:T],
         qp_iterations=num("qp_iterations", None)[:T],
         status=np.asarray(table.column("status").to_numpy(zero_copy_only=False)[:T]).astype(str),
         qp_status=np.asarray(table.column("qp_status").to_numpy(zero_copy_only=False)[:T]).astype(str),
