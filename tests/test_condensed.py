@@ -177,6 +177,41 @@ def test_no_contractive_shape_is_reported():
         reduced_rpi(Phi, Box.symmetric([0.01, 0.01]), terms=0)
 
 
+def _two_masses():
+    """Two masses coupled by a damped spring (stiffness 4, damping 1), the force on the second, the first's position
+    the output; zero-order hold at 0.2 s, LQR gain, disturbance ±0.05 on both velocities: lightly damped modes
+    for which no parallelotope shape is contractive."""
+    import scipy.linalg
+
+    from granmpc import lqr_gain
+
+    Ac = np.array([[0, 1, 0, 0], [-4, -1, 4, 1], [0, 0, 0, 1], [4, 1, -4, -1]], dtype=float)
+    Bc = np.array([[0], [0], [0], [1.0]])
+    E = scipy.linalg.expm(np.block([[Ac, Bc], [np.zeros((1, 5))]]) * 0.2)
+    A, B = E[:4, :4], E[:4, 4:]
+    K = lqr_gain(A, B, np.diag([1, 0.1, 1, 0.1]), 0.1 * np.eye(1))
+    return A - B @ K, Box.symmetric([0, 0.05, 0, 0.05])
+
+
+def test_without_an_invariant_parallelotope_a_scaled_zonotope_certifies():
+    """Where every shape has ρ(|T⁻¹ Φ T|) >= 1, the automatic choice scales the reduced exact partial sum F_k by the
+    linear program alone: certified, invariant in every random direction, containing the exact set within the
+    support ratio 1.5, with fewer generators; asked for the parallelotope alone (terms = 0) it still refuses."""
+    from granmpc.reduced import _fit, _shapes, zonotope_certificate
+
+    Phi, D = _two_masses()
+    assert all(_fit(Phi, D.upper, T) is None for T in _shapes(Phi, None).values())
+    exact = minimal_rpi(Phi, D).Z
+    red = reduced_rpi(Phi, D, terms=None, exact=exact)
+    assert red.form == "scaled zonotope" and red.parallelotope is None and red.Z.order < exact.order
+    assert zonotope_certificate(red.Z.generators, Phi, D.upper, red.witness) <= 1.0
+    assert _invariance_gap(red.Z, Phi, D) <= 1e-12
+    mean, worst = support_ratio(red.Z, exact)
+    assert 1.0 - 1e-9 <= mean and worst <= 1.5
+    with pytest.raises(ValidationError, match="no invariant parallelotope"):
+        reduced_rpi(Phi, D, terms=0)
+
+
 def test_parallelotope_h_representation_is_exact(rng):
     G = rng.normal(size=(3, 3))
     P = Zonotope(np.array([1.0, -2.0, 0.5]), G).to_polytope()

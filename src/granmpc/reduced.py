@@ -25,7 +25,10 @@ feedback, every tightening, the initial constraint):
    ``Z(σ) = G diag(σ) B_∞`` is invariant by the sufficient condition of zonotope containment
    (Sadraddini and Tedrake 2019): ``[Φ G_σ, W] = G_σ Γ`` with every row of ``Γ`` of 1-norm
    ``<= 1``, linear in ``σ`` and ``Γ' = diag(σ) Γ``.  The set is kept when it certifies (below),
-   lies within the support ratio and has fewer generators than ``Z'_k``.
+   lies within the support ratio and has fewer generators than ``Z'_k``.  Where no shape gives an invariant
+   parallelotope (lightly damped modes, for which ``ρ(|T⁻¹ Φ T|) >= 1`` for every ``T`` tried), the same linear
+   program starts from the exact partial sum ``F_k`` alone (``k`` = 32, then 64), reduced to ``7 n`` and then
+   ``14 n`` generators: the first scaled zonotope that certifies within the support ratio is kept.
 
 The certificates are computed from the final generators, independently of how they were found, and a
 set is refused if its certificate fails: (1) for the parallelotope; for the scaled zonotope
@@ -55,6 +58,9 @@ ORDER = 7
 CONTRACTION_MARGIN = 1e-6
 #: each column of ``[Φ G, W]`` is written with this many times ``n`` nearest generators (plus the boxed ones)
 NEIGHBOURS = 2
+#: without an invariant parallelotope: the exact partial sums ``F_k`` tried, and their reduced orders (times ``n``)
+FREE_TERMS = (32, 64)
+FREE_ORDERS = (ORDER, 2 * ORDER)
 
 
 @dataclass(frozen=True)
@@ -62,10 +68,10 @@ class ReducedRPI:
     """Outcome of :func:`reduced_rpi`."""
 
     Z: Zonotope  #: the invariant outer set ``Z'_k`` (``n d k + n`` generators)
-    parallelotope: Zonotope  #: ``P`` (square, invertible generator matrix)
+    parallelotope: Zonotope | None  #: ``P`` (square, invertible generator matrix); ``None`` where none is invariant
     terms: int  #: exact Minkowski terms ``k`` in front of ``Φ^k P``
     shape: str  #: which shape ``T`` gave ``P``
-    contraction: float  #: ``ρ(|T⁻¹ Φ T|) < 1``
+    contraction: float  #: ``ρ(|T⁻¹ Φ T|) < 1`` (``nan`` without a parallelotope)
     certificate: float  #: ``<= 1`` certifies: ``max_i h_{ΦP}(g_i) + h_D(g_i)`` over the facets of ``P``, or (form
     #: ``"scaled zonotope"``) :func:`zonotope_certificate` of ``Z``
     support_ratio: tuple[float, float] | None  #: mean and largest ``h_{Z'}(d) / h_Z(d)`` (``None``: no exact Z)
@@ -271,8 +277,13 @@ def reduced_rpi(Phi, disturbance: Box, terms: int | None = 0, exact: Zonotope | 
         if fit is not None and (best is None or abs(np.linalg.det(fit[0])) < abs(np.linalg.det(best[1]))):
             best = (name, *fit)
     if best is None:
-        raise ValidationError("no invariant parallelotope found (rho(|T^-1 Phi T|) >= 1 for every shape tried);"
-                              " use the exact tube set")
+        found = _without_parallelotope(Phi, w, exact, max_ratio) if exact is not None and terms is None else None
+        if found is None:
+            raise ValidationError("no invariant parallelotope found (rho(|T^-1 Phi T|) >= 1 for every shape tried)"
+                                  " and no scaled zonotope certified; use the exact tube set")
+        k, Zk, ratio, cert, witness = found
+        return ReducedRPI(Zk, None, k, "none (no invariant parallelotope)", float("nan"), cert, ratio,
+                          time.perf_counter() - t0, "scaled zonotope", witness)
     name, G, rho = best
     cert = parallelotope_certificate(G, Phi, w)
     if not cert <= 1.0 + 1e-12:
@@ -300,6 +311,34 @@ def _scaled_form(Phi, w, Zk: Zonotope, exact: Zonotope, max_ratio: float):
     Zs = Zonotope(np.zeros(n), done[0])
     r = support_ratio(Zs, exact)
     return (Zs, r, done[2], done[1]) if r[1] <= max_ratio and Zs.order < Zk.order else None
+
+
+def _without_parallelotope(Phi, w, exact: Zonotope, max_ratio: float):
+    """Form 3 from the exact partial sum ``F_k`` alone, where no parallelotope is invariant (lightly damped modes:
+    ``ρ(|T⁻¹ Φ T|) >= 1`` for every shape): the generators of ``F_k`` (``k`` in :data:`FREE_TERMS`) reduced to
+    ``ORDER n`` and then ``2 ORDER n`` (:data:`FREE_ORDERS`), scaled by the linear program until invariant by the
+    containment condition; the first that certifies within ``max_ratio`` is kept.  ``(k, Z, support ratio,
+    certificate, witness)`` or ``None``."""
+    n = Phi.shape[0]
+    for k in FREE_TERMS:
+        gens, Pk = [], np.eye(n)
+        for _ in range(k):
+            gens.append(Pk * w)
+            Pk = Phi @ Pk
+        G = np.hstack(gens)
+        G = G[:, np.abs(G).sum(axis=0) > 0]
+        if G.shape[1] < n or np.linalg.matrix_rank(G) < n:
+            continue  # F_k not of full dimension (yet): the certificate needs generators of full row rank
+        for order in FREE_ORDERS:
+            scaled = _scaled_invariant(Phi, w, _girard(G, order * n))
+            done = _certified(scaled[0], Phi, w, scaled[1]) if scaled is not None else None
+            if done is None:
+                continue
+            Z = Zonotope(np.zeros(n), done[0])
+            ratio = support_ratio(Z, exact)
+            if ratio[1] <= max_ratio:
+                return k, Z, ratio, done[2], done[1]
+    return None
 
 
 def _terms(Phi, w, G, terms, exact, max_ratio) -> tuple[int, Zonotope, tuple[float, float] | None]:

@@ -7,6 +7,8 @@ Used by ``granmpc sets``.  For the robot scenario both readings of the paper's d
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from ..constraints import BoxObstacle, EllipseObstacle, LinearRows
@@ -89,7 +91,8 @@ def _reduced(scen: Scenario, model_name: str, epsilon: float, tube) -> dict:
         return {"available": False, "why": str(exc)}
     exact = getattr(tube.rpi.Z, "order", None)
     return {"available": True, "generators": red.Z.order, "exact_generators": exact, "terms": red.terms,
-            "form": red.form, "shape": red.shape, "contraction": red.contraction, "certificate": red.certificate,
+            "form": red.form, "shape": red.shape,
+            "contraction": red.contraction if math.isfinite(red.contraction) else None, "certificate": red.certificate,
             "support_ratio_mean": None if red.support_ratio is None else red.support_ratio[0],
             "support_ratio_max": None if red.support_ratio is None else red.support_ratio[1]}
 
