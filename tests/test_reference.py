@@ -15,7 +15,7 @@ import pytest
 
 pytest.importorskip("casadi", reason="the reference NLP needs the 'nlp' extra: pip install 'granmpc[nlp]'")
 
-from granmpc import Controller, GaussianModel, LinearModel, Projection  # noqa: E402
+from granmpc import Controller, Formulation, GaussianModel, LinearModel, Projection  # noqa: E402
 from granmpc.constraints import EllipseObstacle, PolytopeObstacle  # noqa: E402
 from granmpc.errors import ValidationError  # noqa: E402
 from granmpc.horizon import Cost, Horizon, Segment  # noqa: E402
@@ -141,7 +141,8 @@ def test_reference_matches_qp_on_convex_chains(disturbance, kind):
         Z = RobustTightening.compute(h.segments[0].model).Z
         assert isinstance(Z, HullSum) or (isinstance(Z, Zonotope) and Z.to_polytope() is None)
     x0 = np.array([0.0, 0.3, 0.0])
-    _, info = Controller(h, (), solver="piqp").step(x0, 0)
+    # the exact tube (the reference's; "auto" would pick the reduced Z' for this 3-state coupled tube)
+    _, info = Controller(h, (), solver="piqp", formulation=Formulation(tube_set="exact")).step(x0, 0)
     ref = nlp.solve(x0, 0, info.plan)
     assert ref.success
     c = compare(info, ref)

@@ -53,7 +53,8 @@ class Formulation:
     chance_obstacles : ChanceObstacles
         ``"gradient"`` (default, eq. ``probeq``) or ``"tangent"``.
     tube_set : TubeSet
-        ``"exact"`` (default: the minimal RPI set's outer approximation) or ``"reduced"`` (a certified ``Z' ⊇ Z``).
+        ``"auto"`` (default: the exact set where the QP enforces it cheaply, else a certified ``Z' ⊇ Z``; the choice
+        is reported), ``"exact"`` (the minimal RPI set's outer approximation) or ``"reduced"`` (a certified ``Z'``).
     epsilon : float
         Accuracy of the computed invariant sets.
     backoff : float
@@ -68,7 +69,7 @@ class Formulation:
     robust_obstacles: RobustObstacles = RobustObstacles.SUPPORT
     enlargement_coordinates: EnlargementCoordinates = EnlargementCoordinates.STATE
     chance_obstacles: ChanceObstacles = ChanceObstacles.GRADIENT
-    tube_set: TubeSet = TubeSet.EXACT
+    tube_set: TubeSet = TubeSet.AUTO
     epsilon: float = RPI_EPSILON
     backoff: float = BACKOFF
     handover: bool = False

@@ -13,7 +13,8 @@ from .errors import ValidationError
 __all__ = ["SolverName", "RobustObstacles", "ChanceObstacles", "EnlargementCoordinates", "DEFAULT_SOLVER",
            "CONDENSED_LIMIT", "FIXED_ROWS_CONDENSED_LIMIT", "RPI_EPSILON", "BACKOFF", "SCP_TOLERANCE", "SQP_TOLERANCE",
            "SCP_MAX_ITERATIONS", "SQP_MAX_ITERATIONS", "RESIDUAL_TOLERANCE",
-           "SCREEN_TOLERANCE", "LIFT_REGULARISATION", "HANDOVER_PENALTY", "TubeSet", "VIOLATION_TOLERANCE",
+           "SCREEN_TOLERANCE", "LIFT_REGULARISATION", "HANDOVER_PENALTY", "AUTO_TUBE_ROWS", "AUTO_TUBE_GENERATORS",
+           "TubeSet", "VIOLATION_TOLERANCE",
            "STATE_RANGE", "choice"]
 
 
@@ -32,6 +33,9 @@ class TubeSet(StrEnum):
 
     EXACT = "exact"  #: the outer epsilon-approximation of the minimal RPI set (granmpc.invariant)
     REDUCED = "reduced"  #: a certified invariant Z' ⊇ Z with few generators (granmpc.reduced)
+    #: the exact Z where the QP enforces it cheaply (:data:`AUTO_TUBE_ROWS`, :data:`AUTO_TUBE_GENERATORS`), else the
+    #: reduced Z' where one certifies, else the exact Z (the choice and its reason: RobustTightening.choice)
+    AUTO = "auto"
 
 
 class RobustObstacles(StrEnum):
@@ -86,6 +90,10 @@ SCP_MAX_ITERATIONS = 10
 SQP_TOLERANCE, SQP_MAX_ITERATIONS = SCP_TOLERANCE, SCP_MAX_ITERATIONS
 #: regularisation of variables the cost leaves free: the lifting of x0 - x_nom_0 in Z, the extra nu_Ns
 LIFT_REGULARISATION = 1e-8
+#: TubeSet.AUTO keeps the exact Z when its H-representation (enforcing x0 - x_nom_0 in Z) has at most this many facets
+AUTO_TUBE_ROWS = 200
+#: ... or, without an H-representation, at most this many lifting variables (one per generator)
+AUTO_TUBE_GENERATORS = 100
 #: weight of the hand-over's slack per unit of violation, in units of the cost Hessian's largest diagonal entry
 #: (an exact penalty: above the multipliers of the hand-over rows wherever they can be met)
 HANDOVER_PENALTY = 1e3

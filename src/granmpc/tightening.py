@@ -32,13 +32,13 @@ from scipy.special import erfinv, ndtri
 
 from ._validate import check_probability
 from .constraints import LinearRows, Obstacle
-from .errors import DisturbanceTooLargeError, ValidationError
+from .errors import DisturbanceTooLargeError, StabilityError, ValidationError
 from .invariant import RPIResult, minimal_rpi
-from .sets import Box, ConvexSet, Zonotope
+from .sets import Box, ConvexSet, Polytope, Zonotope
 from .settings import RPI_EPSILON, EnlargementCoordinates, TubeSet, choice
 
 __all__ = ["quantile", "paper_quantile", "stochastic_margin", "ChanceMargin", "RobustMargin", "RobustTightening",
-           "error_input_set", "error_rate_set", "check_fit"]
+           "error_input_set", "error_rate_set", "check_fit", "initial_set_size"]
 
 
 def quantile(p: float) -> float:
@@ -185,6 +185,7 @@ class RobustTightening:
     rate_set: ConvexSet | None = None
     obstacles: dict | None = None
     reduced: object | None = None  #: the :class:`~granmpc.reduced.ReducedRPI` when ``Z`` is the reduced set
+    choice: str = ""  #: with ``tube_set="auto"``: which set was chosen and why (one sentence)
 
     @classmethod
     def compute(cls, model, epsilon: float = RPI_EPSILON, tube_set: TubeSet | str = TubeSet.EXACT) -> RobustTightening:
@@ -192,7 +193,10 @@ class RobustTightening:
 
         ``tube_set="exact"``: :func:`~granmpc.invariant.minimal_rpi`; ``"reduced"``: the certified invariant
         ``Z'`` of :func:`~granmpc.reduced.reduced_rpi` (``rpi`` then holds the exact set's computation,
-        ``reduced`` that of ``Z'``).
+        ``reduced`` that of ``Z'``); ``"auto"``: the exact ``Z`` where the initial constraint ``x0 - x_nom_0 ∈ Z``
+        takes at most :data:`~granmpc.settings.AUTO_TUBE_ROWS` facets (an H-representation) or
+        :data:`~granmpc.settings.AUTO_TUBE_GENERATORS` lifting variables, else ``Z'`` where one certifies, else the
+        exact ``Z``; :attr:`choice` says which and why.
         """
         form = choice(TubeSet, tube_set, "tube_set")
         D = model.disturbance
@@ -209,11 +213,36 @@ class RobustTightening:
         res = minimal_rpi(model.Phi, model.disturbance, epsilon)
         if form is TubeSet.EXACT:
             return cls(res.Z, res)
+        if form is TubeSet.AUTO:
+            return cls._auto(model, res)
         from .reduced import reduced_rpi
 
         exact = res.Z if isinstance(res.Z, Zonotope) else None
         red = reduced_rpi(model.Phi, model.disturbance, terms=None if exact is not None else 0, exact=exact)
         return cls(red.Z, res, reduced=red)
+
+    @classmethod
+    def _auto(cls, model, res) -> RobustTightening:
+        """:attr:`TubeSet.AUTO`: the exact ``Z`` if the QP enforces it cheaply, else a certified ``Z'``."""
+        from .reduced import reduced_rpi
+        from .settings import AUTO_TUBE_GENERATORS, AUTO_TUBE_ROWS
+
+        size = initial_set_size(res.Z)
+        if size[1] <= (AUTO_TUBE_ROWS if size[0] == "facets" else AUTO_TUBE_GENERATORS):
+            return cls(res.Z, res, choice=f"exact Z ({size[1]} {_what(size[0])}): small enough for the QP")
+        if not isinstance(res.Z, Zonotope) or not isinstance(model.disturbance, Box):
+            return cls(res.Z, res, choice=f"exact Z ({size[1]} {_what(size[0])}): no reduced set for a"
+                                          f" {type(model.disturbance).__name__} disturbance")
+        try:
+            red = reduced_rpi(model.Phi, model.disturbance, terms=None, exact=res.Z)
+        except (ValidationError, StabilityError) as exc:
+            return cls(res.Z, res, choice=f"exact Z ({size[1]} {_what(size[0])}, a large QP): no smaller certified"
+                                          f" set ({exc})")
+        small = initial_set_size(red.Z)
+        return cls(red.Z, res, reduced=red,
+                   choice=f"reduced Z' ({small[1]} {_what(small[0])}, supports at most"
+                          f" {red.support_ratio[1]:.2f} times the exact set's) instead of the exact Z ({size[1]}"
+                          f" {_what(size[0])})")
 
     def state_rows(self, rows: LinearRows) -> tuple[LinearRows, np.ndarray, np.ndarray]:
         """Rows and bounds of ``X_bar = X ⊖ Z`` (or the given tightened state set)."""
@@ -310,3 +339,18 @@ def _chebyshev_interior(N: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> bool:
     res = linprog(np.r_[np.zeros(n), -1.0], A_ub=A, b_ub=b, bounds=[(None, None)] * n + [(0, 1.0)],
                   method="highs")
     return bool(res.status == 0 and -res.fun > 1e-12)
+
+
+def initial_set_size(Z) -> tuple[str, int]:
+    """How the QP enforces ``x0 - x_nom_0 ∈ Z`` and its size: ``("facets", count)`` with an exact H-representation
+    (:meth:`~granmpc.sets.Zonotope.to_polytope`), else ``("generators", lifting variables)``."""
+    P = Z.to_polytope() if isinstance(Z, Zonotope) else Z if isinstance(Z, Polytope) else None
+    if P is not None:
+        return "facets", int(np.isfinite(P.h).sum())
+    if isinstance(Z, Zonotope):
+        return "generators", int(Z.order)
+    return "generators", int(sum(p.shape[1] for p in getattr(Z, "points", ())))
+
+
+def _what(kind: str) -> str:
+    return "facets" if kind == "facets" else "lifting variables"

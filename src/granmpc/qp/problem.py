@@ -66,11 +66,13 @@ class HorizonQP:
     epsilon : float
         Accuracy of the computed invariant sets.
     tube_set : TubeSet
-        ``"exact"`` (default): ``Z`` is the outer epsilon-approximation of the minimal RPI set;
+        ``"auto"`` (default): the exact set where the initial constraint is small
+        (:meth:`~granmpc.tightening.RobustTightening.compute`), else ``Z'``, the choice reported in
+        ``tightening[j].choice``; ``"exact"``: ``Z`` is the outer epsilon-approximation of the minimal RPI set;
         ``"reduced"``: the certified invariant ``Z' ⊇ Z`` of :mod:`granmpc.reduced` (an invariant
-        parallelotope behind a few exact Minkowski terms), with far fewer generators to lift in the
-        initial constraint (for large systems); every tightening then uses ``Z'``.  Ignored for
-        segments whose tightening is given.
+        parallelotope behind a few exact Minkowski terms, or a scaled order-reduced zonotope), with far fewer
+        generators to lift in the initial constraint (for large systems); every tightening then uses ``Z'``.
+        Ignored for segments whose tightening is given.
     handover : bool
         Add, for every robust segment followed by a stochastic one, the soft hand-over rows
         (:func:`~granmpc.qp.assemble.handover_rows`): the detailed extension ``x̄_{Ns+1} = Phi x̄_Ns + B nu_Ns``
@@ -95,7 +97,7 @@ class HorizonQP:
                  chance_obstacles: ChanceObstacles | str = ChanceObstacles.GRADIENT,
                  epsilon: float = RPI_EPSILON, backoff: float = BACKOFF,
                  solver: SolverName | str | QPBackend = DEFAULT_SOLVER,
-                 solver_settings: dict | None = None, tube_set: TubeSet | str = TubeSet.EXACT,
+                 solver_settings: dict | None = None, tube_set: TubeSet | str = TubeSet.AUTO,
                  handover: bool = False):
         self.horizon = horizon
         self.obstacles = tuple(obstacles)

@@ -109,12 +109,13 @@ class Scenario:
 
     def tube(self, model: str, epsilon: float | None = None, tube_set: str | None = None) -> RobustTightening:
         """The computed tube set ``Z`` of ``model`` (computed once per process, :meth:`RobustTightening.compute`):
-        the minimal RPI approximation, or the certified reduced ``Z'`` where ``[tightening] tube_set = "reduced"``.
+        the minimal RPI approximation, or the certified reduced ``Z'`` where ``[tightening] tube_set = "reduced"`` (or
+        where ``"auto"``, the default, chooses it).
 
         ``epsilon`` and ``tube_set`` default to the scenario's ``[tightening]`` values.
         """
         eps = float(self.tightening.get("epsilon", RPI_EPSILON) if epsilon is None else epsilon)
-        form = str(self.tightening.get("tube_set", "exact") if tube_set is None else tube_set)
+        form = str(self.tightening.get("tube_set", "auto") if tube_set is None else tube_set)
         if model not in self.models:
             raise ScenarioError(f"unknown model {model!r}; the scenario defines {sorted(self.models)}")
         return RobustTightening.compute(self.models[model], eps, form)

@@ -77,6 +77,7 @@ def _reading(scen: Scenario, model_name: str, epsilon: float, check: bool = True
             "epsilon": res.epsilon, "error_bound": res.error_bound, "inflation": res.inflation,
             "seconds": res.seconds, "generators": getattr(Z, "order", None), "max_norm_exact": exact_state,
             "hZ": hZ, "tightened": tightened, "tube_set": "reduced" if tube.reduced is not None else "exact",
+            "tube_choice": tube.choice or f"{scen.tightening.get('tube_set', 'auto')} (pinned)",
             "reduced": _reduced(scen, model_name, epsilon, tube)}
 
 
@@ -118,7 +119,8 @@ def tightening_report(scen: Scenario, epsilon: float | None = None) -> dict:
 
 def _reduced_rows(cols: list[dict]) -> list[list[str]]:
     """Rows on the tube set in use and the certified reduced Z' (its conservatism against the exact Z)."""
-    rows = [["tube set in use", "-"] + [c["tube_set"] for c in cols]]
+    rows = [["tube set in use", "-"] + [c["tube_set"] for c in cols],
+            ["why", "-"] + [c["tube_choice"] for c in cols]]
     red = [c["reduced"] for c in cols]
     rows.append(["reduced Z': generators (exact Z)", "-"]
                 + [f"{r['generators']} ({r['exact_generators']}), {r['form']}" if r["available"] else "not available"

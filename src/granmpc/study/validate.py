@@ -16,6 +16,7 @@ import numpy as np
 from ..constraints import LinearRows
 from ..horizon import SegmentKind
 from ..models import LinearModel
+from ..tightening import initial_set_size
 from .tightening_report import named_bounds
 
 __all__ = ["validate", "format_validation"]
@@ -38,9 +39,12 @@ def _model_entry(scenario, name: str) -> dict:
     if getattr(m, "disturbance", None) is not None:
         tube = scenario.tube(name)
         res = tube.rpi
+        kind, size = initial_set_size(tube.Z)
         out["tube"] = {"s": int(res.s), "alpha": float(res.alpha), "epsilon": float(res.epsilon),
                        "support_along_states": dict(zip(m.state_names, np.round(tube.Z.support(np.eye(m.nx)),
-                                                                                 6).tolist()))}
+                                                                                 6).tolist())),
+                       "set": "reduced" if tube.reduced is not None else "exact", "initial_constraint": {kind: size},
+                       "choice": tube.choice or f"{scenario.tightening.get('tube_set', 'auto')} (pinned)"}
     if hasattr(m, "noise_cov"):
         out["noise_cov_diagonal"] = np.diag(m.noise_cov).round(6).tolist()
     return out
@@ -95,6 +99,7 @@ def format_validation(rep: dict) -> str:
             t = m["tube"]
             lines.append(f"  Z: s = {t['s']}, alpha = {t['alpha']:.3g}, epsilon = {t['epsilon']:g}; h_Z along the"
                          f" states {t['support_along_states']}")
+            lines.append(f"  tube set: {t['choice']}")
     for n, meth in rep["methods"].items():
         q = meth["qp"]
         lines.append(f"method {n}: QP {q['variables']} variables, {q['constraints']} rows, {q['nonzeros']} non-zeros")

@@ -1,0 +1,54 @@
+"""The default tube set ("auto"): the exact Z where the QP enforces it cheaply, else a certified reduced Z', the choice
+said in one sentence (Controller, ``granmpc validate``); a pinned choice is kept."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from granmpc import Controller, Formulation
+from granmpc.cli import main
+from granmpc.settings import AUTO_TUBE_GENERATORS, AUTO_TUBE_ROWS, TubeSet
+from granmpc.study.chain import chain_controller
+from granmpc.study.scenario import load_scenario, scenario_path
+from granmpc.tightening import RobustTightening, initial_set_size
+
+
+def test_auto_keeps_the_exact_set_of_the_robot_and_says_so(robot):
+    h = robot.horizon("granularity")
+    ctrl = Controller(h, robot.obstacles)  # the public API, no options
+    assert ctrl.formulation.tube_set is TubeSet.AUTO
+    tt = ctrl.qp.tightening[0]
+    exact = RobustTightening.compute(h.segments[0].model, tube_set="exact")
+    assert tt.reduced is None and np.array_equal(tt.Z.generators, exact.Z.generators)
+    kind, size = initial_set_size(tt.Z)
+    assert kind == "facets" and size <= AUTO_TUBE_ROWS and tt.choice.startswith(f"exact Z ({size} facets)")
+
+
+def test_auto_takes_the_certified_reduced_set_of_a_large_system():
+    ctrl = chain_controller(12)  # no tube set given: the exact Z has 948 generators
+    tt = ctrl.qp.tightening[0]
+    exact_size = initial_set_size(tt.rpi.Z)
+    assert exact_size[0] == "generators" and exact_size[1] > AUTO_TUBE_GENERATORS
+    assert tt.reduced is not None and tt.reduced.certificate <= 1.0 and tt.reduced.support_ratio[1] <= 1.5
+    assert tt.Z.order < exact_size[1] / 5
+    assert tt.choice.startswith(f"reduced Z' ({tt.Z.order} lifting variables") and f"({exact_size[1]}" in tt.choice
+    # the reduced set keeps the QP small: the lifting variables are the reduced set's
+    assert ctrl.qp.layout.lift_cols.size == tt.Z.order
+    pinned = chain_controller(4, formulation=Formulation(tube_set="exact")).qp.tightening[0]
+    assert pinned.reduced is None and pinned.choice == ""
+
+
+def test_validate_prints_the_choice(tmp_path, capsys):
+    text = scenario_path("vehicle_overtaking").read_text()
+    assert 'tube_set = "reduced"' in text
+    free = tmp_path / "car.toml"
+    free.write_text(text.replace('tube_set = "reduced"', ""))
+    assert main(["validate", str(free)]) == 0
+    out = capsys.readouterr().out
+    line = next(s for s in out.splitlines() if "tube set:" in s)
+    assert "reduced Z' (" in line and "instead of the exact Z (532 lifting variables)" in line
+    assert main(["validate", "robot_paper"]) == 0
+    assert "tube set: exact (pinned)" in capsys.readouterr().out
+    scen = load_scenario(free)
+    assert scen.controller("granularity").qp.tightening[0].reduced is not None
+    assert np.isfinite(scen.tube("car").reduced.support_ratio[1])
