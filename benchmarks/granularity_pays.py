@@ -11,6 +11,9 @@ actuator lag when the axis has an odd number of states) must pass the paper's mo
 
 * ``n`` states, ``n / 2`` per axis: ``m = n // 4`` masses per axis (at least 1) and a lag when ``n / 2`` is odd;
   4 states: the paper's double integrators; 6: with actuator lag; 12: three masses per axis; 20: five.
+* Springs of stiffness 25 and damping 5 (per unit mass), actuator lag 0.3 s, the tool's speed within 1.5 (with 3 the
+  heavier chains reach states beside the moving obstacle from which no robust plan exists: 13 to 18 fallback steps
+  at 20 states for both methods, measured; a horizon of 7 robust steps sees too little of so slow a system).
 * Robust segment: the detailed model (Ns = 7), disturbance ±0.05 on every velocity, LQR gain, the certified reduced
   tube ``Z'`` (``tube_set = "reduced"``, for both methods).
 * Granularity: a 2-state point mass (the tool's position, velocity inputs) with the noise derived from the detailed
@@ -18,7 +21,8 @@ actuator lag when the axis has an odd number of states) must pass the paper's mo
   bounding-box variance on the velocities, identity projection.  The same back-end for both (``--solver``).
 
 Per case: median step time, QPs per step (sequential-convex iterations, side-choice starts included), time per QP,
-the QP's size (variables, rows, non-zeros), fallback and relaxed steps, and whether the tool passed the obstacle;
+the QP's size (variables, rows, non-zeros), fallback and relaxed steps, and whether the tool ended ahead of the
+moving obstacle;
 the ratio granularity / single-model per (n, N).  The closing sentence is computed from the table.
 """
 
@@ -50,7 +54,7 @@ from granmpc import (
 )
 from granmpc.simulate import simulate
 
-DT, TAU, SPRING, DAMPING, DISTURBANCE, NS = 0.2, 0.3, 4.0, 1.0, 0.05, 7
+DT, TAU, SPRING, DAMPING, DISTURBANCE, NS, SPEED = 0.2, 0.3, 25.0, 5.0, 0.05, 7, 1.5
 
 
 def axis(a: int) -> tuple[np.ndarray, np.ndarray, list[str]]:
@@ -110,7 +114,7 @@ def controller(n: int, N: int, method: str, solver: str, side_choice: bool) -> C
     det, gauss, point, to_point, to_gauss, Q, R = models(n)
     a = n // 2
     lo, hi = np.full(n, -np.inf), np.full(n, np.inf)
-    lo[[1, a + 1]], hi[[1, a + 1]] = -3.0, 3.0  # the tool's speed
+    lo[[1, a + 1]], hi[[1, a + 1]] = -SPEED, SPEED  # the tool's speed
     lo[a], hi[a] = -0.5, 2.5  # the tool's p_y
     X, U = Box(lo, hi), Box.symmetric([3.0, 3.0])
     ref = np.zeros(n)
@@ -141,12 +145,12 @@ def case(n: int, N: int, method: str, steps: int, solver: str, side_choice: bool
     qps = loop.scp_iterations.astype(float)
     times = loop.solve_time
     tool = loop.states[:, [0, n // 2]]
-    passed = bool(tool[-1, 0] > 6.0 + 0.6 * steps * DT - 1.0 or tool[-1, 0] > 18.0)
+    ahead = bool(tool[-1, 0] > 6.0 + 0.6 * steps * DT)  # ahead of the moving obstacle's centre at the end
     return dict(states=n, N=N, method=method, median_ms=1e3 * float(np.median(times)),
                 p90_ms=1e3 * float(np.percentile(times, 90)), qps_per_step=float(np.mean(qps)),
                 ms_per_qp=1e3 * float(times.sum() / max(qps.sum(), 1.0)), variables=ctrl.qp.n_variables,
                 rows=ctrl.qp.n_constraints, nnz=ctrl.qp.nnz, fallback=loop.fallback_steps,
-                relaxed=loop.relaxed_steps, passed=passed, setup_s=setup, tube_terms=_terms(ctrl))
+                relaxed=loop.relaxed_steps, ahead=ahead, setup_s=setup, tube_terms=_terms(ctrl))
 
 
 def _terms(ctrl) -> int:
@@ -165,7 +169,7 @@ def main(argv=None) -> None:
     a = ap.parse_args(argv)
     rows = []
     print(f"{'n':>3} {'N':>3} {'method':>12} {'median ms':>9} {'p90 ms':>8} {'QPs/step':>8} {'ms/QP':>7} {'vars':>5}"
-          f" {'rows':>5} {'nnz':>6} {'fallback':>8} {'relaxed':>7} {'passed':>6} {'ratio':>6}")
+          f" {'rows':>5} {'nnz':>6} {'fallback':>8} {'relaxed':>7} {'ahead':>6} {'ratio':>6}")
     for n in (int(v) for v in a.states.split(",")):
         for N in (int(v) for v in a.horizons.split(",")):
             pair = {}
@@ -179,7 +183,7 @@ def main(argv=None) -> None:
                 rt = f"{ratio:6.2f}" if method == "granularity" else ""
                 print(f"{n:>3} {N:>3} {method:>12} {r['median_ms']:>9.2f} {r['p90_ms']:>8.2f} {r['qps_per_step']:>8.2f}"
                       f" {r['ms_per_qp']:>7.3f} {r['variables']:>5} {r['rows']:>5} {r['nnz']:>6} {r['fallback']:>8}"
-                      f" {r['relaxed']:>7} {str(r['passed']):>6} {rt:>6}", flush=True)
+                      f" {r['relaxed']:>7} {str(r['ahead']):>6} {rt:>6}", flush=True)
     ratios = [r for r in rows if "ratio" in r]
     pays = [(r["states"], r["N"]) for r in ratios if r["ratio"] <= 0.73]
     print(f"granularity / single-model median step: {min(r['ratio'] for r in ratios):.2f} to"
