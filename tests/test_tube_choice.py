@@ -52,3 +52,22 @@ def test_validate_prints_the_choice(tmp_path, capsys):
     scen = load_scenario(free)
     assert scen.controller("granularity").qp.tightening[0].reduced is not None
     assert np.isfinite(scen.tube("car").reduced.support_ratio[1])
+
+
+def test_a_users_quadrotor_flies_with_the_default_tube_set(tmp_path, capsys):
+    """The planar quadrotor written from the scenario format (tests/data/quadrotor.toml, the tube set left to the
+    default): its exact Z has 907 generators and no invariant parallelotope shape was found before; the default
+    takes a certified Z' and the quadrotor reaches its target over the building with no fallback or relaxed step
+    and no true constraint violated."""
+    import json
+    from pathlib import Path
+
+    path = Path(__file__).parent / "data" / "quadrotor.toml"
+    tt = load_scenario(path).controller("granularity").qp.tightening[0]
+    assert tt.reduced is not None and tt.reduced.certificate <= 1.0 and initial_set_size(tt.rpi.Z)[1] > 500
+    assert tt.reduced.parallelotope is None  # the linear program alone certified it
+    assert main(["run", str(path), "--out", str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    rep = json.loads(out[out.index("{"):])
+    assert rep["reached_target"] and rep["fallback_steps"] == 0 and rep["relaxed_steps"] == 0
+    assert rep["steps_violating_a_true_constraint"] == 0
