@@ -36,22 +36,8 @@ import time
 import numpy as np
 import scipy.linalg
 
-from granmpc import (
-    Box,
-    BoxObstacle,
-    Controller,
-    Cost,
-    EllipseObstacle,
-    Formulation,
-    GaussianModel,
-    Horizon,
-    Iterations,
-    LinearModel,
-    Projection,
-    Segment,
-    derived_noise_cov,
-    lqr_gain,
-)
+from granmpc import Box, BoxObstacle, Controller, Cost, EllipseObstacle, Formulation, Horizon, Iterations, Segment
+from granmpc.models import GaussianModel, LinearModel, Projection, derived_noise_cov, lqr_gain
 from granmpc.simulate import simulate
 
 DT, TAU, SPRING, DAMPING, DISTURBANCE, NS, SPEED = 0.2, 0.3, 25.0, 5.0, 0.05, 7, 1.5
