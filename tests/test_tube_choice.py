@@ -54,20 +54,25 @@ def test_validate_prints_the_choice(tmp_path, capsys):
     assert np.isfinite(scen.tube("car").reduced.support_ratio[1])
 
 
-def test_a_users_quadrotor_flies_with_the_default_tube_set(tmp_path, capsys):
+def test_a_users_quadrotor_flies_with_the_default_tube_set():
     """The planar quadrotor written from the scenario format (tests/data/quadrotor.toml, the tube set left to the
-    default): its exact Z has 907 generators and no invariant parallelotope shape was found before; the default
-    takes a certified Z' and the quadrotor reaches its target over the building with no fallback or relaxed step
-    and no true constraint violated."""
-    import json
+    default): its exact Z has 907 generators and no invariant parallelotope shape exists; the default takes a
+    certified Z' and the quadrotor reaches its target over the building with no fallback or relaxed step, its inputs
+    in U and no true constraint violated."""
     from pathlib import Path
 
-    path = Path(__file__).parent / "data" / "quadrotor.toml"
-    tt = load_scenario(path).controller("granularity").qp.tightening[0]
+    from granmpc.simulate import simulate, true_violations
+
+    scen = load_scenario(Path(__file__).parent / "data" / "quadrotor.toml")
+    ctrl = scen.controller("granularity")
+    tt = ctrl.qp.tightening[0]
     assert tt.reduced is not None and tt.reduced.certificate <= 1.0 and initial_set_size(tt.rpi.Z)[1] > 500
     assert tt.reduced.parallelotope is None  # the linear program alone certified it
-    assert main(["run", str(path), "--out", str(tmp_path)]) == 0
-    out = capsys.readouterr().out
-    rep = json.loads(out[out.index("{"):])
-    assert rep["reached_target"] and rep["fallback_steps"] == 0 and rep["relaxed_steps"] == 0
-    assert rep["steps_violating_a_true_constraint"] == 0
+    target, radius = np.asarray(scen.target), scen.target_radius
+    loop = simulate(ctrl, scen.initial_state, scen.max_steps, seed=0,
+                    stop=lambda x, k: np.hypot(x[0] - target[0], x[2] - target[1]) <= radius)
+    assert loop.stopped and loop.fallback_steps == 0 and loop.relaxed_steps == 0
+    seg = ctrl.horizon.segments[0]
+    viol = true_violations(loop.states, seg.model, scen.obstacles, seg.state_set)
+    assert {"bird", "building"} <= set(viol) and all(np.all(np.asarray(v) <= 0) for v in viol.values())
+    assert all(seg.input_set.contains(u, tol=1e-9) for u in loop.inputs)
