@@ -76,3 +76,19 @@ def test_a_users_quadrotor_flies_with_the_default_tube_set():
     viol = true_violations(loop.states, seg.model, scen.obstacles, seg.state_set)
     assert {"bird", "building"} <= set(viol) and all(np.all(np.asarray(v) <= 0) for v in viol.values())
     assert all(seg.input_set.contains(u, tol=1e-9) for u in loop.inputs)
+
+
+def test_a_reduced_set_that_does_not_fit_gives_way_to_the_exact_one():
+    """The 4-state chain with |v| <= 0.18: the exact Z (support 0.164 along each velocity) fits, the reduced Z'
+    (0.201) would leave no tightened velocity; "auto" then keeps the exact Z and says why, and the step plans."""
+    from granmpc import Box, Cost, Horizon, Segment
+    from granmpc.study.chain import chain_model
+
+    m = chain_model(4)
+    X = Box([-5.0, -5.0, -0.18, -0.18], [5.0, 5.0, 0.18, 0.18])
+    seg = Segment(m, 15, "robust", Cost(np.eye(4), 0.1 * np.eye(2)), X, Box.symmetric([3.0, 3.0]))
+    ctrl = Controller(Horizon([seg], []))
+    tt = ctrl.qp.tightening[0]
+    assert tt.reduced is None and tt.choice.startswith("exact Z: the reduced Z' does not fit in the constraints")
+    _, info = ctrl.step(np.array([0.1, -0.1, 0.0, 0.0]), 0)
+    assert info.feasible

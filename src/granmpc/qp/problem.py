@@ -14,7 +14,7 @@ import scipy.sparse as sp
 
 from .._jit import CSCQuadratic, CSCResidual
 from ..constraints import Obstacle
-from ..errors import ValidationError
+from ..errors import DisturbanceTooLargeError, ValidationError
 from ..horizon import Horizon, SegmentKind, SegmentPlan
 from ..settings import (
     BACKOFF,
@@ -115,6 +115,7 @@ class HorizonQP:
             j: given.get(j) or RobustTightening.compute(s.model, epsilon, tube_set)
             for j, s in enumerate(horizon.segments) if s.kind is SegmentKind.ROBUST}
         self.covariances = _covariances(horizon)
+        self._fit_auto_tubes()
         self.initial = assemble.initial_set(horizon, self.tightening)
         self.layout = Layout.of(horizon, self.initial.lift_size, bool(handover))
         self.P, self.q, self.cost_constant = assemble.cost(horizon, self.layout)
@@ -131,6 +132,19 @@ class HorizonQP:
         self._shifted = ShiftTables(self.obstacle_rows)
         # the back-end places the rows that change per step and per iteration now (set-up work, not a step's)
         self.backend.prepare(self._obstacle_ids, (self.initial_rows, self._obstacle_row_ids))
+
+    def _fit_auto_tubes(self) -> None:
+        """A reduced ``Z'`` that ``tube_set="auto"`` chose but that does not fit in a segment's constraints (its
+        tightened state, input or rate set empty, where the exact ``Z``'s is not) gives way to the exact ``Z``,
+        and :attr:`~granmpc.tightening.RobustTightening.choice` says so."""
+        for j, tt in list(self.tightening.items()):
+            if tt.reduced is None or not tt.choice or tt.rpi is None:
+                continue  # not an automatic choice of the reduced set
+            try:
+                assemble.segment_bounds(self.horizon, j, self.tightening, self.covariances)
+            except DisturbanceTooLargeError as exc:
+                self.tightening[j] = RobustTightening(
+                    tt.rpi.Z, tt.rpi, choice=f"exact Z: the reduced Z' does not fit in the constraints ({exc})")
 
     @property
     def free_variables(self) -> int:
