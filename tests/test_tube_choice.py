@@ -92,3 +92,21 @@ def test_a_reduced_set_that_does_not_fit_gives_way_to_the_exact_one():
     assert tt.reduced is None and tt.choice.startswith("exact Z: the reduced Z' does not fit in the constraints")
     _, info = ctrl.step(np.array([0.1, -0.1, 0.0, 0.0]), 0)
     assert info.feasible
+
+
+def test_the_reports_see_the_set_the_controller_uses(tmp_path, capsys):
+    """The vehicle with |vd| <= 0.44, between the exact Z's support 0.428 and Z''s 0.452 along vd, the tube set left
+    to "auto": the controller, ``Scenario.tube``, ``granmpc validate`` and ``granmpc sets`` all take the exact Z."""
+    text = scenario_path("vehicle_overtaking").read_text()
+    text = text.replace('tube_set = "reduced"', "").replace("-2.5, -3.0]", "-0.44, -3.0]")
+    text = text.replace("2.5, 3.0]", "0.44, 3.0]")
+    path = tmp_path / "car.toml"
+    path.write_text(text)
+    scen = load_scenario(path)
+    assert scen.sets["car"][0].upper[3] == 0.44
+    ctrl_tube, report_tube = scen.controller("granularity").qp.tightening[0], scen.tube("car")
+    for tt in (ctrl_tube, report_tube):
+        assert tt.reduced is None and tt.choice.startswith("exact Z: the reduced Z' does not fit")
+    assert main(["validate", str(path)]) == 0
+    assert "tube set: exact Z: the reduced Z' does not fit" in capsys.readouterr().out
+    assert main(["sets", str(path)]) == 0

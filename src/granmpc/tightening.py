@@ -38,7 +38,7 @@ from .sets import Box, ConvexSet, Polytope, Zonotope
 from .settings import RPI_EPSILON, EnlargementCoordinates, TubeSet, choice
 
 __all__ = ["quantile", "paper_quantile", "stochastic_margin", "ChanceMargin", "RobustMargin", "RobustTightening",
-           "error_input_set", "error_rate_set", "check_fit", "initial_set_size"]
+           "error_input_set", "error_rate_set", "check_fit", "initial_set_size", "fitted_tube"]
 
 
 def quantile(p: float) -> float:
@@ -354,3 +354,25 @@ def initial_set_size(Z) -> tuple[str, int]:
 
 def _what(kind: str) -> str:
     return "facets" if kind == "facets" else "lifting variables"
+
+
+def fitted_tube(tt: RobustTightening, model, state_set=None, input_set=None, input_rate=None,
+                segment: int = 0) -> RobustTightening:
+    """``tt``, or the exact ``Z`` where ``tube_set="auto"`` chose a reduced ``Z'`` that does not fit in the segment's
+    constraints (its tightened state, input or rate set empty, paper: ``Z ⊂ int(X)``, ``K Z ⊂ int(U)``), with
+    :attr:`RobustTightening.choice` saying so.  The controller (``HorizonQP``) and the scenario's reports
+    (``Scenario.tube``: ``granmpc validate``, ``granmpc sets``) both ask here, so they see the same set."""
+    if tt.reduced is None or not tt.choice or tt.rpi is None:
+        return tt  # not an automatic choice of the reduced set
+    try:
+        X, lo, hi = tt.state_rows(LinearRows.from_set(state_set, model.nx))
+        check_fit(X, lo, hi, "state", model.name, segment)
+        U, lo, hi = tt.input_rows(LinearRows.from_set(input_set, model.nu), model.gain)
+        check_fit(U, lo, hi, "input", model.name, segment)
+        R, lo, hi = tt.rate_rows(LinearRows.from_set(input_rate, model.nu), model)
+        if R.count and tt.rate_set is None:
+            check_fit(R, lo, hi, "input rate", model.name, segment)
+    except DisturbanceTooLargeError as exc:
+        return RobustTightening(tt.rpi.Z, tt.rpi, choice=f"exact Z: the reduced Z' does not fit in the constraints"
+                                                         f" ({exc})")
+    return tt

@@ -14,7 +14,7 @@ import scipy.sparse as sp
 
 from .._jit import CSCQuadratic, CSCResidual
 from ..constraints import Obstacle
-from ..errors import DisturbanceTooLargeError, ValidationError
+from ..errors import ValidationError
 from ..horizon import Horizon, SegmentKind, SegmentPlan
 from ..settings import (
     BACKOFF,
@@ -33,7 +33,7 @@ from ..settings import (
 )
 from ..solvers import SOLUTION_PRESENT, QPBackend, QPResult, QPStatus, make_backend
 from ..solvers.base import as_slice, entry_coordinates
-from ..tightening import RobustTightening
+from ..tightening import RobustTightening, fitted_tube
 from . import assemble
 from .kernels import FusedRows
 from .layout import Layout
@@ -138,13 +138,8 @@ class HorizonQP:
         tightened state, input or rate set empty, where the exact ``Z``'s is not) gives way to the exact ``Z``,
         and :attr:`~granmpc.tightening.RobustTightening.choice` says so."""
         for j, tt in list(self.tightening.items()):
-            if tt.reduced is None or not tt.choice or tt.rpi is None:
-                continue  # not an automatic choice of the reduced set
-            try:
-                assemble.segment_bounds(self.horizon, j, self.tightening, self.covariances)
-            except DisturbanceTooLargeError as exc:
-                self.tightening[j] = RobustTightening(
-                    tt.rpi.Z, tt.rpi, choice=f"exact Z: the reduced Z' does not fit in the constraints ({exc})")
+            s = self.horizon.segments[j]
+            self.tightening[j] = fitted_tube(tt, s.model, s.state_set, s.input_set, s.input_rate, j)
 
     @property
     def free_variables(self) -> int:

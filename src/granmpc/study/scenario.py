@@ -28,7 +28,7 @@ from ..horizon import Cost, Horizon, Segment
 from ..models import GaussianModel, LinearModel, Projection
 from ..sets import Box, Polytope
 from ..settings import RPI_EPSILON
-from ..tightening import RobustTightening
+from ..tightening import RobustTightening, fitted_tube
 from .config import DEFAULT_SCENARIO
 
 __all__ = ["Scenario", "load_scenario", "scenario_path"]
@@ -118,7 +118,9 @@ class Scenario:
         form = str(self.tightening.get("tube_set", "auto") if tube_set is None else tube_set)
         if model not in self.models:
             raise ScenarioError(f"unknown model {model!r}; the scenario defines {sorted(self.models)}")
-        return RobustTightening.compute(self.models[model], eps, form)
+        m = self.models[model]
+        X, U, R = self.sets.get(model, (None, None, None))
+        return fitted_tube(RobustTightening.compute(m, eps, form), m, X, U, R)
 
     def stop_at_target(self, model):
         """``stop(x, k)`` for :func:`granmpc.simulate.simulate`: the position of ``model``'s state ``x``
