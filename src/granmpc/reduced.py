@@ -321,12 +321,7 @@ def _without_parallelotope(Phi, w, exact: Zonotope, max_ratio: float):
     certificate, witness)`` or ``None``."""
     n = Phi.shape[0]
     for k in FREE_TERMS:
-        gens, Pk = [], np.eye(n)
-        for _ in range(k):
-            gens.append(Pk * w)
-            Pk = Phi @ Pk
-        G = np.hstack(gens)
-        G = G[:, np.abs(G).sum(axis=0) > 0]
+        G = _with_terms(Phi, w, np.zeros((n, 0)), k).generators  # F_k (no parallelotope behind it)
         if G.shape[1] < n or np.linalg.matrix_rank(G) < n:
             continue  # F_k not of full dimension (yet): the certificate needs generators of full row rank
         for order in FREE_ORDERS:

@@ -267,6 +267,20 @@ class RobustTightening:
             return rows, rows.lower, rows.upper
         return (rows, *rows.tightened(error_rate_set(self.Z, model.disturbance, model.Phi, model.gain)))
 
+    def fitted_rows(self, X: LinearRows, U: LinearRows, rate: LinearRows, model, segment: int = 0) -> tuple:
+        """``(X, x_lo, x_hi, U, u_lo, u_hi, rate, r_lo, r_hi)``: :meth:`state_rows`, :meth:`input_rows` and
+        :meth:`rate_rows` of a robust segment, each checked by :func:`check_fit` (raises
+        :class:`~granmpc.errors.DisturbanceTooLargeError` where a tightened set is empty; a given rate set is not
+        checked)."""
+        X, xlo, xhi = self.state_rows(X)
+        check_fit(X, xlo, xhi, "state", model.name, segment)
+        U, ulo, uhi = self.input_rows(U, model.gain)
+        check_fit(U, ulo, uhi, "input", model.name, segment)
+        rate, rlo, rhi = self.rate_rows(rate, model)
+        if rate.count and self.rate_set is None:
+            check_fit(rate, rlo, rhi, "input rate", model.name, segment)
+        return X, xlo, xhi, U, ulo, uhi, rate, rlo, rhi
+
     def position_margin(self, C: np.ndarray) -> RobustMargin:
         """Margin ``h_{CZ}(n)`` of a halfspace ``n^T C x_nom <= c`` on positions ``C x``."""
         return RobustMargin(self.Z, C)
@@ -365,13 +379,8 @@ def fitted_tube(tt: RobustTightening, model, state_set=None, input_set=None, inp
     if tt.reduced is None or not tt.choice or tt.rpi is None:
         return tt  # not an automatic choice of the reduced set
     try:
-        X, lo, hi = tt.state_rows(LinearRows.from_set(state_set, model.nx))
-        check_fit(X, lo, hi, "state", model.name, segment)
-        U, lo, hi = tt.input_rows(LinearRows.from_set(input_set, model.nu), model.gain)
-        check_fit(U, lo, hi, "input", model.name, segment)
-        R, lo, hi = tt.rate_rows(LinearRows.from_set(input_rate, model.nu), model)
-        if R.count and tt.rate_set is None:
-            check_fit(R, lo, hi, "input rate", model.name, segment)
+        tt.fitted_rows(LinearRows.from_set(state_set, model.nx), LinearRows.from_set(input_set, model.nu),
+                       LinearRows.from_set(input_rate, model.nu), model, segment)
     except DisturbanceTooLargeError as exc:
         return RobustTightening(tt.rpi.Z, tt.rpi, choice=f"exact Z: the reduced Z' does not fit in the constraints"
                                                          f" ({exc})")

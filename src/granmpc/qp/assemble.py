@@ -18,7 +18,7 @@ from ..errors import ValidationError
 from ..horizon import Horizon, SegmentKind
 from ..sets import HullSum, Polytope, Zonotope
 from ..settings import HANDOVER_PENALTY, LIFT_REGULARISATION
-from ..tightening import ChanceMargin, RobustTightening, check_fit, quantile
+from ..tightening import ChanceMargin, RobustTightening, quantile
 from .layout import Layout
 
 __all__ = ["Entries", "Rows", "InitialForm", "InitialSet", "initial_set", "paired_facets", "cost", "dynamics",
@@ -326,14 +326,7 @@ def segment_bounds(horizon: Horizon, j: int, tightening: dict[int, RobustTighten
     U = LinearRows.from_set(s.input_set, m.nu)
     Rr = LinearRows.from_set(s.input_rate, m.nu)
     if s.kind is SegmentKind.ROBUST:
-        tt = tightening[j]
-        X, xlo, xhi = tt.state_rows(X)
-        check_fit(X, xlo, xhi, "state", m.name, j)
-        U, ulo, uhi = tt.input_rows(U, m.gain)
-        check_fit(U, ulo, uhi, "input", m.name, j)
-        Rr, rlo, rhi = tt.rate_rows(Rr, m)
-        if Rr.count and tt.rate_set is None:
-            check_fit(Rr, rlo, rhi, "input rate", m.name, j)
+        X, xlo, xhi, U, ulo, uhi, Rr, rlo, rhi = tightening[j].fitted_rows(X, U, Rr, m, j)
         steps = s.steps + 1
         return SegmentBounds(X, np.tile(xlo, (steps, 1)), np.tile(xhi, (steps, 1)), U, ulo, uhi, Rr, rlo, rhi)
     marg = ChanceMargin(quantile(horizon.segment_risk(j)), covariances[j]).grid(X.N)

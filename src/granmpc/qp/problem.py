@@ -119,6 +119,9 @@ class HorizonQP:
         self.initial = assemble.initial_set(horizon, self.tightening)
         self.layout = Layout.of(horizon, self.initial.lift_size, bool(handover))
         self.P, self.q, self.cost_constant = assemble.cost(horizon, self.layout)
+        # the hand-over slacks' columns and their linear and quadratic weights (read per step, fixed here)
+        self._handover_cols = np.array([h.slack_col for h in self.layout.hand_overs], dtype=np.int64)
+        self._handover_weights = (self.q[self._handover_cols], 0.5 * self.P.diagonal()[self._handover_cols])
         self._assemble_rows(mode, coords)
         if isinstance(solver, QPBackend):
             if solver_settings:
@@ -491,16 +494,15 @@ class HorizonQP:
 
     def handover_slack(self, x: np.ndarray) -> float:
         """The largest slack of the hand-over rows in ``x`` (0 when it met them all, or has none)."""
-        cols = [h.slack_col for h in self.layout.hand_overs]
-        return float(np.max(x[cols], initial=0.0)) if cols else 0.0
+        return float(np.max(x[self._handover_cols], initial=0.0)) if self._handover_cols.size else 0.0
 
     def handover_penalty(self, x: np.ndarray) -> float:
         """The hand-over slacks' part of :meth:`objective` at ``x`` (0 without a hand-over)."""
-        cols = np.array([h.slack_col for h in self.layout.hand_overs], dtype=int)
-        if cols.size == 0:
+        if self._handover_cols.size == 0:
             return 0.0
-        s = x[cols]
-        return float(self.q[cols] @ s + 0.5 * self.P.diagonal()[cols] @ (s * s))
+        s = x[self._handover_cols]
+        linear, quadratic = self._handover_weights
+        return float(linear @ s + quadratic @ (s * s))
 
     def objective(self, x: np.ndarray) -> float:
         """Cost of eq. ``modifiedocp`` at ``x`` (including the constant terms)."""
