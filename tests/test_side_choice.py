@@ -11,6 +11,7 @@ from granmpc.errors import ValidationError
 from granmpc.sides import closeness, pushed, side_label
 
 TANGENT = Formulation(chance_obstacles="tangent")
+EVERY_STEP = Iterations(side_choice={"recheck_steps": 1})  #: the sides weighed at every step
 
 README = Path(__file__).resolve().parents[1] / "README.md"
 ELL = EllipseObstacle([0.0, 0.0], [1.0, 2.0], velocity=[1.0, 0.0], dt=1.0, coordinates=("a", "b"))
@@ -104,11 +105,12 @@ def test_side_choice_plans_are_globally_good(robot, margin):
 def test_a_start_that_reaches_a_known_plan_stops_and_changes_nothing(robot, monkeypatch):
     """A side-choice start whose iterate comes within the convergence tolerance of a plan already converged in
     this step stops there: over a closed loop (granularity, 40 steps) the inputs and costs are those of the
-    side choice that runs every start to the end, with fewer QPs."""
+    side choice that runs every start to the end, with fewer QPs (few: since the one-QP screen most starts that
+    would join end before)."""
     from granmpc.study.paper import study_controller
 
-    def episode():
-        ctrl = study_controller(robot, "granularity", "paper", solver="daqp")
+    def episode():  # (the sides weighed at every step: the mechanism at many steps)
+        ctrl = study_controller(robot, "granularity", "paper", solver="daqp", iterations=EVERY_STEP)
         det, x, rng = robot.models["detailed"], robot.initial_state.copy(), np.random.default_rng(1)
         inputs, costs, qps = [], [], 0
         for k in range(40):
@@ -121,14 +123,15 @@ def test_a_start_that_reaches_a_known_plan_stops_and_changes_nothing(robot, monk
 
     u_join, c_join, q_join = episode()
     iterate = Controller._iterate
-    monkeypatch.setattr(Controller, "_iterate", lambda self, p, k, warm, known=None: iterate(self, p, k, warm))
+    monkeypatch.setattr(Controller, "_iterate", lambda self, p, k, warm, known=None, limit=None:
+                        iterate(self, p, k, warm, None, limit))
     u_all, c_all, q_all = episode()
     # (1e-6: the fresh controller's first step runs starts through the recovery phase, whose interior-point
     # solution seeds the ordinary iterations; a start that joins a known plan ends 1.4e-7 from where it would end)
     np.testing.assert_allclose(u_join, u_all, atol=1e-6)
     np.testing.assert_allclose(c_join[1:], c_all[1:], rtol=1e-6)
     np.testing.assert_allclose(c_join[2:], c_all[2:], rtol=1e-9)
-    assert q_join < 0.9 * q_all
+    assert q_join < q_all
 
 
 @pytest.mark.parametrize("solver", ["daqp", "piqp"])
@@ -140,7 +143,7 @@ def test_no_candidate_runs_when_no_obstacle_binds_the_incumbent_and_nothing_chan
     from granmpc.study.paper import study_controller
 
     def episode():
-        ctrl = study_controller(robot, "granularity", "paper", solver=solver)
+        ctrl = study_controller(robot, "granularity", "paper", solver=solver, iterations=EVERY_STEP)
         det, x, rng = robot.models["detailed"], robot.initial_state.copy(), np.random.default_rng(2)
         inputs, costs, qps, skipped = [], [], 0, 0
         for k in range(60):
@@ -190,15 +193,15 @@ def test_no_start_runs_twice_in_a_step(robot, monkeypatch):
     seen, repeats = set(), []
     iterate = Controller._iterate
 
-    def recorded(self, points, k, warm, known=None):
-        if known is not None:  # a side-choice start
+    def recorded(self, points, k, warm, known=None, limit=None):
+        if known is not None:  # a side-choice start (or its iterations after the one-QP screen)
             key = (k, np.asarray(points).tobytes())
             repeats.append(key in seen)
             seen.add(key)
-        return iterate(self, points, k, warm, known)
+        return iterate(self, points, k, warm, known, limit)
 
     monkeypatch.setattr(Controller, "_iterate", recorded)
-    ctrl = study_controller(robot, "granularity", "paper", solver="daqp")
+    ctrl = study_controller(robot, "granularity", "paper", solver="daqp", iterations=EVERY_STEP)
     det, x, rng = robot.models["detailed"], robot.initial_state.copy(), np.random.default_rng(0)
     for k in range(40):
         u, _ = ctrl.step(x, k)
@@ -246,3 +249,30 @@ def test_a_controller_without_side_choice_needs_no_obstacle_frames(robot):
     ctrl = Controller(robot.horizon("single_rmpc"), [wall], iterations=Iterations(side_choice=False), solver="daqp")
     u, info = ctrl.step(robot.initial_state, 0)
     assert info.feasible and np.all(np.isfinite(u))
+
+
+def test_the_sides_are_weighed_when_due_and_at_least_every_recheck_steps(robot):
+    """A fresh controller weighs the sides at its first step; while it follows its own plans it weighs them again
+    at most every ``recheck_steps`` steps plus when an obstacle not weighed comes within reach (two obstacles here:
+    at most two such steps), far less often than at every step; after ``reset`` it weighs them again at once.  The
+    settings are validated."""
+    from granmpc.study.paper import study_controller
+
+    def checks(iterations, steps=40):
+        ctrl = study_controller(robot, "granularity", "paper", solver="daqp", iterations=iterations)
+        det, x, rng = robot.models["detailed"], robot.initial_state.copy(), np.random.default_rng(0)
+        out = []
+        for k in range(steps):
+            u, info = ctrl.step(x, k)
+            assert info.feasible
+            out.append(info.side_candidates > 0)
+            x = det.A @ x + det.B @ u + rng.uniform(det.disturbance.lower, det.disturbance.upper)
+        ctrl.reset()
+        return np.flatnonzero(out), ctrl.step(robot.initial_state.copy(), 0)[1].side_candidates
+
+    every, _ = checks(EVERY_STEP)
+    rare, after_reset = checks(Iterations())
+    assert rare[0] == 0 and after_reset > 0
+    assert len(every) >= 20 and len(rare) <= 40 // SideChoice().recheck_steps + 2 < len(every)
+    with pytest.raises(ValidationError, match="recheck_steps"):
+        SideChoice(recheck_steps=0)

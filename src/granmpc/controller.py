@@ -250,6 +250,8 @@ class Controller:
         self._x: np.ndarray | None = None  # last successful QP solution
         self._plan: list[SegmentPlan] | None = None
         self._since_plan = 0  # steps since the plan was made
+        self._weighed: set[int] = set()  # the obstacles whose sides the last side check weighed
+        self._since_check = 0  # steps since that check
         self._recovery_ran = False  # (per step) whether the recovery phase ran
         self._fault = False  # (per step) whether a QP of the back-end failed by a fault (not infeasibility)
 
@@ -306,7 +308,10 @@ class Controller:
         if self.side_choice is not None and self.qp.obstacle_rows:
             # a fresh controller, or one whose own start failed, runs the side choice's starts through the recovery
             recover = self.recovery is not None and (fresh or res.recovered)
-            res = self._choose_side(x0, k, res, points, recover)
+            # the sides are weighed without a plan to follow (fresh, after a fallback) or when the own start did not
+            # converge; otherwise when an obstacle not weighed comes within reach or the last check is old
+            due = fresh or self._since_plan > 0 or retried or res.recovered or res.status is not Status.OPTIMAL
+            res = self._choose_side(x0, k, res, points, recover, due)
         if res.status is Status.RELAXED and not self.recovery.relaxed_plans:
             res.solution, res.qp_status = None, QPStatus.INFEASIBLE
             res.message = "no plan keeps every chance row; a relaxed one was found, but relaxed plans are off"
@@ -443,15 +448,18 @@ class Controller:
         return [by_id[i] for _, i in ranked[: sc.max_obstacles]]
 
     def _choose_side(self, x0, k: int, res: SCPResult, start: list[np.ndarray] | np.ndarray,
-                     recover: bool = False) -> SCPResult:
+                     recover: bool = False, due: bool = True) -> SCPResult:
         """Run the iterations from a start on each side of each nearby obstacle; keep the best plan.
 
         Plans are ordered by :meth:`SCPResult.rank` (every row met, then relaxed by chance violation; then cost).
         The incumbent (``res``, from the shifted plan or the cold start) is replaced only by a better plan, of equal
         rank by a cost lower by more than the hysteresis; the effort of every run is counted in the result.
-        ``recover``: a start whose linearisation is infeasible goes through the recovery phase.
+        ``recover``: a start whose linearisation is infeasible goes through the recovery phase.  ``due``: the
+        sides must be weighed (no plan was followed); otherwise they are only when an obstacle within reach was
+        not weighed at the last check or that check is ``recheck_steps`` old (:mod:`granmpc.sides`).
         """
         qp, sc = self.qp, self.side_choice
+        self._since_check += 1
         if res.status in (Status.OPTIMAL, Status.MAX_ITERATIONS) and res.qp_status is QPStatus.SOLVED and \
                 res.solution is not None and qp.obstacles_unbound(res.solution, res.duals, UNBOUND_SLACK, UNBOUND_DUAL):
             # (the rows are still those of the incumbent's last QP: its run ended with a solve) no obstacle row
@@ -462,12 +470,22 @@ class Controller:
         # enlarged obstacle is larger than the obstacle itself); the frames once per step
         frames = self._frames.at(k)
         flat = qp.flat_positions(res.solution) if res.solution is not None else qp.flatten(start)
+        near = self._near_obstacles(flat, frames)
+        weigh = {id(o) for o in near}
+        if not due and weigh <= self._weighed and self._since_check < sc.recheck_steps:
+            res.candidates = 0  # the shifted plan follows the class chosen at the last check
+            return res
+        self._weighed, self._since_check = weigh, 0
+        # with a converged incumbent each start is screened by one QP: the iterations descend (each iterate meets
+        # the next linearisation), so one QP's cost bounds the start's converged cost above; a start no better
+        # than the incumbent by then is not converged
+        incumbent = self._rank(res) if res.status is Status.OPTIMAL else None
         best, best_rank, tried = None, (3, np.inf, np.inf), 0
         # the positions of this step's converged plans: a start whose iterate reaches one of them within the
         # convergence tolerance would repeat that plan's last iterations, so it stops there (``_iterate``)
         known = [qp.flat_positions(res.solution)] if res.status is Status.OPTIMAL else []
         started = set()  # the starts run in this step: the same start again would repeat its run
-        for o in self._near_obstacles(flat, frames):
+        for o in near:
             for axis in range(o.dim):
                 for sign in (1, -1):
                     pts = self._frames.push(flat, *frames, o, axis, sign, sc.clearance)
@@ -476,19 +494,11 @@ class Controller:
                     if (key := pts.tobytes()) in started:
                         continue  # another obstacle's or axis's push gave this very start
                     started.add(key)
-                    qp.set_initial_state(x0)  # a fresh attempt, as at the start of the step
-                    r = self._iterate(pts, k, res.solution, known)  # the incumbent as primal guess
-                    if recover and r.solution is None and r.qp_status is QPStatus.INFEASIBLE:
-                        rr = self._recover_from(x0, k, pts, True, known)
-                        if rr.solution is not None:
-                            rr.add_effort(r)  # (the failed start's iterations too)
-                            r = rr
-                        else:
-                            r.add_effort(rr)
+                    r, weighed = self._run_start(x0, k, pts, res.solution, known, recover, incumbent)
                     tried += 1
                     res.add_effort(r)
-                    if r.joined or r.solution is None:
-                        continue  # a plan already weighed (or none)
+                    if not weighed or r.joined or r.solution is None:
+                        continue  # screened out, a plan already weighed, or none
                     if r.status is Status.OPTIMAL:
                         known.append(qp.flat_positions(r.solution))
                     if (rank := self._rank(r)) < best_rank:
@@ -501,8 +511,34 @@ class Controller:
         chosen.candidates = tried
         return chosen
 
+    def _run_start(self, x0, k: int, pts: np.ndarray, warm, known: list, recover: bool,
+                   incumbent: tuple | None) -> tuple[SCPResult, bool]:
+        """The iterations from one side-choice start (``warm``: the incumbent's solution as primal guess); with an
+        ``incumbent`` rank, screened by one QP first: a start no better by then is not converged (returns
+        ``(run, False)``).  ``recover``: an infeasible first linearisation goes through the recovery phase."""
+        qp = self.qp
+        qp.set_initial_state(x0)  # a fresh attempt, as at the start of the step
+        if incumbent is None:
+            r = self._iterate(pts, k, warm, known)
+        else:  # one QP: an upper bound on the start's converged cost
+            r = self._iterate(pts, k, warm, known, 1)
+            if r.solution is not None and r.status is Status.MAX_ITERATIONS:
+                if not _better(self._rank(r), incumbent, self.side_choice.hysteresis):
+                    return r, False
+                rest = self._iterate(qp.flat_positions(r.solution), k, r.solution, known)
+                rest.add_effort(r)
+                r = rest
+        if recover and r.solution is None and r.qp_status is QPStatus.INFEASIBLE:
+            rr = self._recover_from(x0, k, pts, True, known)
+            if rr.solution is None:
+                r.add_effort(rr)
+            else:
+                rr.add_effort(r)  # (the failed start's iterations too)
+                r = rr
+        return r, True
+
     def _iterate(self, points: list[np.ndarray] | np.ndarray, k: int, warm: np.ndarray | None,
-                 known: list | None = None) -> SCPResult:
+                 known: list | None = None, limit: int | None = None) -> SCPResult:
         """Sequential-convex iterations from the linearisation ``points`` (per group, or flat).
 
         ``known``: the positions of this step's converged plans; an iterate whose positions lie within
@@ -512,7 +548,7 @@ class Controller:
         qp = self.qp
         out = SCPResult(None, Status.MAX_ITERATIONS, QPStatus.SOLVED, 0, 0)
         points = qp.flatten(points)  # every group's points in one vector: one comparison per iteration
-        for _ in range(self.scp_max_iterations):
+        for _ in range(self.scp_max_iterations if limit is None else min(limit, self.scp_max_iterations)):
             if not qp.linearise(points, k):  # certainly infeasible: as an infeasible QP, without the solve
                 out.status = Status.STALLED if out.solution is not None else None
                 out.qp_status, out.message = QPStatus.INFEASIBLE, qp.exclusion

@@ -23,6 +23,14 @@ half-extents (box norm) at some step, nearest first, at most ``max_obstacles`` o
 previous solution) only if it is cheaper by more than the relative hysteresis, so two plans of
 equal cost do not alternate.
 
+**When the sides are weighed.**  The classes' ranking changes slowly along a closed loop that follows its own
+plans (measured on the paper's study: after the first step the side choice changed the plan only by refinements
+below 0.2 % of its cost), so the candidates run when the controller has no plan of its own to follow (a fresh
+controller, or the step after a fallback), when the incumbent's own start did not converge (the retry or the
+recovery ran, or its iterations stalled), when an obstacle comes within reach whose sides were not weighed at the
+last check, and at least every ``recheck_steps`` steps; at the other steps the shifted plan is the incumbent
+alone (``StepInfo.side_candidates`` is 0).  ``recheck_steps = 1`` weighs the sides at every step.
+
 **When no obstacle binds.**  Every candidate's QP has the incumbent's rows but for the obstacle rows
 (the same state, cost, dynamics and bounds; only the linearisation points differ), so the QP without
 any obstacle row is a relaxation of all of them.  When no obstacle row is active at the incumbent
@@ -39,13 +47,13 @@ from dataclasses import dataclass
 import numpy as np
 
 from ._jit import compiled_push
-from ._validate import settings_of
+from ._validate import positive_integer, settings_of
 from .constraints import Obstacle
 from .errors import ValidationError
 
 __all__ = ["SideChoice", "FlatFrames", "side_label", "closeness", "closeness_in_frame", "pushed", "pushed_in_frame",
            "SIDE_REACH", "SIDE_MAX_OBSTACLES",
-           "SIDE_HYSTERESIS", "SIDE_CLEARANCE", "UNBOUND_SLACK", "UNBOUND_DUAL"]
+           "SIDE_HYSTERESIS", "SIDE_CLEARANCE", "SIDE_RECHECK_STEPS", "UNBOUND_SLACK", "UNBOUND_DUAL"]
 
 #: an obstacle is a candidate when a planned position comes within this many frame half-extents of it
 SIDE_REACH = 3.0
@@ -53,6 +61,8 @@ SIDE_REACH = 3.0
 SIDE_MAX_OBSTACLES = 3
 #: a candidate replaces the incumbent plan only if cheaper by more than this fraction of its cost
 SIDE_HYSTERESIS = 1e-4
+#: while the controller follows its own plans, the sides are weighed again at least every this many steps
+SIDE_RECHECK_STEPS = 10
 #: a start for a side puts the linearisation points this many half-extents out on that side
 SIDE_CLEARANCE = 1.1
 #: an obstacle row with more slack than this at the incumbent (and a small multiplier, UNBOUND_DUAL) does not bind
@@ -77,12 +87,16 @@ class SideChoice:
         Relative cost improvement a candidate needs to replace the incumbent plan.
     clearance : float
         How far out (in half-extents) a side's start puts the linearisation points.
+    recheck_steps : int
+        While the controller follows its own plans, the sides are weighed again at least every this many steps
+        (and whenever an obstacle not weighed at the last check comes within reach); 1: at every step.
     """
 
     max_obstacles: int = SIDE_MAX_OBSTACLES
     reach: float = SIDE_REACH
     hysteresis: float = SIDE_HYSTERESIS
     clearance: float = SIDE_CLEARANCE
+    recheck_steps: int = SIDE_RECHECK_STEPS
 
     def __post_init__(self) -> None:
         if isinstance(self.max_obstacles, bool) or int(self.max_obstacles) != self.max_obstacles \
@@ -93,6 +107,7 @@ class SideChoice:
                 raise ValidationError(f"side_choice.{name} must be positive; got {getattr(self, name)!r}")
         if not (0 <= self.hysteresis < 1):
             raise ValidationError(f"side_choice.hysteresis must lie in [0, 1); got {self.hysteresis!r}")
+        object.__setattr__(self, "recheck_steps", positive_integer(self.recheck_steps, "side_choice.recheck_steps"))
 
     @classmethod
     def of(cls, value) -> SideChoice | None:
