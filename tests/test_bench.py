@@ -24,6 +24,7 @@ def test_bench_json_shape_small():
     for c in out["cases"]:  # how many steps fell back, and the CPU time, are part of every case
         assert c["fallback_steps"] == 0 and c["median_planned_step_s"] == pytest.approx(c["median_step_s"])
         assert 0 < c["median_cpu_step_s"] <= c["p99_cpu_step_s"] and 0 <= c["preempted_steps"] <= c["steps"]
+        assert c["median_step_s"] <= c["p90_step_s"] <= c["p95_step_s"] and c["p90_scp_iterations"] >= 1
     # problem sizes grow with N; the coarse tail is smaller than the detailed one
     size = {(c["method"], c["N"]): c["n_variables"] for c in out["cases"]}
     assert size["granularity", 16] - size["granularity", 12] == 4 * 4  # 4 coarse steps of (z, c): 2 + 2
@@ -134,10 +135,11 @@ def test_the_reference_restarts_after_a_failure_and_counts_only_its_successes(mo
     assert guesses[4] is not None and guesses[4].success
     assert row["successes"] == 3 and row["median_success_step_s"] == pytest.approx(0.020)
     assert row["median_step_s"] == pytest.approx(0.030)
-    out = {"cases": [{"method": m, "N": 12, "solver": "auto", "median_step_s": 0.001, "mean_step_s": 0.001}
-                     for m in ("granularity", "single_rsmpc", "single_rmpc")],
-           "reference": [row], "solvers": ["auto"]}
+    out = {"cases": [{"method": m, "N": 12, "solver": "auto", "median_step_s": 0.001, "mean_step_s": 0.001,
+                      "median_cpu_step_s": 0.002} for m in ("granularity", "single_rsmpc", "single_rmpc")],
+           "reference": [dict(row, median_success_cpu_s=0.030)], "solvers": ["auto"]}
     B._summary(out, [12], True)
+    assert out["speedup_vs_reference_cpu"]["single_rmpc"]["12"] == pytest.approx(15.0)  # CPU time of both
     assert out["speedup_vs_reference"]["granularity"]["12"] == pytest.approx(20.0)
     assert out["speedup_vs_reference_all_solves"]["granularity"]["12"] == pytest.approx(30.0)
 

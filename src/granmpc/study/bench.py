@@ -71,13 +71,15 @@ def _stats(times, scp, qpi, sizes: dict, planned=None, cpu=None, status=None, re
     planned) and the steps that went through the recovery phase, with their median and p99 and the median of the
     others."""
     t = np.asarray(times)
-    out = {"median_step_s": float(np.median(t)), "p95_step_s": float(np.percentile(t, 95)),
-           "p99_step_s": float(np.percentile(t, 99)), "mean_step_s": float(t.mean()),
-           "scp_iterations": float(np.mean(scp)), "qp_iterations": float(np.mean(qpi)), **sizes,
+    out = {"median_step_s": float(np.median(t)), "p90_step_s": float(np.percentile(t, 90)),
+           "p95_step_s": float(np.percentile(t, 95)), "p99_step_s": float(np.percentile(t, 99)),
+           "mean_step_s": float(t.mean()), "scp_iterations": float(np.mean(scp)),
+           "p90_scp_iterations": float(np.percentile(scp, 90)), "qp_iterations": float(np.mean(qpi)), **sizes,
            "steps": int(t.size)}
     if cpu is not None:
         c = np.asarray(cpu)
-        out.update(median_cpu_step_s=float(np.median(c)), p99_cpu_step_s=float(np.percentile(c, 99)),
+        out.update(median_cpu_step_s=float(np.median(c)), mean_cpu_step_s=float(c.mean()),
+                   p90_cpu_step_s=float(np.percentile(c, 90)), p99_cpu_step_s=float(np.percentile(c, 99)),
                    preempted_steps=int(np.count_nonzero(t - c > PREEMPTED_S)))
     if planned is not None:
         ok = np.asarray(planned, dtype=bool)
@@ -153,15 +155,19 @@ def _reference_row(scen, N: int, tt, visited) -> dict:
     # the controllers' tube: the published tightening, or the scenario's computed Z (its epsilon)
     robust = {j: tt or scen.tube(s.model.name) for j, s in enumerate(h.segments) if s.kind is SegmentKind.ROBUST}
     nlp = ReferenceNLP(h, scen.obstacles, tightening=robust)
-    times, iters, ok, prev = [], [], [], None
+    times, cpu, iters, ok, prev = [], [], [], [], None
     for k, x in visited:
+        c0 = time.process_time()
         prev = nlp.solve(x, k, prev if prev is not None and prev.success else None)
+        cpu.append(time.process_time() - c0)
         times.append(prev.seconds)
         iters.append(prev.iterations)
         ok.append(prev.success)
-    good = np.asarray(times)[np.asarray(ok, dtype=bool)]
-    return {"method": "granularity", "N": N, "solver": "ipopt", **_stats(times, [1] * len(times), iters, _sizes(nlp)),
-            "successes": int(good.size), "median_success_step_s": float(np.median(good)) if good.size else None}
+    good = np.asarray(ok, dtype=bool)
+    return {"method": "granularity", "N": N, "solver": "ipopt",
+            **_stats(times, [1] * len(times), iters, _sizes(nlp), cpu=cpu), "successes": int(good.sum()),
+            "median_success_step_s": float(np.median(np.asarray(times)[good])) if good.any() else None,
+            "median_success_cpu_s": float(np.median(np.asarray(cpu)[good])) if good.any() else None}
 
 
 def _summary(out: dict, horizons: list[int], reference: bool) -> None:
@@ -169,7 +175,7 @@ def _summary(out: dict, horizons: list[int], reference: bool) -> None:
     cases, refs, main = out["cases"], out["reference"], out["solvers"][0]
 
     def pick(method, N, key="median_step_s"):
-        return next(c[key] for c in cases if c["method"] == method and c["N"] == N and c["solver"] == main)
+        return next(c.get(key) for c in cases if c["method"] == method and c["N"] == N and c["solver"] == main)
 
     out["ratio_granularity_vs_single"] = {str(N): pick("granularity", N) / pick("single_rsmpc", N) for N in horizons}
     out["ratio_granularity_vs_single_mean"] = {
@@ -178,6 +184,9 @@ def _summary(out: dict, horizons: list[int], reference: bool) -> None:
         out["speedup_vs_reference"] = {
             str(m): {str(r["N"]): r["median_success_step_s"] / pick(m, r["N"]) for r in refs
                      if r.get("median_success_step_s")} for m in METHODS}
+        out["speedup_vs_reference_cpu"] = {  # (CPU time of both: the reference's successful solves, the steps)
+            str(m): {str(r["N"]): r["median_success_cpu_s"] / pick(m, r["N"], "median_cpu_step_s") for r in refs
+                     if r.get("median_success_cpu_s") and pick(m, r["N"], "median_cpu_step_s")} for m in METHODS}
         out["speedup_vs_reference_all_solves"] = {
             str(m): {str(r["N"]): r["median_step_s"] / pick(m, r["N"]) for r in refs} for m in METHODS}
     else:
@@ -368,6 +377,10 @@ def format_bench(out: dict) -> str:
         lines.append("speed-up vs IPOPT (granularity; against its successful solves, in brackets against all): "
                      + ", ".join(f"N={k}: " + (f"{solved[k]:.1f}x" if k in solved else "none solved")
                                  + f" ({v:.1f}x)" for k, v in every.items()))
+    by_cpu = out.get("speedup_vs_reference_cpu", {})
+    if any(by_cpu.values()):
+        lines.append("speed-up vs IPOPT in CPU time (median of its successful solves / median step): " + "; ".join(
+            f"{m} " + ", ".join(f"N={k}: {v:.1f}x" for k, v in d.items()) for m, d in by_cpu.items() if d))
     if "exponent" in out:
         lines.append("fitted exponent (median vs N): " + ", ".join(f"{k} {v:.2f}" for k, v in out["exponent"].items()))
     lines.append(f"Z: {out['rpi_seconds'] * 1e3:.1f} ms; peak RSS {out['peak_rss_mb']:.0f} MB"
