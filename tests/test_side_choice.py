@@ -105,9 +105,13 @@ def test_side_choice_plans_are_globally_good(robot, margin):
 def test_a_start_that_reaches_a_known_plan_stops_and_changes_nothing(robot, monkeypatch):
     """A side-choice start whose iterate comes within the convergence tolerance of a plan already converged in
     this step stops there: over a closed loop (granularity, 40 steps) the inputs and costs are those of the
-    side choice that runs every start to the end, with fewer QPs (few: since the one-QP screen most starts that
-    would join end before)."""
+    side choice that runs every start to the end, with fewer QPs (both without the one-QP screen, which would end
+    most of those starts before)."""
     from granmpc.study.paper import study_controller
+
+    screened = Controller._screened_iterate
+    monkeypatch.setattr(Controller, "_screened_iterate",
+                        lambda self, p, k, warm, known, incumbent: screened(self, p, k, warm, known, None))
 
     def episode():  # (the sides weighed at every step: the mechanism at many steps)
         ctrl = study_controller(robot, "granularity", "paper", solver="daqp", iterations=EVERY_STEP)
@@ -131,7 +135,7 @@ def test_a_start_that_reaches_a_known_plan_stops_and_changes_nothing(robot, monk
     np.testing.assert_allclose(u_join, u_all, atol=1e-6)
     np.testing.assert_allclose(c_join[1:], c_all[1:], rtol=1e-6)
     np.testing.assert_allclose(c_join[2:], c_all[2:], rtol=1e-9)
-    assert q_join < q_all
+    assert q_join < 0.9 * q_all
 
 
 @pytest.mark.parametrize("solver", ["daqp", "piqp"])
@@ -276,3 +280,32 @@ def test_the_sides_are_weighed_when_due_and_at_least_every_recheck_steps(robot):
     assert len(every) >= 20 and len(rare) <= 40 // SideChoice().recheck_steps + 2 < len(every)
     with pytest.raises(ValidationError, match="recheck_steps"):
         SideChoice(recheck_steps=0)
+
+
+def test_the_one_qp_screen_keeps_the_plans_in_fewer_qps(robot, monkeypatch):
+    """Each side-choice start is screened by one QP against the best plan so far (the iterations descend, so that
+    QP's cost bounds the start's converged cost above) and converged only if already better: over a closed loop
+    (granularity, 40 steps, the sides weighed at every step) the plans cost what the unscreened side choice's cost
+    (the same sides, costs within 1e-4) in at most 70 % of its QPs."""
+    from granmpc.study.paper import study_controller
+
+    def episode():
+        ctrl = study_controller(robot, "granularity", "paper", solver="daqp", iterations=EVERY_STEP)
+        det, x, rng = robot.models["detailed"], robot.initial_state.copy(), np.random.default_rng(3)
+        costs, sides, qps = [], [], 0
+        for k in range(40):
+            u, info = ctrl.step(x, k)
+            costs.append(info.cost)
+            sides.append(info.sides)
+            qps += info.scp_iterations
+            x = det.A @ x + det.B @ u + rng.uniform(det.disturbance.lower, det.disturbance.upper)
+        return np.array(costs), sides, qps
+
+    c_screen, s_screen, q_screen = episode()
+    screened = Controller._screened_iterate
+    monkeypatch.setattr(Controller, "_screened_iterate",
+                        lambda self, p, k, warm, known, incumbent: screened(self, p, k, warm, known, None))
+    c_all, s_all, q_all = episode()
+    assert s_screen == s_all
+    np.testing.assert_allclose(c_screen, c_all, rtol=1e-4)
+    assert q_screen <= 0.7 * q_all

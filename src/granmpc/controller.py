@@ -142,6 +142,7 @@ class SCPResult:
     joined: bool = False  #: the run reached a converged plan already known in this step, and stopped there
     duals: np.ndarray | None = None  #: the multipliers of the QP that gave ``solution``
     recovered: bool = False  #: the run went through the recovery phase
+    screened_out: bool = False  #: a side-choice start stopped after one QP no better than the best plan so far
     violation: ElasticSolution | None = None  #: a relaxed plan's violations (status RELAXED)
 
     def rank(self, cost: float) -> tuple:
@@ -334,9 +335,10 @@ class Controller:
 
     # ------------------------------------------------------------------ the recovery phase
     def _recover_from(self, x0: np.ndarray, k: int, points, candidate: bool = False,
-                      known: list | None = None) -> SCPResult:
+                      known: list | None = None, incumbent: tuple | None = None) -> SCPResult:
         """The recovery phase from ``points`` (``candidate``: a side-choice start); the ordinary iterations from where
-        it reaches zero slack (``known``: this step's converged plans, where they stop as ``joined``)."""
+        it reaches zero slack (``known``: this step's converged plans, where they stop as ``joined``; ``incumbent``:
+        screened by one QP against that rank, :meth:`_screened_iterate`)."""
         qp = self.qp
         if self._fault:  # the back-end failed in this step: its failed QPs stay failed steps, as without recovery
             return SCPResult(None, None, QPStatus.ERROR, 0, 0, message="no recovery after a fault of the back-end")
@@ -350,7 +352,7 @@ class Controller:
                       rc.candidate_iterations if candidate else rc.iterations)
         if run.feasible:
             qp.set_initial_state(x0)  # a fresh attempt, as at the start of the step
-            r = self._iterate(run.points, k, run.best.x, known)
+            r = self._screened_iterate(run.points, k, run.best.x, known, incumbent)
             if r.solution is None and r.qp_status is QPStatus.INFEASIBLE:
                 # (at the back-end's tolerance) the elastic plan meets every row: a plan of its own linearisation;
                 # a fault of the back-end stays a failed run
@@ -476,10 +478,11 @@ class Controller:
             res.candidates = 0  # the shifted plan follows the class chosen at the last check
             return res
         self._weighed, self._since_check = weigh, 0
-        # with a converged incumbent each start is screened by one QP: the iterations descend (each iterate meets
-        # the next linearisation), so one QP's cost bounds the start's converged cost above; a start no better
-        # than the incumbent by then is not converged
-        incumbent = self._rank(res) if res.status is Status.OPTIMAL else None
+        # each start is screened by one QP against the best plan so far (the incumbent's, where its iterations made
+        # one): the iterations descend (each iterate meets the next linearisation), so one QP's cost bounds the
+        # start's converged cost above; a start no better than that plan by then is not converged
+        incumbent = self._rank(res) if res.status in (Status.OPTIMAL, Status.MAX_ITERATIONS) and \
+            res.solution is not None else None
         best, best_rank, tried = None, (3, np.inf, np.inf), 0
         # the positions of this step's converged plans: a start whose iterate reaches one of them within the
         # convergence tolerance would repeat that plan's last iterations, so it stops there (``_iterate``)
@@ -503,6 +506,8 @@ class Controller:
                         known.append(qp.flat_positions(r.solution))
                     if (rank := self._rank(r)) < best_rank:
                         best, best_rank = r, rank
+                        if incumbent is None or rank < incumbent:
+                            incumbent = rank  # the later starts are screened against it
         chosen = res
         if best is not None and _better(best_rank, self._rank(res), sc.hysteresis):
             best.scp_iterations, best.qp_iterations = res.scp_iterations, res.qp_iterations
@@ -516,26 +521,32 @@ class Controller:
         """The iterations from one side-choice start (``warm``: the incumbent's solution as primal guess); with an
         ``incumbent`` rank, screened by one QP first: a start no better by then is not converged (returns
         ``(run, False)``).  ``recover``: an infeasible first linearisation goes through the recovery phase."""
-        qp = self.qp
-        qp.set_initial_state(x0)  # a fresh attempt, as at the start of the step
-        if incumbent is None:
-            r = self._iterate(pts, k, warm, known)
-        else:  # one QP: an upper bound on the start's converged cost
-            r = self._iterate(pts, k, warm, known, 1)
-            if r.solution is not None and r.status is Status.MAX_ITERATIONS:
-                if not _better(self._rank(r), incumbent, self.side_choice.hysteresis):
-                    return r, False
-                rest = self._iterate(qp.flat_positions(r.solution), k, r.solution, known)
-                rest.add_effort(r)
-                r = rest
+        self.qp.set_initial_state(x0)  # a fresh attempt, as at the start of the step
+        r = self._screened_iterate(pts, k, warm, known, incumbent)
         if recover and r.solution is None and r.qp_status is QPStatus.INFEASIBLE:
-            rr = self._recover_from(x0, k, pts, True, known)
+            rr = self._recover_from(x0, k, pts, True, known, incumbent)
             if rr.solution is None:
                 r.add_effort(rr)
             else:
                 rr.add_effort(r)  # (the failed start's iterations too)
                 r = rr
-        return r, True
+        return r, not r.screened_out
+
+    def _screened_iterate(self, points, k: int, warm, known: list | None, incumbent: tuple | None) -> SCPResult:
+        """:meth:`_iterate`; with an ``incumbent`` rank, one QP first: a run no better than it by then stops there
+        (``screened_out``: the iterations descend, so its converged cost could only be lower than that QP's, but
+        it is not run to find out)."""
+        if incumbent is None:
+            return self._iterate(points, k, warm, known)
+        r = self._iterate(points, k, warm, known, 1)
+        if r.solution is not None and r.status is Status.MAX_ITERATIONS:
+            if not _better(self._rank(r), incumbent, self.side_choice.hysteresis):
+                r.screened_out = True
+                return r
+            rest = self._iterate(self.qp.flat_positions(r.solution), k, r.solution, known)
+            rest.add_effort(r)
+            r = rest
+        return r
 
     def _iterate(self, points: list[np.ndarray] | np.ndarray, k: int, warm: np.ndarray | None,
                  known: list | None = None, limit: int | None = None) -> SCPResult:

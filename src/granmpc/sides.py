@@ -31,6 +31,13 @@ recovery ran, or its iterations stalled), when an obstacle comes within reach wh
 last check, and at least every ``recheck_steps`` steps; at the other steps the shifted plan is the incumbent
 alone (``StepInfo.side_candidates`` is 0).  ``recheck_steps = 1`` weighs the sides at every step.
 
+**The one-QP screen.**  Each start's iterations descend (every iterate meets the next linearisation, whose
+halfspaces support the obstacle at points outside it), so the cost of its first QP bounds its converged cost from
+above.  A start is screened by that QP against the best plan so far (the incumbent's, where its own iterations
+made one, or a converged start's): it is converged only if already cheaper by more than the hysteresis.  A start
+that would descend from above the best plan to below it is missed; measured on the paper's study, the plans stay
+within 0.1 % of the best of five IPOPT starts at every recorded state (docs/performance.md).
+
 **When no obstacle binds.**  Every candidate's QP has the incumbent's rows but for the obstacle rows
 (the same state, cost, dynamics and bounds; only the linearisation points differ), so the QP without
 any obstacle row is a relaxation of all of them.  When no obstacle row is active at the incumbent
