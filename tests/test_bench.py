@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from granmpc.cli import main
+from granmpc.errors import ValidationError
 from granmpc.study.bench import REFERENCE_START, bench, format_bench
 
 KEYS = {"method", "N", "median_step_s", "p95_step_s", "p99_step_s", "scp_iterations", "qp_iterations",
@@ -36,7 +37,8 @@ def test_bench_json_shape_small():
     assert set(out["speedup_vs_reference_all_solves"]["granularity"]) == {"12", "16"}
     # the reference's pinned settings and starting-point rule are part of the result
     assert out["reference_settings"] == {"solver": "ipopt", "ipopt": {"tol": 1e-8, "max_iter": 1000, "print_level": 0},
-                                         "start": REFERENCE_START}
+                                         "start": REFERENCE_START,
+                                         "states": "visited by the granularity controller in episode 0 of this run"}
     assert all(r["qp_iterations"] > 0 and r["n_variables"] > 0 and r["nnz"] > 0 for r in out["reference"])
     assert "exponent" in out and "ratio granularity" in format_bench(out)
     assert out["blas_threads"] == 1
@@ -173,3 +175,31 @@ def test_a_reference_that_solves_nothing_at_some_horizon(tmp_path):
     none = {**out, "reference": [ref(20, 0, None)]}
     _summary(none, [20], True)
     assert none["speedup_vs_reference"]["granularity"] == {} and "none solved" in format_bench(none)
+
+
+def test_frozen_reference_states_are_recorded_once_and_then_solved(monkeypatch, tmp_path):
+    """``reference_states``: a horizon the file lacks is recorded from the run's visited states; a later run (here
+    with a single start, whose own states differ) solves the reference at the file's states, not at its own."""
+    pytest.importorskip("casadi", reason="the reference needs the 'nlp' extra")
+    from granmpc.solvers.reference import ReferenceNLP, ReferenceResult
+    from granmpc.study import bench as B
+
+    solved = []
+
+    def fake_solve(self, state, k, initial_guess=None):
+        solved.append((k, np.asarray(state).copy()))
+        return ReferenceResult(0.0, [], np.asarray(state), True, "", 5, 0.01)
+
+    monkeypatch.setattr(ReferenceNLP, "solve", fake_solve)
+    path = tmp_path / "states.json"
+    first = B.bench((12,), 4, 1, reference_states=path, progress=False)
+    assert path.exists() and "recorded in this run" in first["reference_settings"]["states"]
+    frozen = B.read_frozen_states(path)[12]
+    assert [k for k, _ in frozen] == [0, 1, 2, 3] and len(solved) == 4
+    solved.clear()
+    second = B.bench((12,), 4, 1, reference_states=path, progress=False, side_choice=False)
+    assert second["reference_settings"]["states"] == f"frozen: {path}"
+    assert all(k == kf and np.array_equal(x, xf) for (k, x), (kf, xf) in zip(solved, frozen)) and len(solved) == 4
+    (tmp_path / "bad.json").write_text("{}")
+    with pytest.raises(ValidationError, match="reference-states"):
+        B.bench((12,), 2, 1, reference_states=tmp_path / "bad.json", progress=False)

@@ -97,6 +97,8 @@ def _bench_parser(sub) -> None:
     b.add_argument("--scp-iterations", "--sqp-iterations", dest="scp_iterations", type=int,
                    default=SCP_MAX_ITERATIONS, help=f"sequential-convex iterations per step (default"
                    f" {SCP_MAX_ITERATIONS} = converged; 1 = real-time iteration; --sqp-iterations: its former name)")
+    b.add_argument("--reference-states", default=None, help="a JSON file of frozen states for the IPOPT reference:"
+                   " the horizons it holds are solved at its states, those it lacks are recorded into it")
     b.add_argument("--single-start", action="store_true", help="controllers without the side choice")
     b.add_argument("--states", default="", help="state dimensions of the generated chain system (tube MPC,"
                    " exact and reduced tube set), comma-separated even numbers, e.g. 4,12,20")
@@ -296,12 +298,13 @@ def _cmd_bench(args) -> int:
     bad = [n for n in states if n < 2 or n % 2]
     if bad:
         raise ValidationError(f"--states: each entry must be an even number >= 2; got {bad}")
-    for option, path in (("--out", args.out), ("--plot", args.plot)):
+    for option, path in (("--out", args.out), ("--plot", args.plot), ("--reference-states", args.reference_states)):
         if path and not os.path.isdir(os.path.dirname(os.path.abspath(path))):
             raise ValidationError(f"{option}: the folder {os.path.dirname(path)!r} does not exist")
     out = bench(horizons, args.steps, args.episodes, solvers=solvers, reference=not args.no_reference,
                 reference_steps=args.reference_steps, scp_max_iterations=args.scp_iterations,
-                side_choice=not args.single_start, states=states, progress=not (args.quiet or args.json))
+                side_choice=not args.single_start, states=states, progress=not (args.quiet or args.json),
+                reference_states=args.reference_states)
     text = json.dumps(out, indent=2)
     if args.out:
         with open(args.out, "w") as f:

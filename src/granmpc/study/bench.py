@@ -28,7 +28,7 @@ from ..sides import SideChoice
 from .config import DEFAULT_SCENARIO, METHODS, TighteningMode
 from .paper import study_controller, study_tightening
 
-__all__ = ["bench", "format_bench", "REFERENCE_START"]
+__all__ = ["bench", "format_bench", "REFERENCE_START", "read_frozen_states", "write_frozen_states"]
 
 #: how the bench starts IPOPT at each visited state (a failed solve is no guess: from the one after it, IPOPT rarely
 #: recovered — at N = 20, 18 of 40 solves failed that way, and 14 of those 18 states solve from the held start)
@@ -207,8 +207,10 @@ def _summary(out: dict, horizons: list[int], reference: bool) -> None:
                                                                        1)[0])
 
 
-def _horizon(scen, N: int, names, tightening, tt, loop: tuple, bar, reference_steps: int | None):
-    """The cases of one horizon ``N`` and, unless ``reference_steps == -1``, its reference row."""
+def _horizon(scen, N: int, names, tightening, tt, loop: tuple, bar, reference_steps: int | None,
+             frozen: dict | None = None):
+    """The cases of one horizon ``N`` and, unless ``reference_steps == -1``, its reference row (at ``frozen[N]``,
+    the frozen states, where given; the visited states go into ``frozen`` where it has none for ``N``)."""
     steps, episodes, scp_max_iterations, side_choice = loop
     ctrls, peak = _controllers(scen, N, names, tightening, tt, scp_max_iterations, side_choice)
     data, visited = _episodes(scen, ctrls, steps, episodes, names[0], bar)
@@ -218,13 +220,41 @@ def _horizon(scen, N: int, names, tightening, tt, loop: tuple, bar, reference_st
               "setup_peak_memory_mb": peak[c] / 2**20} for c, d in data.items()]
     if reference_steps == -1:
         return cases, []
+    if frozen is not None:
+        visited = frozen.setdefault(N, visited)
     return cases, [_reference_row(scen, N, tt, visited[: reference_steps or len(visited)])]
+
+
+def read_frozen_states(path) -> dict[int, list[tuple[int, np.ndarray]]]:
+    """The reference's frozen states of a file :func:`write_frozen_states` wrote (``{}``: no such file)."""
+    import json
+    from pathlib import Path
+
+    path = Path(path)
+    if not path.exists():
+        return {}
+    try:
+        raw = json.loads(path.read_text())
+        return {int(N): [(int(k), np.asarray(x, dtype=float)) for k, x in rows] for N, rows in raw["states"].items()}
+    except (ValueError, KeyError, TypeError) as exc:
+        raise ValidationError(f"--reference-states: {path} is not a file of frozen states ({exc})") from None
+
+
+def write_frozen_states(path, frozen: dict) -> None:
+    """Write the reference's states per horizon (``{N: [(k, x), ...]}``) as JSON."""
+    import json
+    from pathlib import Path
+
+    Path(path).write_text(json.dumps({"about": "states at which granmpc bench times the IPOPT reference, per N:"
+                                      " [k, x] pairs, recorded once from the granularity controller's episode 0",
+                                      "states": {str(N): [[k, [float(v) for v in x]] for k, x in rows]
+                                                 for N, rows in frozen.items()}}, indent=1))
 
 
 def bench(horizons=(20, 40, 80, 160), steps: int = 40, episodes: int = 2, *, solvers=(DEFAULT_SOLVER,),
           tightening: str = TighteningMode.PAPER, reference: bool = True, reference_steps: int | None = None,
           scenario: str = DEFAULT_SCENARIO, scp_max_iterations: int = SCP_MAX_ITERATIONS,
-          side_choice: bool = True, states=(), progress: bool = True) -> dict:
+          side_choice: bool = True, states=(), progress: bool = True, reference_states=None) -> dict:
     """Run the benchmark; returns the JSON object of ``granmpc bench --json``.
 
     Parameters
@@ -248,6 +278,10 @@ def bench(horizons=(20, 40, 80, 160), steps: int = 40, episodes: int = 2, *, sol
         over the steps).
     side_choice : bool
         Controllers with the side choice (the library default) or a single start.
+    reference_states : path, optional
+        A file of frozen states for the reference (:func:`read_frozen_states`): where it holds states for a
+        horizon, the reference solves those instead of the states visited in this run (so that runs of different
+        controllers or versions time IPOPT on the same problems); the horizons it lacks are recorded into it.
     states : iterable of int
         State dimensions of the generated chain system (:mod:`granmpc.study.chain`): tube MPC with the
         exact and the reduced tube set, PIQP and ``auto``, 20 closed-loop steps each (``out["states"]``).
@@ -261,11 +295,11 @@ def bench(horizons=(20, 40, 80, 160), steps: int = 40, episodes: int = 2, *, sol
 
     with threadpool_limits(limits=BLAS_THREADS, user_api="blas"):
         return _bench(horizons, steps, episodes, solvers, tightening, reference, reference_steps, scenario,
-                      scp_max_iterations, side_choice, states, progress)
+                      scp_max_iterations, side_choice, states, progress, reference_states)
 
 
 def _bench(horizons, steps, episodes, solvers, tightening, reference, reference_steps, scenario, scp_max_iterations,
-           side_choice, states, progress) -> dict:
+           side_choice, states, progress, reference_states=None) -> dict:
     from tqdm.auto import tqdm
 
     from ..solvers.reference import IPOPT_SETTINGS, have_casadi
@@ -280,18 +314,26 @@ def _bench(horizons, steps, episodes, solvers, tightening, reference, reference_
     bar = tqdm(total=len(horizons) * episodes * steps, desc="bench", unit="step", disable=not progress,
                dynamic_ncols=True)
     cases, refs = [], []
+    frozen = read_frozen_states(reference_states) if reference_states else None
+    known = set(frozen or ())
     for N in horizons:
         case, ref = _horizon(scen, N, names, tightening, tt, (steps, episodes, scp_max_iterations, side_choice),
-                             bar, reference_steps if do_ref else -1)
+                             bar, reference_steps if do_ref else -1, frozen)
         cases += case
         refs += ref
     bar.close()
+    if frozen is not None and set(frozen) != known:
+        write_frozen_states(reference_states, frozen)
     horizons_peak, sweep = _peak_mb(), _states(states, progress)  # (in this order: the peak before the sweep)
     out = {"cases": cases, "reference": refs, "rpi_seconds": rpi_seconds, "states": sweep, "peak_rss_mb": _peak_mb(),
            "peak_rss_mb_horizons": horizons_peak, "solvers": list(solvers), "tightening": tightening, "steps": steps,
            "episodes": episodes, "scp_max_iterations": scp_max_iterations, "side_choice": bool(side_choice),
            "obstacle_kernel": kernel_choice(), "blas_threads": BLAS_THREADS,
-           "reference_settings": {"solver": "ipopt", "ipopt": dict(IPOPT_SETTINGS), "start": REFERENCE_START}}
+           "reference_settings": {"solver": "ipopt", "ipopt": dict(IPOPT_SETTINGS), "start": REFERENCE_START,
+                                  "states": ("frozen: " + str(reference_states) + (" (" + ", ".join(
+                                      f"N={N}" for N in sorted(set(frozen) - known)) + " recorded in this run)"
+                                      if set(frozen) - known else "")) if frozen is not None
+                                  else "visited by the granularity controller in episode 0 of this run"}}
     _summary(out, horizons, reference)
     return out
 
