@@ -12,6 +12,7 @@ visited, in the same run, warm-started from its own previous solution shifted by
 
 from __future__ import annotations
 
+import gc
 import resource
 import time
 import tracemalloc
@@ -220,6 +221,8 @@ def _horizon(scen, N: int, names, tightening, tt, loop: tuple, bar, reference_st
               "setup_peak_memory_mb": peak[c] / 2**20} for c, d in data.items()]
     if reference_steps == -1:
         return cases, []
+    del ctrls, data  # (the controllers' memory back before the reference builds its NLP: one peak, not the sum)
+    gc.collect()
     if frozen is not None:
         visited = frozen.setdefault(N, visited)
     return cases, [_reference_row(scen, N, tt, visited[: reference_steps or len(visited)])]
