@@ -341,3 +341,35 @@ def test_the_re_linearised_rows_in_one_pass_equal_the_separate_updates(robot):
             np.testing.assert_array_equal(getattr(be, name), getattr(be2, name), err_msg=name)
         x = det.A @ x + det.B @ u1 + rng.uniform(det.disturbance.lower, det.disturbance.upper)
     assert calls[0] >= 30  # the one-pass path ran (at least one re-linearisation per step)
+
+
+def test_the_scaled_zonotopes_program_on_piqp_matches_highs(monkeypatch):
+    """The reduced set's linear program goes to PIQP; HiGHS, an independent solver, finds the same optimum of the
+    12-state chain's program (objective within 1e-6 relative), and where PIQP does not solve, HiGHS takes over and
+    the set still certifies."""
+    import scipy.optimize as so
+
+    import granmpc.reduced as R
+    from granmpc.invariant import minimal_rpi
+    from granmpc.study.chain import chain_model
+
+    m = chain_model(12)
+    exact = minimal_rpi(m.Phi, m.disturbance, 1e-3).Z
+    seen = {}
+    lp, linprog = R._lp, so.linprog
+
+    def recorded(cost, A_eq, b_eq, A_ub):
+        x = lp(cost, A_eq, b_eq, A_ub)
+        ref = linprog(cost, A_ub=A_ub, b_ub=np.zeros(A_ub.shape[0]), A_eq=A_eq, b_eq=b_eq, bounds=(0, None),
+                      method="highs-ipm")
+        seen["piqp"], seen["highs"] = float(cost @ x), float(ref.fun)
+        return x
+
+    monkeypatch.setattr(R, "_lp", recorded)
+    fast = R.reduced_rpi(m.Phi, m.disturbance, None, exact)
+    assert fast.form == "scaled zonotope" and fast.certificate <= 1.0
+    assert seen["piqp"] == pytest.approx(seen["highs"], rel=1e-6)
+    monkeypatch.setattr(R, "_lp", lambda *a: None)  # PIQP "fails": HiGHS solves it
+    slow = R.reduced_rpi(m.Phi, m.disturbance, None, exact)
+    assert slow.form == "scaled zonotope" and slow.certificate <= 1.0
+    assert slow.support_ratio[1] == pytest.approx(fast.support_ratio[1], rel=1e-3)
