@@ -461,23 +461,11 @@ class Controller:
         not weighed at the last check or that check is ``recheck_steps`` old (:mod:`granmpc.sides`).
         """
         qp, sc = self.qp, self.side_choice
-        self._since_check += 1
-        if res.status in (Status.OPTIMAL, Status.MAX_ITERATIONS) and res.qp_status is QPStatus.SOLVED and \
-                res.solution is not None and qp.obstacles_unbound(res.solution, res.duals, UNBOUND_SLACK, UNBOUND_DUAL):
-            # (the rows are still those of the incumbent's last QP: its run ended with a solve) no obstacle row
-            # binds the incumbent, so it solves the QP without them, a relaxation of every candidate's QP
+        weighed = self._sides_to_weigh(k, res, start, due)
+        if weighed is None:
             res.candidates = 0
             return res
-        # each group is pushed in the frame of the geometry its rows linearise (a robust segment's given or
-        # enlarged obstacle is larger than the obstacle itself); the frames once per step
-        frames = self._frames.at(k)
-        flat = qp.flat_positions(res.solution) if res.solution is not None else qp.flatten(start)
-        near = self._near_obstacles(flat, frames)
-        weigh = {id(o) for o in near}
-        if not due and weigh <= self._weighed and self._since_check < sc.recheck_steps:
-            res.candidates = 0  # the shifted plan follows the class chosen at the last check
-            return res
-        self._weighed, self._since_check = weigh, 0
+        near, flat, frames = weighed
         # each start is screened by one QP against the best plan so far (the incumbent's, where its iterations made
         # one): the iterations descend (each iterate meets the next linearisation), so one QP's cost bounds the
         # start's converged cost above; a start no better than that plan by then is not converged
@@ -515,6 +503,27 @@ class Controller:
             chosen = best
         chosen.candidates = tried
         return chosen
+
+    def _sides_to_weigh(self, k: int, res: SCPResult, start, due: bool):
+        """``(near obstacles, flat positions, frames)`` where the sides are to be weighed in this step, else ``None``
+        (no obstacle binds the incumbent, or nothing is due: :mod:`granmpc.sides`)."""
+        qp = self.qp
+        self._since_check += 1
+        if res.status in (Status.OPTIMAL, Status.MAX_ITERATIONS) and res.qp_status is QPStatus.SOLVED and \
+                res.solution is not None and qp.obstacles_unbound(res.solution, res.duals, UNBOUND_SLACK, UNBOUND_DUAL):
+            # (the rows are still those of the incumbent's last QP: its run ended with a solve) no obstacle row
+            # binds the incumbent, so it solves the QP without them, a relaxation of every candidate's QP
+            return None
+        # each group is pushed in the frame of the geometry its rows linearise (a robust segment's given or
+        # enlarged obstacle is larger than the obstacle itself); the frames once per step
+        frames = self._frames.at(k)
+        flat = qp.flat_positions(res.solution) if res.solution is not None else qp.flatten(start)
+        near = self._near_obstacles(flat, frames)
+        weigh = {id(o) for o in near}
+        if not due and weigh <= self._weighed and self._since_check < self.side_choice.recheck_steps:
+            return None  # the shifted plan follows the class chosen at the last check
+        self._weighed, self._since_check = weigh, 0
+        return near, flat, frames
 
     def _run_start(self, x0, k: int, pts: np.ndarray, warm, known: list, recover: bool,
                    incumbent: tuple | None) -> tuple[SCPResult, bool]:
