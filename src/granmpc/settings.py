@@ -36,6 +36,10 @@ class TubeSet(StrEnum):
     #: the exact Z where the QP enforces it cheaply (:data:`AUTO_TUBE_ROWS`, :data:`AUTO_TUBE_GENERATORS`), else the
     #: reduced Z' where one certifies, else the exact Z (the choice and its reason: RobustTightening.choice)
     AUTO = "auto"
+    #: no tube set in the QP: the nominal start at the measured state and each step ``i`` of the first robust segment
+    #: tightened by the reachable error set ``F_i = D ⊕ Φ D ⊕ … ⊕ Φ^{i-1} D`` (constraint tightening, Chisci et al.
+    #: 2001; :class:`granmpc.tightening.GrowingTightening`)
+    GROWING = "growing"
 
 
 class RobustObstacles(StrEnum):

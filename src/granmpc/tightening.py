@@ -38,7 +38,8 @@ from .sets import Box, ConvexSet, Polytope, Zonotope
 from .settings import RPI_EPSILON, EnlargementCoordinates, TubeSet, choice
 
 __all__ = ["quantile", "paper_quantile", "stochastic_margin", "ChanceMargin", "RobustMargin", "RobustTightening",
-           "error_input_set", "error_rate_set", "check_fit", "initial_set_size", "fitted_tube"]
+           "GrowingTightening", "GrowingMargin", "error_input_set", "error_rate_set", "check_fit", "initial_set_size",
+           "fitted_tube"]
 
 
 def quantile(p: float) -> float:
@@ -186,6 +187,7 @@ class RobustTightening:
     obstacles: dict | None = None
     reduced: object | None = None  #: the :class:`~granmpc.reduced.ReducedRPI` when ``Z`` is the reduced set
     choice: str = ""  #: with ``tube_set="auto"``: which set was chosen and why (one sentence)
+    growing: bool = False  #: :class:`GrowingTightening`: no tube set in the QP, per-step tightening
 
     @classmethod
     def compute(cls, model, epsilon: float = RPI_EPSILON, tube_set: TubeSet | str = TubeSet.EXACT) -> RobustTightening:
@@ -199,6 +201,9 @@ class RobustTightening:
         exact ``Z``; :attr:`choice` says which and why.
         """
         form = choice(TubeSet, tube_set, "tube_set")
+        if form is TubeSet.GROWING:
+            raise ValidationError("tube_set 'growing' depends on the segment's length: the controller builds it"
+                                  " (GrowingTightening.of(model, steps))")
         D = model.disturbance
         key = (model.Phi.tobytes(), model.Phi.shape, _exact_key(D), float(epsilon), str(form))
         hit = _TUBES.get(key)
@@ -304,6 +309,96 @@ class RobustTightening:
         radius, _ = self.Z.max_norm(None if coordinates is EnlargementCoordinates.STATE else index)
         per_axis = self.Z.support(np.eye(self.Z.dim)[index])
         return obstacle.enlarged(per_axis, radius)
+
+
+@dataclass(frozen=True)
+class GrowingTightening(RobustTightening):
+    """The first robust segment without a tube set in the QP (``tube_set="growing"``).
+
+    The nominal plan starts at the measured state, ``x̄_0 = x_0``, and the tube feedback ``u = ū - K (x - x̄)``
+    keeps the error ``e_i = x_i - x̄_i`` of the plan's step ``i`` in the reachable set
+    ``F_i = D ⊕ Φ D ⊕ … ⊕ Φ^{i-1} D`` (``F_0 = {0}``: ``e_{i+1} = Φ e_i + d_i``).  Step ``i`` is tightened by ``F_i``
+    instead of ``Z``: ``X ⊖ F_i``, ``U ⊖ K F_i``, the rate between steps ``i`` and ``i + 1`` by
+    ``-K (Φ - I) F_i ⊕ -K D``, the robust obstacle rows by ``h_{C F_i}`` (constraint tightening, Chisci, Rossiter
+    and Zappa 2001).  The true state then keeps every robust row of the plan at every one of its steps, as with
+    ``Z`` (docs/guarantees.md); the QP has no initial-set rows and no lifting variables, and the early steps are
+    tightened less (``F_i ⊆ F_∞ ⊆ Z``), the later ones up to ``F_{N_s}``.  :attr:`Z` is ``F_{N_s}``, the largest of
+    the segment's error sets (for reports); :attr:`sets` holds ``F_0 … F_{N_s + 1}``.
+    """
+
+    sets: tuple = ()  #: ``F_0, F_1, …, F_{N_s + 1}`` (zonotopes)
+    growing: bool = True
+
+    @classmethod
+    def of(cls, model, steps: int) -> GrowingTightening:
+        """The error sets of a robust segment of ``steps`` steps on ``model`` (a box or zonotope disturbance)."""
+        D = model.disturbance
+        if isinstance(D, Box):
+            D = D.as_zonotope()
+        if not isinstance(D, Zonotope):
+            raise ValidationError(f"tube_set 'growing' needs a box or zonotope disturbance; model {model.name!r} has"
+                                  f" a {type(D).__name__}")
+        sets, F, P = [], Zonotope(np.zeros(model.nx), np.zeros((model.nx, 0))), np.eye(model.nx)
+        for _ in range(int(steps) + 2):
+            sets.append(F)
+            F = F.minkowski_sum(D.linear_map(P))
+            P = model.Phi @ P
+        return cls(sets[int(steps)], sets=tuple(sets),
+                   choice=f"growing: no tube set in the QP (the nominal start at the measured state; step i tightened"
+                          f" by its reachable error set F_i, at most {sets[int(steps)].order} generators)")
+
+    def state_rows(self, rows: LinearRows) -> tuple[LinearRows, np.ndarray, np.ndarray]:
+        """Rows and per-step bounds ``(N_s + 1, rows)`` of ``X ⊖ F_i``."""
+        lo, hi = zip(*(rows.tightened(F) for F in self.sets[:-1]))
+        return rows, np.array(lo), np.array(hi)
+
+    def input_rows(self, rows: LinearRows, K: np.ndarray) -> tuple[LinearRows, np.ndarray, np.ndarray]:
+        """Rows and per-step bounds ``(N_s, rows)`` of ``U ⊖ (-K F_i)`` on ``ū_i``."""
+        lo, hi = zip(*(rows.tightened(error_input_set(F, K)) for F in self.sets[:-2]))
+        return rows, np.array(lo), np.array(hi)
+
+    def rate_rows(self, rows: LinearRows, model) -> tuple[LinearRows, np.ndarray, np.ndarray]:
+        """Rows and per-step bounds ``(N_s - 1, rows)`` of the rate ``ū_{i+1} - ū_i`` tightened by its error set."""
+        pairs = self.sets[:-3]
+        if not rows.count or not pairs:
+            return rows, np.tile(rows.lower, (len(pairs), 1)), np.tile(rows.upper, (len(pairs), 1))
+        lo, hi = zip(*(rows.tightened(error_rate_set(F, model.disturbance, model.Phi, model.gain)) for F in pairs))
+        return rows, np.array(lo), np.array(hi)
+
+    def fitted_rows(self, X: LinearRows, U: LinearRows, rate: LinearRows, model, segment: int = 0) -> tuple:
+        """As :meth:`RobustTightening.fitted_rows`, with per-step bounds, every step checked."""
+        X, xlo, xhi = self.state_rows(X)
+        U, ulo, uhi = self.input_rows(U, model.gain)
+        rate, rlo, rhi = self.rate_rows(rate, model)
+        for what, rows, lo, hi in (("state", X, xlo, xhi), ("input", U, ulo, uhi), ("input rate", rate, rlo, rhi)):
+            for a, b in zip(lo, hi):
+                check_fit(rows, a, b, what, model.name, segment)
+        return X, xlo, xhi, U, ulo, uhi, rate, rlo, rhi
+
+    def position_margin(self, C: np.ndarray, steps: np.ndarray | None = None) -> GrowingMargin:
+        """Margins ``h_{C F_i}(n)`` of the rows at the segment's steps ``steps``."""
+        if steps is None:
+            raise ValidationError("the growing tightening's margin depends on the step: give the rows' steps")
+        return GrowingMargin([np.asarray(C, dtype=float) @ self.sets[int(i)].generators for i in steps])
+
+    def enlarged_obstacle(self, obstacle: Obstacle, index: np.ndarray, coordinates) -> Obstacle:
+        raise ValidationError("tube_set 'growing' tightens obstacles by their support margin only: robust_obstacles"
+                              " must be 'support'")
+
+
+class GrowingMargin:
+    """``h_{C F_i}(n)`` per row, each row at its own step (:class:`GrowingTightening`): ``sum |nᵀ C G_i|``."""
+
+    def __init__(self, generators: list[np.ndarray]):
+        width = max((g.shape[1] for g in generators), default=0)
+        d = generators[0].shape[0] if generators else 0
+        self.generators = np.zeros((len(generators), d, width))  # (rows, d, generators), zero-padded
+        for r, g in enumerate(generators):
+            self.generators[r, :, : g.shape[1]] = g
+
+    def __call__(self, normals: np.ndarray) -> np.ndarray:
+        """Margin per row: ``normals`` (rows, d) -> (rows,), row ``r`` at its own step."""
+        return np.abs(np.einsum("rd,rdg->rg", np.atleast_2d(normals), self.generators)).sum(axis=1)
 
 
 def check_fit(rows: LinearRows, lo: np.ndarray, hi: np.ndarray, what: str, model: str, j: int) -> None:

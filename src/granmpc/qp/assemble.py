@@ -155,7 +155,7 @@ class InitialSet:
 def initial_set(horizon: Horizon, tightening: dict[int, RobustTightening]) -> InitialSet:
     """The form of the initial constraint (an exact H-representation of ``Z`` when there is one)."""
     first = horizon.segments[0]
-    if first.kind is SegmentKind.STOCHASTIC:
+    if first.kind is SegmentKind.STOCHASTIC or tightening[0].growing:  # (growing: the nominal start is x0 itself)
         return InitialSet(InitialForm.EQUAL)
     Z = tightening[0].Z
     P = Z.to_polytope() if isinstance(Z, Zonotope) else Z if isinstance(Z, Polytope) else None
@@ -327,6 +327,8 @@ def segment_bounds(horizon: Horizon, j: int, tightening: dict[int, RobustTighten
     Rr = LinearRows.from_set(s.input_rate, m.nu)
     if s.kind is SegmentKind.ROBUST:
         X, xlo, xhi, U, ulo, uhi, Rr, rlo, rhi = tightening[j].fitted_rows(X, U, Rr, m, j)
+        if tightening[j].growing:  # (per-step bounds already: step i tightened by F_i)
+            return SegmentBounds(X, xlo, xhi, U, ulo, uhi, Rr, rlo, rhi)
         steps = s.steps + 1
         return SegmentBounds(X, np.tile(xlo, (steps, 1)), np.tile(xhi, (steps, 1)), U, ulo, uhi, Rr, rlo, rhi)
     marg = ChanceMargin(quantile(horizon.segment_risk(j)), covariances[j]).grid(X.N)
@@ -347,14 +349,16 @@ def bounds(R: Rows, horizon: Horizon, layout: Layout, b: SegmentBounds, j: int) 
             r = R.add(b.X.count, b.x_lower[i], b.x_upper[i])
             R.block(r[0], xc, b.X.N)
     steps = list(zip(layout.x_cols[j][:-1], layout.u_cols[j]))
+    per_step = np.ndim(b.u_lower) == 2  # (the growing tightening: input and rate bounds per step)
     if b.U.count:
-        for xc, uc in steps:
-            r = R.add(b.U.count, b.u_lower, b.u_upper)
+        for i, (xc, uc) in enumerate(steps):
+            r = R.add(b.U.count, b.u_lower[i] if per_step else b.u_lower, b.u_upper[i] if per_step else b.u_upper)
             R.block(r[0], np.concatenate([xc, uc]), np.hstack([-b.U.N @ K, b.U.N]))
     if b.rate.count:
         N = b.rate.N
-        for (xa, ua), (xb, ub) in zip(steps[:-1], steps[1:]):
-            r = R.add(b.rate.count, b.rate_lower, b.rate_upper)
+        for i, ((xa, ua), (xb, ub)) in enumerate(zip(steps[:-1], steps[1:])):
+            r = R.add(b.rate.count, b.rate_lower[i] if per_step else b.rate_lower,
+                      b.rate_upper[i] if per_step else b.rate_upper)
             R.block(r[0], np.concatenate([xb, ub, xa, ua]), np.hstack([-N @ K, N, N @ K, -N]))
 
 

@@ -77,7 +77,7 @@ def obstacle_rows(R: Rows, horizon: Horizon, layout: Layout, obstacles, tighteni
             C = np.eye(m.nx)[idx]
             first_order = False
             if s.kind is SegmentKind.ROBUST:
-                geometry, margin = _robust(tightening[j], o, idx, C, mode, coordinates)
+                geometry, margin = _robust(tightening[j], o, idx, C, mode, coordinates, np.arange(k))
             else:
                 Sp = np.einsum("ia,kab,jb->kij", C, covariances[j], C)
                 geometry, margin = o, ChanceMargin(quantile(horizon.segment_risk(j)), Sp)
@@ -106,7 +106,8 @@ def _handover_rows(R: Rows, horizon: Horizon, layout: Layout, obstacles, tighten
             r = R.add(1, -np.inf, np.inf)
             ids = R.entries.add(np.repeat(r, len(idx)), cols.ravel(), 1.0).reshape(1, len(idx))
             R.entries.add(r, [h.slack_col], -1.0)
-            geometry, margin = _robust(tightening[j], o, idx, np.eye(m.nx)[idx], mode, coordinates)
+            geometry, margin = _robust(tightening[j], o, idx, np.eye(m.nx)[idx], mode, coordinates,
+                                       np.array([horizon.segments[j].steps + 1]))
             step = horizon.starts[j] + horizon.segments[j].steps + 1
             out.append(ObstacleRows(j, SegmentKind.ROBUST, geometry, o, r, ids, cols, np.array([step]), margin,
                                     handover=True))
@@ -114,14 +115,15 @@ def _handover_rows(R: Rows, horizon: Horizon, layout: Layout, obstacles, tighten
 
 
 def _robust(tt: RobustTightening, o: Obstacle, idx: np.ndarray, C: np.ndarray, mode: RobustObstacles,
-            coordinates: EnlargementCoordinates):
-    """Geometry and margin of a robust segment's rows: given geometry, enlarged geometry, or ``h_{CZ}``."""
+            coordinates: EnlargementCoordinates, steps: np.ndarray):
+    """Geometry and margin of a robust segment's rows: given geometry, enlarged geometry, or ``h_{CZ}`` (``h_{C F_i}``
+    per row for the growing tightening, ``steps``: the rows' steps within their segment)."""
     given = tt.given_obstacle(o)
     if given is not None:
         return given, _no_margin
     if mode is RobustObstacles.ENLARGE:
         return tt.enlarged_obstacle(o, idx, coordinates), _no_margin
-    return o, tt.position_margin(C)
+    return o, tt.position_margin(C, steps) if tt.growing else tt.position_margin(C)
 
 
 def _no_margin(normals: np.ndarray) -> np.ndarray:

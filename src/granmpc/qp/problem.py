@@ -33,7 +33,7 @@ from ..settings import (
 )
 from ..solvers import SOLUTION_PRESENT, QPBackend, QPResult, QPStatus, make_backend
 from ..solvers.base import as_slice, entry_coordinates
-from ..tightening import RobustTightening, fitted_tube
+from ..tightening import GrowingTightening, RobustTightening, fitted_tube
 from . import assemble
 from .kernels import FusedRows
 from .layout import Layout
@@ -112,7 +112,7 @@ class HorizonQP:
         self.backoff = float(backoff)
         given = dict(tightening or {})
         self.tightening: dict[int, RobustTightening] = {
-            j: given.get(j) or RobustTightening.compute(s.model, epsilon, tube_set)
+            j: given.get(j) or _tube(s, j, epsilon, tube_set, handover)
             for j, s in enumerate(horizon.segments) if s.kind is SegmentKind.ROBUST}
         self.covariances = _covariances(horizon)
         self._fit_auto_tubes()
@@ -365,7 +365,8 @@ class HorizonQP:
             if ob.segment != 0 or ob.steps[0] != 0:
                 continue
             idx = m0.state_index(ob.source.coordinates)
-            support = tube.position_margin(np.eye(m0.nx)[idx]) if tube is not None else None
+            # (the growing tightening starts at x̄0 = x0, as a stochastic first segment)
+            support = tube.position_margin(np.eye(m0.nx)[idx]) if tube is not None and not tube.growing else None
             out.append((ob.source.name, slice(vs.start, vs.start + idx.size), us.start, idx, support))
         return out
 
@@ -518,6 +519,20 @@ class HorizonQP:
 def _slices(sizes: list[int]) -> list[slice]:
     ends = np.cumsum([0, *sizes])
     return [slice(int(a), int(b)) for a, b in zip(ends[:-1], ends[1:])]
+
+
+def _tube(segment, j: int, epsilon: float, tube_set, handover: bool) -> RobustTightening:
+    """The computed tightening of robust segment ``j`` (:meth:`RobustTightening.compute`; ``tube_set="growing"``:
+    :class:`GrowingTightening`, for the first segment only and without the hand-over)."""
+    if choice(TubeSet, tube_set, "tube_set") is not TubeSet.GROWING:
+        return RobustTightening.compute(segment.model, epsilon, tube_set)
+    if j != 0:
+        raise ValidationError(f"tube_set 'growing' tightens the first segment only; segment {j} is robust as well"
+                              f" (use tube_set 'auto', 'exact' or 'reduced')")
+    if handover:
+        raise ValidationError("tube_set 'growing' and handover = true do not combine: the hand-over's step would need"
+                              " F_{Ns+1}; use one of them")
+    return GrowingTightening.of(segment.model, segment.steps)
 
 
 def _covariances(horizon: Horizon) -> dict[int, np.ndarray]:

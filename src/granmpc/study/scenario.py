@@ -11,6 +11,7 @@ robot study ships as ``robot_paper`` (``src/granmpc/study/scenarios/robot_paper.
 from __future__ import annotations
 
 import copy
+import dataclasses
 import difflib
 import hashlib
 import math
@@ -120,6 +121,11 @@ class Scenario:
             raise ScenarioError(f"unknown model {model!r}; the scenario defines {sorted(self.models)}")
         m = self.models[model]
         X, U, R = self.sets.get(model, (None, None, None))
+        if form == "growing":  # no tube set in the QP: the reports show the exact Z, for reference, and say so
+            exact = RobustTightening.compute(m, eps, "exact")
+            return dataclasses.replace(exact, choice="growing (pinned): no tube set in the QP, each robust step i"
+                                                     " tightened by its reachable error set F_i; the exact Z shown"
+                                                     " for reference only")
         return fitted_tube(RobustTightening.compute(m, eps, form), m, X, U, R)
 
     def stop_at_target(self, model):

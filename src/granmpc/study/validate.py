@@ -59,6 +59,9 @@ def _segment_entry(ctrl, j: int) -> dict:
         X = LinearRows.from_set(seg.state_set, m.nx)
         U = LinearRows.from_set(seg.input_set, m.nu)
         (Xr, xlo, xhi), (Ur, ulo, uhi) = tt.state_rows(X), tt.input_rows(U, m.gain)
+        if tt.growing:  # per-step bounds: the segment's last (tightest) step, and the rule
+            xlo, xhi, ulo, uhi = xlo[-1], xhi[-1], ulo[-1], uhi[-1]
+            out["tightening"] = tt.choice + "; the bounds below: the segment's last step"
         out["tightened_state_bounds"] = named_bounds(Xr.N, xlo, xhi, m.state_names, 6)
         out["tightened_input_bounds"] = named_bounds(Ur.N, ulo, uhi, m.input_names, 6)
     else:
@@ -106,7 +109,9 @@ def format_validation(rep: dict) -> str:
         for s in meth["segments"]:
             head = f"  {s['kind']} {s['model']}, steps {s['first_step']}..{s['first_step'] + s['steps']}"
             if s["kind"] == "robust":
-                lines.append(f"{head}: X ⊖ Z {s['tightened_state_bounds']}; U ⊖ (-K Z) {s['tightened_input_bounds']}")
+                Z, note = ("F_Ns", " (its last step; step i is tightened by F_i)") if "tightening" in s else ("Z", "")
+                lines.append(f"{head}: X ⊖ {Z} {s['tightened_state_bounds']}; U ⊖ (-K {Z})"
+                             f" {s['tightened_input_bounds']}{note}")
             else:
                 lines.append(f"{head}: risk {s['risk']:g}, Sigma at the switch (diagonal)"
                              f" {s['covariance_at_first_step_diagonal']}")
