@@ -4,7 +4,8 @@
 
 Tube MPC on the generated spring-mass chains of 4, 12 and 20 states (``granmpc.study.chain``, one robust segment,
 no obstacles) and the bundled vehicle (granularity R+SMPC) with the tube set left to ``"auto"`` and pinned to
-``"exact"``, built through the public API with no other option: the choice and its reason, the set-up time of the
+``"exact"`` and to ``"growing"`` (no tube set in the QP), built through the public API with no other option: the
+choice and its reason, the set-up time of the
 controller (the tube sets computed afresh in a new process per case), the median step time of a closed loop
 (seed 0) and its fallback steps.  Each case runs in its own process, so no tube set is reused from a cache.
 """
@@ -48,7 +49,7 @@ def main(argv=None) -> None:
     a = ap.parse_args(argv)
     rows = []
     for system in ("chain4", "chain12", "chain20", "vehicle"):
-        for tube in ("auto", "exact"):
+        for tube in ("auto", "exact", "growing"):
             out = subprocess.run([sys.executable, "-c", CASE, system, tube, str(a.steps)], capture_output=True,
                                  text=True, check=True)
             r = json.loads(out.stdout.strip().splitlines()[-1])
@@ -57,9 +58,11 @@ def main(argv=None) -> None:
                   f"  fallback {r['fallback']}  QP variables {r['variables']} ({r['lifting']} lifting)  {r['choice']}",
                   flush=True)
     for system in ("chain4", "chain12", "chain20", "vehicle"):
-        auto, exact = (next(r for r in rows if r["system"] == system and r["tube_set"] == t) for t in ("auto", "exact"))
+        auto, exact, grow = (next(r for r in rows if r["system"] == system and r["tube_set"] == t)
+                             for t in ("auto", "exact", "growing"))
         print(f"{system}: auto's median step {auto['median_ms'] / exact['median_ms']:.2f}x the exact set's,"
-              f" set-up {auto['setup_s'] / exact['setup_s']:.2f}x")
+              f" set-up {auto['setup_s'] / exact['setup_s']:.2f}x; growing's"
+              f" {grow['median_ms'] / exact['median_ms']:.2f}x and {grow['setup_s'] / exact['setup_s']:.2f}x")
 
 
 if __name__ == "__main__":

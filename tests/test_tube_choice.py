@@ -90,8 +90,12 @@ def test_a_reduced_set_that_does_not_fit_gives_way_to_the_exact_one():
     ctrl = Controller(Horizon([seg], []))
     tt = ctrl.qp.tightening[0]
     assert tt.reduced is None and tt.choice.startswith("exact Z: the reduced Z' does not fit in the constraints")
+    assert 'tube_set = "growing" needs no tube set in the QP' in tt.choice  # the offer, said where it falls back
     _, info = ctrl.step(np.array([0.1, -0.1, 0.0, 0.0]), 0)
     assert info.feasible
+    grow = Controller(Horizon([seg], []), formulation=Formulation(tube_set="growing"))  # the offer taken
+    _, info = grow.step(np.array([0.1, -0.1, 0.0, 0.0]), 0)
+    assert info.feasible and grow.qp.layout.lift_cols.size == 0
 
 
 def test_the_reports_see_the_set_the_controller_uses(tmp_path, capsys):

@@ -140,6 +140,10 @@ class _SumSet(ConvexSet):
         return out[0] if np.ndim(directions) == 1 else out
 
 
+#: what the automatic choice adds where it falls back to a large exact Z
+GROWING_OFFER = ("; tube_set = \"growing\" needs no tube set in the QP (the nominal start at the measured state, each"
+                 " step tightened by its reachable error set)")
+
 #: tube sets computed in this process, by (Phi, disturbance, epsilon, form) (:meth:`RobustTightening.compute`)
 _TUBES: dict = {}
 
@@ -237,12 +241,12 @@ class RobustTightening:
             return cls(res.Z, res, choice=f"exact Z ({size[1]} {_what(size[0])}): small enough for the QP")
         if not isinstance(res.Z, Zonotope) or not isinstance(model.disturbance, Box):
             return cls(res.Z, res, choice=f"exact Z ({size[1]} {_what(size[0])}): no reduced set for a"
-                                          f" {type(model.disturbance).__name__} disturbance")
+                                          f" {type(model.disturbance).__name__} disturbance{GROWING_OFFER}")
         try:
             red = reduced_rpi(model.Phi, model.disturbance, terms=None, exact=res.Z)
         except (ValidationError, StabilityError) as exc:
             return cls(res.Z, res, choice=f"exact Z ({size[1]} {_what(size[0])}, a large QP): no smaller certified"
-                                          f" set ({exc})")
+                                          f" set ({exc}){GROWING_OFFER}")
         small = initial_set_size(red.Z)
         return cls(red.Z, res, reduced=red,
                    choice=f"reduced Z' ({small[1]} {_what(small[0])}, supports at most"
@@ -343,9 +347,11 @@ class GrowingTightening(RobustTightening):
             sets.append(F)
             F = F.minkowski_sum(D.linear_map(P))
             P = model.Phi @ P
-        return cls(sets[int(steps)], sets=tuple(sets),
+        last = sets[int(steps)]
+        return cls(last, sets=tuple(sets),
                    choice=f"growing: no tube set in the QP (the nominal start at the measured state; step i tightened"
-                          f" by its reachable error set F_i, at most {sets[int(steps)].order} generators)")
+                          f" by its reachable error set F_i; F_{int(steps)} has {last.order} generators, none of them"
+                          f" a QP variable)")
 
     def state_rows(self, rows: LinearRows) -> tuple[LinearRows, np.ndarray, np.ndarray]:
         """Rows and per-step bounds ``(N_s + 1, rows)`` of ``X ⊖ F_i``."""
@@ -478,5 +484,5 @@ def fitted_tube(tt: RobustTightening, model, state_set=None, input_set=None, inp
                        LinearRows.from_set(input_rate, model.nu), model, segment)
     except DisturbanceTooLargeError as exc:
         return RobustTightening(tt.rpi.Z, tt.rpi, choice=f"exact Z: the reduced Z' does not fit in the constraints"
-                                                         f" ({exc})")
+                                                         f" ({exc}){GROWING_OFFER}")
     return tt
