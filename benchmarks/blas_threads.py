@@ -32,7 +32,7 @@ def steps(scen, tt, pause: float) -> None:
     import granmpc.study.bench as B
 
     names = [(str(m), "auto") for m in B.METHODS]
-    ctrls, _ = B._controllers(scen, 20, names, B.TighteningMode.PAPER, tt, 10, side_choice=True)
+    ctrls, _, _ = B._controllers(scen, 20, names, B.TighteningMode.PAPER, tt, 10, side_choice=True)
     time.sleep(pause)
     data, _ = B._episodes(scen, ctrls, 40, 2, None, _Quiet())  # (the bench's interleaved loops)
     w = 1e3 * np.concatenate([d["t"] for d in data.values()])
@@ -48,7 +48,7 @@ def reference(scen, tt, rounds: int) -> None:
 
     for N in (20, 160):
         names = [("granularity", "auto")]
-        ctrls, _ = B._controllers(scen, N, names, B.TighteningMode.PAPER, tt, 10, side_choice=True)
+        ctrls, _, _ = B._controllers(scen, N, names, B.TighteningMode.PAPER, tt, 10, side_choice=True)
         _, visited = B._episodes(scen, ctrls, 40, 1, names[0], _Quiet())
         for _ in range(rounds):
             for limit in (None, 1):

@@ -106,15 +106,17 @@ def _sizes(problem) -> dict:
 
 def _controllers(scen, N: int, names, mode: str, tt, scp_max_iterations: int, side_choice: bool = True):
     """The controllers of every (method, solver) case at horizon ``N`` and their set-up peak memory."""
-    ctrls, peak = {}, {}
+    ctrls, peak, seconds = {}, {}, {}
     for c in names:
         tracemalloc.start()
+        t0 = time.perf_counter()
         ctrls[c] = study_controller(scen, c[0], mode, tightening=tt, solver=c[1], steps=_steps(c[0], N),
                                     iterations=Iterations(scp_max_iterations=scp_max_iterations,
                                                           side_choice=SideChoice() if side_choice else None))
+        seconds[c] = time.perf_counter() - t0  # (under tracemalloc: an upper bound of the set-up time)
         peak[c] = tracemalloc.get_traced_memory()[1]
         tracemalloc.stop()
-    return ctrls, peak
+    return ctrls, peak, seconds
 
 
 def _episodes(scen, ctrls: dict, steps: int, episodes: int, recorded, bar):
@@ -213,12 +215,12 @@ def _horizon(scen, N: int, names, tightening, tt, loop: tuple, bar, reference_st
     """The cases of one horizon ``N`` and, unless ``reference_steps == -1``, its reference row (at ``frozen[N]``,
     the frozen states, where given; the visited states go into ``frozen`` where it has none for ``N``)."""
     steps, episodes, scp_max_iterations, side_choice = loop
-    ctrls, peak = _controllers(scen, N, names, tightening, tt, scp_max_iterations, side_choice)
+    ctrls, peak, seconds = _controllers(scen, N, names, tightening, tt, scp_max_iterations, side_choice)
     data, visited = _episodes(scen, ctrls, steps, episodes, names[0], bar)
     cases = [{"method": c[0], "N": N, "solver": c[1],
               **_stats(d["t"], d["scp"], d["qp"], _sizes(ctrls[c].qp), d["planned"], d["cpu"], d["status"],
                       d["recovered"]),
-              "setup_peak_memory_mb": peak[c] / 2**20} for c, d in data.items()]
+              "setup_peak_memory_mb": peak[c] / 2**20, "setup_s": seconds[c]} for c, d in data.items()]
     if reference_steps == -1:
         return cases, []
     del ctrls, data  # (the controllers' memory back before the reference builds its NLP: one peak, not the sum)
@@ -402,6 +404,10 @@ def format_bench(out: dict) -> str:
                      " step's CPU time; 'CPU p99' leaves them out): "
                      + "; ".join(f"{c['method']} {c['solver']} N={c['N']}: {c['preempted_steps']}/{c['steps']}"
                                  for c in lost))
+    if all("setup_s" in c for c in out["cases"]):
+        lines.append("set-up per case (s, MB traced): " + "; ".join(
+            f"{c['method']} {c['solver']} N={c['N']}: {c['setup_s']:.2f}, {c['setup_peak_memory_mb']:.1f}"
+            for c in out["cases"]))
     lines += _recovery_lines(out["cases"])
     fell = [c for c in out["cases"] if c.get("fallback_steps")]
     if fell:
