@@ -1,27 +1,17 @@
 """DAQP back-end on the condensed QP (dual active set, Arnström et al. 2022), warm-started by its working set.
 
-The sparse problem ``min ½ xᵀ P x + qᵀ x, l <= A x <= u`` has equality rows ``A_e x = b`` (the
-dynamics, the projections, the initial condition) whose coefficients never change; only their
-right-hand side does (the measured state).  At set-up the back-end eliminates them once:
-
-    x = N v + x_p(b),    N an orthonormal basis of ker A_e,   x_p(b) = A_e⁺ b,
-
-and with the Cholesky factor ``R`` of the (fixed) reduced Hessian ``Nᵀ P N = Rᵀ R`` and the
-change of variables ``v = R⁻¹ w`` the QP handed to DAQP is
-
-    min ½ wᵀ w + (Tᵀ (P x_p + q))ᵀ w   s.t.   l_i - A_i x_p <= (A_i T) w <= u_i - A_i x_p,
-    x = T w + x_p,   T = N R⁻¹,
-
-whose Hessian is the identity: DAQP's own factorisation (its least-distance form ``A R⁻¹``) is then
-the matrix itself, so a change of some rows of ``A`` costs a copy, not a triangular solve with
-every row.  For eq. ``modifiedocp`` ``w`` has as many components as the initial nominal state and
-the decision inputs together.  Per step only ``b`` changes (a matrix-vector product for ``x_p``,
-the linear cost and the bound offsets); per sequential-convex iteration only the obstacle rows
-(their rows of ``A_i T`` are re-computed from their few non-zeros, compiled where numba is installed,
-the others kept).  DAQP keeps its working set between solves, so consecutive iterations and steps,
-whose active rows barely change, start from the previous optimum's active set; after a failed
-(infeasible) solve the next one starts from the last optimum's active set, read from the signs of its
-multipliers, not from the failed one's nor from an empty one.
+The equality rows (the dynamics, the projections, the initial condition) are eliminated once at set-up by
+:class:`~granmpc.solvers.condensing.Condensation`: ``x = T w + x_p(b)`` with ``T = N R⁻¹`` (``N`` a basis of
+``ker A_e``, ``Nᵀ P N = Rᵀ R``), so the QP handed to DAQP has the identity as Hessian and the rows ``A_i T``;
+DAQP's own factorisation (its least-distance form ``A R⁻¹``) is then the matrix itself, so a change of some rows
+of ``A`` costs a copy, not a triangular solve with every row.  This back-end only translates: per step only ``b``
+changes (the reduction's particular point, linear cost and bound offsets), per sequential-convex iteration only
+the obstacle rows (their rows of ``A_i T`` re-computed from their few non-zeros, compiled where numba is
+installed, the others kept), and a solution comes back through the reduction's inverse.  For eq.
+``modifiedocp`` ``w`` has as many components as the initial nominal state and the decision inputs together.
+DAQP keeps its working set between solves, so consecutive iterations and steps, whose active rows barely change,
+start from the previous optimum's active set; after a failed (infeasible) solve the next one starts from the last
+optimum's active set, read from the signs of its multipliers, not from the failed one's nor from an empty one.
 
 Dense condensing pays for short horizons (tens of decision variables); the cost of refreshing
 DAQP's factorisation after a change of ``A`` grows with rows × variables², so for long horizons
@@ -39,6 +29,7 @@ from .._jit import RowBlock, SparseRowProduct, scratch_like, works
 from ..errors import ValidationError
 from ..settings import SolverName
 from .base import QPBackend, QPResult, QPStatus, as_slice, entry_coordinates
+from .condensing import Condensation
 
 __all__ = ["DAQPBackend", "DEFAULT_SETTINGS", "INFINITY"]
 
@@ -73,19 +64,17 @@ class DAQPBackend(QPBackend):
         self._slot[self._eq] = np.arange(self._eq.size)
         self._slot[self._in] = np.arange(self._in.size)
         Ae = A[self._eq].toarray()
-        self._N, self._pinv = _null_space(Ae)
         self._Ain = A[self._in].toarray()  # inequality rows (dense: coefficients are written in place)
         rows, cols = entry_coordinates(A)
         self._entry_row, self._entry_col = self._slot[rows], cols  # of every A.data entry, in the blocks
         self._entry_eq = eq[rows]
         Pd = sp.csc_matrix(P)
         Pd = (Pd + sp.triu(Pd, 1).T).toarray() if sp.tril(Pd, -1).nnz == 0 else Pd.toarray()
-        self._P, self._q = Pd, np.asarray(q, dtype=float)
-        self._T = self._N @ _inverse_factor(self._N.T @ Pd @ self._N)
-        self._TtP, self._Ttq = self._T.T @ Pd, self._T.T @ self._q
+        self._c = Condensation(Pd, q, Ae)  # the reduction and its inverse (granmpc.solvers.condensing)
+        self._T = self._c.T  # (the compiled row kernels read it)
         self._b = l[self._eq].copy()
         self._lo, self._hi = l[self._in].copy(), u[self._in].copy()
-        self._G = self._Ain @ self._T
+        self._G = self._c.rows(self._Ain)
         self._hi_out, self._lo_out = np.empty(self._in.size), np.empty(self._in.size)
         self._product = None  # the compiled product for the dirty rows, when they are one known block
         self._dirty: np.ndarray | None = None  # inequality rows whose coefficients changed since the last solve
@@ -111,13 +100,14 @@ class DAQPBackend(QPBackend):
 
     def _refresh_offsets(self) -> None:
         """``x_p``, the linear cost and the bound offsets for the current right-hand side ``b``."""
-        self._xp = self._pinv @ self._b
-        self._f = self._TtP @ self._xp + self._Ttq
+        c = self._c
+        self._xp = c.particular(self._b)
+        self._f = c.linear_cost(self._xp)
         if self._offset is None:
             self._offset = np.empty(self._Ain.shape[0])
-        np.matmul(self._Ain, self._xp, out=self._offset)  # in place: the one-pass block holds views of it
+        c.offsets(self._Ain, self._xp, out=self._offset)  # in place: the one-pass block holds views of it
         # the objective's part that does not depend on v (so the result's objective is the sparse QP's)
-        self._constant = float(0.5 * self._xp @ (self._P @ self._xp) + self._q @ self._xp)
+        self._constant = c.constant(self._xp)
 
     def _bounds(self) -> tuple[np.ndarray, np.ndarray]:
         """The shifted bounds, infinite ones as DAQP's infinity (the offsets are finite)."""
@@ -235,11 +225,11 @@ class DAQPBackend(QPBackend):
             if self._product is not None:  # the few non-zeros of each changed row only
                 self._product(changed, self._T, self._xp, self._G[rows], self._offset[rows])
             elif isinstance(rows, slice):
-                np.matmul(changed, self._T, out=self._G[rows])
-                np.matmul(changed, self._xp, out=self._offset[rows])
+                self._c.rows(changed, out=self._G[rows])
+                self._c.offsets(changed, self._xp, out=self._offset[rows])
             else:
-                self._G[rows] = changed @ self._T
-                self._offset[rows] = changed @ self._xp
+                self._G[rows] = self._c.rows(changed)
+                self._offset[rows] = self._c.offsets(changed, self._xp)
             changes["A"] = self._G
             self._new_bounds = True
         if self._block_written:  # (update_rows) the block's rows and shifted bounds are written already
@@ -265,8 +255,7 @@ class DAQPBackend(QPBackend):
             # the working set of a failed solve is no guess for the next problem: start the next one from the
             # last optimum's active set (its multipliers' signs), or afresh when there is none
             model.update(sense=_active_set(self._lam_ok, self._in.size))
-        x = self._T @ v
-        x += self._xp
+        x = self._c.expand(v, self._xp)  # the reduction's inverse
         y = np.zeros(self._slot.size) if lam.size == self._in.size else np.zeros(0)  # (no multipliers: none)
         if y.size:
             y[self._in] = lam
@@ -286,35 +275,3 @@ def _active_set(lam: np.ndarray | None, rows: int) -> np.ndarray:
     if lam is None or lam.size != rows:
         return np.zeros(rows, np.int32)
     return np.where(lam > 0, 1, np.where(lam < 0, 3, 0)).astype(np.int32)
-
-
-def _null_space(Ae: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """An orthonormal basis of ``ker Ae`` and the pseudo-inverse ``Ae⁺`` (one SVD)."""
-    n = Ae.shape[1]
-    if Ae.shape[0] == 0:
-        return np.eye(n), np.zeros((n, 0))
-    U, s, Vt = np.linalg.svd(Ae)
-    rank = int(np.sum(s > 1e-10 * max(1.0, s.max(initial=0.0))))
-    N = Vt[rank:].T
-    pinv = Vt[:rank].T @ np.diag(1.0 / s[:rank]) @ U[:, :rank].T
-    if N.shape[1] == 0:
-        raise ValidationError("DAQP back-end: the equality rows fix every variable (nothing left to optimise)")
-    return N, pinv
-
-
-def _inverse_factor(H: np.ndarray) -> np.ndarray:
-    """``R⁻¹`` of the Cholesky factor ``H = Rᵀ R`` of the reduced Hessian (which must be positive definite)."""
-    import scipy.linalg as sla
-
-    H = 0.5 * (H + H.T)
-    try:
-        R = sla.cholesky(H, lower=False)
-    except np.linalg.LinAlgError as exc:
-        raise ValidationError("DAQP back-end: the cost is not positive definite on the variables left after the"
-                              " equality rows (every input and the initial nominal state must carry cost);"
-                              " use solver 'piqp'") from exc
-    cond = np.linalg.cond(R)
-    if not np.isfinite(cond) or cond > 1e7:
-        raise ValidationError(f"DAQP back-end: the reduced cost is ill-conditioned (condition of its factor"
-                              f" {cond:.3g} > 1e7, e.g. lifting variables of the tube set); use solver 'piqp'")
-    return sla.solve_triangular(R, np.eye(R.shape[0]), lower=False)
