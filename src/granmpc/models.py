@@ -31,7 +31,8 @@ from ._validate import as_matrix
 from .errors import DimensionError, StabilityError, ValidationError
 from .sets import Box, ConvexSet, Polytope, Zonotope
 
-__all__ = ["LinearModel", "GaussianModel", "Projection", "lqr_gain", "spectral_radius", "derived_noise_cov"]
+__all__ = ["LinearModel", "GaussianModel", "Projection", "lqr_gain", "spectral_radius", "derived_noise_cov",
+           "zero_order_hold", "sampled_disturbance", "sampled_noise_cov"]
 
 
 def spectral_radius(M: np.ndarray) -> float:
@@ -47,6 +48,51 @@ def lqr_gain(A, B, Q, R) -> np.ndarray:
     R = as_matrix(R, "R", shape=(B.shape[1], B.shape[1]))
     P = scipy.linalg.solve_discrete_are(A, B, Q, R)
     return np.linalg.solve(R + B.T @ P @ B, B.T @ P @ A)
+
+
+def zero_order_hold(A, B, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """The exact discretisation of ``ẋ = A x + B u`` with the input held over each sample of ``dt``:
+    ``(e^{A dt}, ∫_0^dt e^{A τ} dτ B)``, from one matrix exponential of ``[[A, B], [0, 0]] dt``."""
+    A = as_matrix(A, "A")
+    B = as_matrix(B, "B", shape=(A.shape[0], None))
+    dt = _positive(dt, "dt")
+    n, m = B.shape
+    E = scipy.linalg.expm(np.block([[A, B], [np.zeros((m, n + m))]]) * dt)
+    return E[:n, :n], E[:n, n:]
+
+
+def sampled_disturbance(A, half_widths, dt: float) -> Box:
+    """A box containing every sampled disturbance ``d = ∫_0^dt e^{A τ} w(t - τ) dτ`` of ``ẋ = A x + … + w``,
+    ``|w(t)| <= half_widths`` (elementwise, any measurable ``w``): half-widths ``∫_0^dt e^{|A| τ} dτ · half_widths``,
+    an over-approximation (``|e^{A τ}| <= e^{|A| τ}`` entry by entry; exact for ``A >= 0`` entrywise, e.g. a chain of
+    integrators), from one matrix exponential."""
+    A = as_matrix(A, "A")
+    w = np.asarray(half_widths, dtype=float).ravel()
+    if w.shape != (A.shape[0],) or not np.all(np.isfinite(w)) or np.any(w < 0):
+        raise ValidationError(f"disturbance half_widths must be {A.shape[0]} non-negative numbers; got {w.tolist()}")
+    n = A.shape[0]
+    E = scipy.linalg.expm(np.block([[np.abs(A), np.eye(n)], [np.zeros((n, 2 * n))]]) * _positive(dt, "dt"))
+    return Box.symmetric(E[:n, n:] @ w)
+
+
+def sampled_noise_cov(A, G, spectral_density, dt: float) -> np.ndarray:
+    """The covariance ``∫_0^dt e^{A τ} G S Gᵀ e^{Aᵀ τ} dτ`` of the sampled noise of ``ẋ = A x + … + G w`` with white
+    noise ``w`` of spectral density ``S`` (Van Loan 1978: one matrix exponential)."""
+    A = as_matrix(A, "A")
+    n = A.shape[0]
+    G = np.eye(n) if G is None else as_matrix(G, "G", shape=(n, None))
+    S = as_matrix(spectral_density, "noise spectral density", shape=(G.shape[1], G.shape[1]))
+    M = np.block([[-A, G @ S @ G.T], [np.zeros((n, n)), A.T]]) * _positive(dt, "dt")
+    E = scipy.linalg.expm(M)
+    Phi = E[n:, n:].T
+    cov = Phi @ E[:n, n:]
+    return 0.5 * (cov + cov.T)
+
+
+def _positive(v, name: str) -> float:
+    if isinstance(v, bool) or not np.isscalar(v) or not np.isfinite(v) or not v > 0:
+        raise ValidationError(f"{name} must be a positive number; got {v!r}")
+    return float(v)
 
 
 def _names(names: Sequence[str] | None, n: int, prefix: str, arg: str) -> tuple[str, ...]:

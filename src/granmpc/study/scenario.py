@@ -39,7 +39,8 @@ _SCENARIO = {"name", "description", "dt", "initial_state", "max_steps", "risk", 
              "target_radius", "position_coordinates"}
 #: the file format's position coordinates (of the target, the plans and obstacles without ``coordinates``)
 DEFAULT_POSITIONS = ("px", "py")
-_MODEL_COMMON = {"kind", "state_names", "input_names", "A", "B", "gain", "state_lower", "state_upper",
+_MODEL_COMMON = {"kind", "state_names", "input_names", "A", "B", "gain", "continuous", "discretisation",
+                 "state_lower", "state_upper",
                  "input_lower", "input_upper", "input_rate_lower", "input_rate_upper", "Q", "R", "reference",
                  "terminal", "project_constraints_from"}
 _MODEL = {"linear": _MODEL_COMMON | {"disturbance"}, "gaussian": _MODEL_COMMON | {"G", "noise_cov"}}
@@ -253,7 +254,7 @@ def _build(raw: dict, src: str, content_hash: str = "") -> Scenario:
     dt = _dt(sc, src)
     positions = tuple(sc.get("position_coordinates", DEFAULT_POSITIONS))
     mtables = _keys(_need(raw, "models", "", src), set(raw["models"]), "models", src)
-    models, costs = _models(mtables, src)
+    models, costs = _models(mtables, src, dt)
     projections = _projections(raw.get("projections", []), models, src)
     models, projections = _derive_noise(raw, mtables, models, projections, src)
     sets = {name: _constraint_sets(name, t, mtables, models, projections, src) for name, t in mtables.items()}
@@ -332,8 +333,10 @@ def _initial_state(sc: dict, methods: dict, models: dict, src: str) -> np.ndarra
     return x
 
 
-def _models(mtables: dict, src: str) -> tuple[dict[str, Any], dict[str, Cost]]:
-    """``[models.*]``: the models and their costs (constraint sets come after the projections)."""
+def _models(mtables: dict, src: str, dt: float) -> tuple[dict[str, Any], dict[str, Cost]]:
+    """``[models.*]``: the models and their costs (constraint sets come after the projections); a model with
+    ``continuous = true`` is discretised with the scenario's ``dt`` (:func:`_discretised`), ``gain = "lqr"`` (or a
+    table of LQR weights) computed on the discrete model."""
     models: dict[str, Any] = {}
     costs: dict[str, Cost] = {}
     for name, t in mtables.items():
@@ -343,12 +346,15 @@ def _models(mtables: dict, src: str) -> tuple[dict[str, Any], dict[str, Cost]]:
             raise ScenarioError(f"{src}: '{where}.kind' must be one of {sorted(_MODEL)}; got {kind!r}")
         _keys(t, _MODEL[kind], where, src)
         try:
-            common = dict(A=_need(t, "A", where, src), B=_need(t, "B", where, src), gain=t.get("gain"),
-                          state_names=t.get("state_names"), input_names=t.get("input_names"), name=name)
+            A, B, extra = _discretised(t, kind, where, src, dt)
+            common = dict(A=A, B=B, gain=_gain(t, A, B, where, src), state_names=t.get("state_names"),
+                          input_names=t.get("input_names"), name=name)
             if kind == "linear":
-                models[name] = LinearModel(**common, disturbance=_disturbance(t.get("disturbance"), where, src))
+                models[name] = LinearModel(**common, disturbance=extra.get(
+                    "disturbance", _disturbance(t.get("disturbance"), where, src)))
             else:
-                models[name] = GaussianModel(**common, G=t.get("G"), noise_cov=_noise(t, where, src))
+                models[name] = GaussianModel(**common, G=extra.get("G", t.get("G")),
+                                             noise_cov=extra.get("noise_cov", _noise(t, where, src)))
             m = models[name]
             for key, n in (("Q", m.nx), ("R", m.nu)):
                 shape = np.shape(_need(t, key, where, src))
@@ -361,6 +367,56 @@ def _models(mtables: dict, src: str) -> tuple[dict[str, Any], dict[str, Cost]]:
         except (ValidationError, ValueError, TypeError) as exc:
             raise ScenarioError(f"{src}: {where}: {exc}") from exc
     return models, costs
+
+
+def _discretised(t: dict, kind: str, where: str, src: str, dt: float) -> tuple[Any, Any, dict]:
+    """``(A, B, extra)``: the table's matrices, or with ``continuous = true`` their zero-order-hold discretisation
+    over ``dt`` (:func:`~granmpc.models.zero_order_hold`), the disturbance box sampled
+    (:func:`~granmpc.models.sampled_disturbance`, an over-approximation) and the noise's spectral density
+    ``noise_cov`` sampled (:func:`~granmpc.models.sampled_noise_cov`, Van Loan; then ``G`` is the identity)."""
+    from ..models import sampled_disturbance, sampled_noise_cov, zero_order_hold
+
+    A, B = _need(t, "A", where, src), _need(t, "B", where, src)
+    continuous = t.get("continuous", False)
+    if not isinstance(continuous, bool):
+        raise ScenarioError(f"{src}: '{where}.continuous' must be true or false; got {continuous!r}")
+    method = t.get("discretisation", "zoh")
+    if method != "zoh":
+        raise ScenarioError(f"{src}: '{where}.discretisation' must be \"zoh\" (zero-order hold); got {method!r}")
+    if not continuous:
+        if "discretisation" in t:
+            raise ScenarioError(f"{src}: '{where}.discretisation' applies to a model with continuous = true")
+        return A, B, {}
+    Ac = np.asarray(A, dtype=float)
+    Ad, Bd = zero_order_hold(Ac, B, dt)
+    extra: dict = {}
+    spec = t.get("disturbance")
+    if kind == "linear" and spec is not None:
+        if set(spec) != {"half_widths"}:
+            raise ScenarioError(f"{src}: '{where}.disturbance' of a continuous-time model must be given by"
+                                f" half_widths (|w(t)| <= half_widths); got the keys {sorted(spec)}")
+        extra["disturbance"] = sampled_disturbance(Ac, spec["half_widths"], dt)
+    if kind == "gaussian" and not isinstance(t.get("noise_cov"), str):
+        S = _need(t, "noise_cov", where, src)
+        extra["noise_cov"] = sampled_noise_cov(Ac, t.get("G"), S, dt)
+        extra["G"] = None  # (the sampled noise enters every state)
+    return Ad, Bd, extra
+
+
+def _gain(t: dict, A, B, where: str, src: str):
+    """``gain``: a matrix, ``"lqr"`` (the LQR gain of the model's own stage cost ``Q``, ``R``) or a table ``{Q, R}``
+    of LQR weights."""
+    from ..models import lqr_gain
+
+    g = t.get("gain")
+    if isinstance(g, str):
+        if g != "lqr":
+            raise ScenarioError(f"{src}: '{where}.gain' must be a matrix, \"lqr\" or a table {{Q, R}}; got {g!r}")
+        return lqr_gain(A, B, _need(t, "Q", where, src), _need(t, "R", where, src))
+    if isinstance(g, dict):
+        _keys(g, {"Q", "R"}, f"{where}.gain", src)
+        return lqr_gain(A, B, _need(g, "Q", f"{where}.gain", src), _need(g, "R", f"{where}.gain", src))
+    return g
 
 
 def _tightening(t: dict, src: str) -> dict:
