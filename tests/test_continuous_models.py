@@ -110,3 +110,31 @@ def test_discretisation_applies_to_continuous_models_only(tmp_path):
     path.write_text(text)
     with pytest.raises(ScenarioError, match="applies to a model with continuous = true"):
         load_scenario(path)
+
+
+def test_single_model_rsmpc_is_declared_in_one_line(tmp_path):
+    """A stochastic segment on the linear model runs on its Gaussian copy (the same matrices and gain, the noise
+    derived from its disturbance: diag(w²)), reached by the identity projection; it flies like the others."""
+    from granmpc.models import GaussianModel, Projection
+    from granmpc.simulate import simulate
+
+    text = (Path(__file__).parents[1] / "src/granmpc/study/scenarios/planar_quadrotor.toml").read_text()
+    text += ('\n[methods.single_rsmpc]\nsegments = [{ model = "quad", steps = 7, kind = "robust" },'
+             ' { model = "quad", steps = 13, kind = "stochastic" }]\n')
+    path = tmp_path / "q.toml"
+    path.write_text(text)
+    scen = load_scenario(path)
+    quad, copy = scen.models["quad"], scen.models["quad (Gaussian copy)"]
+    assert isinstance(copy, GaussianModel) and np.array_equal(copy.A, quad.A) and np.array_equal(copy.gain, quad.gain)
+    np.testing.assert_allclose(copy.noise_cov, np.diag(quad.disturbance.upper ** 2), atol=1e-15)
+    h = scen.horizon("single_rsmpc")
+    assert [s.model.name for s in h.segments] == ["quad", "quad (Gaussian copy)"]
+    assert np.array_equal(h.projections[0].matrix, np.eye(quad.nx + quad.nu))
+    assert "single_rsmpc" in scen.methods and scen.raw["methods"]["single_rsmpc"]["segments"][1]["model"] == "quad"
+    ctrl = scen.controller("single_rsmpc")
+    loop = simulate(ctrl, scen.initial_state, scen.max_steps, seed=0, stop=scen.stop_at_target(ctrl.model))
+    assert loop.stopped and loop.fallback_steps == 0 and loop.relaxed_steps == 0
+    # the same through the API
+    again = GaussianModel.copy_of(quad)
+    np.testing.assert_allclose(again.noise_cov, copy.noise_cov)
+    assert Projection.identity(quad, again).matrix.shape == (8, 8)

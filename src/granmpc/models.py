@@ -247,6 +247,21 @@ class GaussianModel(_Model):
         object.__setattr__(self, "G", G)
         object.__setattr__(self, "noise_cov", 0.5 * (S + S.T))
 
+    @classmethod
+    def copy_of(cls, model: LinearModel, noise_cov=None, name: str | None = None) -> GaussianModel:
+        """The Gaussian copy of a detailed model, for single-model R+SMPC: its ``A``, ``B``, gain and names, noise
+        on every state (``G = I``) of covariance ``noise_cov`` — by default derived from its disturbance through the
+        identity projection (:func:`derived_noise_cov`: then ``Σ_w = diag(w_D²)``, the largest variance each
+        component can have on D's bounding box).  Pair it with :meth:`Projection.identity`."""
+        if not isinstance(model, LinearModel):
+            raise ValidationError(f"copy_of needs a LinearModel; got {type(model).__name__}")
+        name = f"{model.name} (Gaussian copy)" if name is None else str(name)
+        common = dict(gain=model.gain, state_names=model.state_names, input_names=model.input_names, name=name)
+        if noise_cov is not None:
+            return cls(model.A, model.B, noise_cov=noise_cov, **common)
+        placeholder = cls(model.A, model.B, noise_cov=np.zeros((model.nx, model.nx)), **common)
+        return cls(model.A, model.B, noise_cov=derived_noise_cov(Projection.identity(model, placeholder)), **common)
+
     def covariances(self, steps: int, initial=None) -> np.ndarray:
         """Error covariances ``Sigma_0 .. Sigma_steps`` of paper eq. ``propagation``.
 
@@ -293,6 +308,16 @@ class Projection:
             raise ValidationError(f"projection matrix must be surjective (paper Assumption 1a): rank {rank},"
                                   f" expected {rows}")
         object.__setattr__(self, "matrix", M)
+
+    @classmethod
+    def identity(cls, source: _Model, target: _Model) -> Projection:
+        """``(xi, v) = (x, u)``: between a model and its copy (:meth:`GaussianModel.copy_of`), whose states and inputs
+        are the same."""
+        if (source.nx, source.nu) != (target.nx, target.nu):
+            raise DimensionError(f"an identity projection needs models of equal sizes; '{source.name}' has"
+                                 f" {source.nx} states and {source.nu} inputs, '{target.name}' {target.nx} and"
+                                 f" {target.nu}")
+        return cls(np.eye(source.nx + source.nu), source, target)
 
     @property
     def state_part(self) -> tuple[np.ndarray, np.ndarray]:

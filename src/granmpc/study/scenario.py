@@ -261,6 +261,7 @@ def _build(raw: dict, src: str, content_hash: str = "") -> Scenario:
     states = {n for m in models.values() for n in m.state_names}
     obstacles = [_obstacle(i, o, dt, positions, src, states) for i, o in enumerate(raw.get("obstacles", []))]
     methods = _methods(_keys(_need(raw, "methods", "", src), set(raw["methods"]), "methods", src), models, src)
+    methods = _gaussian_copies(methods, models, costs, sets, projections)
     tightening = _tightening(dict(_keys(raw.get("tightening", {}), _TIGHTENING, "tightening", src)), src)
     paper = dict(_keys(raw.get("paper", {}), _PAPER, "paper", src))
     try:
@@ -554,6 +555,34 @@ def _methods(tables: dict, models: dict, src: str) -> dict[str, list[dict]]:
     return methods
 
 
+def _gaussian_copies(methods: dict, models: dict, costs: dict, sets: dict, projections: dict) -> dict:
+    """Single-model R+SMPC in one line: a stochastic segment on a linear model runs on that model's Gaussian copy
+    (:meth:`~granmpc.models.GaussianModel.copy_of`: the same matrices and gain, the noise derived from its
+    disturbance), named ``"<model> (Gaussian copy)"``, with its cost and constraint sets, the identity projection
+    from the model and the model's own projections to and from other models.  The methods' segments come back
+    naming the copy (the file's tables are not changed)."""
+    out = {}
+    for method, specs in methods.items():
+        renamed = []
+        for spec in specs:
+            name = spec["model"]
+            if spec["kind"] == "stochastic" and isinstance(models[name], LinearModel):
+                copy = f"{name} (Gaussian copy)"
+                if copy not in models:
+                    models[copy] = GaussianModel.copy_of(models[name], name=copy)
+                    costs[copy], sets[copy] = costs[name], sets[name]
+                    for (a, b), P in list(projections.items()):
+                        if b == name:
+                            projections[(a, copy)] = Projection(P.matrix, P.source, models[copy])
+                        if a == name:
+                            projections[(copy, b)] = Projection(P.matrix, models[copy], P.target)
+                    projections[(name, copy)] = Projection.identity(models[name], models[copy])
+                spec = dict(spec, model=copy)
+            renamed.append(spec)
+        out[method] = renamed
+    return out
+
+
 def _segment(spec: Any, w: str, models: dict, src: str) -> None:
     _keys(spec, _SEGMENT, w, src)
     if _need(spec, "model", w, src) not in models:
@@ -566,9 +595,10 @@ def _segment(spec: Any, w: str, models: dict, src: str) -> None:
     if spec["kind"] == "robust" and not isinstance(model, LinearModel):
         raise ScenarioError(f"{src}: '{w}': a robust segment needs a model of kind \"linear\" (with a disturbance);"
                             f" '{spec['model']}' is gaussian")
-    if spec["kind"] == "stochastic" and not isinstance(model, GaussianModel):
-        raise ScenarioError(f"{src}: '{w}': a stochastic segment needs a model of kind \"gaussian\";"
-                            f" '{spec['model']}' is linear")
+    if spec["kind"] == "stochastic" and isinstance(model, LinearModel) and model.disturbance is None:
+        raise ScenarioError(f"{src}: '{w}': a stochastic segment on the linear model '{spec['model']}' runs on its"
+                            f" Gaussian copy, whose noise comes from the model's disturbance: give the model a"
+                            f" disturbance, or name a model of kind \"gaussian\"")
     if "risk" in spec:
         r = spec["risk"]
         if isinstance(r, bool) or not isinstance(r, (int, float)) or not (0.5 < r < 1):
