@@ -202,3 +202,24 @@ values = [[[0.1, 0.0], [0.0, 0.1]], "derived"]
 @pytest.mark.parametrize("name", ["sweep_risk", "three_granularities", "coarse_noise"])
 def test_every_bundled_sweep_loads(name):
     assert load_sweep(name).name == name
+
+
+def test_a_sweep_of_a_scenario_without_published_values_works_with_the_defaults(tmp_path):
+    """The bundled planar_quadrotor has no [paper] table and no single_rsmpc method: the sweep's defaults are its
+    own methods and the computed tightening; asking for the published values is refused before any run, naming
+    the key; the 3-point sweep over the bird's speed runs (the granularity runs pass, no collision)."""
+    text = ('[sweep]\nname = "bird"\nscenario = "planar_quadrotor"\nruns = 1\n\n[[axes]]\nname = "speed"\n'
+            'keys = ["obstacles.0.velocity"]\nvalues = [[0.2, 0.0], [0.3, 0.0], [0.4, 0.0]]\n')
+    path = tmp_path / "bird.toml"
+    path.write_text(text)
+    sw = load_sweep(path)
+    assert sw.methods == ("granularity", "single_rmpc") and str(sw.config.tightening) == "computed"
+    (tmp_path / "paper.toml").write_text(text.replace("runs = 1", 'runs = 1\ntightening = "paper"'))
+    with pytest.raises(ScenarioError, match=r"\[sweep\]\.tightening = 'paper' needs the scenario's \[paper\] table"):
+        load_sweep(tmp_path / "paper.toml")
+    sw = load_sweep(tmp_path / "bird.toml")
+    out = run_sweep(sw, tmp_path / "out", jobs=1, progress=False)
+    runs = pd.read_parquet(tmp_path / "out" / "runs.parquet") if (tmp_path / "out" / "runs.parquet").exists() else None
+    assert runs is not None and len(runs) == 6, out
+    gran = runs[runs["method"] == "granularity"]
+    assert len(gran) == 3 and not gran["collision"].any() and bool(gran["passed"].all())

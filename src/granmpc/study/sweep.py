@@ -159,7 +159,8 @@ def _sweep(sw: dict, axes, src: str, stem: str) -> Sweep:
 
     scenario = str(sw.get("scenario", "robot_paper"))
     scen = load_scenario(scenario)
-    methods = tuple(sw.get("methods", ("granularity", "single_rsmpc", "single_rmpc")))
+    # the defaults fit the scenario: its own methods, the published tightening only where it has a [paper] table
+    methods = tuple(sw.get("methods", tuple(scen.methods)))
     for m in methods:
         if m not in scen.methods:
             raise ScenarioError(f"{src}: [sweep].methods: unknown method {m!r}; the scenario has"
@@ -168,7 +169,11 @@ def _sweep(sw: dict, axes, src: str, stem: str) -> Sweep:
     if isinstance(runs, bool) or not isinstance(runs, int) or runs < 1:
         raise ScenarioError(f"{src}: [sweep].runs must be a positive integer; got {runs!r}")
     try:
-        config = StudyConfig(tightening=choice(TighteningMode, sw.get("tightening", "paper"), "[sweep].tightening"),
+        mode = choice(TighteningMode, sw.get("tightening", "paper" if scen.paper else "computed"), "[sweep].tightening")
+        if mode is not TighteningMode.COMPUTED and not scen.paper:
+            raise ValidationError(f"[sweep].tightening = {str(mode)!r} needs the scenario's [paper] table (published"
+                                  f" values), which {scenario!r} has not; use \"computed\" (its default here)")
+        config = StudyConfig(tightening=mode,
                              ellipse_margin=float(sw.get("ellipse_margin", StudyConfig.ellipse_margin)),
                              solver=choice(SolverName, sw.get("solver", StudyConfig.solver), "[sweep].solver"),
                              side_choice=bool(sw.get("side_choice", True)), max_steps=sw.get("max_steps"),
