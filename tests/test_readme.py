@@ -11,6 +11,9 @@ def test_readme_api_example_runs():
     ns: dict = {}
     exec(compile(code, "README.md", "exec"), ns)  # noqa: S102 - the README's own example
     info = ns["info"]
+    named = set(re.findall(r"\binfo\.([a-z_]+)", README.read_text()))  # every StepInfo attribute the README names
+    assert {"status", "solve_time", "plan", "chance_violation", "recovered"} <= named
+    assert all(hasattr(info, a) for a in named), sorted(a for a in named if not hasattr(info, a))
     assert info.feasible and info.status == "optimal"
     assert [p.kind for p in info.plan] == ["robust", "stochastic"]
     assert ns["u"][0] > 1.0  # heads for the target
@@ -26,4 +29,6 @@ def test_readme_closed_loop_example_runs(tmp_path, monkeypatch):
     fields = re.search(r"# ClosedLoop: (.*)", code).group(1).split(", ")  # the fields the comment names exist
     assert fields and all(hasattr(ns["loop"], f) for f in fields), fields
     assert ns["loop"].fallback_steps == 0 and ns["loop"].relaxed_steps == 0
+    named = set(re.findall(r"\bloop\.([a-z_]+)", text))  # every ClosedLoop attribute the README names
+    assert named and all(hasattr(ns["loop"], a) for a in named), sorted(a for a in named if not hasattr(ns["loop"], a))
     assert (tmp_path / "run.parquet").stat().st_size > 1000
