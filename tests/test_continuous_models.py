@@ -138,3 +138,32 @@ def test_single_model_rsmpc_is_declared_in_one_line(tmp_path):
     again = GaussianModel.copy_of(quad)
     np.testing.assert_allclose(again.noise_cov, copy.noise_cov)
     assert Projection.identity(quad, again).matrix.shape == (8, 8)
+
+
+def test_a_python_control_statespace_makes_a_model():
+    """control.StateSpace (the extra 'control'): a continuous system discretised by zero-order hold (SciPy's
+    reference), the LQR gain of the given weights on the discrete model; a discrete one taken as it is; wrong
+    input named."""
+    control = pytest.importorskip("control")
+    from granmpc import Box
+    from granmpc.errors import ValidationError
+    from granmpc.models import GaussianModel, LinearModel, lqr_gain
+
+    A, B = np.array([[0.0, 1.0], [0.0, 0.0]]), np.array([[0.0], [1.0]])
+    sys_c = control.ss(A, B, np.eye(2), np.zeros((2, 1)))
+    m = LinearModel.from_statespace(sys_c, "lqr", dt=0.1, Q=np.eye(2), R=np.eye(1),
+                                    disturbance=Box.symmetric([0.0, 0.01]), name="di")
+    ref = sg.cont2discrete((A, B, np.eye(2), np.zeros((2, 1))), 0.1, method="zoh")
+    np.testing.assert_allclose(m.A, ref[0], atol=1e-12)
+    np.testing.assert_allclose(m.gain, lqr_gain(ref[0], ref[1], np.eye(2), np.eye(1)), atol=1e-10)
+    sys_d = control.ss(ref[0], ref[1], np.eye(2), np.zeros((2, 1)), 0.1)
+    g = GaussianModel.from_statespace(sys_d, m.gain, noise_cov=np.eye(2) * 1e-3, name="g")
+    np.testing.assert_allclose(g.B, ref[1], atol=1e-12)
+    with pytest.raises(ValidationError, match="needs dt"):
+        LinearModel.from_statespace(sys_c, np.zeros((1, 2)))
+    with pytest.raises(ValidationError, match="sampled at dt = 0.1; got dt = 0.2"):
+        LinearModel.from_statespace(sys_d, np.zeros((1, 2)), dt=0.2)
+    with pytest.raises(ValidationError, match="expected a control.StateSpace"):
+        LinearModel.from_statespace("not a system", np.zeros((1, 2)))
+    with pytest.raises(ValidationError, match=r"needs the weights \['R'\]"):
+        LinearModel.from_statespace(sys_c, "lqr", dt=0.1, Q=np.eye(2))

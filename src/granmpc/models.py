@@ -32,7 +32,7 @@ from .errors import DimensionError, StabilityError, ValidationError
 from .sets import Box, ConvexSet, Polytope, Zonotope
 
 __all__ = ["LinearModel", "GaussianModel", "Projection", "lqr_gain", "spectral_radius", "derived_noise_cov",
-           "zero_order_hold", "sampled_disturbance", "sampled_noise_cov"]
+           "zero_order_hold", "sampled_disturbance", "sampled_noise_cov", "statespace_matrices"]
 
 
 def spectral_radius(M: np.ndarray) -> float:
@@ -89,10 +89,39 @@ def sampled_noise_cov(A, G, spectral_density, dt: float) -> np.ndarray:
     return 0.5 * (cov + cov.T)
 
 
+def statespace_matrices(system, dt: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """``(A, B)`` of a ``control.StateSpace`` (python-control, the extra ``control``) as a discrete-time model: a
+    discrete system's own matrices (its ``dt`` must then equal ``dt`` where both are given), a continuous one's
+    zero-order-hold discretisation over ``dt`` (:func:`zero_order_hold`; ``dt`` required).  ``C`` and ``D`` are not
+    used: granmpc's models are in their states."""
+    if not all(hasattr(system, k) for k in ("A", "B", "dt")):
+        raise ValidationError(f"expected a control.StateSpace (with A, B and dt); got {type(system).__name__}")
+    A, B, sdt = np.asarray(system.A, dtype=float), np.asarray(system.B, dtype=float), system.dt
+    if sdt in (0, None) or sdt is False:  # continuous time (python-control: dt = 0)
+        if dt is None:
+            raise ValidationError("a continuous-time StateSpace needs dt (the sampling time) to be discretised")
+        return zero_order_hold(A, B, dt)
+    if dt is not None and sdt is not True and not np.isclose(float(sdt), float(dt)):
+        raise ValidationError(f"the StateSpace is sampled at dt = {sdt}; got dt = {dt}")
+    return A, B
+
+
 def _positive(v, name: str) -> float:
     if isinstance(v, bool) or not np.isscalar(v) or not np.isfinite(v) or not v > 0:
         raise ValidationError(f"{name} must be a positive number; got {v!r}")
     return float(v)
+
+
+def _gain_of(gain, A, B, kwargs: dict):
+    """A gain matrix as given, or ``"lqr"``: :func:`lqr_gain` of ``Q``, ``R`` taken from ``kwargs``."""
+    if isinstance(gain, str):
+        if gain != "lqr":
+            raise ValidationError(f"gain must be a matrix or \"lqr\"; got {gain!r}")
+        missing = [k for k in ("Q", "R") if k not in kwargs]
+        if missing:
+            raise ValidationError(f"gain = \"lqr\" needs the weights {missing} (Q=..., R=...)")
+        return lqr_gain(A, B, kwargs.pop("Q"), kwargs.pop("R"))
+    return gain
 
 
 def _names(names: Sequence[str] | None, n: int, prefix: str, arg: str) -> tuple[str, ...]:
@@ -200,6 +229,15 @@ class LinearModel(_Model):
 
     disturbance: ConvexSet | None = field(default=None, kw_only=True)
 
+    @classmethod
+    def from_statespace(cls, system, gain, *, dt: float | None = None, **kwargs) -> LinearModel:
+        """A detailed model from a ``control.StateSpace`` (:func:`statespace_matrices`: a continuous one discretised by
+        zero-order hold over ``dt``); ``gain``: a matrix or ``"lqr"`` with ``Q=``, ``R=`` among ``kwargs`` (the LQR
+        gain on the discrete model); the other keywords as for the constructor (``disturbance`` is the discrete
+        model's set: for a bound on a continuous-time disturbance see :func:`sampled_disturbance`)."""
+        A, B = statespace_matrices(system, dt)
+        return cls(A, B, _gain_of(gain, A, B, kwargs), **kwargs)
+
     def __post_init__(self) -> None:
         self._check_common()
         D = self.disturbance
@@ -246,6 +284,14 @@ class GaussianModel(_Model):
             raise ValidationError(f"noise_cov must be positive semidefinite; its smallest eigenvalue is {lam:.6g}")
         object.__setattr__(self, "G", G)
         object.__setattr__(self, "noise_cov", 0.5 * (S + S.T))
+
+    @classmethod
+    def from_statespace(cls, system, gain, *, dt: float | None = None, **kwargs) -> GaussianModel:
+        """A coarse model from a ``control.StateSpace`` (as :meth:`LinearModel.from_statespace`); ``noise_cov`` (and
+        ``G``) among ``kwargs`` are the discrete model's (for white noise of a continuous-time system see
+        :func:`sampled_noise_cov`)."""
+        A, B = statespace_matrices(system, dt)
+        return cls(A, B, _gain_of(gain, A, B, kwargs), **kwargs)
 
     @classmethod
     def copy_of(cls, model: LinearModel, noise_cov=None, name: str | None = None) -> GaussianModel:
