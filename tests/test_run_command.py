@@ -107,3 +107,33 @@ def test_validate_prints_what_the_method_computes(tmp_path, capsys):
     assert main(["validate", str(bad)]) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("granmpc: error:") and "'scenario.risk'" in err and "\n" not in err
+
+
+def test_the_trajectory_figure_shows_a_moving_obstacle_where_the_path_passed_it(tmp_path, monkeypatch):
+    """The quadrotor passes the moving bird: the figure fills the bird where it was at the step the real path came
+    nearest it (that step by brute force over the recorded positions and the bird's own centres), draws its
+    other positions faded, and names every drawn set in the legend."""
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    from granmpc.study.episode import _closest_approach, trajectory_figure
+    from granmpc.study.results import simulate_run
+    from granmpc.study.scenario import load_scenario
+
+    scen = load_scenario("planar_quadrotor")
+    ctrl = scen.controller("granularity")
+    run = simulate_run(scen, ctrl, method="granularity", seed=0)
+    bird = scen.obstacles[0]
+    p = run.positions()
+    dist = [float(np.hypot(*(p[k] - bird.centers([k])[0]))) for k in range(len(p))]
+    kc = _closest_approach(bird, p)
+    assert kc == int(np.argmin(dist)) and 0 < kc < len(p) - 1
+    figs = []
+    monkeypatch.setattr(plt, "close", lambda fig=None: figs.append(fig))
+    trajectory_figure(run, scen, ctrl, tmp_path / "t.png", k=8)
+    labels = [t.get_text() for t in figs[-1].axes[0].get_legend().get_texts()]
+    assert f"bird at k = {kc}, the closest approach" in labels and "building" in labels
+    assert {"state bounds", "real path", "target", "tube x̄ ⊕ Z"} <= set(labels)
+    assert any(lab.startswith("bird at k = 0, ") for lab in labels)
+    assert (tmp_path / "t.png").stat().st_size > 10_000
+

@@ -4,8 +4,8 @@ Nothing here assumes the paper's robot: the positions are the scenario's ``posit
 the obstacles are drawn by their kind (ellipse, box, polytope) in those coordinates, the position
 bounds come from the measured model's state set, and the axes fit the data.  Output in ``DIR``:
 ``run.parquet`` (the study record, :class:`~granmpc.study.results.Run`), ``trajectory.png`` (the
-real path, the obstacles at the last step, the plan of a chosen step with its robust tube
-``x_nom ⊕ C Z``) and ``run.gif``.
+real path, the obstacles — a moving one along time, filled where it was when the path came nearest it —, the
+state bounds, the plan of a chosen step with its robust tube ``x_nom ⊕ C Z``) and ``run.gif``.
 """
 
 from __future__ import annotations
@@ -52,9 +52,10 @@ def _obstacle_patch(ob, k: int, **style):
 
 
 def _bounds(ax, scenario, model, names) -> None:
-    """The state set's rows on one position coordinate, as lines."""
+    """The state set's rows on one position coordinate, as lines (one legend entry)."""
     X = scenario.sets[model.name][0]
     rows = LinearRows.from_set(X, model.nx)
+    label = "state bounds"
     for n, lo, hi in zip(rows.N, rows.lower, rows.upper):
         nz = np.flatnonzero(n)
         if nz.size != 1 or model.state_names[nz[0]] not in names:
@@ -62,38 +63,69 @@ def _bounds(ax, scenario, model, names) -> None:
         axis = names.index(model.state_names[nz[0]])
         for b in (lo, hi):
             if np.isfinite(b):
-                (ax.axvline if axis == 0 else ax.axhline)(b / n[nz[0]], color="k", lw=1.5)
+                (ax.axvline if axis == 0 else ax.axhline)(b / n[nz[0]], color="k", lw=1.5, label=label)
+                label = None
 
 
 def _tube(ax, ctrl, plan_positions: np.ndarray, names) -> None:
-    """``x_nom ⊕ C Z`` at each robust step of a plan (outlines), if the first segment is robust."""
+    """``x_nom ⊕ C Z`` at each robust step of a plan (outlines, one legend entry), if the first segment is robust
+    (the growing tightening: ``F_i`` at step ``i``)."""
     from .figures import _support_outline
 
     if ctrl.Z is None:
         return
     m = ctrl.model
     C = np.eye(m.nx)[m.state_index(names)]
-    outline = _support_outline(lambda th: ctrl.Z.support(th @ C))
-    for p in plan_positions:
-        ax.plot(*(p + outline).T, color="tab:green", lw=0.5, alpha=0.6)
+    tt = ctrl.qp.tightening.get(0)
+    growing = tt is not None and tt.growing
+    for i, p in enumerate(plan_positions):
+        Z = tt.sets[min(i, len(tt.sets) - 1)] if growing else ctrl.Z
+        outline = _support_outline(lambda th, Z=Z: Z.support(th @ C))
+        ax.plot(*(p + outline).T, color="tab:green", lw=0.5, alpha=0.6,
+                label=None if i else ("reachable error sets F_i around the plan" if growing else "tube x̄ ⊕ Z"))
+
+
+def _closest_approach(ob, p: np.ndarray) -> int:
+    """The step at which the real path ``p`` (positions per step) comes nearest the obstacle's centre."""
+    centres, _ = ob.frame(np.arange(len(p)))
+    return int(np.argmin(np.linalg.norm(p - centres, axis=1)))
+
+
+def _obstacles(ax, scenario, names, p: np.ndarray) -> None:
+    """Every obstacle in the plane, labelled: a static one as it is; a moving one along time (faded outlines every
+    few steps, its track) and filled where it was when the path came nearest it, with the path's own position then."""
+    steps = len(p)
+    for ob in scenario.obstacles:
+        if tuple(ob.coordinates) != names:
+            continue
+        moving = isinstance(ob, EllipseObstacle) and np.any(ob.velocity != 0)
+        if not moving:
+            patch = _obstacle_patch(ob, 0, color="tab:blue", alpha=0.35, zorder=2, label=ob.name)
+            if patch is not None:
+                ax.add_patch(patch)
+            continue
+        kc = _closest_approach(ob, p)
+        times = np.unique(np.linspace(0, steps - 1, 7).astype(int))
+        for k in times:  # (fainter the earlier; the legend shows the latest)
+            ax.add_patch(_obstacle_patch(ob, int(k), fill=False, ec="tab:blue", lw=0.8, alpha=0.15 + 0.5 * k / steps,
+                                         zorder=2, label=f"{ob.name} at k = {', '.join(map(str, times))}"
+                                         if k == times[-1] else None))
+        ax.plot(*ob.centers(np.arange(steps)).T, color="tab:blue", lw=0.8, ls=":")
+        ax.add_patch(_obstacle_patch(ob, kc, color="tab:blue", alpha=0.45, zorder=3,
+                                     label=f"{ob.name} at k = {kc}, the closest approach"))
+        ax.plot(*p[kc], "o", color="tab:orange", mec="k", ms=6, zorder=5, label=f"position at k = {kc}")
 
 
 def trajectory_figure(run: Run, scenario, ctrl, path, k: int | None = None):
-    """The real path, the obstacles at step ``k`` (default: the last) and the plan made at ``k`` with its tube."""
+    """The real path, the obstacles (a moving one along time and where it was at the path's closest approach), the
+    state bounds and the plan made at step ``k`` (default: the last) with its tube, every drawn set in the legend."""
     names = _check_plane(scenario)
     plt = _plt()
     k = run.steps - 1 if k is None else int(k)
     fig, ax = plt.subplots(figsize=(9, 4.5))
     _bounds(ax, scenario, ctrl.model, names)
-    for ob in scenario.obstacles:
-        if tuple(ob.coordinates) == names:
-            patch = _obstacle_patch(ob, k, color="tab:blue", alpha=0.35, zorder=2)
-            if patch is not None:
-                ax.add_patch(patch)
-            if isinstance(ob, EllipseObstacle) and np.any(ob.velocity != 0):
-                trail = ob.centers(np.arange(run.steps + 1))
-                ax.plot(*trail.T, color="tab:blue", lw=0.8, ls=":")
     p = run.positions()
+    _obstacles(ax, scenario, names, p)
     ax.plot(*p.T, color="tab:orange", lw=2, label="real path")
     if 0 <= k < len(run.robust_plans) and run.robust_plans[k] is not None and len(run.robust_plans[k]):
         ax.plot(*run.robust_plans[k].T, "-", color="tab:green", lw=1.5, label=f"robust plan (k = {k})")
@@ -105,7 +137,9 @@ def trajectory_figure(run: Run, scenario, ctrl, path, k: int | None = None):
     ax.set_xlabel(names[0])
     ax.set_ylabel(names[1])
     _fit(fig, ax)
-    ax.legend(loc="best", fontsize=8)
+    w, h = fig.get_size_inches()
+    fig.set_size_inches(w + 3.4, max(h, 3.2))  # the legend beside the axes, not over the scene
+    ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8, borderaxespad=0.0)
     ax.set_title(f"{scenario.name}: {run.method}, seed {run.seed}, {run.steps} steps")
     fig.tight_layout()
     fig.savefig(path, dpi=120)
