@@ -137,3 +137,38 @@ def test_the_trajectory_figure_shows_a_moving_obstacle_where_the_path_passed_it(
     assert any(lab.startswith("bird at k = 0, ") for lab in labels)
     assert (tmp_path / "t.png").stat().st_size > 10_000
 
+
+
+def test_the_animation_draws_the_plan_the_tube_the_target_and_the_bounds(tmp_path, monkeypatch):
+    """Each frame of granmpc run's GIF shows the plan made at that step (robust and stochastic parts, the tube
+    outlines around the robust one), on axes that hold the state bounds (the quadrotor's 0 <= z <= 6) and the
+    target."""
+    import matplotlib.animation as anim
+    import numpy as np
+
+    from granmpc.study.episode import episode_animation
+    from granmpc.study.results import simulate_run
+    from granmpc.study.scenario import load_scenario
+
+    scen = load_scenario("planar_quadrotor")
+    ctrl = scen.controller("granularity")
+    run = simulate_run(scen, ctrl, method="granularity", seed=0)
+    seen = {}
+
+    class Frames:
+        def __init__(self, fig, func, frames, blit):
+            seen["fig"], seen["draw"] = fig, func
+
+        def save(self, path, writer):
+            seen["artists"] = seen["draw"](10)
+
+    monkeypatch.setattr(anim, "FuncAnimation", Frames)
+    episode_animation(run, scen, tmp_path / "a.gif", ctrl=ctrl)
+    ax = seen["fig"].axes[0]
+    lines = {ln.get_label(): ln for ln in ax.lines}
+    assert len(lines["robust plan"].get_xdata()) == len(run.robust_plans[10])
+    assert len(lines["stochastic plan"].get_xdata()) > 0 and "target" in lines
+    tubes = [a for a in seen["artists"] if hasattr(a, "get_color") and a.get_color() == "tab:green"]
+    assert len(tubes) > len(run.robust_plans[10])  # (the robust plan and a tube outline at each of its steps)
+    lo, hi = ax.get_ylim()
+    assert lo < 0.0 and hi > 6.0 and np.isclose(lines["target"].get_xdata()[0], 10.0)

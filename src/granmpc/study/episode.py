@@ -163,36 +163,64 @@ def _fit(fig, ax, autoscale: bool = True, width: float = 10.0) -> None:
     ax.set_aspect("equal", adjustable="box")
 
 
-def episode_animation(run: Run, scenario, path, fps: int = 10) -> Path:
-    """The path growing step by step, with the obstacles moving (GIF)."""
+def episode_animation(run: Run, scenario, path, fps: int = 10, ctrl=None) -> Path:
+    """The path growing step by step with the obstacles moving, and at each step the plan made there (robust and
+    stochastic parts, with the tube around the robust part where ``ctrl`` is given), the target and the state
+    bounds, on axes that hold all of them (GIF)."""
     names = _check_plane(scenario)
     plt = _plt()
     from matplotlib.animation import FuncAnimation, PillowWriter
 
     p = run.positions()
     fig, ax = plt.subplots(figsize=(8, 4))
-    pad = 1.0
-    ax.set_xlim(p[:, 0].min() - pad, p[:, 0].max() + pad)
-    ax.set_ylim(p[:, 1].min() - pad, p[:, 1].max() + pad)
-    _fit(fig, ax, autoscale=False)
+    model = ctrl.model if ctrl is not None else scenario.horizon(run.method).segments[0].model
+    _bounds(ax, scenario, model, names)
+    if scenario.target.size == 2:
+        ax.plot(*scenario.target, "k*", ms=12, label="target")
+    ax.plot(*p.T, color="tab:orange", lw=0.8, alpha=0.25)  # (the whole path, faint: it sets the axes too)
+    for ob in scenario.obstacles:  # (every position the obstacles take, for the axes' limits only)
+        if tuple(ob.coordinates) == names:
+            for k in (0, len(p) - 1):
+                q = _obstacle_patch(ob, k, alpha=0.0)
+                if q is not None:
+                    ax.add_patch(q)
+    _fit(fig, ax)
+    ax.set_autoscale_on(False)
     ax.set_xlabel(names[0])
     ax.set_ylabel(names[1])
-    (line,) = ax.plot([], [], color="tab:orange", lw=2)
-    patches = []
+    (line,) = ax.plot([], [], color="tab:orange", lw=2, label="real path")
+    (robust,) = ax.plot([], [], "-", color="tab:green", lw=1.5, label="robust plan")
+    (stoch,) = ax.plot([], [], "--", color="tab:purple", lw=1.5, label="stochastic plan")
+    drawn: list = []
+    ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=7, borderaxespad=0.0)
+    w, h = fig.get_size_inches()
+    fig.set_size_inches(w + 2.4, max(h, 3.0))
+
+    def plan(parts, k):
+        return parts[k] if k < len(parts) and parts[k] is not None and len(parts[k]) else np.zeros((0, 2))
 
     def draw(k):
-        for q in patches:
+        for q in drawn:
             q.remove()
-        patches.clear()
+        drawn.clear()
         for ob in scenario.obstacles:
             if tuple(ob.coordinates) == names:
                 q = _obstacle_patch(ob, k, color="tab:blue", alpha=0.35)
                 if q is not None:
-                    patches.append(ax.add_patch(q))
+                    drawn.append(ax.add_patch(q))
         line.set_data(p[: k + 1, 0], p[: k + 1, 1])
+        r, st = plan(run.robust_plans, k), plan(run.stochastic_plans, k)
+        robust.set_data(*r.T) if r.size else robust.set_data([], [])
+        stoch.set_data(*st.T) if st.size else stoch.set_data([], [])
+        if ctrl is not None and r.size:
+            before = len(ax.lines)
+            _tube(ax, ctrl, r, names)
+            drawn.extend(ax.lines[before:])
         ax.set_title(f"{scenario.name}: {run.method}, k = {k}")
-        return [line, *patches]
+        return [line, robust, stoch, *drawn]
 
+    ax.set_title(f"{scenario.name}: {run.method}, k = 0")  # (a title before the layout, which keeps room for it)
+    fig.tight_layout()
     anim = FuncAnimation(fig, draw, frames=len(p), blit=False)
     anim.save(path, writer=PillowWriter(fps=fps))
     plt.close(fig)
@@ -223,7 +251,7 @@ def run_episode(scenario, method: str, *, seed: int = 0, steps: int | None = Non
     if len(scenario.positions) == 2:
         made.append(trajectory_figure(run, scenario, ctrl, out / "trajectory.png", k=min(run.steps - 1, 8)))
         if animation:
-            made.append(episode_animation(run, scenario, out / "run.gif"))
+            made.append(episode_animation(run, scenario, out / "run.gif", ctrl=ctrl))
     viol = violations(run.states, scenario, method)
     robust = [s for s in ctrl.horizon.segments if s.kind is SegmentKind.ROBUST]
     summary = {"method": method, "seed": seed, "steps": run.steps, "reached_target": bool(run.reached_target),

@@ -239,22 +239,30 @@ def _per_step(runs, values, limit):
 
 
 def cost_figure(runs_by_method: dict, padded_costs: dict, path, limit: int) -> Path:
-    """Mean stage cost per step over the runs (paper Fig. 5)."""
+    """Mean stage cost per step over the runs (paper Fig. 5): above, each method's mean on a log scale (the costs
+    span orders of magnitude from the start to the target); below, each method's mean minus granularity R+SMPC's,
+    where curves that coincide above come apart."""
     plt = _plt()
-    fig, ax = plt.subplots(figsize=(7, 3.5))
-    for m in METHODS:
-        if not runs_by_method.get(m):
-            continue
-        M = _per_step(runs_by_method[m], padded_costs[m], limit)
-        ax.plot(np.arange(limit), np.nanmean(M, axis=0), color=COLORS[m], label=LABELS[m],
-                lw=4 if m == "granularity" else 1.8, ls="--" if m == "single_rsmpc" else "-")
+    fig, (ax, dx) = plt.subplots(2, 1, figsize=(7, 5.2), sharex=True, height_ratios=(3, 2))
+    means = {m: np.nanmean(_per_step(runs_by_method[m], padded_costs[m], limit), axis=0)
+             for m in METHODS if runs_by_method.get(m)}
+    ref = "granularity" if "granularity" in means else next(iter(means))
+    for m, mean in means.items():
+        style = dict(color=COLORS[m], label=LABELS[m], lw=3 if m == ref else 1.6,
+                     ls="--" if m == "single_rsmpc" else "-")
+        ax.plot(np.arange(limit), mean, **style)
+        dx.plot(np.arange(limit), mean - means[ref], **style)
+    ax.set_yscale("log")
+    dx.axhline(0.0, color="k", lw=0.6)
+    dx.set_ylabel(f"minus {LABELS[ref]}")
+    dx.grid(alpha=0.3)
     return _finish(plt, fig, ax, path, r"mean $l(x_k, u_k)$",
-                   f"Cost comparison ({len(next(iter(runs_by_method.values())))} runs per method)")
+                   f"Cost comparison ({len(next(iter(runs_by_method.values())))} runs per method)", xaxis=dx)
 
 
-def _finish(plt, fig, ax, path, ylabel: str, title: str) -> Path:
-    """Shared axes and saving of the per-step figures."""
-    ax.set_xlabel("step k")
+def _finish(plt, fig, ax, path, ylabel: str, title: str, xaxis=None) -> Path:
+    """Shared axes and saving of the per-step figures (``xaxis``: the axes that carry the step label)."""
+    (xaxis or ax).set_xlabel("step k")
     ax.set_ylabel(ylabel)
     ax.set_title(title)
     ax.legend()
