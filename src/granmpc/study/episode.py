@@ -172,22 +172,7 @@ def episode_animation(run: Run, scenario, path, fps: int = 10, ctrl=None) -> Pat
     from matplotlib.animation import FuncAnimation, PillowWriter
 
     p = run.positions()
-    fig, ax = plt.subplots(figsize=(8, 4))
-    model = ctrl.model if ctrl is not None else scenario.horizon(run.method).segments[0].model
-    _bounds(ax, scenario, model, names)
-    if scenario.target.size == 2:
-        ax.plot(*scenario.target, "k*", ms=12, label="target")
-    ax.plot(*p.T, color="tab:orange", lw=0.8, alpha=0.25)  # (the whole path, faint: it sets the axes too)
-    for ob in scenario.obstacles:  # (every position the obstacles take, for the axes' limits only)
-        if tuple(ob.coordinates) == names:
-            for k in (0, len(p) - 1):
-                q = _obstacle_patch(ob, k, alpha=0.0)
-                if q is not None:
-                    ax.add_patch(q)
-    _fit(fig, ax)
-    ax.set_autoscale_on(False)
-    ax.set_xlabel(names[0])
-    ax.set_ylabel(names[1])
+    fig, ax = _animation_axes(run, scenario, names, p, ctrl, plt)
     (line,) = ax.plot([], [], color="tab:orange", lw=2, label="real path")
     (robust,) = ax.plot([], [], "-", color="tab:green", lw=1.5, label="robust plan")
     (stoch,) = ax.plot([], [], "--", color="tab:purple", lw=1.5, label="stochastic plan")
@@ -225,6 +210,28 @@ def episode_animation(run: Run, scenario, path, fps: int = 10, ctrl=None) -> Pat
     anim.save(path, writer=PillowWriter(fps=fps))
     plt.close(fig)
     return Path(path)
+
+
+def _animation_axes(run: Run, scenario, names, p: np.ndarray, ctrl, plt):
+    """The animation's fixed parts: the state bounds, the target, the whole path faint, on limits that hold them and
+    every position the obstacles take."""
+    fig, ax = plt.subplots(figsize=(8, 4))
+    model = ctrl.model if ctrl is not None else scenario.horizon(run.method).segments[0].model
+    _bounds(ax, scenario, model, names)
+    if scenario.target.size == 2:
+        ax.plot(*scenario.target, "k*", ms=12, label="target")
+    ax.plot(*p.T, color="tab:orange", lw=0.8, alpha=0.25)  # (the whole path, faint: it sets the axes too)
+    for ob in scenario.obstacles:  # (every position the obstacles take, for the axes' limits only)
+        if tuple(ob.coordinates) == names:
+            for k in (0, len(p) - 1):
+                q = _obstacle_patch(ob, k, alpha=0.0)
+                if q is not None:
+                    ax.add_patch(q)
+    _fit(fig, ax)
+    ax.set_autoscale_on(False)
+    ax.set_xlabel(names[0])
+    ax.set_ylabel(names[1])
+    return fig, ax
 
 
 def run_episode(scenario, method: str, *, seed: int = 0, steps: int | None = None, out: str | Path = "run",
