@@ -334,6 +334,8 @@ def _output_folder(path, option: str = "--out") -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """The ``granmpc`` command: parse ``argv`` (default ``sys.argv[1:]``), run the subcommand, return its exit code;
+    bad input is one line on standard error and exit code 2, never a traceback."""
     try:
         args = _parser().parse_args(argv)
         return {"sets": _cmd_sets, "step": _cmd_step, "reproduce": _cmd_reproduce, "run": _cmd_run,

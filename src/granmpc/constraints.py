@@ -44,6 +44,7 @@ class LinearRows:
 
     @classmethod
     def from_set(cls, S: Polytope | None, dim: int) -> LinearRows:
+        """The rows ``lower <= N y <= upper`` of a Box or Polytope in ``dim`` coordinates (none for ``None``)."""
         if S is None:
             return cls(np.zeros((0, dim)), np.zeros(0), np.zeros(0))
         if S.dim != dim:
@@ -56,6 +57,7 @@ class LinearRows:
 
     @property
     def count(self) -> int:
+        """Number of rows."""
         return self.N.shape[0]
 
     def tightened(self, S: ConvexSet | None) -> tuple[np.ndarray, np.ndarray]:

@@ -62,6 +62,7 @@ class Status(StrEnum):
 
     @property
     def feasible(self) -> bool:
+        """Whether a step with this status made a plan of its own."""
         return self in FEASIBLE_STATUSES
 
 
@@ -100,6 +101,7 @@ class StepInfo:
 
     @property
     def feasible(self) -> bool:
+        """Whether the step made a plan of its own (optimal, capped, stalled or relaxed)."""
         return self.status in FEASIBLE_STATUSES
 
     @property
@@ -229,6 +231,7 @@ class Controller:
 
     @property
     def obstacles(self) -> tuple:
+        """The obstacles the controller avoids."""
         return self.qp.obstacles
 
     @property

@@ -201,6 +201,7 @@ class Horizon:
         return out
 
     def segment_risk(self, j: int) -> float:
+        """Risk level of segment ``j``: its own, else the horizon's."""
         s = self.segments[j]
         return s.risk if s.risk is not None else self.risk  # type: ignore[return-value]
 

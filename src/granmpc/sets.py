@@ -83,6 +83,7 @@ class Polytope(ConvexSet):
 
     @property
     def dim(self) -> int:  # type: ignore[override]
+        """Dimension of the space the polytope lives in."""
         return self.H.shape[1]
 
     def support(self, directions):
@@ -175,14 +176,17 @@ class Box(Polytope):
 
     @property
     def lower(self) -> np.ndarray:
+        """Lower corner (per coordinate; ``-inf``: unbounded below)."""
         return -self.h[self.dim:]
 
     @property
     def upper(self) -> np.ndarray:
+        """Upper corner (per coordinate; ``inf``: unbounded above)."""
         return self.h[: self.dim]
 
     @property
     def center(self) -> np.ndarray:
+        """Midpoint of the box."""
         return 0.5 * (self.lower + self.upper)
 
     def support(self, directions):
@@ -255,6 +259,7 @@ class Zonotope(ConvexSet):
 
     @property
     def dim(self) -> int:  # type: ignore[override]
+        """Dimension of the space the zonotope lives in."""
         return self.center.size
 
     @property
@@ -273,9 +278,11 @@ class Zonotope(ConvexSet):
         return Zonotope(M @ self.center, M @ self.generators)
 
     def scale(self, factor: float) -> Zonotope:
+        """The zonotope scaled about the origin by ``factor``."""
         return Zonotope(factor * self.center, factor * self.generators)
 
     def minkowski_sum(self, other: ConvexSet, normals=None) -> ConvexSet:
+        """The Minkowski sum with another set (a zonotope: centres added, generators side by side)."""
         if isinstance(other, Zonotope):
             _same_dim(self, other)
             return Zonotope(self.center + other.center, np.hstack([self.generators, other.generators]))
@@ -467,6 +474,7 @@ class HullSum(ConvexSet):
 
     @property
     def dim(self) -> int:  # type: ignore[override]
+        """Dimension of the space the set lives in."""
         return self.points[0].shape[0]
 
     def support(self, directions):
@@ -477,10 +485,12 @@ class HullSum(ConvexSet):
         return out[0] if single else out
 
     def linear_map(self, M) -> HullSum:
+        """The image of the set under ``x -> M x``."""
         M = as_matrix(M, "M", shape=(None, self.dim))
         return HullSum(tuple(M @ p for p in self.points))
 
     def scale(self, factor: float) -> HullSum:
+        """The set scaled about the origin by ``factor``."""
         return HullSum(tuple(factor * p for p in self.points))
 
     def max_norm(self, coordinates=None) -> tuple[float, bool]:

@@ -155,10 +155,12 @@ class HorizonQP:
     # ------------------------------------------------------------------ sizes
     @property
     def n_variables(self) -> int:
+        """Number of decision variables."""
         return self.layout.n_variables
 
     @property
     def n_constraints(self) -> int:
+        """Number of constraint rows."""
         return self.A.shape[0]
 
     @property
