@@ -93,6 +93,7 @@ QUAD_TIME = "continuous = true          # A, B of"
     (QUAD_TIME, 'continuous = true\ndiscretisation = "euler" #', "models.quad.discretisation' must be \"zoh\""),
     (QUAD_TIME, 'continuous = "yes" #', "models.quad.continuous' must be true or false"),
     (QUAD_GAIN, "gain = { Q = [[1.0]], S = [[1.0]] } #", "models.quad.gain"),
+    ('units = { x = "m",', 'units = { height = "m", x = "m",', "models.quad.units.height': 'height' is not a state"),
 ])
 def test_a_wrong_model_key_is_named(tmp_path, old, new, message):
     text = (Path(__file__).parents[1] / "src/granmpc/study/scenarios/planar_quadrotor.toml").read_text()

@@ -135,6 +135,8 @@ def test_the_trajectory_figure_shows_a_moving_obstacle_where_the_path_passed_it(
     assert f"bird at k = {kc}, the closest approach" in labels and "building" in labels
     assert {"state bounds", "real path", "target", "tube x̄ ⊕ Z"} <= set(labels)
     assert any(lab.startswith("bird at k = 0, ") for lab in labels)
+    ax = figs[-1].axes[0]
+    assert ax.get_xlabel() == "x [m]" and ax.get_ylabel().startswith("z [m]")  # the scenario's units
     assert (tmp_path / "t.png").stat().st_size > 10_000
 
 

@@ -85,6 +85,13 @@ def _tube(ax, ctrl, plan_positions: np.ndarray, names) -> None:
                 label=None if i else ("reachable error sets F_i around the plan" if growing else "tube x̄ ⊕ Z"))
 
 
+def _axis_labels(ax, scenario, model, names) -> None:
+    """The position coordinates' names with their units where the scenario gives them (``units`` of the model)."""
+    units = scenario.units.get(model.name, {}) if hasattr(scenario, "units") else {}
+    ax.set_xlabel(f"{names[0]} [{units[names[0]]}]" if names[0] in units else names[0])
+    ax.set_ylabel(f"{names[1]} [{units[names[1]]}]" if names[1] in units else names[1])
+
+
 def _closest_approach(ob, p: np.ndarray) -> int:
     """The step at which the real path ``p`` (positions per step) comes nearest the obstacle's centre."""
     centres, _ = ob.frame(np.arange(len(p)))
@@ -134,8 +141,7 @@ def trajectory_figure(run: Run, scenario, ctrl, path, k: int | None = None):
         ax.plot(*run.stochastic_plans[k].T, "--", color="tab:purple", lw=1.5, label="stochastic plan")
     if scenario.target.size == 2:
         ax.plot(*scenario.target, "k*", ms=12, label="target")
-    ax.set_xlabel(names[0])
-    ax.set_ylabel(names[1])
+    _axis_labels(ax, scenario, ctrl.model, names)
     _fit(fig, ax)
     w, h = fig.get_size_inches()
     fig.set_size_inches(w + 3.4, max(h, 3.2))  # the legend beside the axes, not over the scene
@@ -229,8 +235,7 @@ def _animation_axes(run: Run, scenario, names, p: np.ndarray, ctrl, plt):
                     ax.add_patch(q)
     _fit(fig, ax)
     ax.set_autoscale_on(False)
-    ax.set_xlabel(names[0])
-    ax.set_ylabel(names[1])
+    _axis_labels(ax, scenario, model, names)
     return fig, ax
 
 

@@ -39,7 +39,7 @@ _SCENARIO = {"name", "description", "dt", "initial_state", "max_steps", "risk", 
              "target_radius", "position_coordinates"}
 #: the file format's position coordinates (of the target, the plans and obstacles without ``coordinates``)
 DEFAULT_POSITIONS = ("px", "py")
-_MODEL_COMMON = {"kind", "state_names", "input_names", "A", "B", "gain", "continuous", "discretisation",
+_MODEL_COMMON = {"kind", "state_names", "input_names", "A", "B", "gain", "continuous", "discretisation", "units",
                  "state_lower", "state_upper",
                  "input_lower", "input_upper", "input_rate_lower", "input_rate_upper", "Q", "R", "reference",
                  "terminal", "project_constraints_from"}
@@ -104,6 +104,8 @@ class Scenario:
     methods: dict[str, list[dict]]
     tightening: dict = field(default_factory=dict)
     paper: dict = field(default_factory=dict)
+    #: per model, the unit of each named state and input (``units`` of its table; figures label their axes with it)
+    units: dict = field(default_factory=dict)
     source: str = ""
     raw: dict = field(default_factory=dict, repr=False)
     positions: tuple[str, ...] = DEFAULT_POSITIONS  #: position coordinates (target, plans)
@@ -258,6 +260,7 @@ def _build(raw: dict, src: str, content_hash: str = "") -> Scenario:
     projections = _projections(raw.get("projections", []), models, src)
     models, projections = _derive_noise(raw, mtables, models, projections, src)
     sets = {name: _constraint_sets(name, t, mtables, models, projections, src) for name, t in mtables.items()}
+    units = {name: _units(t, models[name], f"models.{name}", src) for name, t in mtables.items()}
     states = {n for m in models.values() for n in m.state_names}
     obstacles = [_obstacle(i, o, dt, positions, src, states) for i, o in enumerate(raw.get("obstacles", []))]
     methods = _methods(_keys(_need(raw, "methods", "", src), set(raw["methods"]), "methods", src), models, src)
@@ -272,6 +275,7 @@ def _build(raw: dict, src: str, content_hash: str = "") -> Scenario:
             robot_radius=float(sc.get("robot_radius", 0.0)), target=np.array(sc.get("target", []), dtype=float),
             target_radius=float(sc.get("target_radius", 0.5)), models=models, sets=sets, costs=costs,
             projections=projections, obstacles=obstacles, methods=methods, tightening=tightening, paper=paper,
+            units=units,
             source=src, raw=raw, positions=positions, content_hash=content_hash)
         for name in methods:  # every method must build
             scen.horizon(name)
@@ -402,6 +406,21 @@ def _discretised(t: dict, kind: str, where: str, src: str, dt: float) -> tuple[A
         extra["noise_cov"] = sampled_noise_cov(Ac, t.get("G"), S, dt)
         extra["G"] = None  # (the sampled noise enters every state)
     return Ad, Bd, extra
+
+
+def _units(t: dict, model, where: str, src: str) -> dict[str, str]:
+    """``units``: a table from the model's state and input names to unit strings (``{ x = "m", vx = "m/s" }``)."""
+    u = t.get("units", {})
+    if not isinstance(u, dict):
+        raise ScenarioError(f"{src}: '{where}.units' must be a table of names to units; got {u!r}")
+    names = set(model.state_names) | set(model.input_names)
+    for k, v in u.items():
+        if k not in names:
+            raise ScenarioError(f"{src}: '{where}.units.{k}': {k!r} is not a state or input of the model;"
+                                f" they are {sorted(names)}")
+        if not isinstance(v, str):
+            raise ScenarioError(f"{src}: '{where}.units.{k}' must be a string; got {v!r}")
+    return dict(u)
 
 
 def _gain(t: dict, A, B, where: str, src: str):
