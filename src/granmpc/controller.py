@@ -555,9 +555,11 @@ class Controller:
             if not _better(self._rank(r), incumbent, self.side_choice.hysteresis):
                 r.screened_out = True
                 return r
-            rest = self._iterate(self.qp.flat_positions(r.solution), k, r.solution, known)
-            rest.add_effort(r)
-            r = rest
+            if self.scp_max_iterations > 1:  # the start's other iterations, within the same cap as any start's
+                rest = self._iterate(self.qp.flat_positions(r.solution), k, r.solution, known,
+                                     self.scp_max_iterations - 1)
+                rest.add_effort(r)
+                r = rest
         return r
 
     def _iterate(self, points: list[np.ndarray] | np.ndarray, k: int, warm: np.ndarray | None,

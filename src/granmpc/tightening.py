@@ -280,14 +280,16 @@ class RobustTightening:
         """``(X, x_lo, x_hi, U, u_lo, u_hi, rate, r_lo, r_hi)``: :meth:`state_rows`, :meth:`input_rows` and
         :meth:`rate_rows` of a robust segment, each checked by :func:`check_fit` (raises
         :class:`~granmpc.errors.DisturbanceTooLargeError` where a tightened set is empty; a given rate set is not
-        checked)."""
+        checked; per-step bounds, :class:`GrowingTightening`'s, are checked at every step)."""
         X, xlo, xhi = self.state_rows(X)
-        check_fit(X, xlo, xhi, "state", model.name, segment)
         U, ulo, uhi = self.input_rows(U, model.gain)
-        check_fit(U, ulo, uhi, "input", model.name, segment)
         rate, rlo, rhi = self.rate_rows(rate, model)
+        checked = [("state", X, xlo, xhi), ("input", U, ulo, uhi)]
         if rate.count and self.rate_set is None:
-            check_fit(rate, rlo, rhi, "input rate", model.name, segment)
+            checked.append(("input rate", rate, rlo, rhi))
+        for what, rows, lo, hi in checked:
+            for a, b in zip(np.atleast_2d(lo), np.atleast_2d(hi)):
+                check_fit(rows, a, b, what, model.name, segment)
         return X, xlo, xhi, U, ulo, uhi, rate, rlo, rhi
 
     def position_margin(self, C: np.ndarray) -> RobustMargin:
@@ -370,16 +372,6 @@ class GrowingTightening(RobustTightening):
             return rows, np.tile(rows.lower, (len(pairs), 1)), np.tile(rows.upper, (len(pairs), 1))
         lo, hi = zip(*(rows.tightened(error_rate_set(F, model.disturbance, model.Phi, model.gain)) for F in pairs))
         return rows, np.array(lo), np.array(hi)
-
-    def fitted_rows(self, X: LinearRows, U: LinearRows, rate: LinearRows, model, segment: int = 0) -> tuple:
-        """As :meth:`RobustTightening.fitted_rows`, with per-step bounds, every step checked."""
-        X, xlo, xhi = self.state_rows(X)
-        U, ulo, uhi = self.input_rows(U, model.gain)
-        rate, rlo, rhi = self.rate_rows(rate, model)
-        for what, rows, lo, hi in (("state", X, xlo, xhi), ("input", U, ulo, uhi), ("input rate", rate, rlo, rhi)):
-            for a, b in zip(lo, hi):
-                check_fit(rows, a, b, what, model.name, segment)
-        return X, xlo, xhi, U, ulo, uhi, rate, rlo, rhi
 
     def position_margin(self, C: np.ndarray, steps: np.ndarray | None = None) -> GrowingMargin:
         """Margins ``h_{C F_i}(n)`` of the rows at the segment's steps ``steps``."""

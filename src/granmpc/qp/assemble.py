@@ -304,7 +304,8 @@ def projections(R: Rows, horizon: Horizon, layout: Layout) -> None:
 # ---------------------------------------------------------------------------------------------- bounds
 @dataclass(frozen=True)
 class SegmentBounds:
-    """Tightened state, input and rate rows of one segment (per-step state bounds)."""
+    """Tightened state, input and rate rows of one segment (per-step state bounds; the input and rate bounds the same
+    at every step, or per step — ``(N_j, rows)``, ``(N_j - 1, rows)`` — for the growing tightening)."""
 
     X: LinearRows
     x_lower: np.ndarray  #: (N_j + 1, rows)
@@ -327,10 +328,9 @@ def segment_bounds(horizon: Horizon, j: int, tightening: dict[int, RobustTighten
     Rr = LinearRows.from_set(s.input_rate, m.nu)
     if s.kind is SegmentKind.ROBUST:
         X, xlo, xhi, U, ulo, uhi, Rr, rlo, rhi = tightening[j].fitted_rows(X, U, Rr, m, j)
-        if tightening[j].growing:  # (per-step bounds already: step i tightened by F_i)
-            return SegmentBounds(X, xlo, xhi, U, ulo, uhi, Rr, rlo, rhi)
-        steps = s.steps + 1
-        return SegmentBounds(X, np.tile(xlo, (steps, 1)), np.tile(xhi, (steps, 1)), U, ulo, uhi, Rr, rlo, rhi)
+        # per step (the same bounds at every step, or step i's own for the growing tightening)
+        xlo, xhi = (np.broadcast_to(v, (s.steps + 1, X.count)).copy() for v in (xlo, xhi))
+        return SegmentBounds(X, xlo, xhi, U, ulo, uhi, Rr, rlo, rhi)
     marg = ChanceMargin(quantile(horizon.segment_risk(j)), covariances[j]).grid(X.N)
     # inputs: the nominal input constraint, as in the paper
     return SegmentBounds(X, X.lower + marg, X.upper - marg, U, U.lower, U.upper, Rr, Rr.lower, Rr.upper)
@@ -349,16 +349,17 @@ def bounds(R: Rows, horizon: Horizon, layout: Layout, b: SegmentBounds, j: int) 
             r = R.add(b.X.count, b.x_lower[i], b.x_upper[i])
             R.block(r[0], xc, b.X.N)
     steps = list(zip(layout.x_cols[j][:-1], layout.u_cols[j]))
-    per_step = np.ndim(b.u_lower) == 2  # (the growing tightening: input and rate bounds per step)
+    # (one row of bounds per step: the same at every step, or per step for the growing tightening)
+    ulo, uhi = (np.broadcast_to(v, (len(steps), b.U.count)) for v in (b.u_lower, b.u_upper))
+    rlo, rhi = (np.broadcast_to(v, (max(len(steps) - 1, 0), b.rate.count)) for v in (b.rate_lower, b.rate_upper))
     if b.U.count:
-        for i, (xc, uc) in enumerate(steps):
-            r = R.add(b.U.count, b.u_lower[i] if per_step else b.u_lower, b.u_upper[i] if per_step else b.u_upper)
+        for (xc, uc), lo, hi in zip(steps, ulo, uhi):
+            r = R.add(b.U.count, lo, hi)
             R.block(r[0], np.concatenate([xc, uc]), np.hstack([-b.U.N @ K, b.U.N]))
     if b.rate.count:
         N = b.rate.N
-        for i, ((xa, ua), (xb, ub)) in enumerate(zip(steps[:-1], steps[1:])):
-            r = R.add(b.rate.count, b.rate_lower[i] if per_step else b.rate_lower,
-                      b.rate_upper[i] if per_step else b.rate_upper)
+        for (xa, ua), (xb, ub), lo, hi in zip(steps[:-1], steps[1:], rlo, rhi):
+            r = R.add(b.rate.count, lo, hi)
             R.block(r[0], np.concatenate([xb, ub, xa, ua]), np.hstack([-N @ K, N, N @ K, -N]))
 
 
