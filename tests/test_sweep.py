@@ -54,8 +54,8 @@ def test_grid_and_skipped_axes(tiny):
     specs, points = sweep_specs(tiny)
     # granularity: 2 risk values x 2 runs; RMPC has no stochastic segment: it skips the risk axis (2 runs)
     assert sorted((s.method, s.group) for s in specs) == [
-        ("granularity", "tiny-risk0"), ("granularity", "tiny-risk0"), ("granularity", "tiny-risk1"),
-        ("granularity", "tiny-risk1"), ("single_rmpc", "tiny"), ("single_rmpc", "tiny")]
+        ("granularity", "tiny-risk=0.7"), ("granularity", "tiny-risk=0.7"), ("granularity", "tiny-risk=0.9"),
+        ("granularity", "tiny-risk=0.9"), ("single_rmpc", "tiny"), ("single_rmpc", "tiny")]
     assert {s.overrides for s in specs if s.method == "granularity"} == {(("scenario.risk", 0.7),),
                                                                          (("scenario.risk", 0.9),)}
     assert all(points[s.key] == {} for s in specs if s.method == "single_rmpc")
@@ -148,12 +148,12 @@ def test_a_worker_killed_mid_run_has_its_run_retried(tiny, tmp_path, monkeypatch
 def test_cli_sweep_and_its_scheduler_errors(tmp_path, capsys, tiny):
     assert main(["sweep", tiny.source, "--out", str(tmp_path / "o"), "--jobs", "1", "--quiet"]) == 0
     out = capsys.readouterr().out
-    assert "tiny-risk0" in out and "6 runs" in out
+    assert "tiny-risk=0.7" in out and "6 runs" in out
     import json
 
     import pyarrow.parquet as pq
 
-    f = next((tmp_path / "o" / "runs").glob("tiny-risk1__granularity__*.parquet"))
+    f = next((tmp_path / "o" / "runs").glob("tiny-risk=0.9__granularity__*.parquet"))
     spec = json.loads(pq.read_schema(f).metadata[b"granmpc_run_spec"])  # every setting, the grid point's too
     assert spec["overrides"] == [["scenario.risk", 0.9]] and spec["method"] == "granularity"
     assert spec["solver"] == "auto" and spec["side_choice"] is True
@@ -191,7 +191,7 @@ values = [[[0.1, 0.0], [0.0, 0.1]], "derived"]
 """)
     summary = run_sweep(load_sweep(p), tmp_path / "o", jobs=1, progress=False, log=_quiet)
     assert summary["skipped_axes"] == {"granularity": [], "single_rsmpc": ["coarse_noise"]}
-    assert sorted(pt["point"] for pt in summary["points"]) == ["noise", "noise-coarse_noise0", "noise-coarse_noise1"]
+    assert sorted(pt["point"] for pt in summary["points"]) == ["noise", "noise-coarse_noise#0", "noise-coarse_noise#1"]
     q = tmp_path / "plain.toml"
     q.write_text('[sweep]\nname = "plain"\nmethods = ["granularity", "three_level"]\nruns = 1\nmax_steps = 3\n')
     plain = run_sweep(load_sweep(q), tmp_path / "p", jobs=1, progress=False, log=_quiet)
@@ -223,3 +223,45 @@ def test_a_sweep_of_a_scenario_without_published_values_works_with_the_defaults(
     assert runs is not None and len(runs) == 6, out
     gran = runs[runs["method"] == "granularity"]
     assert len(gran) == 3 and not gran["collision"].any() and bool(gran["passed"].all())
+
+
+def test_the_quadrotor_sweep_runs_with_its_defaults_and_names_its_points_by_value(tmp_path):
+    """The bundled 3 x 3 sweep on the third example (three obstacle speeds, three seeded runs): the scenario's
+    own methods and the sweep's defaults; granularity R+SMPC reaches the hover point at every speed with no
+    fallback, relaxed or violating step; no method collides or leaves its bounds."""
+    sw = load_sweep("quadrotor_bird")
+    assert sw.methods == ("granularity", "single_rmpc") and str(sw.config.tightening) == "computed"
+    summary = run_sweep(sw, tmp_path / "o", jobs=2, progress=False, log=_quiet)
+    points = {(p["point"], p["method"]): p for p in summary["points"]}
+    names = sorted({p for p, _ in points})
+    assert names == ["quadrotor_bird-bird_velocity=0.15,0", "quadrotor_bird-bird_velocity=0.3,0",
+                     "quadrotor_bird-bird_velocity=0.45,0"], names
+    runs = pd.read_parquet(tmp_path / "o" / "runs.parquet")
+    assert len(runs) == 18
+    gran = runs[runs.method == "granularity"]
+    assert gran.passed.all() and (gran.fallback_steps == 0).all() and (gran.relaxed_steps == 0).all()
+    assert (runs.violation_rate == 0).all() and not runs.collision.any() and (runs.input_violations == 0).all()
+    assert all(p["runs"] == 3 for p in points.values())
+
+
+@pytest.mark.parametrize("line, words", [
+    ('ellipse_margin = "x"', "[sweep].ellipse_margin must be a number"),
+    ('side_choice = "no"', "[sweep].side_choice must be true or false"),
+    ("max_steps = 0", "[sweep].max_steps must be an integer >= 1"),
+    ("base_seed = -1", "[sweep].base_seed must be an integer >= 0"),
+    ("methods = []", "[sweep].methods must be a non-empty list"),
+    ('name = "../../evil"', "[sweep].name must be a word"),
+    ("scenario = 3", "[sweep].scenario must be a scenario file"),
+])
+def test_every_setting_of_a_sweep_is_checked_before_the_first_run(tmp_path, line, words):
+    p = tmp_path / "bad.toml"
+    p.write_text(f'[sweep]\nruns = 1\n{line}\n')
+    with pytest.raises(ScenarioError) as exc:
+        load_sweep(p)
+    assert words in str(exc.value) and str(p) in str(exc.value), str(exc.value)
+
+
+def test_a_sweep_file_whose_name_is_no_word_gets_a_name_that_is(tmp_path):
+    p = tmp_path / "my-sweep.toml"
+    p.write_text('[sweep]\nruns = 1\nmethods = ["granularity"]\n')
+    assert load_sweep(p).name == "my_sweep"

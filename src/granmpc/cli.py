@@ -268,9 +268,11 @@ def _cmd_sweep(args) -> int:
     except CampaignInterrupted as exc:
         print(f"granmpc: {exc}", file=sys.stderr)
         return 130
-    print(f"{'point':<28}{'method':<14}{'runs':>5}{'pass':>6}{'collisions':>11}{'cost':>9}{'p50 ms':>8}")
+    w = 2 + max([5, *(len(p["point"]) for p in summary["points"])])
+    m = 2 + max([6, *(len(p["method"]) for p in summary["points"])])
+    print(f"{'point':<{w}}{'method':<{m}}{'runs':>5}{'pass':>6}{'collisions':>11}{'cost':>9}{'p50 ms':>8}")
     for p in summary["points"]:
-        print(f"{p['point']:<28}{p['method']:<14}{p['runs']:>5}{p['pass_rate']:>6.2f}{p['collisions']:>11}"
+        print(f"{p['point']:<{w}}{p['method']:<{m}}{p['runs']:>5}{p['pass_rate']:>6.2f}{p['collisions']:>11}"
               f"{p['mean_cost']:>9.2f}{p['step_ms_p50']:>8.2f}")
     print(f"{summary['total_runs']} runs, {summary['wall_s']:.1f} s ({summary['executor']}); {out}/points.csv")
     return 0
@@ -333,6 +335,12 @@ def _output_folder(path, option: str = "--out") -> None:
             return
 
 
+#: the optional dependencies the commands import, by the extra that installs them
+_EXTRAS = {"pandas": "study", "pyarrow": "study", "matplotlib": "study", "tqdm": "study", "threadpoolctl": "study",
+           "PIL": "study", "dask": "dask", "distributed": "dask", "casadi": "nlp", "control": "control",
+           "clarabel": "clarabel"}
+
+
 def main(argv: list[str] | None = None) -> int:
     """The ``granmpc`` command: parse ``argv`` (default ``sys.argv[1:]``), run the subcommand, return its exit code;
     bad input is one line on standard error and exit code 2, never a traceback."""
@@ -348,6 +356,13 @@ def main(argv: list[str] | None = None) -> int:
     except OSError as exc:  # one line, without the errno number
         where = f": {exc.filename}" if exc.filename else ""
         print(f"granmpc: error: {exc.strerror or exc}{where}", file=sys.stderr)
+        return 2
+    except ModuleNotFoundError as exc:
+        extra = _EXTRAS.get((exc.name or "").partition(".")[0])
+        if extra is None:
+            raise  # a missing module no extra provides is a bug, not the user's set-up
+        print(f"granmpc: error: this command needs {exc.name!r}, which granmpc's {extra!r} extra installs:"
+              f" pip install 'granmpc[{extra}]'", file=sys.stderr)
         return 2
     except KeyboardInterrupt:  # pragma: no cover
         print("granmpc: interrupted", file=sys.stderr)

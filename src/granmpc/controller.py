@@ -1,6 +1,6 @@
-"""The MPC controller: ``step(state, k) -> (input, StepInfo)`` (paper eq. ``control_rob``).
+"""The MPC controller: ``step(state, k) -> (input, StepInfo)`` (paper eq. (23)).
 
-At every step the controller solves eq. ``modifiedocp`` by sequential convex programming: the
+At every step the controller solves eq. (21) by sequential convex programming: the
 obstacle constraints are replaced by supporting halfspaces at the current iterate
 (:mod:`granmpc.constraints`), the QP (:class:`~granmpc.qp.HorizonQP`, which owns its back-end)
 is solved with in-place updated numbers, and the halfspaces are re-linearised at the new solution
@@ -66,12 +66,12 @@ class Status(StrEnum):
         return self in FEASIBLE_STATUSES
 
 
-#: statuses of a step that applied a planned input
 FEASIBLE_STATUSES = frozenset({Status.OPTIMAL, Status.MAX_ITERATIONS, Status.STALLED})
-#: statuses of a step that applied a fallback input
+"""Statuses of a step that applied a planned input."""
 FAILED_STATUSES = frozenset({Status.FALLBACK, Status.FALLBACK_EXHAUSTED, Status.NO_PLAN, Status.OUT_OF_RANGE})
-#: statuses of a step that applied a fresh plan whose chance rows do not all hold (never counted as feasible)
+"""Statuses of a step that applied a fallback input."""
 RELAXED_STATUSES = frozenset({Status.RELAXED})
+"""Statuses of a step that applied a fresh plan whose chance rows do not all hold (never counted as feasible)."""
 
 
 @dataclass
@@ -84,7 +84,7 @@ class StepInfo:
     scp_iterations: int
     qp_iterations: int
     qp_status: QPStatus
-    cost: float = float("nan")  #: optimal cost of eq. modifiedocp (nan on failure)
+    cost: float = float("nan")  #: optimal cost of eq. (21) (nan on failure)
     nominal_state: np.ndarray | None = None  #: x_nom_0*
     plan: list[SegmentPlan] = field(default_factory=list)
     fallback_steps: int = 0  #: consecutive failed steps so far (0 on success)
@@ -261,7 +261,7 @@ class Controller:
 
     # ------------------------------------------------------------------ the step
     def step(self, state, k: int = 0) -> tuple[np.ndarray, StepInfo]:
-        """Solve eq. ``modifiedocp`` at the measured ``state`` and absolute step ``k``.
+        """Solve eq. (21) at the measured ``state`` and absolute step ``k``.
 
         Returns
         -------

@@ -65,6 +65,14 @@ class Axis:
         v = self.values[i][0]
         return list(v) if isinstance(v, tuple) else v
 
+    def token(self, i: int) -> str:
+        """Index ``i`` in a grid point's name: ``name=value`` (``risk=0.8``) where every value of the axis is a
+        number or a word and the axis's values give distinct names, else ``name#i`` (matrices, long values)."""
+        names = [_token(row[0]) for row in self.values]
+        if None in names or len(set(names)) != len(names):
+            return f"{self.name}#{i}"
+        return f"{self.name}={names[i]}"
+
     def tidy(self, i: int):
         """The value of index ``i`` in the tidy dataset: the number or string itself, or, if any value of the axis
         is an array (a matrix), the JSON text of each (one column type per axis)."""
@@ -85,6 +93,20 @@ class Sweep:
     config: StudyConfig
     axes: tuple[Axis, ...]
     source: str
+
+
+def _token(v) -> str | None:
+    """A value as it appears in a file name, or None if it does not fit one."""
+    if isinstance(v, bool):
+        return str(v).lower()
+    if isinstance(v, int | float):
+        return f"{v:.6g}"
+    if isinstance(v, str) and _NAME.fullmatch(v) and len(v) <= 24:
+        return v
+    if isinstance(v, tuple) and 0 < len(v) <= 4 and all(isinstance(x, int | float) and not isinstance(x, bool)
+                                                        for x in v):
+        return ",".join(f"{x:.6g}" for x in v)  # a short vector: a velocity, a centre
+    return None
 
 
 def sweep_path(name_or_path: str | Path) -> Path:
@@ -157,10 +179,20 @@ def load_sweep(name_or_path: str | Path) -> Sweep:
 def _sweep(sw: dict, axes, src: str, stem: str) -> Sweep:
     from .scenario import load_scenario
 
-    scenario = str(sw.get("scenario", "robot_paper"))
+    scenario = sw.get("scenario", "robot_paper")
+    if not isinstance(scenario, str):
+        raise ScenarioError(f"{src}: [sweep].scenario must be a scenario file or bundled name; got {scenario!r}")
     scen = load_scenario(scenario)
     # the defaults fit the scenario: its own methods, the published tightening only where it has a [paper] table
-    methods = tuple(sw.get("methods", tuple(scen.methods)))
+    methods = sw.get("methods", list(scen.methods))
+    if not isinstance(methods, list) or not methods or not all(isinstance(m, str) for m in methods):
+        raise ScenarioError(f"{src}: [sweep].methods must be a non-empty list of the scenario's method names"
+                            f" ({sorted(scen.methods)}); got {methods!r}")
+    methods = tuple(methods)
+    word = re.sub(r"\W", "_", stem)
+    name = sw.get("name", word if _NAME.match(word) else "sweep_" + word)
+    if not isinstance(name, str) or not _NAME.fullmatch(name):
+        raise ScenarioError(f"{src}: [sweep].name must be a word (letters, digits, _: it names files); got {name!r}")
     for m in methods:
         if m not in scen.methods:
             raise ScenarioError(f"{src}: [sweep].methods: unknown method {m!r}; the scenario has"
@@ -174,16 +206,31 @@ def _sweep(sw: dict, axes, src: str, stem: str) -> Sweep:
             raise ValidationError(f"[sweep].tightening = {str(mode)!r} needs the scenario's [paper] table (published"
                                   f" values), which {scenario!r} has not; use \"computed\" (its default here)")
         config = StudyConfig(tightening=mode,
-                             ellipse_margin=float(sw.get("ellipse_margin", StudyConfig.ellipse_margin)),
+                             ellipse_margin=_setting(sw, "ellipse_margin", float, StudyConfig.ellipse_margin, 0.0),
                              solver=choice(SolverName, sw.get("solver", StudyConfig.solver), "[sweep].solver"),
-                             side_choice=bool(sw.get("side_choice", True)), max_steps=sw.get("max_steps"),
+                             side_choice=_setting(sw, "side_choice", bool, True),
+                             max_steps=_setting(sw, "max_steps", int, None, 1),
                              disturbance=choice(DisturbanceMode, sw.get("disturbance", "uniform"),
                                                 "[sweep].disturbance"),
-                             base_seed=int(sw.get("base_seed", 0)), scenario=scenario)
+                             base_seed=_setting(sw, "base_seed", int, 0, 0), scenario=scenario)
     except ValidationError as exc:
         raise ScenarioError(f"{src}: {exc}") from exc
-    return Sweep(str(sw.get("name", stem)), str(sw.get("description", "")), scenario, methods, runs, config, axes,
+    return Sweep(name, str(sw.get("description", "")), scenario, methods, runs, config, axes,
                  src)
+
+
+def _setting(sw: dict, key: str, kind: type, default, least=None):
+    """``[sweep].key`` checked for its type (``kind``: bool, int or float) and lower bound, or ``default``."""
+    v = sw.get(key, default)
+    if v is default:
+        return v
+    names = {bool: "true or false", int: "an integer", float: "a number"}
+    ok = isinstance(v, bool) if kind is bool else (not isinstance(v, bool) and isinstance(v, int | float)
+                                                   and (kind is float or isinstance(v, int)))
+    if not ok or (least is not None and not v >= least):
+        bound = f" >= {least}" if least is not None and kind is not bool else ""
+        raise ValidationError(f"[sweep].{key} must be {names[kind]}{bound}; got {v!r}")
+    return kind(v)
 
 
 def _check_axes(sweep: Sweep) -> None:
@@ -236,7 +283,7 @@ def sweep_specs(sweep: Sweep) -> tuple[list, dict]:
         for point in idx:
             overrides = tuple((k, v) for a, i in zip(axes, point) for k, v in zip(a.keys, a.values[i]))
             derived = scen.with_overrides(overrides) if overrides else scen
-            group = "-".join([sweep.name, *(f"{a.name}{i}" for a, i in zip(axes, point))])
+            group = "-".join([sweep.name, *(a.token(i) for a, i in zip(axes, point))])
             for s in campaign_specs((m,), sweep.runs, sweep.config, scenario_hash=derived.content_hash, code=code,
                                     group=group):
                 s = replace(s, overrides=overrides)

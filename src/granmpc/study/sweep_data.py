@@ -82,10 +82,15 @@ def _plot(points, sweep, axis, path: Path) -> Path:
     from .figures import COLORS, LABELS, _plt
 
     plt = _plt()
-    fig, (a1, a2) = plt.subplots(1, 2, figsize=(10, 3.8))
+    fig, (a1, a2) = plt.subplots(1, 2, figsize=(11.5, 3.8))
     others = [a for a in sweep.axes if a is not axis]
     styles = ["-", "--", ":", "-.", (0, (3, 1, 1, 1)), (0, (5, 2))]
-    for method, g in points.groupby("method", sort=False):
+    # methods kept apart where their values coincide (all passing, say): each its own hollow marker, the first
+    # the largest and its line the widest, so coinciding points show as nested rings, never hidden
+    markers = ["o", "s", "^", "D", "v", "P"]
+    for mi, (method, g) in enumerate(points.groupby("method", sort=False)):
+        mark = {"marker": markers[mi % len(markers)], "ms": 11 - 2.5 * (mi % 4), "mfc": "none",
+                "lw": 3.0 - 0.7 * (mi % 4), "alpha": 0.85}
         keys = [o.name for o in others if g[o.name].notna().any()]
         groups = g.groupby(keys, sort=False, dropna=False) if keys else [((), g)]
         for j, (val, h) in enumerate(groups):
@@ -100,16 +105,16 @@ def _plot(points, sweep, axis, path: Path) -> Path:
             listed = h[axis.name].map(lambda v: isinstance(v, list)).any()
             x = [str(v) for v in h[axis.name]] if listed else h[axis.name]
             for ax, col in ((a1, "pass_rate"), (a2, "mean_cost")):
-                ax.plot(x, h[col], marker="o", color=COLORS.get(method, "k"), ls=styles[j % len(styles)], label=label)
+                ax.plot(x, h[col], color=COLORS.get(method, "k"), ls=styles[j % len(styles)], label=label, **mark)
     a1.set_ylabel("pass rate")
     a1.set_ylim(-0.05, 1.05)
     a2.set_ylabel("mean stage cost")
     for ax in (a1, a2):
         ax.set_xlabel(axis.name)
         ax.grid(alpha=0.3)
-    a2.legend(fontsize=6, loc="best")
+    a2.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.02, 1.0), borderaxespad=0)
     fig.suptitle(f"{sweep.name}: pass rate and cost against {axis.name}")
-    fig.tight_layout()
+    fig.tight_layout(rect=(0, 0, 0.83, 1))
     fig.savefig(path, dpi=120)
     plt.close(fig)
     return path
