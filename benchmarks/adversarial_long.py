@@ -24,7 +24,7 @@ import numpy as np
 
 from granmpc.settings import BACKOFF, RESIDUAL_TOLERANCE
 from granmpc.simulate import DisturbanceMode, simulate, true_violations
-from granmpc.study.paper import feasible_starts, study_controller
+from granmpc.study.reproduction.paper import feasible_starts, study_controller
 from granmpc.study.scenario import load_scenario
 
 METHODS = ("granularity", "single_rsmpc", "single_rmpc")

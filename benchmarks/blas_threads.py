@@ -29,7 +29,7 @@ class _Quiet:
 
 
 def steps(scen, tt, pause: float) -> None:
-    import granmpc.study.bench as B
+    import granmpc.study.reproduction.bench as B
 
     names = [(str(m), "auto") for m in B.METHODS]
     ctrls, _, _ = B._controllers(scen, 20, names, B.TighteningMode.PAPER, tt, 10, side_choice=True)
@@ -44,7 +44,7 @@ def steps(scen, tt, pause: float) -> None:
 def reference(scen, tt, rounds: int) -> None:
     from threadpoolctl import threadpool_limits
 
-    import granmpc.study.bench as B
+    import granmpc.study.reproduction.bench as B
 
     for N in (20, 160):
         names = [("granularity", "auto")]
@@ -68,7 +68,7 @@ def main() -> None:
     ap.add_argument("--rounds", type=int, default=2)
     ap.add_argument("--no-reference", action="store_true")
     args = ap.parse_args()
-    import granmpc.study.bench as B
+    import granmpc.study.reproduction.bench as B
     from granmpc.study.scenario import load_scenario
 
     scen = load_scenario(B.DEFAULT_SCENARIO)

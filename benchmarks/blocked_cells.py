@@ -27,11 +27,11 @@ import argparse
 import numpy as np
 
 from granmpc.solvers.reference import ReferenceNLP
-from granmpc.study.outcomes import outcome
-from granmpc.study.paper import study_controller, study_tightening
+from granmpc.study.reproduction.outcomes import outcome
+from granmpc.study.reproduction.paper import study_controller, study_tightening
+from granmpc.study.reproduction.side_check import guesses
 from granmpc.study.results import simulate_run
 from granmpc.study.scenario import load_scenario
-from granmpc.study.side_check import guesses
 
 PAPER_NOISE = [[0.1, 0.0], [0.0, 0.1]]
 

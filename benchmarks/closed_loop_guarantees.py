@@ -24,7 +24,7 @@ import numpy as np
 from granmpc import Controller
 from granmpc.options import controller_keywords
 from granmpc.simulate import DisturbanceMode, simulate, true_violations
-from granmpc.study.paper import study_tightening
+from granmpc.study.reproduction.paper import study_tightening
 from granmpc.study.scenario import load_scenario
 
 RISKS = (0.8, 0.9, 0.99)

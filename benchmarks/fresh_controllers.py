@@ -2,7 +2,8 @@
 
     python benchmarks/fresh_controllers.py [--off] [--tolerance 0.01]
 
-At the states of :data:`granmpc.study.side_check.FRESH_SEEDS` x :data:`~granmpc.study.side_check.FRESH_STEPS`
+At the states of :data:`granmpc.study.reproduction.side_check.FRESH_SEEDS` x
+:data:`~granmpc.study.reproduction.side_check.FRESH_STEPS`
 (the study controller's own closed loops, three methods, 81 states), a controller is made fresh and asked for one
 step; its plan is priced and checked by the reference NLP, against the best IPOPT run over the starts above, below,
 behind, two random walks and the held state.  ``--off``: the same with the recovery phase off (the iterations as
@@ -16,8 +17,8 @@ import time
 
 import numpy as np
 
+from granmpc.study.reproduction.side_check import FRESH_SEEDS, check_fresh, fresh_states
 from granmpc.study.scenario import load_scenario
-from granmpc.study.side_check import FRESH_SEEDS, check_fresh, fresh_states
 
 
 def main() -> None:

@@ -6,7 +6,8 @@ The robot (granularity R+SMPC, Ns = 7, the paper's published tightening), both c
 the derived one), closed loops with the disturbance on a random vertex of D.  Per cell and per setting (hand-over off
 or on, recovery phase on or off): fallback steps (stale tail or last resort), relaxed steps, recovered steps, plans
 that strand the next robust segment (no extension on a grid of the tightened input set meets the robust rows of
-step k + 1; :func:`granmpc.study.handover_check.best_extension`), steps whose hand-over rows could not be met,
+step k + 1; :func:`granmpc.study.reproduction.handover_check.best_extension`), steps whose hand-over rows could
+not be met,
 the closed-loop cost (sum of the stage cost of the measured states and inputs) and the median step time.  Every
 sentence of the conclusion is computed from these numbers.
 """
@@ -19,8 +20,8 @@ import time
 import numpy as np
 
 from granmpc import Formulation, Iterations
-from granmpc.study.handover_check import best_extension
-from granmpc.study.paper import study_controller
+from granmpc.study.reproduction.handover_check import best_extension
+from granmpc.study.reproduction.paper import study_controller
 from granmpc.study.scenario import load_scenario
 
 STRANDED = 1e-2  # a plan strands the next robust segment when its best extension violates a row by more

@@ -5,7 +5,7 @@
 Thirty closed-loop steps from the paper's start (seed 0), then each part of one iteration timed in a
 loop: the obstacle rows, the back-end's solve with and without the linearisation, DAQP's own update and
 solve, the residual check; then the last-resort QP and the first step of a fresh controller.  Used for the
-per-part figures in docs/performance.md (``GRANMPC_KERNEL=numpy`` for the NumPy rows).
+per-part figures in CHANGELOG.md (``GRANMPC_KERNEL=numpy`` for the NumPy rows).
 """
 
 from __future__ import annotations
@@ -15,7 +15,7 @@ import time
 
 import numpy as np
 
-from granmpc.study.paper import study_controller
+from granmpc.study.reproduction.paper import study_controller
 from granmpc.study.scenario import load_scenario
 
 

@@ -22,7 +22,7 @@ import argparse
 import numpy as np
 
 from granmpc.solvers import QPStatus, make_backend
-from granmpc.study.paper import study_controller
+from granmpc.study.reproduction.paper import study_controller
 from granmpc.study.scenario import load_scenario
 
 

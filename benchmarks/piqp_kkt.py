@@ -14,7 +14,8 @@ times by every KKT solver of this PIQP, in the QP's own column order and after a
 the variables (the multistage solver looks for block-tridiagonal structure); prints the median solve, the interior-
 point iterations and the objective.
 
-*Chain* (``--chain``): tube MPC on the generated chain (:mod:`granmpc.study.chain`) with the reduced and the exact
+*Chain* (``--chain``): tube MPC on the generated chain (:mod:`granmpc.study.reproduction.chain`) with the reduced and
+the exact
 tube set, each KKT solver, stepped interleaved from the chain's start (10 steps; 3 with the exact set, whose
 eliminated system is dense); prints the fill ratio the back-end's automatic choice reads
 (:data:`granmpc.solvers.piqp.CONDENSED_KKT_FILL`), its choice, and the median CPU time per step of each.
@@ -30,8 +31,8 @@ import numpy as np
 import scipy.sparse as sp
 
 import granmpc.solvers.piqp as piqp_backend
-import granmpc.study.bench as B
-from granmpc.study.paper import study_controller
+import granmpc.study.reproduction.bench as B
+from granmpc.study.reproduction.paper import study_controller
 from granmpc.study.scenario import load_scenario
 
 
@@ -107,7 +108,7 @@ def recorded(scen, tt, N: int) -> None:
 
 
 def chain(states: list[int], kkts: list[str]) -> None:
-    from granmpc.study.chain import chain_controller, chain_model, chain_start
+    from granmpc.study.reproduction.chain import chain_controller, chain_model, chain_start
 
     for n in states:
         for tube in ("reduced", "exact"):

@@ -3,7 +3,7 @@
     python benchmarks/profile_step.py [--steps 100] [--single-start] [--sampling] [--top 25]
 
 cProfile's table (sorted by own time) and, with ``--sampling``, pyinstrument's call tree; the
-step times' median first.  Used for the breakdown in docs/performance.md.
+step times' median first.  Used for the breakdowns ("Profile first") in CHANGELOG.md.
 """
 
 from __future__ import annotations
@@ -15,7 +15,7 @@ import time
 
 import numpy as np
 
-from granmpc.study.paper import study_controller
+from granmpc.study.reproduction.paper import study_controller
 from granmpc.study.scenario import load_scenario
 
 

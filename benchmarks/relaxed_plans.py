@@ -20,7 +20,7 @@ import numpy as np
 from granmpc import FAILED_STATUSES
 from granmpc.controller import RELAXED_STATUSES
 from granmpc.study.outcomes import violations
-from granmpc.study.paper import study_controller
+from granmpc.study.reproduction.paper import study_controller
 from granmpc.study.scenario import load_scenario
 
 

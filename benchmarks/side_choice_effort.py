@@ -5,7 +5,7 @@ by the first-step screen without a solve), active-set work.
 
 One closed-loop episode per method and horizon (seed 0, the bench's episode), the back-end's
 ``solve`` wrapped to count outcomes.  Used for the granularity / single-model ratio in
-docs/performance.md: with a condensed QP both methods have the same number of decision variables,
+CHANGELOG.md (2026-12-13): with a condensed QP both methods have the same number of decision variables,
 so a difference in time comes from the number of QPs, their outcome and their active-set work.
 """
 
@@ -17,7 +17,7 @@ import time
 import numpy as np
 
 from granmpc.solvers import QPStatus
-from granmpc.study.paper import study_controller
+from granmpc.study.reproduction.paper import study_controller
 from granmpc.study.scenario import load_scenario
 
 METHODS = ("granularity", "single_rsmpc", "single_rmpc")

@@ -3,7 +3,8 @@
     python benchmarks/side_choice_price.py [--horizons 20,40,80,160] [--steps 40] [--episodes 2] [--json F]
 
 Each horizon's six controllers (three methods, each with the side choice and with a single start) run the
-bench's closed-loop episodes interleaved (:func:`granmpc.study.bench._episodes`: at every step each controller
+bench's closed-loop episodes interleaved (:func:`granmpc.study.reproduction.bench._episodes`: at every step each
+controller
 steps once on its own trajectory), BLAS on one thread.  Per method and ``N``: QPs per step (mean, p90), step
 time (mean, p90; wall and CPU) of both, and their ratios side choice / single start.  The side choice weighs
 the sides at a fresh start, after a fallback, when the own start did not converge, when an obstacle within reach
@@ -21,9 +22,9 @@ from threadpoolctl import threadpool_limits
 from granmpc.options import Iterations
 from granmpc.settings import DEFAULT_SOLVER
 from granmpc.sides import SideChoice
-from granmpc.study.bench import BLAS_THREADS, _episodes, _steps
-from granmpc.study.config import METHODS
-from granmpc.study.paper import study_controller, study_tightening
+from granmpc.study.reproduction.bench import BLAS_THREADS, _episodes, _steps
+from granmpc.study.reproduction.config import METHODS
+from granmpc.study.reproduction.paper import study_controller, study_tightening
 from granmpc.study.scenario import load_scenario
 
 

@@ -18,9 +18,9 @@ from threadpoolctl import threadpool_limits
 
 from granmpc.options import Iterations
 from granmpc.solvers import QPStatus
-from granmpc.study.bench import BLAS_THREADS, _steps
-from granmpc.study.config import METHODS
-from granmpc.study.paper import study_controller, study_tightening
+from granmpc.study.reproduction.bench import BLAS_THREADS, _steps
+from granmpc.study.reproduction.config import METHODS
+from granmpc.study.reproduction.paper import study_controller, study_tightening
 from granmpc.study.scenario import load_scenario
 
 

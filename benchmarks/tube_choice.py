@@ -2,7 +2,8 @@
 
     python benchmarks/tube_choice.py [--steps 30]
 
-Tube MPC on the generated spring-mass chains of 4, 12 and 20 states (``granmpc.study.chain``, one robust segment,
+Tube MPC on the generated spring-mass chains of 4, 12 and 20 states (``granmpc.study.reproduction.chain``, one
+robust segment,
 no obstacles) and the bundled vehicle (granularity R+SMPC) with the tube set left to ``"auto"`` and pinned to
 ``"exact"`` and to ``"growing"`` (no tube set in the QP), built through the public API with no other option: the
 choice and its reason, the set-up time of the
@@ -25,7 +26,7 @@ from granmpc.simulate import simulate
 system, tube, steps = sys.argv[1], sys.argv[2], int(sys.argv[3])
 t = time.perf_counter()
 if system.startswith("chain"):
-    from granmpc.study.chain import chain_controller, chain_start
+    from granmpc.study.reproduction.chain import chain_controller, chain_start
     n = int(system[5:])
     ctrl = chain_controller(n, formulation=Formulation(tube_set=tube)) if tube != "auto" else chain_controller(n)
     x0 = chain_start(n)

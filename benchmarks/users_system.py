@@ -18,7 +18,7 @@ import numpy as np
 from threadpoolctl import threadpool_limits
 
 from granmpc.simulate import simulate
-from granmpc.study.paper import study_controller
+from granmpc.study.reproduction.paper import study_controller
 from granmpc.study.scenario import load_scenario
 
 QUADROTOR = Path(__file__).resolve().parents[1] / "tests" / "data" / "quadrotor.toml"

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from granmpc.simulate import DisturbanceMode, simulate, true_violations
-from granmpc.study.paper import feasible_starts, study_controller
+from granmpc.study.reproduction.paper import feasible_starts, study_controller
 
 ADVERSARIES = [m for m in DisturbanceMode if m is not DisturbanceMode.UNIFORM]
 METHODS = ("granularity", "single_rsmpc", "single_rmpc")

@@ -2,6 +2,7 @@
 functions stay short."""
 
 import ast
+import re
 from pathlib import Path
 
 import granmpc
@@ -70,7 +71,8 @@ def _cycles(graph: dict[str, set[str]]) -> list[list[str]]:
 
 def test_import_graph_has_no_cycle():
     _, graph = _graph()
-    assert "granmpc.qp.problem" in graph and "granmpc.study.reproduce" in graph  # the graph sees the packages
+    # the graph sees the packages
+    assert "granmpc.qp.problem" in graph and "granmpc.study.reproduction.reproduce" in graph
     assert _cycles(graph) == []
 
 
@@ -85,6 +87,28 @@ def test_core_never_imports_the_study():
                     if v.startswith("granmpc.study") and not m.startswith("granmpc.study")
                     and m not in ALLOWED_STUDY_IMPORTERS)
     assert upward == []
+
+
+REPRODUCTION = "granmpc.study.reproduction"
+
+
+def _engine_imports_of_the_reproduction(graph) -> list[str]:
+    return sorted(f"{m} -> {v}" for m, deps in graph.items() for v in deps
+                  if v.startswith(REPRODUCTION) and not m.startswith(REPRODUCTION) and m != "granmpc.cli")
+
+
+def test_the_study_engine_never_imports_the_reproduction():
+    """The engine (``granmpc.study`` outside ``granmpc.study.reproduction``) knows nothing of the paper's study:
+    no import of the reproduction, at module level or inside a function, and no factory path naming it in code."""
+    _, graph = _graph()
+    assert any(m.startswith(REPRODUCTION) for m in graph) and "granmpc.study.campaign" in graph
+    assert _engine_imports_of_the_reproduction(graph) == []
+    assert _engine_imports_of_the_reproduction({"granmpc.study.sweep": {f"{REPRODUCTION}.paper"}}) != []  # can fail
+    named = [m for m, path in _modules().items() if m.startswith("granmpc.study") and not m.startswith(REPRODUCTION)
+             and any(isinstance(n, ast.Constant) and isinstance(n.value, str)
+                     and re.fullmatch(rf"{REPRODUCTION}[\w.]*:\w+", n.value)
+                     for n in ast.walk(ast.parse(path.read_text())))]
+    assert named == []
 
 
 def test_core_names_no_robot_coordinates():

@@ -112,7 +112,7 @@ def test_piqp_chooses_its_kkt_system_by_fill_and_names_a_wrong_one(robot):
     import piqp
 
     from granmpc.errors import ValidationError
-    from granmpc.study.chain import chain_controller
+    from granmpc.study.reproduction.chain import chain_controller
 
     h = robot.horizon("granularity")
     cond = Controller(h, robot.obstacles, solver="piqp", iterations=Iterations(side_choice=False))

@@ -7,7 +7,7 @@ import pytest
 
 from granmpc.cli import main
 from granmpc.errors import ValidationError
-from granmpc.study.bench import REFERENCE_START, bench, format_bench
+from granmpc.study.reproduction.bench import REFERENCE_START, bench, format_bench
 
 KEYS = {"method", "N", "median_step_s", "p95_step_s", "p99_step_s", "scp_iterations", "qp_iterations",
         "n_variables", "n_constraints"}
@@ -50,7 +50,7 @@ def test_the_bench_runs_blas_on_one_thread(monkeypatch):
     would share the cores with the timed steps), and the limit is lifted afterwards."""
     from threadpoolctl import threadpool_info
 
-    from granmpc.study import bench as B
+    from granmpc.study.reproduction import bench as B
 
     seen = {}
     monkeypatch.setattr(B, "_bench", lambda *a: seen.setdefault("inside", [
@@ -81,7 +81,7 @@ def test_bench_cli_json_and_errors(tmp_path, capsys):
 def test_bench_counts_the_steps_that_fell_back():
     """A case's statistics say how many steps made no plan of their own and give the median of the planned ones,
     and the table names such cases (from the numbers, not fixed text)."""
-    from granmpc.study.bench import _stats
+    from granmpc.study.reproduction.bench import _stats
 
     st = _stats([1e-3, 2e-3, 9e-3, 3e-3], [2, 2, 0, 2], [5, 5, 0, 5], {"n_variables": 1, "n_constraints": 1, "nnz": 1},
                 [True, True, False, True])
@@ -98,7 +98,7 @@ def test_bench_counts_the_steps_that_fell_back():
 def test_bench_separates_the_steps_the_machine_took_away():
     """With each step's CPU time, a case gives the CPU-time median and p99 and counts the steps whose wall time
     exceeds their CPU time by more than a millisecond (descheduled); the table shows the CPU p99 and names them."""
-    from granmpc.study.bench import PREEMPTED_S, _stats
+    from granmpc.study.reproduction.bench import PREEMPTED_S, _stats
 
     wall = [1e-3, 1.1e-3, 5.4e-3, 1.2e-3, 1.0e-3]
     cpu = [1e-3, 1.1e-3, 1.3e-3, 1.2e-3, 1.0e-3 - 0.5 * PREEMPTED_S]  # the third lost 4.1 ms, the last none
@@ -121,7 +121,7 @@ def test_the_reference_restarts_after_a_failure_and_counts_only_its_successes(mo
     ones included, stays beside them)."""
     pytest.importorskip("casadi", reason="the reference needs the 'nlp' extra")
     from granmpc.solvers.reference import ReferenceNLP, ReferenceResult
-    from granmpc.study import bench as B
+    from granmpc.study.reproduction import bench as B
 
     guesses, outcome = [], iter([True, False, False, True, True])
     seconds = iter([0.010, 0.500, 0.400, 0.020, 0.030])
@@ -151,7 +151,7 @@ def test_a_reference_that_solves_nothing_at_some_horizon(tmp_path):
     """A horizon where IPOPT solved no state has no speed-up against successful solves ('none solved' in the table,
     its all-solves figure beside), the reference's exponent is fitted over the horizons it solved (and says which),
     and the figure draws only those."""
-    from granmpc.study.bench import _summary, plot_bench
+    from granmpc.study.reproduction.bench import _summary, plot_bench
 
     def ref(N, ok, med):
         return {"method": "granularity", "N": N, "solver": "ipopt", "median_step_s": 0.1 * N / 20, "p95_step_s": 1.0,
@@ -183,7 +183,7 @@ def test_frozen_reference_states_are_recorded_once_and_then_solved(monkeypatch, 
     with a single start, whose own states differ) solves the reference at the file's states, not at its own."""
     pytest.importorskip("casadi", reason="the reference needs the 'nlp' extra")
     from granmpc.solvers.reference import ReferenceNLP, ReferenceResult
-    from granmpc.study import bench as B
+    from granmpc.study.reproduction import bench as B
 
     solved = []
 

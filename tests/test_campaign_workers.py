@@ -14,7 +14,7 @@ pytestmark = pytest.mark.skipif(not Path("/proc").is_dir(), reason="reads the pr
 SCRIPT = """
 import sys
 from granmpc.study.campaign import campaign_specs, run_campaign
-from granmpc.study.config import StudyConfig
+from granmpc.study.reproduction.config import StudyConfig
 specs = campaign_specs(("granularity", "single_rmpc"), 20, StudyConfig(), code="test")
 run_campaign(specs, sys.argv[1], jobs=2, progress=False)
 """

@@ -39,7 +39,7 @@ import pytest
 from granmpc import Controller, Status
 from granmpc.horizon import SegmentKind
 from granmpc.options import controller_keywords
-from granmpc.study.paper import study_controller, study_tightening
+from granmpc.study.reproduction.paper import study_controller, study_tightening
 
 RISKS = (0.8, 0.9, 0.99)
 SAMPLES = 20_000

@@ -10,9 +10,9 @@ from granmpc.reduced import parallelotope_certificate, reduced_rpi, support_rati
 from granmpc.sets import Box, Zonotope
 from granmpc.settings import SolverName
 from granmpc.solvers import QPStatus
-from granmpc.study.chain import chain_controller, chain_model, chain_start
-from granmpc.study.outcomes import outcome
-from granmpc.study.paper import study_controller
+from granmpc.study.reproduction.chain import chain_controller, chain_model, chain_start
+from granmpc.study.reproduction.outcomes import outcome
+from granmpc.study.reproduction.paper import study_controller
 from granmpc.study.results import simulate_run
 
 
@@ -351,7 +351,7 @@ def test_the_scaled_zonotopes_program_on_piqp_matches_highs(monkeypatch):
 
     import granmpc.reduced as R
     from granmpc.invariant import minimal_rpi
-    from granmpc.study.chain import chain_model
+    from granmpc.study.reproduction.chain import chain_model
 
     m = chain_model(12)
     exact = minimal_rpi(m.Phi, m.disturbance, 1e-3).Z

@@ -105,7 +105,7 @@ def test_blind_brake_only_when_the_last_resort_fails(robot):
 
 def test_infeasible_linearisation_is_retried_from_the_cold_start(robot):
     """A guess through the obstacle's robust ellipse gives an infeasible QP; the retry from "hold" solves it."""
-    from granmpc.study.paper import study_controller
+    from granmpc.study.reproduction.paper import study_controller
 
     def bad_guess(k, x0, N):  # every predicted position deep in the box's robust region
         return {("px", "py"): np.tile([13.0, 2.9], (N + 1, 1))}

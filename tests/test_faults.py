@@ -7,7 +7,7 @@ from granmpc import FAILED_STATUSES, Controller, EllipseObstacle, Status
 from granmpc.errors import ValidationError
 from granmpc.solvers import PIQPBackend, QPStatus
 from granmpc.solvers.base import QPBackend
-from granmpc.study.paper import study_controller
+from granmpc.study.reproduction.paper import study_controller
 
 #: the recorded pass of these tests (robust ellipse margin 0.3: the robot overtakes the obstacle close to it)
 MARGIN = 0.3

@@ -1,7 +1,8 @@
 """A controller made fresh at any state of a closed loop finds the best plan (the recovery phase, the side choice).
 
-At the 81 states of the rule :data:`~granmpc.study.side_check.FRESH_SEEDS` x
-:data:`~granmpc.study.side_check.FRESH_STEPS` (the three methods' own closed loops, before, beside and after the
+At the 81 states of the rule :data:`~granmpc.study.reproduction.side_check.FRESH_SEEDS` x
+:data:`~granmpc.study.reproduction.side_check.FRESH_STEPS` (the three methods' own closed loops, before, beside
+and after the
 moving obstacle), a controller made with the study's defaults is asked for one step.  Its plan is priced by the
 reference NLP's objective and checked against the reference's exact constraints; the reference runs IPOPT from
 six starts none of which comes from the controller (above, below, behind, two random walks, the held state).
@@ -13,7 +14,7 @@ import numpy as np
 import pytest
 
 from granmpc.solvers.reference import have_casadi
-from granmpc.study.side_check import FRESH_SEEDS, check_fresh, fresh_states
+from granmpc.study.reproduction.side_check import FRESH_SEEDS, check_fresh, fresh_states
 
 pytestmark = [pytest.mark.slow, pytest.mark.skipif(not have_casadi(), reason="needs casadi (extra granmpc[nlp])")]
 

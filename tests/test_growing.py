@@ -16,7 +16,7 @@ from granmpc import Box, Controller, Cost, Formulation, Horizon, Segment
 from granmpc.errors import ValidationError
 from granmpc.models import LinearModel, Projection
 from granmpc.simulate import DisturbanceMode, simulate, true_violations
-from granmpc.study.chain import chain_controller
+from granmpc.study.reproduction.chain import chain_controller
 from granmpc.tightening import GrowingTightening
 
 W = np.array([0.05, 0.1])
@@ -122,7 +122,7 @@ def test_a_large_system_needs_no_tube_set_in_the_qp():
     auto = chain_controller(20)
     assert grow.qp.layout.lift_cols.size == 0 and auto.qp.layout.lift_cols.size > 100
     assert grow.qp.n_variables == auto.qp.n_variables - auto.qp.layout.lift_cols.size
-    from granmpc.study.chain import chain_start
+    from granmpc.study.reproduction.chain import chain_start
 
     u, info = grow.step(chain_start(20), 0)
     assert info.feasible and grow.qp.tightening[0].choice.startswith("growing")

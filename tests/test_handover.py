@@ -2,7 +2,8 @@
 
 The robot at N = 40 (Ns = 7: the horizon at which a long stochastic segment strands the robust one), the paper's
 published tightening, a closed loop with the disturbance on a vertex of D at every step; the check
-(:mod:`granmpc.study.handover_check`) is written from the published numbers and the model's matrices, not from the
+(:mod:`granmpc.study.reproduction.handover_check`) is written from the published numbers and the model's matrices, not
+from the
 QP's rows.  Without the hand-over the promise fails: some plan has no extension at all that meets the robust rows.
 """
 
@@ -12,8 +13,8 @@ import numpy as np
 import pytest
 
 from granmpc import Formulation
-from granmpc.study.handover_check import best_extension, shifted_violation
-from granmpc.study.paper import study_controller
+from granmpc.study.reproduction.handover_check import best_extension, shifted_violation
+from granmpc.study.reproduction.paper import study_controller
 
 TOLERANCE = 1e-3  # the rows hold up to the back-off (1e-4) and the solver's accuracy
 

@@ -8,7 +8,7 @@ import pytest
 from granmpc import _jit
 from granmpc.constraints import BoxObstacle, EllipseObstacle, PolytopeObstacle
 from granmpc.qp.kernels import FusedRows
-from granmpc.study.paper import study_controller
+from granmpc.study.reproduction.paper import study_controller
 
 pytestmark = pytest.mark.skipif(_jit.kernel_choice() != "numba", reason="numba is not installed")
 

@@ -191,7 +191,7 @@ def test_a_screened_linearisation_is_infeasible_and_judged_again_for_a_new_state
 def test_flat_shifted_positions_and_obstacle_products_are_the_per_group_ones(robot, method):
     """The shifted linearisation points gathered flat are the per-group shifted points flattened, bit for bit, for
     every shift (beyond the plan's end too); the obstacle rows' products from their entries are ``(A x)`` of them."""
-    from granmpc.study.paper import study_controller
+    from granmpc.study.reproduction.paper import study_controller
 
     ctrl = study_controller(robot, method, "paper")
     ctrl.step(robot.initial_state, 0)

@@ -9,8 +9,8 @@ from granmpc.qp.elastic import ElasticQP
 from granmpc.recovery import Recovery
 from granmpc.settings import STATE_RANGE
 from granmpc.solvers.reference import ReferenceNLP, have_casadi
-from granmpc.study.bench import _steps
-from granmpc.study.paper import study_controller, study_tightening
+from granmpc.study.reproduction.bench import _steps
+from granmpc.study.reproduction.paper import study_controller, study_tightening
 from granmpc.study.scenario import load_scenario
 
 
@@ -146,7 +146,7 @@ def test_a_long_stochastic_segment_no_longer_strands_the_controller(robot):
 def test_relaxed_steps_are_counted_apart_and_never_as_feasible():
     """Every counter counts relaxed steps apart from the fallback steps: the record's, the bench's, the sweep's."""
     from granmpc.simulate import StepCounts
-    from granmpc.study.bench import _stats
+    from granmpc.study.reproduction.bench import _stats
     from granmpc.study.sweep_data import POINT_COLUMNS
 
     statuses = ["optimal", "relaxed", "fallback", "no_plan", "out_of_range", "relaxed", "stalled"]

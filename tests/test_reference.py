@@ -21,8 +21,8 @@ from granmpc.errors import ValidationError  # noqa: E402
 from granmpc.horizon import Cost, Horizon, Segment  # noqa: E402
 from granmpc.sets import Box, HullSum, Polytope, Zonotope  # noqa: E402
 from granmpc.solvers.reference import ReferenceNLP, compare  # noqa: E402
-from granmpc.study.config import DEFAULT_ELLIPSE_MARGIN  # noqa: E402
-from granmpc.study.paper import study_controller, study_tightening  # noqa: E402
+from granmpc.study.reproduction.config import DEFAULT_ELLIPSE_MARGIN  # noqa: E402
+from granmpc.study.reproduction.paper import study_controller, study_tightening  # noqa: E402
 from granmpc.tightening import RobustTightening  # noqa: E402
 
 OBJECTIVE_TOL = 1e-3  #: relative objective difference

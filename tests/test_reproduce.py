@@ -10,13 +10,14 @@ import pytest
 
 from granmpc.cli import main
 from granmpc.constraints import LinearRows
+from granmpc.errors import ValidationError
 from granmpc.settings import BACKOFF, RESIDUAL_TOLERANCE
 from granmpc.simulate import DisturbanceMode, simulate, true_violations
 from granmpc.study.campaign import RunSpec, campaign_specs, code_version, load_runs, run_campaign
-from granmpc.study.config import DEFAULT_ELLIPSE_MARGIN, StudyConfig, TighteningMode
-from granmpc.study.outcomes import outcome
-from granmpc.study.paper import literal_margin, study_controller, study_tightening
-from granmpc.study.reproduce import reproduce, summarize
+from granmpc.study.reproduction.config import DEFAULT_ELLIPSE_MARGIN, StudyConfig, TighteningMode
+from granmpc.study.reproduction.outcomes import outcome
+from granmpc.study.reproduction.paper import literal_margin, study_controller, study_tightening
+from granmpc.study.reproduction.reproduce import reproduce, summarize
 from granmpc.study.results import Run, simulate_run
 
 #: x0 - x_nom_0 in Z holds to the accuracy a QP solution is accepted with (the rows of Z carry no back-off; the
@@ -207,17 +208,26 @@ def _campaign(tmp, specs):
 
 
 def test_run_keys_spell_out_every_setting_and_identity(robot):
-    spec = campaign_specs(("granularity",), 1, StudyConfig(max_steps=6), code="0.1.0+abc")[0]
-    assert spec.key.startswith("main__granularity__paper__m0.7000__uniform__cs-hold__sides__auto__steps-6__seed0__"
+    from granmpc.study.reproduction.paper import PAPER_FACTORY, paper_options
+
+    spec = campaign_specs(("granularity",), 1, StudyConfig(max_steps=6), code="0.1.0+abc", factory=PAPER_FACTORY,
+                          options=paper_options("paper"))[0]
+    assert spec.key.startswith("main__granularity__paper-0.7000-hold__uniform__sides__auto__steps-6__seed0__"
                                "robot_paper__run0000__")
+    assert spec.option("tightening") == "paper" and spec.option("ellipse_margin") == 0.7
     assert spec.scenario_hash == robot.content_hash and re.fullmatch(r"[0-9a-f]{12}", spec.key.rsplit("__")[-1])
     fields = {f: getattr(spec, f) for f in RunSpec.__dataclass_fields__}
     # any other value of any field, the code version and the scenario hash included, gives another file
     for name, other in (("code", "0.1.0+abd"), ("scenario_hash", "0" * 64), ("solver", "osqp"),
-                        ("ellipse_margin", 0.35), ("max_steps", 7), ("cold_start", "above"), ("seed", 1),
-                        ("side_choice", False)):
+                        ("options", tuple(paper_options("paper", 0.35).items())), ("max_steps", 7),
+                        ("options", tuple(paper_options("paper", cold_start="above").items())), ("seed", 1),
+                        ("side_choice", False), ("factory", ""), ("factory", "mylab.controllers:tuned")):
         assert RunSpec(**{**fields, name: other}).key != spec.key
     assert RunSpec(**fields).key == spec.key
+    own = campaign_specs(("granularity",), 1, StudyConfig(max_steps=6), code="0.1.0+abc")[0]
+    assert own.factory == "" and own.options == () and "__granularity__own__" in own.key
+    with pytest.raises(ValidationError, match="factory must be 'package.module:function'"):
+        RunSpec(**{**fields, "factory": "not a path"})
     assert re.fullmatch(r"\d+\.\d+\.\d+\+[0-9a-f]{12}", code_version())
 
 
@@ -401,7 +411,7 @@ def test_study_config_defaults_and_errors_name_the_option():
 
 def test_step_figure_draws_the_enforced_robust_regions(robot):
     """computed: O ⊕ (-C Z) from support functions; paper: the published box and the 1 + margin ellipse."""
-    from granmpc.study.figures import robust_geometry
+    from granmpc.study.reproduction.figures import robust_geometry
 
     Z = robot.tube("detailed").Z
     hx, hy = Z.support(np.eye(4)[[0, 2]])
@@ -426,7 +436,7 @@ def test_step_figure_draws_the_enforced_robust_regions(robot):
 def test_band_and_the_margin_nearest_the_published_one():
     """The band needs RMPC to fail; the default margin is the one nearest the published value at which both R+SMPC
     methods pass in the share of runs without a fallback step in any."""
-    from granmpc.study.reproduce import band, closest_passing_margin
+    from granmpc.study.reproduction.reproduce import band, closest_passing_margin
 
     def row(margin, method, passed, fallback=0):
         return {"margin": margin, "method": method, "runs": 10, "passed": passed, "pass_rate": passed / 10,
@@ -444,8 +454,8 @@ def test_band_and_the_margin_nearest_the_published_one():
 def test_rmpc_explanation_is_computed_from_the_runs():
     """The report's explanation of RMPC's outcome follows the numbers: the same code writes "a local optimum" only
     where a single start fails and another start passes, and never "does not pass" beside passes."""
-    from granmpc.study.config import ColdStart, single_start_label
-    from granmpc.study.report import _rmpc_pass_row
+    from granmpc.study.reproduction.config import ColdStart, single_start_label
+    from granmpc.study.reproduction.report import _rmpc_pass_row
 
     def methods(passed, runs, ways):
         return {"methods": {"single_rmpc": {"passed": passed, "runs": runs, "ways_past_obstacle": ways}}}

@@ -110,7 +110,7 @@ def test_obstacles_get_their_coordinates_and_position_coordinates_are_checked(tm
 
 
 def test_tube_set_is_computed_once_per_scenario(robot):
-    from granmpc.study.paper import computed_margin, study_tightening
+    from granmpc.study.reproduction.paper import computed_margin, study_tightening
 
     tube = robot.tube("detailed")
     assert robot.tube("detailed") is tube and study_tightening(robot, "paper").Z is tube.Z

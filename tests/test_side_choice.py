@@ -90,7 +90,7 @@ def test_side_choice_plans_are_globally_good(robot, margin):
     obstacle is larger than the obstacle itself (pushed in the obstacle's own frame, at margin 0.7 six RMPC plans
     kept sitting on the box's left face next to its corner, 1-6 % costlier than IPOPT's)."""
     pytest.importorskip("casadi")
-    from granmpc.study.side_check import check_states, recorded_states
+    from granmpc.study.reproduction.side_check import check_states, recorded_states
 
     rows = []
     for method in ("granularity", "single_rsmpc", "single_rmpc"):
@@ -107,7 +107,7 @@ def test_a_start_that_reaches_a_known_plan_stops_and_changes_nothing(robot, monk
     this step stops there: over a closed loop (granularity, 40 steps) the inputs and costs are those of the
     side choice that runs every start to the end, with fewer QPs (both without the one-QP screen, which would end
     most of those starts before)."""
-    from granmpc.study.paper import study_controller
+    from granmpc.study.reproduction.paper import study_controller
 
     screened = Controller._screened_iterate
     monkeypatch.setattr(Controller, "_screened_iterate",
@@ -144,7 +144,7 @@ def test_no_candidate_runs_when_no_obstacle_binds_the_incumbent_and_nothing_chan
     candidate's QP, so the side choice runs no candidate: over a closed loop (granularity, 60 steps) the inputs and
     costs are those of the side choice that runs them, in fewer QPs, and such steps occur (candidates = 0 while an
     obstacle is within reach)."""
-    from granmpc.study.paper import study_controller
+    from granmpc.study.reproduction.paper import study_controller
 
     def episode():
         ctrl = study_controller(robot, "granularity", "paper", solver=solver, iterations=EVERY_STEP)
@@ -171,7 +171,7 @@ def test_no_candidate_runs_when_no_obstacle_binds_the_incumbent_and_nothing_chan
 def test_an_active_obstacle_row_binds_the_plan(robot):
     """At a plan that touches an obstacle's row the test says it binds (so the candidates run)."""
     from granmpc.sides import UNBOUND_DUAL, UNBOUND_SLACK
-    from granmpc.study.paper import study_controller
+    from granmpc.study.reproduction.paper import study_controller
 
     ctrl = study_controller(robot, "granularity", "paper", solver="daqp")
     det, x, rng = robot.models["detailed"], robot.initial_state.copy(), np.random.default_rng(0)
@@ -192,7 +192,7 @@ def test_an_active_obstacle_row_binds_the_plan(robot):
 
 def test_no_start_runs_twice_in_a_step(robot, monkeypatch):
     """Two pushes that give the very same start (another obstacle's or axis's) run it once per step."""
-    from granmpc.study.paper import study_controller
+    from granmpc.study.reproduction.paper import study_controller
 
     seen, repeats = set(), []
     iterate = Controller._iterate
@@ -217,7 +217,7 @@ def test_flat_frames_give_the_per_group_closeness_and_pushes_bit_for_bit(robot):
     """The side choice's whole-array frames (moving ellipse, box, and a subclass moving on a curve, whose frame the
     inherited linear motion would get wrong) equal closeness_in_frame and pushed_in_frame per group, exactly."""
     from granmpc.sides import FlatFrames, closeness_in_frame, pushed_in_frame
-    from granmpc.study.paper import study_controller
+    from granmpc.study.reproduction.paper import study_controller
 
     class OnlyFrame(EllipseObstacle):  # a user's obstacle that moves on a curve: only its frame knows
         def centers(self, steps):
@@ -260,7 +260,7 @@ def test_the_sides_are_weighed_when_due_and_at_least_every_recheck_steps(robot):
     at most every ``recheck_steps`` steps plus when an obstacle not weighed comes within reach (two obstacles here:
     at most two such steps), far less often than at every step; after ``reset`` it weighs them again at once.  The
     settings are validated."""
-    from granmpc.study.paper import study_controller
+    from granmpc.study.reproduction.paper import study_controller
 
     def checks(iterations, steps=40):
         ctrl = study_controller(robot, "granularity", "paper", solver="daqp", iterations=iterations)
@@ -287,7 +287,7 @@ def test_the_one_qp_screen_keeps_the_plans_in_fewer_qps(robot, monkeypatch):
     QP's cost bounds the start's converged cost above) and converged only if already better: over a closed loop
     (granularity, 40 steps, the sides weighed at every step) the plans cost what the unscreened side choice's cost
     (the same sides, costs within 1e-4) in at most 70 % of its QPs."""
-    from granmpc.study.paper import study_controller
+    from granmpc.study.reproduction.paper import study_controller
 
     def episode():
         ctrl = study_controller(robot, "granularity", "paper", solver="daqp", iterations=EVERY_STEP)

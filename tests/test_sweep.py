@@ -206,23 +206,25 @@ def test_every_bundled_sweep_loads(name):
 
 def test_a_sweep_of_a_scenario_without_published_values_works_with_the_defaults(tmp_path):
     """The bundled planar_quadrotor has no [paper] table and no single_rsmpc method: the sweep's defaults are its
-    own methods and the computed tightening; asking for the published values is refused before any run, naming
-    the key; the 3-point sweep over the bird's speed runs (the granularity runs pass, no collision)."""
+    own methods and its own controllers; asking for the paper's published tightening through the reproduction's
+    controller factory is refused before any run, naming the key; so are a factory that does not import and an
+    option the factory does not take."""
     text = ('[sweep]\nname = "bird"\nscenario = "planar_quadrotor"\nruns = 1\n\n[[axes]]\nname = "speed"\n'
             'keys = ["obstacles.0.velocity"]\nvalues = [[0.2, 0.0], [0.3, 0.0], [0.4, 0.0]]\n')
     path = tmp_path / "bird.toml"
     path.write_text(text)
     sw = load_sweep(path)
-    assert sw.methods == ("granularity", "single_rmpc") and str(sw.config.tightening) == "computed"
-    (tmp_path / "paper.toml").write_text(text.replace("runs = 1", 'runs = 1\ntightening = "paper"'))
-    with pytest.raises(ScenarioError, match=r"\[sweep\]\.tightening = 'paper' needs the scenario's \[paper\] table"):
-        load_sweep(tmp_path / "paper.toml")
-    sw = load_sweep(tmp_path / "bird.toml")
-    out = run_sweep(sw, tmp_path / "out", jobs=1, progress=False)
-    runs = pd.read_parquet(tmp_path / "out" / "runs.parquet") if (tmp_path / "out" / "runs.parquet").exists() else None
-    assert runs is not None and len(runs) == 6, out
-    gran = runs[runs["method"] == "granularity"]
-    assert len(gran) == 3 and not gran["collision"].any() and bool(gran["passed"].all())
+    assert sw.methods == ("granularity", "single_rmpc") and sw.factory == "" and sw.options == ()
+    paper = 'controller = "granmpc.study.reproduction.paper:paper_controller"\n'
+    for extra, words in [(paper + 'options = { tightening = "paper" }',
+                          r"\[sweep\]\.controller .* needs \[paper\] keys"),
+                         (paper + 'options = { tightening = "computed" , margin = 1 }',
+                          r"\[sweep\]\.controller .*unknown controller option 'margin'"),
+                         ('controller = "no.such:thing"', r"controller factory 'no.such:thing' does not import"),
+                         ("options = { a = 1 }", r"\[sweep\]\.options needs \[sweep\]\.controller")]:
+        (tmp_path / "bad.toml").write_text(text.replace("runs = 1", "runs = 1\n" + extra))
+        with pytest.raises(ScenarioError, match=words):
+            load_sweep(tmp_path / "bad.toml")
 
 
 def test_the_quadrotor_sweep_runs_with_its_defaults_and_names_its_points_by_value(tmp_path):
@@ -230,7 +232,7 @@ def test_the_quadrotor_sweep_runs_with_its_defaults_and_names_its_points_by_valu
     own methods and the sweep's defaults; granularity R+SMPC reaches the hover point at every speed with no
     fallback, relaxed or violating step; no method collides or leaves its bounds."""
     sw = load_sweep("quadrotor_bird")
-    assert sw.methods == ("granularity", "single_rmpc") and str(sw.config.tightening) == "computed"
+    assert sw.methods == ("granularity", "single_rmpc") and sw.factory == ""
     summary = run_sweep(sw, tmp_path / "o", jobs=2, progress=False, log=_quiet)
     points = {(p["point"], p["method"]): p for p in summary["points"]}
     names = sorted({p for p, _ in points})
@@ -245,7 +247,9 @@ def test_the_quadrotor_sweep_runs_with_its_defaults_and_names_its_points_by_valu
 
 
 @pytest.mark.parametrize("line, words", [
-    ('ellipse_margin = "x"', "[sweep].ellipse_margin must be a number"),
+    ('options = "x"\ncontroller = "granmpc.study.reproduction.paper:paper_controller"',
+     "[sweep].options must be a table"),
+    ('ellipse_margin = 0.7', "unknown key in [sweep]: 'ellipse_margin'"),
     ('side_choice = "no"', "[sweep].side_choice must be true or false"),
     ("max_steps = 0", "[sweep].max_steps must be an integer >= 1"),
     ("base_seed = -1", "[sweep].base_seed must be an integer >= 0"),

@@ -8,7 +8,7 @@ import numpy as np
 from granmpc import Controller, Formulation
 from granmpc.cli import main
 from granmpc.settings import AUTO_TUBE_GENERATORS, AUTO_TUBE_ROWS, TubeSet
-from granmpc.study.chain import chain_controller
+from granmpc.study.reproduction.chain import chain_controller
 from granmpc.study.scenario import load_scenario, scenario_path
 from granmpc.tightening import RobustTightening, initial_set_size
 
@@ -82,7 +82,7 @@ def test_a_reduced_set_that_does_not_fit_gives_way_to_the_exact_one():
     """The 4-state chain with |v| <= 0.18: the exact Z (support 0.164 along each velocity) fits, the reduced Z'
     (0.201) would leave no tightened velocity; "auto" then keeps the exact Z and says why, and the step plans."""
     from granmpc import Box, Cost, Horizon, Segment
-    from granmpc.study.chain import chain_model
+    from granmpc.study.reproduction.chain import chain_model
 
     m = chain_model(4)
     X = Box([-5.0, -5.0, -0.18, -0.18], [5.0, 5.0, 0.18, 0.18])

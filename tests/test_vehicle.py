@@ -65,13 +65,13 @@ def test_run_validate_and_sets_on_the_vehicle(tmp_path, capsys):
 
 
 def test_study_figures_and_a_sweep_on_the_vehicle(tmp_path):
-    from granmpc.study.figures import scenario_figure
+    from granmpc.study.reproduction.figures import scenario_figure
     from granmpc.study.sweep import load_sweep, run_sweep
 
     assert scenario_figure(load_scenario("vehicle_overtaking"), tmp_path / "s.png").stat().st_size > 5000
     p = tmp_path / "v.toml"
     p.write_text('[sweep]\nname = "v"\nscenario = "vehicle_overtaking"\nmethods = ["granularity"]\nruns = 1\n'
-                 'max_steps = 4\ntightening = "computed"\n[[axes]]\nname = "speed"\nkeys = ["obstacles.0.velocity"]\n'
+                 'max_steps = 4\n[[axes]]\nname = "speed"\nkeys = ["obstacles.0.velocity"]\n'
                  'values = [[6.0, 0.0], [4.0, 0.0]]\n')
     summary = run_sweep(load_sweep(p), tmp_path / "o", jobs=1, progress=False, log=lambda *a: None)
     assert [pt["runs"] for pt in summary["points"]] == [1, 1]
@@ -100,8 +100,9 @@ def test_every_bundled_scenario_runs_through_the_command(tmp_path, name, capsys)
 
 @pytest.mark.parametrize("seed", [0, 1])
 def test_the_three_level_chain_reaches_the_target_within_the_constraints(robot, seed):
-    from granmpc.study.outcomes import input_violations, outcome, violations
-    from granmpc.study.paper import study_controller
+    from granmpc.study.outcomes import input_violations, violations
+    from granmpc.study.reproduction.outcomes import outcome
+    from granmpc.study.reproduction.paper import study_controller
     from granmpc.study.results import simulate_run
 
     run = simulate_run(robot, study_controller(robot, "three_level", "paper"), method="three_level", seed=seed,

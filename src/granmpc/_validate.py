@@ -57,7 +57,7 @@ def _check_finite(arr: np.ndarray, name: str, allow_inf: bool) -> None:
 
 
 def check_probability(p: float, name: str = "risk") -> float:
-    """Check the risk parameter ``0.5 < p < 1`` of the chance constraints (paper eq. ``probcon``)."""
+    """Check the risk parameter ``0.5 < p < 1`` of the chance constraints (paper eq. (3g))."""
     try:
         value = float(p)
     except (TypeError, ValueError) as exc:

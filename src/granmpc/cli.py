@@ -53,9 +53,9 @@ def _values(enum) -> list[str]:
 
 
 def _reproduce_parser(sub) -> None:
-    from .study.config import StudyConfig, TighteningMode
+    from .study.reproduction.config import StudyConfig, TighteningMode
 
-    d = StudyConfig()  # the study's defaults, written once in granmpc.study.config
+    d = StudyConfig()  # the study's defaults, written once in granmpc.study.reproduction.config
     r = sub.add_parser("reproduce", help="the paper's simulation study: campaign, sweep, report and figures")
     r.add_argument("--runs", type=int, help=f"Monte Carlo runs per method (default {d.runs})")
     r.add_argument("--out", default="granmpc-paper", help="study folder (default ./granmpc-paper)")
@@ -108,7 +108,7 @@ def _bench_parser(sub) -> None:
 
 
 def _parser() -> argparse.ArgumentParser:
-    from .study.config import DEFAULT_SCENARIO, Method
+    from .study.reproduction.config import DEFAULT_SCENARIO, Method
 
     p = _Parser(prog="granmpc", description="Combined robust and stochastic MPC for models"
                 " of different granularity (Brüdigam et al., IFAC 2020)")
@@ -217,8 +217,9 @@ def _floats(text: str, name: str) -> tuple[float, ...]:
 
 
 def _study_config(args):
-    """The :class:`~granmpc.study.config.StudyConfig` of the given options (the others keep its defaults)."""
-    from .study.config import StudyConfig
+    """The :class:`~granmpc.study.reproduction.config.StudyConfig` of the given options (the others keep its
+    defaults)."""
+    from .study.reproduction.config import StudyConfig
 
     given = {name: getattr(args, name) for name in ("runs", "jobs", "tightening", "ellipse_margin", "sweep_runs",
                                                      "side_runs", "disturbance", "max_steps", "scenario", "solver")
@@ -231,7 +232,7 @@ def _study_config(args):
 
 def _cmd_reproduce(args) -> int:
     from .study.campaign import CampaignInterrupted
-    from .study.reproduce import reproduce
+    from .study.reproduction.reproduce import reproduce
 
     config = _study_config(args)
     log = (lambda *a: None) if args.quiet else (lambda *a: print(*a, file=sys.stderr))
@@ -279,7 +280,7 @@ def _cmd_sweep(args) -> int:
 
 
 def _cmd_bench(args) -> int:
-    from .study.bench import bench, format_bench
+    from .study.reproduction.bench import bench, format_bench
 
     try:
         horizons = [int(h) for h in args.horizons.split(",") if h.strip()]
@@ -312,7 +313,7 @@ def _cmd_bench(args) -> int:
         with open(args.out, "w") as f:
             f.write(text)
     if args.plot:
-        from .study.bench import plot_bench
+        from .study.reproduction.bench import plot_bench
 
         plot_bench({"side choice" if not args.single_start else "single start": out}, args.plot)
     print(text if args.json else format_bench(out))

@@ -10,7 +10,7 @@ non-convex constraint ``p not in int(O)`` is replaced, at every sequential-conve
 
 Because ``O`` is convex such a halfspace lies inside the true feasible region, so every iterate
 that satisfies it satisfies the true constraint (the paper linearises the ellipse function
-``g_k`` of eq. ``ell_con`` at the predicted state; the supporting halfspace is the same idea,
+``g_k`` of eq. (25) at the predicted state; the supporting halfspace is the same idea,
 moved to touch the ellipse, which is never more conservative than the first-order cut).
 
 Normals are unit vectors pointing *into* the obstacle side: the halfspace is ``n^T p <= c``.
@@ -96,7 +96,7 @@ class Obstacle:
 
     def first_order_cuts(self, points: np.ndarray, steps: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Unit normals and offsets of the first-order cuts ``g(p_hat) + grad g(p_hat)^T (p - p_hat) >= 0`` of
-        the obstacle's constraint function ``g`` (paper eq. ``probeq``), written ``n^T p <= c`` with
+        the obstacle's constraint function ``g`` (paper eq. (16)), written ``n^T p <= c`` with
         ``n = -grad g / ||grad g||``.
 
         For a convex ``g`` the cut never meets the obstacle.  For an obstacle whose ``g`` is linear on
@@ -140,7 +140,7 @@ def _coords(coordinates: Sequence[str], d: int) -> tuple[str, ...]:
 
 @dataclass(frozen=True, eq=False)
 class EllipseObstacle(Obstacle):
-    """Axis-aligned ellipse ``sum_j ((p_j - m_j(k)) / a_j)^2 < 1`` (paper eq. ``ell_con``).
+    """Axis-aligned ellipse ``sum_j ((p_j - m_j(k)) / a_j)^2 < 1`` (paper eq. (25)).
 
     Parameters
     ----------
@@ -206,7 +206,7 @@ class EllipseObstacle(Obstacle):
         return n, np.einsum("ij,ij->i", n, q)
 
     def first_order_cuts(self, points, steps):
-        """Cuts of ``g = sum_j ((p_j - m_j) / a_j)^2 - 1`` (paper eq. ``ell_con``) at ``points``.
+        """Cuts of ``g = sum_j ((p_j - m_j) / a_j)^2 - 1`` (paper eq. (25)) at ``points``.
 
         The cut at ``p_hat`` lies beyond the tangent at the ellipse point on the same ray (for a circle at
         distance ``r``: ``(r^2 + 1) / (2 r) >= 1``); it is the tangent itself on the boundary.  At the centre,

@@ -1,6 +1,6 @@
 """The last resort: an evasive or braking input against the predicted obstacles when no plan is left.
 
-When the QP of eq. ``modifiedocp`` fails and the last plan's robust part is used up (or no plan was
+When the QP of eq. (21) fails and the last plan's robust part is used up (or no plan was
 ever made), the controller cannot follow a plan any more.  Braking blindly to a standstill ignores
 that a moving obstacle is still moving: a robot that stops in its path is run into.  The last
 resort solves instead a small QP of its own, with a back-end instance of its own (so a faulty main

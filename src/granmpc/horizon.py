@@ -9,7 +9,7 @@ The paper's three methods are three chains built by the same code:
 Nothing assumes two segments; a detailed → medium → coarse chain works the same way.  Obstacles
 apply to every segment whose model has states named like the obstacle's coordinates.
 
-Step bookkeeping (paper eq. ``modifiedocp``): segment ``j`` starts at step ``k_j`` and owns the
+Step bookkeeping (paper eq. (21)): segment ``j`` starts at step ``k_j`` and owns the
 nominal states ``k_j .. k_j + N_j`` and inputs ``k_j .. k_j + N_j - 1``.  The state at
 ``k_{j+1} = k_j + N_j`` exists in both segments, linked by the projection
 ``(z, v)_{k_{j+1}} = Proj(x_nom, u_nom)_{k_{j+1}}``; state constraints of both segments apply

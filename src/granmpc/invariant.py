@@ -2,12 +2,12 @@
 
 Implements Algorithm 1 of Raković, Kerrigan, Kouramas & Mayne (2005), "Invariant
 approximations of the minimal robust positively invariant set", IEEE TAC 50(3), for the error
-dynamics of the paper, eq. ``erroreq``: ``eps_{k+1} = Phi eps_k + d_k``, ``d_k in D``.
+dynamics of the paper, eq. (6): ``eps_{k+1} = Phi eps_k + d_k``, ``d_k in D``.
 
 With ``F_s = D ⊕ Phi D ⊕ ... ⊕ Phi^{s-1} D`` and, for ``D = {d : f_i^T d <= g_i}``,
 
 * ``alpha(s) = max_i h_D((Phi^s)^T f_i) / g_i``                        (eq. (11) of Raković),
-* ``M(s) = max_j max(h_{F_s}(e_j), h_{F_s}(-e_j))``                      (eq. (13)),
+* ``M(s) = max_j max(h_{F_s}(e_j), h_{F_s}(-e_j))``                      (eq. (13) of Raković),
 
 the smallest ``s`` with ``alpha(s) <= eps / (eps + M(s))`` gives
 

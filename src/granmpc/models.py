@@ -12,9 +12,9 @@ so the paper's printed gains (``K = [[3.77, 4.67, 0, 0], [0, 0, 3.77, 4.67]]``,
 ``K_c = diag(2.32, 4.14)``) are used as printed: with the paper's own ``Phi = A + B K`` they would
 be destabilising for the robot, which shows the printed values assume ``u = -K x``.
 
-* :class:`LinearModel` — the detailed model, paper eq. ``detailed``:
+* :class:`LinearModel` — the detailed model, paper eq. (1a):
   ``x+ = A x + B u + d``, ``d in D`` (bounded, compact, convex, contains the origin).
-* :class:`GaussianModel` — the coarse model, paper eq. ``coarse``:
+* :class:`GaussianModel` — the coarse model, paper eq. (1b):
   ``xi+ = A xi + B v + G w``, ``w ~ N(0, Sigma_w)``.
 * :class:`Projection` — paper Assumption 1: ``(xi, v) = Proj(x, u)``, linear.
 """
@@ -212,7 +212,7 @@ def _index(have: Sequence[str], want: Sequence[str], arg: str) -> np.ndarray:
 
 @dataclass(frozen=True, eq=False)
 class LinearModel(_Model):
-    """Detailed model ``x+ = A x + B u + d``, ``d in D`` (paper eq. ``detailed``).
+    """Detailed model ``x+ = A x + B u + d``, ``d in D`` (paper eq. (1a)).
 
     Parameters
     ----------
@@ -255,7 +255,7 @@ class LinearModel(_Model):
 
 @dataclass(frozen=True, eq=False)
 class GaussianModel(_Model):
-    """Coarse model ``xi+ = A xi + B v + G w``, ``w ~ N(0, Sigma_w)`` (paper eq. ``coarse``).
+    """Coarse model ``xi+ = A xi + B v + G w``, ``w ~ N(0, Sigma_w)`` (paper eq. (1b)).
 
     Parameters
     ----------
@@ -309,7 +309,7 @@ class GaussianModel(_Model):
         return cls(model.A, model.B, noise_cov=derived_noise_cov(Projection.identity(model, placeholder)), **common)
 
     def covariances(self, steps: int, initial=None) -> np.ndarray:
-        """Error covariances ``Sigma_0 .. Sigma_steps`` of paper eq. ``propagation``.
+        """Error covariances ``Sigma_0 .. Sigma_steps`` of paper eq. (14).
 
         ``Sigma_{k+1} = Phi Sigma_k Phi^T + G Sigma_w G^T`` with ``Sigma_0 = initial`` (default 0,
         paper Assumption 2).

@@ -1,6 +1,6 @@
 """The controller's options in two frozen groups: how the QP is written, and how each step iterates.
 
-* :class:`Formulation` — the QP of eq. ``modifiedocp`` (:class:`~granmpc.qp.HorizonQP`): how robust segments
+* :class:`Formulation` — the QP of eq. (21) (:class:`~granmpc.qp.HorizonQP`): how robust segments
   tighten an obstacle, how stochastic segments write its chance constraint, which invariant set is the tube
   ``Z`` and how accurately it is computed, the back-off of the rows.
 * :class:`Iterations` — the sequential convex programming (SCP) of one step (:class:`~granmpc.controller.Controller`):
@@ -41,7 +41,7 @@ __all__ = ["Formulation", "Iterations", "from_keywords", "controller_keywords", 
 
 @dataclass(frozen=True)
 class Formulation:
-    """How the QP of eq. ``modifiedocp`` is written (see :class:`~granmpc.qp.HorizonQP` for each choice).
+    """How the QP of eq. (21) is written (see :class:`~granmpc.qp.HorizonQP` for each choice).
 
     Parameters
     ----------
@@ -51,7 +51,7 @@ class Formulation:
     enlargement_coordinates : EnlargementCoordinates
         What ``max ||z||`` measures in ``"enlarge"`` mode.
     chance_obstacles : ChanceObstacles
-        ``"gradient"`` (default, eq. ``probeq``) or ``"tangent"``.
+        ``"gradient"`` (default, eq. (20)) or ``"tangent"``.
     tube_set : TubeSet
         ``"auto"`` (default: the exact set where the QP enforces it cheaply, else a certified ``Z' ⊇ Z``; the choice
         is reported), ``"exact"`` (the minimal RPI set's outer approximation) or ``"reduced"`` (a certified ``Z'``).

@@ -111,7 +111,7 @@ class Polytope(ConvexSet):
         return bool(ok[0]) if single else ok
 
     def pontryagin_difference(self, other: ConvexSet) -> Polytope:
-        """``self ⊖ other = {x : x + s in self for all s in other}`` (exact, paper eq. ``tightcons``)."""
+        """``self ⊖ other = {x : x + s in self for all s in other}`` (exact, paper eq. (10))."""
         _same_dim(self, other)
         return type(self)._from_h(self, self.h - _support_rows(other, self.H, self.h))
 

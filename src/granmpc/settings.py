@@ -1,7 +1,7 @@
 """Every default of the library and the names of its choices, written once (cf. cvxpy's ``settings.py``).
 
 Constructors take their defaults from here; the command line builds its ``choices`` from the enums.
-The study (:mod:`granmpc.study`) has its own defaults in :mod:`granmpc.study.config`.
+The study (:mod:`granmpc.study`) has its own defaults in :mod:`granmpc.study.reproduction.config`.
 """
 
 from __future__ import annotations
@@ -56,7 +56,7 @@ class ChanceObstacles(StrEnum):
     of an ellipse or a box is convex); they differ for curved obstacles only.
     """
 
-    GRADIENT = "gradient"  #: the paper's eq. (7): g(z) >= Phi^-1(p) sqrt(grad g^T Sigma grad g), linearised g
+    GRADIENT = "gradient"  #: the paper's eq. (20): g(z) >= Phi^-1(p) sqrt(grad g^T Sigma grad g), linearised g
     TANGENT = "tangent"  #: the tangent halfspace at the obstacle, tightened along its unit normal (less conservative)
 
 

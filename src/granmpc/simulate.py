@@ -1,7 +1,7 @@
 """Closed-loop simulation: the real system ``x_{k+1} = A x_k + B u_k + d_k`` under a controller.
 
 The real system is the first segment's model (the detailed model of the paper, eq.
-``detailed_sim``) with the bounded disturbance ``d_k ∈ D`` of that model.  The disturbance
+(24)) with the bounded disturbance ``d_k ∈ D`` of that model.  The disturbance
 modes (:class:`DisturbanceMode`):
 
 * ``uniform`` (default): ``d_k`` uniform on the box ``D``, one draw

@@ -3,7 +3,7 @@
 Every constraint the QP sees is a row ``n^T y <= c`` on a predicted nominal quantity ``y``; each
 segment kind moves ``c`` by its own margin.
 
-Robust (tube) segments, paper eq. ``tightcons``: the row on the true quantity becomes
+Robust (tube) segments, paper eq. (10): the row on the true quantity becomes
 ``n^T y_nom <= c - h_S(n)``, with ``S`` the set the error ``y - y_nom`` lives in:
 
 * states: ``S = Z``;
@@ -11,15 +11,15 @@ Robust (tube) segments, paper eq. ``tightcons``: the row on the true quantity be
 * input rates (``e_k - e_{k-1} = (Phi - I) e_{k-1} + d``): ``S = -K (Phi - I) Z ⊕ -K D``;
 * positions (obstacle halfspaces): ``S = C Z`` with ``C`` the position selection.
 
-Stochastic segments, paper eqs. ``probeq``-``probeq_analytic``: ``Pr(n^T xi <= c) >= p`` with
+Stochastic segments, paper eq. (18) to eq. (20): ``Pr(n^T xi <= c) >= p`` with
 ``xi = z + e``, ``e ~ N(0, Sigma_k)`` becomes
 
     n^T z <= c - Phi^{-1}(p) sqrt(n^T Sigma_k n),
 
 identical to the paper's ``sqrt(2 n^T Sigma n) erfinv(2p - 1)`` for a unit (or any) normal ``n``
-of a *linear* constraint.  ``Sigma_k`` follows eq. ``propagation``.  For an obstacle, granmpc
+of a *linear* constraint.  ``Sigma_k`` follows eq. (14).  For an obstacle, granmpc
 applies this to the supporting halfspace at the linearisation point (the tangent's unit normal);
-the paper's eq. (7) takes the gradient of the obstacle's own function ``g`` and its value — the
+the paper's eq. (20) takes the gradient of the obstacle's own function ``g`` and its value — the
 two agree for linear ``g`` and differ for the ellipse (see the README's choices).
 """
 
@@ -61,7 +61,7 @@ def stochastic_margin(p: float, Sigma: np.ndarray, normals: np.ndarray) -> np.nd
 
 @dataclass(frozen=True)
 class ChanceMargin:
-    """Chance-constraint margins of one stochastic segment (paper eq. ``probeq_analytic``).
+    """Chance-constraint margins of one stochastic segment (paper eq. (20)).
 
     Parameters
     ----------
@@ -86,7 +86,7 @@ class ChanceMargin:
 
 
 class RobustMargin:
-    """``h_{M Z}(n)``, the robust margin of rows on ``M y`` (paper eq. ``tightcons``).
+    """``h_{M Z}(n)``, the robust margin of rows on ``M y`` (paper eq. (10)).
 
     For a zonotope ``Z`` (generators ``G``) it is ``sum |n^T M G|``, evaluated with one product.
     """

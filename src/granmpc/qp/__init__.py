@@ -1,4 +1,4 @@
-"""The QP of one horizon (paper eq. ``modifiedocp``): :mod:`.layout` (columns, shifts, plans),
+"""The QP of one horizon (paper eq. (21)): :mod:`.layout` (columns, shifts, plans),
 :mod:`.assemble` (cost, initial set, dynamics, projections, bounds), :mod:`.obstacles` (the
 re-linearised obstacle rows) and :mod:`.problem` (:class:`HorizonQP`, which owns its back-end)."""
 

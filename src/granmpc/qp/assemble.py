@@ -1,4 +1,4 @@
-"""Assembly of the QP of eq. ``modifiedocp``: cost, initial set, dynamics, projections and bounds.
+"""Assembly of the QP of eq. (21): cost, initial set, dynamics, projections and bounds.
 
 Each block is one short function that appends its entries and rows to a :class:`Rows`
 accumulator; the order of the calls in :class:`~granmpc.qp.problem.HorizonQP` fixes the row order.
@@ -221,7 +221,7 @@ def initial_rows(R: Rows, init: InitialSet, layout: Layout, nx: int) -> np.ndarr
 
 # ---------------------------------------------------------------------------------------------- cost
 def cost(horizon: Horizon, layout: Layout) -> tuple[sp.csc_matrix, np.ndarray, float]:
-    """``(P, q, constant)`` of the objective of eq. ``modifiedocp``: ``½ yᵀ P y + qᵀ y + constant``."""
+    """``(P, q, constant)`` of the objective of eq. (21): ``½ yᵀ P y + qᵀ y + constant``."""
     Pb = Entries()
     q = np.zeros(layout.n_variables)
     const = 0.0
@@ -235,7 +235,7 @@ def cost(horizon: Horizon, layout: Layout) -> tuple[sp.csc_matrix, np.ndarray, f
             const += float(c.reference @ c.Q @ c.reference)
         if layout.u_end_cols[j] is not None:
             # nu_Ns only feeds the projection: its input is costed once, by the next segment's first stage
-            # (paper eq. modifiedocp); components the projection ignores get a regularisation (else free)
+            # (paper eq. (21)); components the projection ignores get a regularisation (else free)
             Mu = horizon.projections[j].matrix[:, s.model.nx:]
             free = layout.u_end_cols[j][~np.any(Mu != 0, axis=0)]
             if free.size:
@@ -269,7 +269,7 @@ def _stage(Pb: Entries, xc, uc, Pxx, Pxu, Puu) -> None:
 
 # ---------------------------------------------------------------------------------------------- equalities
 def dynamics(R: Rows, horizon: Horizon, layout: Layout) -> None:
-    """``x_{i+1} - Phi x_i - B nu_i = 0`` per segment (paper eqs. ``nominalsys``, ``decomp``)."""
+    """``x_{i+1} - Phi x_i - B nu_i = 0`` per segment (paper eq. (5b), eq. (13a))."""
     for j, s in enumerate(horizon.segments):
         m = s.model
         for i in range(s.steps):
@@ -280,7 +280,7 @@ def dynamics(R: Rows, horizon: Horizon, layout: Layout) -> None:
 
 
 def projections(R: Rows, horizon: Horizon, layout: Layout) -> None:
-    """``(z, v)_Ns = Proj(x_nom, -K x_nom + nu)_Ns`` and ``c_Ns = v_Ns + K_c z_Ns`` (eq. ``modifiedocp``)."""
+    """``(z, v)_Ns = Proj(x_nom, -K x_nom + nu)_Ns`` and ``c_Ns = v_Ns + K_c z_Ns`` (eq. (21f), eq. (21g))."""
     segs = horizon.segments
     for j, P in enumerate(horizon.projections):
         dst = segs[j + 1].model
@@ -320,7 +320,7 @@ class SegmentBounds:
 
 def segment_bounds(horizon: Horizon, j: int, tightening: dict[int, RobustTightening],
                    covariances: dict[int, np.ndarray]) -> SegmentBounds:
-    """Robust rows tightened by the tube (eq. ``tightcons``), stochastic state rows by the chance margin."""
+    """Robust rows tightened by the tube (eq. (10)), stochastic state rows by the chance margin."""
     s = horizon.segments[j]
     m = s.model
     X = LinearRows.from_set(s.state_set, m.nx)
@@ -368,7 +368,7 @@ def handover_rows(R: Rows, horizon: Horizon, layout: Layout, tightening: dict[in
 
     The detailed extension ``x̄_{Ns+1} = Phi x̄_Ns + B nu_Ns`` (an equality), and with one slack ``s >= 0`` per
     segment the robust rows of that step: ``x̄_{Ns+1}`` in the tightened ``X``, ``ū_Ns = -K x̄_Ns + nu_Ns`` in the
-    tightened ``U`` and its rate from ``ū_{Ns-1}`` in the tightened rate set (eq. ``tightcons``), each side of a
+    tightened ``U`` and its rate from ``ū_{Ns-1}`` in the tightened rate set (eq. (10)), each side of a
     row moved by ``s`` (its obstacle rows, in :func:`~granmpc.qp.obstacles.obstacle_rows`, likewise).  What the
     next step's robust segment inherits when the shifted plan moves one step on.
     """

@@ -1,6 +1,6 @@
 """The elastic QP of the recovery phase: the linearised and chance rows of a :class:`HorizonQP` made soft.
 
-When a linearisation of the obstacle rows leaves the QP of eq. ``modifiedocp`` without a solution (a
+When a linearisation of the obstacle rows leaves the QP of eq. (21) without a solution (a
 start on the wrong side of an obstacle, a plan whose stochastic tail runs through a gap that the robust
 tightening closes once those steps become robust), the sequential-convex iterations have nothing to
 continue from.  The recovery phase solves instead the same QP with an exact ℓ1 penalty on the rows that
@@ -11,10 +11,10 @@ rows, whose supporting halfspaces are the convex–concave procedure's linearisa
 
 * **hard** (as in the QP): the dynamics, the projections, the initial set ``x0 - x̄0 ∈ Z``, the
   tightened state, input and rate rows of the robust segments, the input rows of the stochastic ones;
-* **robust obstacle rows** (eq. ``tightcons``): ``nᵀ y - s <= c``, ``s >= 0``, weight ``robust_weight · τ``
+* **robust obstacle rows** (eq. (10)): ``nᵀ y - s <= c``, ``s >= 0``, weight ``robust_weight · τ``
   per unit of position;
-* **chance rows** (the stochastic segments' obstacle rows, eq. ``probeq``, and their state rows,
-  eq. ``probeq_analytic``): ``nᵀ y - σ s <= c`` with ``σ = √(nᵀ Σ_k n)`` the row's standard deviation, so
+* **chance rows** (the stochastic segments' obstacle rows, eq. (16) with eq. (20), and their state rows,
+  eq. (20)): ``nᵀ y - σ s <= c`` with ``σ = √(nᵀ Σ_k n)`` the row's standard deviation, so
   that ``s`` is the violation in standard deviations, weight ``τ``.
 
 The weights order the priorities (hard rows, then robust obstacle rows, then chance rows, then cost) as far

@@ -2,14 +2,14 @@
 
 Each sequential-convex iteration re-linearises every obstacle row (:mod:`granmpc.qp.obstacles`):
 per row the supporting halfspace or first-order cut of its geometry at the linearisation point,
-minus its margin (``h_{CZ}(n)`` of a robust segment, eq. ``tightcons``; ``Phi^{-1}(p) sqrt(nᵀ Σ n)``
-of a stochastic one, eq. ``probeq_analytic``) and the back-off.  Row by row in NumPy this is a few
+minus its margin (``h_{CZ}(n)`` of a robust segment, eq. (10); ``Phi^{-1}(p) sqrt(nᵀ Σ n)``
+of a stochastic one, eq. (20)) and the back-off.  Row by row in NumPy this is a few
 dozen small array operations per group, each costing more in the interpreter than in arithmetic;
 :class:`FusedRows` packs the rows of all groups into flat tables once and computes them in one
 loop.
 
 Supported: :class:`~granmpc.constraints.EllipseObstacle` (tangent at the radial boundary point,
-or the first-order cut of eq. ``probeq``) and :class:`~granmpc.constraints.BoxObstacle`, with
+or the first-order cut of eq. (16)) and :class:`~granmpc.constraints.BoxObstacle`, with
 zonotope, chance or no margins.  Other geometries (and an environment without numba, or with
 ``GRANMPC_KERNEL=numpy``) keep the per-group NumPy path, the same arithmetic written with array
 operations (``tests/test_kernels.py`` checks the two against each other, the corner cases included).
@@ -125,7 +125,7 @@ def _rows(P, k, backoff, kind, steps, center, velocity, a, b, fallback, fallback
                 rel[j] = (P[i, j] - q[j]) / a[i, j]
                 s += rel[j] ** 2
                 g2 += (2.0 * rel[j] / a[i, j]) ** 2
-            if kind[i] == 1 and np.sqrt(g2) > 1e-9:  # first-order cut of g = |rel|^2 - 1 (paper eq. probeq)
+            if kind[i] == 1 and np.sqrt(g2) > 1e-9:  # first-order cut of g = |rel|^2 - 1 (paper eq. (16))
                 for j in range(d):
                     n[j] = -((2.0 * rel[j] / a[i, j]) / np.sqrt(g2))
                     c += n[j] * P[i, j]

@@ -1,4 +1,4 @@
-"""Where every quantity of eq. ``modifiedocp`` lives in the QP's decision vector, and how to read a plan back.
+"""Where every quantity of eq. (21) lives in the QP's decision vector, and how to read a plan back.
 
 Decision variables, per segment ``j`` with model ``(A_j, B_j, K_j)`` and ``N_j`` steps:
 

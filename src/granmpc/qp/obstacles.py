@@ -3,10 +3,10 @@
 At every sequential-convex iteration the non-convex constraint "position outside the obstacle"
 becomes the supporting halfspace of the obstacle at the current linearisation point
 (:meth:`~granmpc.constraints.Obstacle.supporting_halfspaces`), moved by the segment's margin:
-``h_{CZ}(n)`` for a robust segment (paper eq. ``tightcons`` applied to the halfspace) and
-``Phi^{-1}(p) sqrt(n^T C Sigma_k C^T n)`` for a stochastic one (eq. ``probeq_analytic``).  A
+``h_{CZ}(n)`` for a robust segment (paper eq. (10) applied to the halfspace) and
+``Phi^{-1}(p) sqrt(n^T C Sigma_k C^T n)`` for a stochastic one (eq. (20)).  A
 stochastic segment in the paper's form (:attr:`ChanceObstacles.GRADIENT`, the default) linearises
-the obstacle's own function ``g`` instead of taking the tangent (eq. ``probeq``: the cut
+the obstacle's own function ``g`` instead of taking the tangent (eq. (16) in eq. (20): the cut
 ``g(z_hat) + grad g^T (z - z_hat) >= gamma``, divided by ``||grad g||``, so the margin is the same
 expression in the cut's unit normal).  Only the coefficients and the upper bounds of these rows
 change after set-up.
@@ -42,7 +42,7 @@ class ObstacleRows:
     cols: np.ndarray  #: variable columns of the positions (k, d)
     steps: np.ndarray  #: step offsets within the horizon (k,)
     margin: Callable[[np.ndarray], np.ndarray]  #: normals (k, d) -> margins (k,)
-    first_order: bool = False  #: linearise the obstacle's function g (paper eq. probeq), not its tangent
+    first_order: bool = False  #: linearise the obstacle's function g (paper eq. (16)), not its tangent
     handover: bool = False  #: the soft row of a robust segment's hand-over (its detailed extension, one step)
 
     def halfspaces(self, points: np.ndarray, k: int, backoff: float) -> tuple[np.ndarray, np.ndarray]:

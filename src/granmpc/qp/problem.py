@@ -1,4 +1,4 @@
-"""``HorizonQP``: the sparse QP of one horizon (paper eq. ``modifiedocp``), built valid, owning its back-end.
+"""``HorizonQP``: the sparse QP of one horizon (paper eq. (21)), built valid, owning its back-end.
 
 The pattern of ``P`` and ``A`` is fixed at construction, where the rows that change later (the
 initial set and the obstacle halfspaces) get valid numbers for ``x0 = 0`` and a linearisation
@@ -53,7 +53,7 @@ class HorizonQP:
     enlargement_coordinates : EnlargementCoordinates
         What ``max ||z||`` measures in ``"enlarge"`` mode.
     chance_obstacles : ChanceObstacles
-        ``"gradient"`` (default, the paper's eq. ``probeq``): a stochastic obstacle row is the
+        ``"gradient"`` (default, the paper's eq. (20)): a stochastic obstacle row is the
         first-order cut of the obstacle's function ``g``, tightened by
         ``Phi^{-1}(p) sqrt(grad g^T Sigma grad g) / ||grad g||``; ``"tangent"``: the tangent halfspace
         at the obstacle, tightened along its unit normal.  For an ellipse the paper's form asks for
@@ -404,7 +404,7 @@ class HorizonQP:
         return float(linear @ s + quadratic @ (s * s))
 
     def objective(self, x: np.ndarray) -> float:
-        """Cost of eq. ``modifiedocp`` at ``x`` (including the constant terms)."""
+        """Cost of eq. (21) at ``x`` (including the constant terms)."""
         if self._objective is not None:
             return self._objective(x)
         return float(0.5 * x @ (self.P @ x) + self.q @ x + self.cost_constant)

@@ -173,7 +173,7 @@ def _tube(segment, j: int, epsilon: float, tube_set, handover: bool) -> RobustTi
 
 
 def _covariances(horizon: Horizon) -> dict[int, np.ndarray]:
-    """Error covariances of stochastic segments over their steps (paper eq. ``propagation``)."""
+    """Error covariances of stochastic segments over their steps (paper eq. (14))."""
     out: dict[int, np.ndarray] = {}
     segs, starts = horizon.segments, horizon.starts
     for j, s in enumerate(segs):

@@ -8,7 +8,7 @@ of ``A`` costs a copy, not a triangular solve with every row.  This back-end onl
 changes (the reduction's particular point, linear cost and bound offsets), per sequential-convex iteration only
 the obstacle rows (their rows of ``A_i T`` re-computed from their few non-zeros, compiled where numba is
 installed, the others kept), and a solution comes back through the reduction's inverse.  For eq.
-``modifiedocp`` ``w`` has as many components as the initial nominal state and the decision inputs together.
+(21) ``w`` has as many components as the initial nominal state and the decision inputs together.
 DAQP keeps its working set between solves, so consecutive iterations and steps, whose active rows barely change,
 start from the previous optimum's active set; after a failed (infeasible) solve the next one starts from the last
 optimum's active set, read from the signs of its multipliers, not from the failed one's nor from an empty one.

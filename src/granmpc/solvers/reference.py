@@ -1,4 +1,4 @@
-"""An independent reference of the OCP (paper eq. ``modifiedocp``), solved by IPOPT through CasADi.
+"""An independent reference of the OCP (paper eq. (21)), solved by IPOPT through CasADi.
 
 Optional extra ``granmpc[nlp]``.  The reference is written from the declaration only — the
 :class:`~granmpc.horizon.Horizon` (segments, costs, sets, projections), the models, the obstacles
@@ -12,21 +12,21 @@ Formulation, in granmpc's sign convention (``u = -K x + nu``, ``Phi = A - B K``)
 * variables of segment ``j`` (``N_j`` steps): nominal states at its ``N_j + 1`` steps and decision
   inputs (``nu`` or ``c``) at its ``N_j`` steps; if the projection to segment ``j + 1`` uses the
   input, the paper's extra ``nu_Ns``, used only in the projection ("necessary only to compute"
-  eq. ``generalocp_proj``): no cost, no robust bound (the paper bounds ``u_k`` for ``k <= Ns - 1``;
+  eq. (3e)): no cost, no robust bound (the paper bounds ``u_k`` for ``k <= Ns - 1``;
   its image ``v_Ns`` is bounded by the next segment's input set);
 * initial set ``x0 - x_nom_0 ∈ Z`` for a robust first segment (H-representation, or the
   zonotope lifting ``x0 - x_nom_0 = c + G lam``, ``|lam| <= 1``); ``z_0 = x0`` for a stochastic one;
 * cost ``sum_j sum_{i < N_j} ||x_i - r_j||^2_{Q_j} + ||u_i||^2_{R_j}`` over each segment's own
   inputs ``u = -K x + nu`` plus ``||x_N - r||^2_T`` of the last segment (``||x||_Q^2 = x^T Q x``);
 * dynamics ``x+ = Phi x + B nu``; projection ``(z, v)_Ns = Proj(x_Ns, u_Ns)``, ``c_Ns = v_Ns + K_c z_Ns``;
-* robust segments (eq. ``tightcons``): ``X ⊖ Z`` on all states, ``U ⊖ (-K Z)`` on the nominal inputs,
+* robust segments (eq. (10)): ``X ⊖ Z`` on all states, ``U ⊖ (-K Z)`` on the nominal inputs,
   input rates tightened by ``-K (Phi - I) Z ⊕ -K D``, obstacles ``n^T (p - q(p)) >= h_{CZ}(n)``
   (``q`` the radial projection on the ellipse, ``n`` the unit outward normal there; for a box the
   signed distance with ``n`` the direction from the closest box point); published tightened sets
   and obstacles (:class:`~granmpc.tightening.RobustTightening`) replace these unchanged;
-* stochastic segments (eqs. ``probeq_analytic``, ``propagation``): ``g(z) >= gamma`` with
+* stochastic segments (eq. (20), eq. (14)): ``g(z) >= gamma`` with
   ``gamma = sqrt(2 grad g^T Sigma_k grad g) erfinv(2p - 1)`` for the linear rows of ``Xi`` and for
-  the obstacles with the ellipse's own ``g = sum ((p - m) / a)^2 - 1`` (paper eq. ``ell_con``) and
+  the obstacles with the ellipse's own ``g = sum ((p - m) / a)^2 - 1`` (paper eq. (25)) and
   ``grad g = 2 (p - m) / a^2``; a box uses its signed distance and unit gradient.  ``V`` bounds the
   nominal inputs ``v``.  ``Sigma_k`` starts from ``Sigma_Ns`` pre-computed from ``Sigma_0 = 0``
   (paper Section 3.3), or from the previous stochastic segment's end covariance mapped by the
@@ -157,7 +157,7 @@ def _support(S: ConvexSet, directions: np.ndarray) -> np.ndarray:
 
 
 def _covariance_run(model, steps: int, start: np.ndarray) -> np.ndarray:
-    """``Sigma_0 .. Sigma_steps`` of paper eq. ``propagation``: ``Sigma+ = Phi Sigma Phi^T + G Sigma_w G^T``."""
+    """``Sigma_0 .. Sigma_steps`` of paper eq. (14): ``Sigma+ = Phi Sigma Phi^T + G Sigma_w G^T``."""
     Phi = model.A - model.B @ model.gain
     W = model.G @ model.noise_cov @ model.G.T
     out = [start]
@@ -173,7 +173,7 @@ class _ObstacleTerm:
     obstacle: Obstacle  #: the geometry used (the given tightened one, or the user's)
     name: str
     index: np.ndarray  #: position coordinates in the model's state
-    rule: str  #: "exact" (g >= 0), "robust" (>= h_{CZ}(n)) or "chance" (>= gamma, eq. probeq_analytic)
+    rule: str  #: "exact" (g >= 0), "robust" (>= h_{CZ}(n)) or "chance" (>= gamma, eq. (20))
     margin_set: ConvexSet | None = None  #: robust: C Z (zonotope reduced, or HullSum)
     covariances: np.ndarray | None = None  #: chance: (N_j + 1, d, d) position covariances
     scale: float = 0.0  #: chance: erfinv(2p - 1)
@@ -202,7 +202,7 @@ class _SegmentData:
 
 
 class ReferenceNLP:
-    """IPOPT reference of paper eq. ``modifiedocp`` for a horizon (see the module docstring).
+    """IPOPT reference of paper eq. (21) for a horizon (see the module docstring).
 
     Parameters
     ----------
@@ -255,7 +255,7 @@ class ReferenceNLP:
         return sd
 
     def _robust_rows(self, sd: _SegmentData, m, tt: RobustTightening | None) -> None:
-        """Paper eq. ``tightcons``: ``X ⊖ Z``, ``U ⊖ (-K Z)``, rates ``⊖ (-K (Phi - I) Z ⊕ -K D)``."""
+        """Paper eq. (10): ``X ⊖ Z``, ``U ⊖ (-K Z)``, rates ``⊖ (-K (Phi - I) Z ⊕ -K D)``."""
         Z = tt.Z if tt is not None else minimal_rpi(sd.Phi, m.disturbance, RPI_EPSILON).Z
         sd.Z = Z
         if tt is not None and tt.state_set is not None:
@@ -293,7 +293,7 @@ class ReferenceNLP:
             sd.obstacles.append(_ObstacleTerm(o, o.name, idx, "robust", margin_set=CZ))
 
     def _chance_rows(self, sd: _SegmentData, j: int) -> None:
-        """Paper eq. ``probeq_analytic`` on the rows of ``Xi`` and the obstacles (``Sigma_k``: eq. ``propagation``)."""
+        """Paper eq. (20) on the rows of ``Xi`` and the obstacles (``Sigma_k``: eq. (14))."""
         hz = self.horizon
         m = hz.segments[j].model
         S = _covariance_run(m, sd.N, self._start_covariance(j))
@@ -436,7 +436,7 @@ class ReferenceNLP:
         return ca.vertcat(z0, v0) - image
 
     def _cost_expr(self, ca, parts):
-        """Paper eq. ``modifiedocp`` objective over each segment's own stages, terminal cost of the last."""
+        """Paper eq. (21) objective over each segment's own stages, terminal cost of the last."""
         f = 0
         for sd, (X, U) in zip(self._segs, parts):
             c = sd.cost
@@ -473,7 +473,7 @@ class ReferenceNLP:
         if isinstance(o, EllipseObstacle):
             m = ca.DM(o.center) + step * o.dt * ca.DM(o.velocity)
             a = ca.DM(o.semi_axes)
-            if term.rule == "chance":  # paper eq. (7) with g of eq. ell_con
+            if term.rule == "chance":  # paper eq. (20) with g of eq. (25)
                 g = ca.sumsqr((p - m) / a) - 1
                 grad = 2 * (p - m) / (a * a)
                 return g - ca.sqrt(2 * ca.bilin(ca.DM(term.covariances[i]), grad, grad) + SMOOTHING) * term.scale
@@ -524,7 +524,7 @@ class ReferenceNLP:
         return out
 
     def objective(self, plan) -> float:
-        """The paper's objective (eq. ``modifiedocp``) of a plan (items with ``states``, nominal ``inputs``)."""
+        """The paper's objective (eq. (21)) of a plan (items with ``states``, nominal ``inputs``)."""
         args = [a.T for XU in self._plan_arrays(plan) for a in XU]
         return float(self._cost_fn(*args))
 
@@ -587,7 +587,7 @@ class ReferenceNLP:
         return dict(self._options)
 
     def solve(self, state, k: int, initial_guess=None) -> ReferenceResult:
-        """Solve eq. ``modifiedocp`` at the measured ``state`` and absolute step ``k``.
+        """Solve eq. (21) at the measured ``state`` and absolute step ``k``.
 
         Parameters
         ----------

@@ -1,8 +1,10 @@
-"""The paper's robot study (Section 4) and the user's own studies: one user of the core library.
+"""The study engine: scenario files, resumable Monte Carlo campaigns on local processes or Dask, run records,
+parameter sweeps, single episodes and their figures, for any linear system.
 
-Nothing in the core (``granmpc`` outside this package) imports it.  Modules: :mod:`.scenario`
-(scenario files), :mod:`.paper` (tightening modes and the study's controllers), :mod:`.campaign`
-(parallel, resumable Monte Carlo campaigns), :mod:`.results` (run records <-> Parquet),
-:mod:`.outcomes` (what a run achieved), :mod:`.reproduce` (``granmpc reproduce``),
-:mod:`.report`, :mod:`.figures`, :mod:`.tightening_report` (``granmpc sets``) and :mod:`.bench`.
+Nothing in the core (``granmpc`` outside this package and :mod:`granmpc.study.reproduction`) imports it, and it imports
+nothing of the paper's reproduction (:mod:`granmpc.study.reproduction`), which is one study built on it.  Modules:
+:mod:`.scenario` (scenario files), :mod:`.campaign` (campaigns of run specs, each naming its controller factory),
+:mod:`.dask_executor`, :mod:`.results` (run records <-> Parquet), :mod:`.outcomes` (what a run achieved),
+:mod:`.sweep` and :mod:`.sweep_data` (``granmpc sweep``), :mod:`.episode` (``granmpc run``), :mod:`.validate`
+(``granmpc validate``), :mod:`.tightening_report` (``granmpc sets``) and :mod:`.plotting`.
 """

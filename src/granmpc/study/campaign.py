@@ -1,12 +1,19 @@
 """Monte Carlo campaigns: many closed-loop runs in parallel, one Parquet file per finished run.
 
 A campaign is a list of :class:`RunSpec`, each carrying every setting of its run (method, run
-index, seed, tightening mode, robust ellipse margin, disturbance mode, step limit, cold start,
-side choice, QP back-end, scenario) and the identity of what it runs on: the scenario file's content hash and
+index, seed, disturbance mode, step limit, side choice, QP back-end, scenario, and the controller factory with its
+options) and the identity of what it runs on: the scenario file's content hash and
 the code version (:func:`code_version`).  Its :attr:`RunSpec.key`, the file stem, spells out every
 setting and ends with a digest of all fields, so a saved run is reused only by a spec equal in
 every field: after a default, the scenario file or the code changes, no run of another
 configuration is silently taken for this one.
+
+The controller of a run is the scenario's own (:meth:`Scenario.controller
+<granmpc.study.scenario.Scenario.controller>`) unless the spec names a **controller factory**: a function
+``factory(scenario, method, *, solver, side_choice, **options) -> Controller`` given by its import path
+``"package.module:function"`` (a path, not an object, so that a spec pickles to any worker and hashes the same in
+every process); a study on top of the engine (the paper's reproduction, :mod:`granmpc.study.reproduction`) builds its
+controllers so.
 
 :func:`run_campaign` executes the specs that have no file yet in ``DIR/runs/`` — so rerunning an
 interrupted campaign completes only the missing runs — in local worker processes, with a
@@ -25,6 +32,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import re
 import traceback
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
@@ -37,12 +45,40 @@ import numpy as np
 from ..errors import ValidationError
 from ..settings import SolverName, choice
 from ..simulate import DisturbanceMode
-from .config import ColdStart, StudyConfig, TighteningMode
+from .scenario import DEFAULT_SCENARIO
 
-__all__ = ["RunSpec", "campaign_specs", "run_campaign", "run_campaigns", "CampaignResult", "CampaignInterrupted",
-           "load_runs", "execute", "code_version"]
+__all__ = ["RunSpec", "RunSettings", "campaign_specs", "run_campaign", "run_campaigns", "CampaignResult",
+           "CampaignInterrupted", "load_runs", "execute", "code_version", "spec_controller", "resolve_factory"]
 
-_DEFAULTS = StudyConfig()
+_FACTORY = re.compile(r"[A-Za-z_][\w.]*:[A-Za-z_]\w*")
+
+
+@dataclass(frozen=True)
+class RunSettings:
+    """The settings a campaign's runs share (a study's configuration has them all, under these names)."""
+
+    scenario: str = DEFAULT_SCENARIO  #: scenario file or bundled name
+    disturbance: DisturbanceMode = DisturbanceMode.UNIFORM
+    max_steps: int | None = None  #: step limit (``None``: the scenario's)
+    solver: SolverName = SolverName.AUTO  #: QP back-end of the controllers
+    side_choice: bool = True  #: the controllers choose each obstacle's side globally
+    base_seed: int = 0  #: seed of run 0 (run ``i``: ``base_seed + i``)
+
+
+def resolve_factory(path: str):
+    """The function a controller factory path ``"package.module:function"`` names; a clear error if none."""
+    import importlib
+
+    if not isinstance(path, str) or not _FACTORY.fullmatch(path):
+        raise ValidationError(f"a controller factory is 'package.module:function'; got {path!r}")
+    module, _, name = path.partition(":")
+    try:
+        fn = getattr(importlib.import_module(module), name)
+    except (ImportError, AttributeError) as exc:
+        raise ValidationError(f"controller factory {path!r} does not import: {exc}") from None
+    if not callable(fn):
+        raise ValidationError(f"controller factory {path!r} is not a function")
+    return fn
 
 
 def code_version() -> str:
@@ -65,28 +101,32 @@ def code_version() -> str:
 class RunSpec:
     """One closed-loop run of a campaign: every setting, and the identity of scenario and code."""
 
-    method: str  #: a method of the scenario (the paper's: :class:`~granmpc.study.config.Method`)
+    method: str  #: a method of the scenario
     run: int
     seed: int
-    tightening: TighteningMode
-    ellipse_margin: float | None  #: robust ellipse margin of a ``paper`` run (``None``: not a paper run)
     disturbance: DisturbanceMode
     max_steps: int | None  #: step limit (``None``: the scenario's)
-    group: str  #: campaign part (``main``, ``sweep``, ...), part of the file name
-    cold_start: ColdStart
+    group: str  #: campaign part (``main``, a sweep's grid point, ...), part of the file name
     solver: SolverName  #: QP back-end of the controller
     side_choice: bool  #: the controller chooses each obstacle's side globally (else: a single start)
     scenario: str  #: scenario file or bundled name
     scenario_hash: str  #: sha256 of the scenario file (:attr:`Scenario.content_hash`; with overrides: of both)
     code: str  #: :func:`code_version` of the code that makes the run
     overrides: tuple = ()  #: ((key path, value), ...) applied to the scenario file (a sweep's grid point)
+    factory: str = ""  #: controller factory ``"package.module:function"`` (empty: the scenario's own controller)
+    options: tuple = ()  #: ((name, value), ...): the factory's keyword options, stored as the run's labels too
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "overrides", tuple((str(k), _plain(v)) for k, v in self.overrides))
-        object.__setattr__(self, "tightening", choice(TighteningMode, self.tightening, "tightening"))
+        object.__setattr__(self, "options", tuple((str(k), _plain(v)) for k, v in self.options))
         object.__setattr__(self, "disturbance", choice(DisturbanceMode, self.disturbance, "disturbance"))
-        object.__setattr__(self, "cold_start", choice(ColdStart, self.cold_start, "cold_start"))
         object.__setattr__(self, "solver", choice(SolverName, self.solver, "solver"))
+        if self.factory and not _FACTORY.fullmatch(self.factory):
+            raise ValidationError(f"factory must be 'package.module:function'; got {self.factory!r}")
+
+    def option(self, name: str, default=None):
+        """The factory option ``name`` of this run (``default`` if it has none)."""
+        return dict(self.options).get(name, default)
 
     @cached_property
     def digest(self) -> str:
@@ -96,49 +136,56 @@ class RunSpec:
 
     @cached_property
     def key(self) -> str:
-        """File stem, unique per spec: every setting spelled out, then :attr:`digest`."""
-        m = "none" if self.ellipse_margin is None else f"{self.ellipse_margin:.4f}"
+        """File stem, unique per spec: every setting spelled out (the options by value), then :attr:`digest`."""
         steps = "scenario" if self.max_steps is None else str(self.max_steps)
         sides = "sides" if self.side_choice else "single"
-        return (f"{self.group}__{self.method}__{self.tightening}__m{m}__{self.disturbance}__cs-{self.cold_start}"
-                f"__{sides}__{self.solver}__steps-{steps}__seed{self.seed}__{Path(self.scenario).stem}__run{self.run:04d}"
-                f"__{self.digest}")
+        opts = "-".join(_option_text(v) for _, v in self.options) or "own"
+        return (f"{self.group}__{self.method}__{opts}__{self.disturbance}__{sides}__{self.solver}__steps-{steps}"
+                f"__seed{self.seed}__{Path(self.scenario).stem}__run{self.run:04d}__{self.digest}")
 
     def labels(self) -> dict:
-        """The labels stored in the run's file (the Parquet columns of a run)."""
-        return {"run": self.run, "tightening": str(self.tightening),
-                "ellipse_margin": float("nan") if self.ellipse_margin is None else float(self.ellipse_margin),
-                "group": self.group, "cold_start": str(self.cold_start), "solver": str(self.solver),
-                "side_choice": bool(self.side_choice)}
+        """The labels stored in the run's file (the Parquet columns of a run): its options among them."""
+        return {"run": self.run, "group": self.group, "solver": str(self.solver),
+                "side_choice": bool(self.side_choice), **{k: _label(v) for k, v in self.options}}
 
 
-def campaign_specs(methods, runs: int, config: StudyConfig = _DEFAULTS, *, scenario_hash: str | None = None,
-                   code: str | None = None,
-                   group: str = "main", tightening: TighteningMode | str | None = None,
-                   ellipse_margin: float | None = None, cold_start: ColdStart | str = ColdStart.HOLD,
+def _option_text(v) -> str:
+    return "none" if v is None else f"{v:.4f}" if isinstance(v, float) else str(v)
+
+
+def _label(v):
+    """An option as a Parquet column value: ``None`` as NaN (a float column), tuples as text."""
+    if v is None:
+        return float("nan")
+    return json.dumps(v) if isinstance(v, tuple) else v
+
+
+def campaign_specs(methods, runs: int, settings=None, *, scenario_hash: str | None = None,
+                   code: str | None = None, group: str = "main", factory: str = "", options: dict | None = None,
                    base_seed: int | None = None, side_choice: bool | None = None) -> list[RunSpec]:
     """Specs of ``runs`` runs per method (run-major order, so partial campaigns cover all methods).
 
-    Settings come from ``config``; ``tightening``, ``ellipse_margin``, ``base_seed`` and
-    ``side_choice`` override its fields of those names.  A ``paper`` run carries the
-    margin, the other modes none.  ``scenario_hash`` and ``code`` identify the scenario file and
-    the code (default: computed here; a caller that plans several campaigns computes them once).
+    ``settings``: a :class:`RunSettings` or any object with its fields (a study's configuration; default
+    ``RunSettings()``); ``base_seed`` and ``side_choice`` override its fields of those names.  ``factory`` and
+    ``options``: the controller factory and its keyword options (default: the scenario's own controller).
+    ``scenario_hash`` and ``code`` identify the scenario file and the code (default: computed here; a caller
+    that plans several campaigns computes them once).
     """
+    settings = RunSettings() if settings is None else settings
     if isinstance(runs, bool) or int(runs) != runs or int(runs) < 0:
         raise ValidationError(f"runs must be a non-negative integer; got {runs!r}")
-    mode = choice(TighteningMode, config.tightening if tightening is None else tightening, "tightening")
-    margin = config.ellipse_margin if ellipse_margin is None else float(ellipse_margin)
-    seed0 = config.base_seed if base_seed is None else int(base_seed)
+    seed0 = settings.base_seed if base_seed is None else int(base_seed)
     if scenario_hash is None:
         from .scenario import load_scenario
 
-        scenario_hash = load_scenario(config.scenario).content_hash
+        scenario_hash = load_scenario(settings.scenario).content_hash
     code = code_version() if code is None else code
-    return [RunSpec(method=m, run=i, seed=seed0 + i, tightening=mode,
-                    ellipse_margin=margin if mode is TighteningMode.PAPER else None, disturbance=config.disturbance,
-                    max_steps=config.max_steps, group=group, cold_start=cold_start, solver=config.solver,
-                    side_choice=config.side_choice if side_choice is None else bool(side_choice),
-                    scenario=config.scenario, scenario_hash=scenario_hash, code=code)
+    opts = tuple((options or {}).items())
+    return [RunSpec(method=m, run=i, seed=seed0 + i, disturbance=settings.disturbance,
+                    max_steps=settings.max_steps, group=group, solver=settings.solver,
+                    side_choice=settings.side_choice if side_choice is None else bool(side_choice),
+                    scenario=settings.scenario, scenario_hash=scenario_hash, code=code, factory=factory,
+                    options=opts)
             for i in range(int(runs)) for m in methods]
 
 
@@ -228,16 +275,22 @@ def simulate_spec(spec: RunSpec):
         return _simulate(spec)
 
 
+def spec_controller(scen, spec: RunSpec):
+    """The controller of a spec's run: its factory's, else the scenario's own."""
+    if not spec.factory:
+        return scen.controller(spec.method, solver=spec.solver, side_choice=spec.side_choice)
+    return resolve_factory(spec.factory)(scen, spec.method, solver=spec.solver, side_choice=spec.side_choice,
+                                         **dict(spec.options))
+
+
 def _simulate(spec: RunSpec):
-    from .paper import study_controller
     from .results import simulate_run
 
     scen = spec_scenario(spec)
     if scen.content_hash != spec.scenario_hash:
         raise ValidationError(f"{scen.source} changed since the campaign was planned (content hash"
                               f" {scen.content_hash[:12]}, spec {spec.scenario_hash[:12]}); plan it again")
-    ctrl = study_controller(scen, spec.method, spec.tightening, spec.ellipse_margin, cold_start=spec.cold_start,
-                            solver=spec.solver, side_choice=spec.side_choice)
+    ctrl = spec_controller(scen, spec)
     _fault_hook()
     run = simulate_run(scen, ctrl, method=spec.method, seed=spec.seed, disturbance=spec.disturbance,
                        max_steps=spec.max_steps, labels=spec.labels())

@@ -18,7 +18,7 @@ import numpy as np
 from ..constraints import BoxObstacle, EllipseObstacle, LinearRows, PolytopeObstacle
 from ..errors import ScenarioError
 from ..horizon import SegmentKind
-from .figures import _plt
+from .plotting import pyplot, support_outline
 from .results import Run, simulate_run
 
 __all__ = ["run_episode", "trajectory_figure", "episode_animation"]
@@ -70,7 +70,6 @@ def _bounds(ax, scenario, model, names) -> None:
 def _tube(ax, ctrl, plan_positions: np.ndarray, names) -> None:
     """``x_nom ⊕ C Z`` at each robust step of a plan (outlines, one legend entry), if the first segment is robust
     (the growing tightening: ``F_i`` at step ``i``)."""
-    from .figures import _support_outline
 
     if ctrl.Z is None:
         return
@@ -80,7 +79,7 @@ def _tube(ax, ctrl, plan_positions: np.ndarray, names) -> None:
     growing = tt is not None and tt.growing
     for i, p in enumerate(plan_positions):
         Z = tt.sets[min(i, len(tt.sets) - 1)] if growing else ctrl.Z
-        outline = _support_outline(lambda th, Z=Z: Z.support(th @ C))
+        outline = support_outline(lambda th, Z=Z: Z.support(th @ C))
         ax.plot(*(p + outline).T, color="tab:green", lw=0.5, alpha=0.6,
                 label=None if i else ("reachable error sets F_i around the plan" if growing else "tube x̄ ⊕ Z"))
 
@@ -127,7 +126,7 @@ def trajectory_figure(run: Run, scenario, ctrl, path, k: int | None = None):
     """The real path, the obstacles (a moving one along time and where it was at the path's closest approach), the
     state bounds and the plan made at step ``k`` (default: the last) with its tube, every drawn set in the legend."""
     names = _check_plane(scenario)
-    plt = _plt()
+    plt = pyplot()
     k = run.steps - 1 if k is None else int(k)
     fig, ax = plt.subplots(figsize=(9, 4.5))
     _bounds(ax, scenario, ctrl.model, names)
@@ -174,7 +173,7 @@ def episode_animation(run: Run, scenario, path, fps: int = 10, ctrl=None) -> Pat
     stochastic parts, with the tube around the robust part where ``ctrl`` is given), the target and the state
     bounds, on axes that hold all of them (GIF)."""
     names = _check_plane(scenario)
-    plt = _plt()
+    plt = pyplot()
     from matplotlib.animation import FuncAnimation, PillowWriter
 
     p = run.positions()
@@ -240,23 +239,23 @@ def _animation_axes(run: Run, scenario, names, p: np.ndarray, ctrl, plt):
 
 
 def run_episode(scenario, method: str, *, seed: int = 0, steps: int | None = None, out: str | Path = "run",
-                tightening=None, animation: bool = True, log=print) -> dict:
+                controller=None, animation: bool = True, log=print) -> dict:
     """Simulate one episode of ``method`` and write ``run.parquet``, ``trajectory.png`` (and ``run.gif``).
 
-    ``tightening`` is a tightening mode of the paper's study (``paper``, ``paper-literal``) for the
-    robot scenario; default: the scenario's own (computed) tightening.  Returns a small summary.
+    ``controller``: the controller to run (default: the scenario's own, :meth:`Scenario.controller
+    <granmpc.study.scenario.Scenario.controller>`); a study built on the engine passes its own.  Returns a small
+    summary.
     """
     from .outcomes import violations
-    from .paper import study_controller
 
     if method not in scenario.methods:
         raise ScenarioError(f"unknown method {method!r}; the scenario defines {sorted(scenario.methods)}")
-    ctrl = (scenario.controller(method) if tightening is None else study_controller(scenario, method, tightening))
+    ctrl = scenario.controller(method) if controller is None else controller
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     run = simulate_run(scenario, ctrl, method=method, seed=seed, max_steps=steps,
-                       labels={"seed": seed, "tightening": str(tightening or "scenario")})
+                       labels={"seed": seed})
     wall = time.perf_counter() - t0
     run.to_frame().to_parquet(out / "run.parquet", index=False)
     made = [out / "run.parquet"]

@@ -30,10 +30,11 @@ from ..models import GaussianModel, LinearModel, Projection
 from ..sets import Box, Polytope
 from ..settings import RPI_EPSILON
 from ..tightening import RobustTightening, fitted_tube
-from .config import DEFAULT_SCENARIO
 
 __all__ = ["Scenario", "load_scenario", "scenario_path"]
 
+#: the bundled scenario a command runs when none is named (the paper's robot)
+DEFAULT_SCENARIO = "robot_paper"
 _TOP = {"scenario", "models", "projections", "obstacles", "methods", "tightening", "paper"}
 _SCENARIO = {"name", "description", "dt", "initial_state", "max_steps", "risk", "robot_radius", "target",
              "target_radius", "position_coordinates"}

@@ -8,6 +8,9 @@ grid, each axis by the scenario format's dotted key paths (``docs/scenario-forma
     scenario = "robot_paper"          # a file or a bundled name
     methods = ["granularity", "single_rsmpc", "single_rmpc"]
     runs = 10                         # seeded runs per grid point and method (seeds base_seed, base_seed + 1, ...)
+    # optional: a controller factory "package.module:function" and its options (default: the scenario's own)
+    controller = "mylab.controllers:tuned"    # called as tuned(scenario, method, solver=, side_choice=, **options)
+    options = { horizon_scale = 2 }
 
     [[axes]]
     name = "risk"
@@ -41,13 +44,14 @@ from pathlib import Path
 from ..errors import ScenarioError, ValidationError
 from ..settings import SolverName, choice
 from ..simulate import DisturbanceMode
-from .config import StudyConfig, TighteningMode
+from .campaign import RunSettings, resolve_factory
 
 __all__ = ["Axis", "Sweep", "load_sweep", "sweep_specs", "run_sweep", "sweep_path", "BUNDLED"]
 
 BUNDLED = Path(__file__).with_name("sweeps")
-_SWEEP_KEYS = {"name", "description", "scenario", "methods", "runs", "base_seed", "tightening", "ellipse_margin",
+_SWEEP_KEYS = {"name", "description", "scenario", "methods", "runs", "base_seed", "controller", "options",
                "solver", "side_choice", "max_steps", "disturbance"}
+_TOP_KEYS = {"sweep", "axes"}
 _AXIS_KEYS = {"name", "keys", "values"}
 _NAME = re.compile(r"[A-Za-z][A-Za-z0-9_]*")
 
@@ -90,9 +94,11 @@ class Sweep:
     scenario: str
     methods: tuple[str, ...]
     runs: int
-    config: StudyConfig
+    config: RunSettings  #: the settings every run shares
     axes: tuple[Axis, ...]
     source: str
+    factory: str = ""  #: the controller factory (empty: the scenario's own controller)
+    options: tuple = ()  #: ((name, value), ...): the factory's options
 
 
 def _token(v) -> str | None:
@@ -163,7 +169,7 @@ def load_sweep(name_or_path: str | Path) -> Sweep:
         raw = tomllib.loads(path.read_text())
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
         raise ScenarioError(f"{src}: not valid TOML: {exc}") from exc
-    _unknown(raw, {"sweep", "axes"}, "", src)
+    _unknown(raw, _TOP_KEYS, "", src)
     sw = raw.get("sweep")
     if not isinstance(sw, dict):
         raise ScenarioError(f"{src}: missing table [sweep]")
@@ -201,22 +207,38 @@ def _sweep(sw: dict, axes, src: str, stem: str) -> Sweep:
     if isinstance(runs, bool) or not isinstance(runs, int) or runs < 1:
         raise ScenarioError(f"{src}: [sweep].runs must be a positive integer; got {runs!r}")
     try:
-        mode = choice(TighteningMode, sw.get("tightening", "paper" if scen.paper else "computed"), "[sweep].tightening")
-        if mode is not TighteningMode.COMPUTED and not scen.paper:
-            raise ValidationError(f"[sweep].tightening = {str(mode)!r} needs the scenario's [paper] table (published"
-                                  f" values), which {scenario!r} has not; use \"computed\" (its default here)")
-        config = StudyConfig(tightening=mode,
-                             ellipse_margin=_setting(sw, "ellipse_margin", float, StudyConfig.ellipse_margin, 0.0),
-                             solver=choice(SolverName, sw.get("solver", StudyConfig.solver), "[sweep].solver"),
+        config = RunSettings(solver=choice(SolverName, sw.get("solver", RunSettings.solver), "[sweep].solver"),
                              side_choice=_setting(sw, "side_choice", bool, True),
                              max_steps=_setting(sw, "max_steps", int, None, 1),
                              disturbance=choice(DisturbanceMode, sw.get("disturbance", "uniform"),
                                                 "[sweep].disturbance"),
                              base_seed=_setting(sw, "base_seed", int, 0, 0), scenario=scenario)
+        factory, options = _factory(sw, scen, methods, config)
     except ValidationError as exc:
         raise ScenarioError(f"{src}: {exc}") from exc
-    return Sweep(name, str(sw.get("description", "")), scenario, methods, runs, config, axes,
-                 src)
+    return Sweep(name, str(sw.get("description", "")), scenario, methods, runs, config, axes, src, factory, options)
+
+
+def _factory(sw: dict, scen, methods, config: RunSettings) -> tuple[str, tuple]:
+    """``[sweep].controller`` and ``[sweep].options``, checked by building each method's controller once (a wrong
+    option fails here, before any run)."""
+    factory, options = sw.get("controller", ""), sw.get("options", {})
+    if not isinstance(options, dict):
+        raise ValidationError(f"[sweep].options must be a table of the controller factory's options; got {options!r}")
+    if options and not factory:
+        raise ValidationError("[sweep].options needs [sweep].controller (the scenario's own controller takes none)")
+    if not factory:
+        return "", ()
+    fn = resolve_factory(factory)
+    for m in methods:
+        try:
+            fn(scen, m, solver=config.solver, side_choice=config.side_choice, **options)
+        except TypeError as exc:
+            raise ValidationError(f"[sweep].options {sorted(options)} do not fit {factory!r}: {exc}") from None
+        except ValidationError as exc:
+            raise ValidationError(f"[sweep].controller {factory!r} with options {options}, method {m!r}: {exc}"
+                                  ) from None
+    return factory, tuple(options.items())
 
 
 def _setting(sw: dict, key: str, kind: type, default, least=None):
@@ -285,6 +307,7 @@ def sweep_specs(sweep: Sweep) -> tuple[list, dict]:
             derived = scen.with_overrides(overrides) if overrides else scen
             group = "-".join([sweep.name, *(a.token(i) for a, i in zip(axes, point))])
             for s in campaign_specs((m,), sweep.runs, sweep.config, scenario_hash=derived.content_hash, code=code,
+                                    factory=sweep.factory, options=dict(sweep.options),
                                     group=group):
                 s = replace(s, overrides=overrides)
                 specs.append(s)

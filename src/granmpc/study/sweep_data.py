@@ -79,9 +79,9 @@ def _num(v):
 
 def _plot(points, sweep, axis, path: Path) -> Path:
     """Pass rate and mean cost against one axis, a line per method (and per value of the other axes)."""
-    from .figures import COLORS, LABELS, _plt
+    from .plotting import method_color, pyplot
 
-    plt = _plt()
+    plt = pyplot()
     fig, (a1, a2) = plt.subplots(1, 2, figsize=(11.5, 3.8))
     others = [a for a in sweep.axes if a is not axis]
     styles = ["-", "--", ":", "-.", (0, (3, 1, 1, 1)), (0, (5, 2))]
@@ -95,17 +95,17 @@ def _plot(points, sweep, axis, path: Path) -> Path:
         groups = g.groupby(keys, sort=False, dropna=False) if keys else [((), g)]
         for j, (val, h) in enumerate(groups):
             val = val if isinstance(val, tuple) else (val,)
-            label = LABELS.get(method, method) + "".join(f", {k} = {_num(v)}" for k, v in zip(keys, val))
+            label = method + "".join(f", {k} = {_num(v)}" for k, v in zip(keys, val))
             if h[axis.name].isna().all():  # the method skips this axis: one value for all of it
                 for ax, col in ((a1, "pass_rate"), (a2, "mean_cost")):
-                    ax.axhline(float(h[col].iloc[0]), color=COLORS.get(method, "k"), ls=styles[j % len(styles)],
+                    ax.axhline(float(h[col].iloc[0]), color=method_color(mi), ls=styles[j % len(styles)],
                                lw=1, alpha=0.7, label=label + f" (skips {axis.name})")
                 continue
             h = h.sort_values(axis.name)
             listed = h[axis.name].map(lambda v: isinstance(v, list)).any()
             x = [str(v) for v in h[axis.name]] if listed else h[axis.name]
             for ax, col in ((a1, "pass_rate"), (a2, "mean_cost")):
-                ax.plot(x, h[col], color=COLORS.get(method, "k"), ls=styles[j % len(styles)], label=label, **mark)
+                ax.plot(x, h[col], color=method_color(mi), ls=styles[j % len(styles)], label=label, **mark)
     a1.set_ylabel("pass rate")
     a1.set_ylim(-0.05, 1.05)
     a2.set_ylabel("mean stage cost")

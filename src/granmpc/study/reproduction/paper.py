@@ -12,7 +12,7 @@ Three tightening modes for the robust segments:
   deviation, the robust ellipse margin (semi-axis minus the true semi-axis 1): read literally,
   the published 2.10 leaves the robot no way past the obstacle (README, "Where the paper's numbers
   lead"), so the default
-  uses :data:`~granmpc.study.config.DEFAULT_ELLIPSE_MARGIN`, a margin inside the band in which
+  uses :data:`~granmpc.study.reproduction.config.DEFAULT_ELLIPSE_MARGIN`, a margin inside the band in which
   both R+SMPC methods pass and single-model RMPC does not (measured by the margin sweep of
   ``granmpc reproduce``).
 
@@ -26,17 +26,17 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..constraints import BoxObstacle, EllipseObstacle
-from ..errors import ValidationError
-from ..horizon import SegmentKind
-from ..sets import Box
-from ..settings import choice
-from ..tightening import RobustTightening
+from ...constraints import BoxObstacle, EllipseObstacle
+from ...errors import ValidationError
+from ...horizon import SegmentKind
+from ..outcomes import measured_model
+from ...sets import Box
+from ...settings import choice
+from ...tightening import RobustTightening
 from .config import DEFAULT_ELLIPSE_MARGIN, STUDY_SOLVER, ColdStart, TighteningMode
-from .outcomes import measured_model
 
-__all__ = ["study_tightening", "study_controller", "literal_margin", "computed_margin", "above_guess",
-           "feasible_starts"]
+__all__ = ["study_tightening", "study_controller", "paper_controller", "paper_options", "PAPER_FACTORY",
+           "literal_margin", "computed_margin", "above_guess", "feasible_starts"]
 
 #: keys of the scenario's ``[paper]`` table the two paper modes need
 _PAPER_KEYS = {"input_max", "velocity_max", "py_bounds", "ellipse_axes", "box"}
@@ -109,7 +109,7 @@ def study_tightening(scenario, mode: TighteningMode | str = TighteningMode.PAPER
     mode : TighteningMode or {"paper", "paper-literal", "computed"}
     ellipse_margin : float, optional
         Robust ellipse margin for ``"paper"`` (default
-        :data:`~granmpc.study.config.DEFAULT_ELLIPSE_MARGIN`); ignored by the other modes.
+        :data:`~granmpc.study.reproduction.config.DEFAULT_ELLIPSE_MARGIN`); ignored by the other modes.
     model : str, optional
         The robust model (default: the measured model of the scenario's first method); its tube
         set ``Z`` is the scenario's (:meth:`Scenario.tube`).
@@ -147,7 +147,7 @@ def study_controller(scenario, method: str, mode: TighteningMode | str = Tighten
     ``tightening`` may pass a pre-computed :func:`study_tightening` (shared between controllers).
     Every robust segment of the method uses it; ``steps`` overrides the segment lengths.
     ``cold_start="above"`` starts the sequential-convex iterations of the first step from
-    :func:`above_guess`.  The QP back-end is :data:`~granmpc.study.config.STUDY_SOLVER` unless
+    :func:`above_guess`.  The QP back-end is :data:`~granmpc.study.reproduction.config.STUDY_SOLVER` unless
     ``solver=`` is given.
     """
     cold_start = choice(ColdStart, cold_start, "cold_start")
@@ -161,6 +161,32 @@ def study_controller(scenario, method: str, mode: TighteningMode | str = Tighten
     h = scenario.horizon(method, steps)
     robust = {j: tt for j, s in enumerate(h.segments) if s.kind is SegmentKind.ROBUST}
     return scenario.controller(method, steps, tightening=robust, **options)
+
+
+#: the controller factory of the paper's study, as a run spec or a sweep file names it
+PAPER_FACTORY = "granmpc.study.reproduction.paper:paper_controller"
+
+
+def paper_controller(scenario, method: str, *, tightening: TighteningMode | str = TighteningMode.PAPER,
+                     ellipse_margin: float | None = None, cold_start: ColdStart | str = ColdStart.HOLD, **options):
+    """The study's controller factory (:data:`PAPER_FACTORY`, the engine's factory signature): :func:`study_controller`
+    with the tightening mode, the robust ellipse margin of a ``paper`` run (default
+    :data:`~granmpc.study.reproduction.config.DEFAULT_ELLIPSE_MARGIN`; the other modes take none) and the cold start as
+    named options; ``solver``, ``side_choice`` and the other controller options pass through."""
+    mode = choice(TighteningMode, tightening, "tightening")
+    if ellipse_margin is not None and mode is not TighteningMode.PAPER:
+        raise ValidationError(f"ellipse_margin is an option of tightening 'paper' only; got tightening {str(mode)!r}")
+    return study_controller(scenario, method, mode, ellipse_margin, cold_start=cold_start, **options)
+
+
+def paper_options(tightening: TighteningMode | str, ellipse_margin: float | None = None,
+                  cold_start: ColdStart | str = ColdStart.HOLD) -> dict:
+    """The options of :func:`paper_controller` for a run of the study: every one spelled out (the run's labels)."""
+    mode = choice(TighteningMode, tightening, "tightening")
+    margin = (DEFAULT_ELLIPSE_MARGIN if ellipse_margin is None else float(ellipse_margin)) \
+        if mode is TighteningMode.PAPER else None
+    return {"tightening": str(mode), "ellipse_margin": margin, "cold_start": str(choice(ColdStart, cold_start,
+                                                                                         "cold_start"))}
 
 
 def feasible_starts(scenario, controller, count: int, rng) -> list[np.ndarray]:

@@ -19,13 +19,13 @@ import tracemalloc
 
 import numpy as np
 
-from .._jit import kernel_choice
-from ..controller import RELAXED_STATUSES
-from ..errors import ValidationError
-from ..horizon import SegmentKind
-from ..options import Iterations
-from ..settings import DEFAULT_SOLVER, RPI_EPSILON, SCP_MAX_ITERATIONS
-from ..sides import SideChoice
+from ..._jit import kernel_choice
+from ...controller import RELAXED_STATUSES
+from ...errors import ValidationError
+from ...horizon import SegmentKind
+from ...options import Iterations
+from ...settings import DEFAULT_SOLVER, RPI_EPSILON, SCP_MAX_ITERATIONS
+from ...sides import SideChoice
 from .config import DEFAULT_SCENARIO, METHODS, TighteningMode
 from .paper import study_controller, study_tightening
 
@@ -152,7 +152,7 @@ def _episodes(scen, ctrls: dict, steps: int, episodes: int, recorded, bar):
 
 def _reference_row(scen, N: int, tt, visited) -> dict:
     """IPOPT on the granularity OCP at the visited states, warm-started by :data:`REFERENCE_START`."""
-    from ..solvers.reference import ReferenceNLP
+    from ...solvers.reference import ReferenceNLP
 
     h = scen.horizon("granularity", _steps("granularity", N))
     # the controllers' tube: the published tightening, or the scenario's computed Z (its epsilon)
@@ -288,7 +288,7 @@ def bench(horizons=(20, 40, 80, 160), steps: int = 40, episodes: int = 2, *, sol
         horizon, the reference solves those instead of the states visited in this run (so that runs of different
         controllers or versions time IPOPT on the same problems); the horizons it lacks are recorded into it.
     states : iterable of int
-        State dimensions of the generated chain system (:mod:`granmpc.study.chain`): tube MPC with the
+        State dimensions of the generated chain system (:mod:`granmpc.study.reproduction.chain`): tube MPC with the
         exact and the reduced tube set, PIQP and ``auto``, 20 closed-loop steps each (``out["states"]``).
 
     Everything runs with BLAS on one thread (``out["blas_threads"]``), as the study's workers do: OpenBLAS's
@@ -307,8 +307,8 @@ def _bench(horizons, steps, episodes, solvers, tightening, reference, reference_
            side_choice, states, progress, reference_states=None) -> dict:
     from tqdm.auto import tqdm
 
-    from ..solvers.reference import IPOPT_SETTINGS, have_casadi
-    from .scenario import load_scenario
+    from ..scenario import load_scenario
+    from ...solvers.reference import IPOPT_SETTINGS, have_casadi
 
     horizons = _check_arguments(horizons, steps, episodes)
     scen = load_scenario(scenario)
@@ -349,7 +349,7 @@ def _peak_mb() -> float:
 
 
 def _rpi_seconds(scen) -> float:
-    from ..invariant import minimal_rpi
+    from ...invariant import minimal_rpi
 
     model = scen.models["detailed"]
     t0 = time.perf_counter()  # the computation itself, not the process's cache of tube sets

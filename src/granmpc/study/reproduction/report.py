@@ -2,7 +2,7 @@
 
 Every number *and every explanatory sentence* written here is computed from the recorded runs
 (``summary`` and the sweep table, computed from the Parquet files by
-:mod:`granmpc.study.reproduce`), from the scenario, or from the library's tightening
+:mod:`granmpc.study.reproduction.reproduce`), from the scenario, or from the library's tightening
 (:func:`granmpc.study.tightening_report.tightening_report`); the paper's values come from the
 scenario's ``[paper]`` table.  A sentence that would state something the data do not show is
 left out rather than written as fixed text.
@@ -14,11 +14,11 @@ from pathlib import Path
 
 import numpy as np
 
-from ..simulate import DisturbanceMode
+from ...simulate import DisturbanceMode
+from ..tightening_report import tightening_report
 from .config import METHODS, ColdStart, StudyConfig, single_start_label
 from .outcomes import WAITING_STEPS, first_box, moving_obstacle
 from .paper import computed_margin, literal_margin
-from .tightening_report import tightening_report
 
 __all__ = ["write_report", "write_figures", "FigureDrawing", "claims"]
 

@@ -26,12 +26,12 @@ from pathlib import Path
 
 import numpy as np
 
-from ..controller import FAILED_STATUSES
-from ..errors import ValidationError
-from .campaign import RunSpec, campaign_specs, code_version, load_runs, run_campaigns
+from ..campaign import RunSpec, campaign_specs, code_version, load_runs, run_campaigns
+from ...controller import FAILED_STATUSES
+from ...errors import ValidationError
 from .config import METHODS, ColdStart, StudyConfig, TighteningMode, single_start_label
 from .outcomes import WAITING_STEPS, outcomes, side_words
-from .paper import computed_margin, literal_margin
+from .paper import PAPER_FACTORY, computed_margin, literal_margin, paper_options
 
 __all__ = ["summarize", "similarity", "sweep_table", "band", "closest_passing_margin", "reproduce", "study_specs"]
 
@@ -192,23 +192,25 @@ def study_specs(scenario, config: StudyConfig, *, code: str | None = None) -> di
     published one.  ``code`` is the :func:`~granmpc.study.campaign.code_version` (computed here
     when not given).
     """
-    ident = {"scenario_hash": scenario.content_hash, "code": code_version() if code is None else code}
-    parts = {"main": campaign_specs(METHODS, config.runs, config, group="main", **ident)}
+    ident = {"scenario_hash": scenario.content_hash, "code": code_version() if code is None else code,
+             "factory": PAPER_FACTORY}
+    parts = {"main": campaign_specs(METHODS, config.runs, config, group="main",
+                                    options=paper_options(config.tightening, config.ellipse_margin), **ident)}
     if config.sweep_runs:
         margins = sorted({round(computed_margin(scenario), 4), *config.sweep_margins,
                           round(literal_margin(scenario), 4)})
         parts["sweep"] = [s for m in margins for s in campaign_specs(
-            METHODS, config.sweep_runs, config, tightening=TighteningMode.PAPER, ellipse_margin=m, group="sweep",
+            METHODS, config.sweep_runs, config, options=paper_options(TighteningMode.PAPER, m), group="sweep",
             base_seed=config.sweep_seed, **ident)]
     if config.side_runs:
         for mode in TighteningMode:
             if mode is not config.tightening:
-                parts[str(mode)] = campaign_specs(METHODS, config.side_runs, config, tightening=mode, group=str(mode),
-                                                  **ident)
+                parts[str(mode)] = campaign_specs(METHODS, config.side_runs, config, group=str(mode),
+                                                  options=paper_options(mode, config.ellipse_margin), **ident)
         parts["single-start"] = [s for mode in _single_start_modes(config) for cold in ColdStart
-                                 for s in campaign_specs(METHODS, config.side_runs, config, tightening=mode,
-                                                         group="single-start", cold_start=cold, side_choice=False,
-                                                         **ident)]
+                                 for s in campaign_specs(METHODS, config.side_runs, config, group="single-start",
+                                                         options=paper_options(mode, config.ellipse_margin, cold),
+                                                         side_choice=False, **ident)]
     return parts
 
 
@@ -311,8 +313,8 @@ def reproduce(out_dir: str | Path, config: StudyConfig | None = None, *, progres
     and handed to the summary, the sweep table and the figures.  ``scheduler``: run on Dask (``"local"`` or a
     scheduler address, :func:`~granmpc.study.campaign.run_campaign`), as ``granmpc sweep`` does.
     """
+    from ..scenario import load_scenario
     from .report import FigureDrawing, write_report
-    from .scenario import load_scenario
 
     config = StudyConfig() if config is None else config
     if not isinstance(config, StudyConfig):

@@ -12,10 +12,11 @@ from pathlib import Path
 
 import numpy as np
 
-from ..constraints import BoxObstacle, EllipseObstacle, LinearRows, PolytopeObstacle
-from ..settings import EnlargementCoordinates, RobustObstacles, choice
+from ...constraints import BoxObstacle, EllipseObstacle, LinearRows, PolytopeObstacle
+from ..outcomes import first_box, measured_model, moving_obstacle
+from ..plotting import pyplot, support_outline
+from ...settings import EnlargementCoordinates, RobustObstacles, choice
 from .config import METHODS
-from .outcomes import first_box, measured_model, moving_obstacle
 from .paper import study_tightening
 
 __all__ = ["scenario_figure", "step_figure", "robust_geometry", "cost_figure", "solve_time_figure",
@@ -24,15 +25,6 @@ __all__ = ["scenario_figure", "step_figure", "robust_geometry", "cost_figure", "
 COLORS = {"granularity": "tab:orange", "single_rsmpc": "tab:purple", "single_rmpc": "tab:red"}
 LABELS = {"granularity": "granularity R+SMPC", "single_rsmpc": "single-model R+SMPC",
           "single_rmpc": "single-model RMPC"}
-
-
-def _plt():
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
 
 
 def _landscape(ax, scenario, k: int | None = None, show_obstacle: bool = True):
@@ -79,7 +71,7 @@ def scenario_figure(scenario, path: str | Path) -> Path:
     """The setup (paper Fig. 2): robot, moving obstacle and its velocity, box, road, target."""
     import matplotlib.patches as mp
 
-    plt = _plt()
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(10, 3.2))
     _landscape(ax, scenario, 0)
     start = scenario.initial_state[measured_model(scenario).state_index(scenario.positions)]
@@ -102,24 +94,6 @@ def scenario_figure(scenario, path: str | Path) -> Path:
     fig.savefig(path, dpi=130)
     plt.close(fig)
     return Path(path)
-
-
-#: directions of the tangent lines that outline a robust obstacle region
-OUTLINE_DIRECTIONS = 180
-
-
-def _support_outline(support, n: int = OUTLINE_DIRECTIONS) -> np.ndarray:
-    """Vertices ``(n, 2)`` of ``∩_i {p : θ_i·p <= h(θ_i)}`` for ``n`` unit directions ``θ_i``.
-
-    Consecutive tangent lines ``θ_i·p = h(θ_i)`` and ``θ_{i+1}·p = h(θ_{i+1})`` meet at a vertex of
-    the polygon that circumscribes the convex set with support function ``h``.
-    """
-    t = np.linspace(0.0, 2 * np.pi, n, endpoint=False)
-    th = np.column_stack([np.cos(t), np.sin(t)])
-    h = np.asarray(support(th), dtype=float)
-    th2, h2 = np.roll(th, -1, axis=0), np.roll(h, -1)
-    det = th[:, 0] * th2[:, 1] - th[:, 1] * th2[:, 0]  # sin of the angle step
-    return np.column_stack([(h * th2[:, 1] - h2 * th[:, 1]) / det, (th[:, 0] * h2 - th2[:, 0] * h) / det])
 
 
 def _obstacle_support(ob, k: int):
@@ -150,12 +124,12 @@ def _robust_region(ob, tt, model, mode: RobustObstacles, enlarge: EnlargementCoo
     """
     given = (tt.obstacles or {}).get(ob.name)
     if given is not None:
-        return _support_outline(_obstacle_support(given, k))
+        return support_outline(_obstacle_support(given, k))
     idx = model.state_index(ob.coordinates)
     if mode is RobustObstacles.ENLARGE:
-        return _support_outline(_obstacle_support(tt.enlarged_obstacle(ob, idx, enlarge), k))
+        return support_outline(_obstacle_support(tt.enlarged_obstacle(ob, idx, enlarge), k))
     h_O, margin = _obstacle_support(ob, k), tt.position_margin(np.eye(model.nx)[idx])
-    return _support_outline(lambda th: h_O(th) + margin(-th))
+    return support_outline(lambda th: h_O(th) + margin(-th))
 
 
 def _geometry_context(scenario, tightening: str, margin: float, method: str):
@@ -183,7 +157,7 @@ def robust_geometry(scenario, tightening: str, margin: float, method: str, k: in
     (``p_y``) of a tightening mode.
 
     Drawn from the tightening object the controller of ``method`` uses: the mode's
-    (:func:`~granmpc.study.paper.study_tightening`) or, for ``computed``, the scenario's tube set.
+    (:func:`~granmpc.study.reproduction.paper.study_tightening`) or, for ``computed``, the scenario's tube set.
     """
     regions, bounds = _geometry_context(scenario, tightening, margin, method)
     return regions(k), bounds
@@ -198,7 +172,7 @@ def step_figure(run, scenario, k: int, path: str | Path | None = None, ax=None, 
     """
     import matplotlib.patches as mp
 
-    plt = _plt()
+    plt = pyplot()
     own = ax is None
     if own:
         fig, ax = plt.subplots(figsize=(10, 3.4))
@@ -242,7 +216,7 @@ def cost_figure(runs_by_method: dict, padded_costs: dict, path, limit: int) -> P
     """Mean stage cost per step over the runs (paper Fig. 5): above, each method's mean on a log scale (the costs
     span orders of magnitude from the start to the target); below, each method's mean minus granularity R+SMPC's,
     where curves that coincide above come apart."""
-    plt = _plt()
+    plt = pyplot()
     fig, (ax, dx) = plt.subplots(2, 1, figsize=(7, 5.2), sharex=True, height_ratios=(3, 2))
     means = {m: np.nanmean(_per_step(runs_by_method[m], padded_costs[m], limit), axis=0)
              for m in METHODS if runs_by_method.get(m)}
@@ -275,7 +249,7 @@ def _finish(plt, fig, ax, path, ylabel: str, title: str, xaxis=None) -> Path:
 
 def solve_time_figure(runs_by_method: dict, path, limit: int) -> Path:
     """Per-step solve time normalised by the mean of single-model R+SMPC; dashed means (paper Fig. 6)."""
-    plt = _plt()
+    plt = pyplot()
     base = np.mean(np.concatenate([r.solve_time for r in runs_by_method["single_rsmpc"]]))
     fig, ax = plt.subplots(figsize=(7, 3.5))
     for m in METHODS:
@@ -294,7 +268,7 @@ def solve_time_figure(runs_by_method: dict, path, limit: int) -> Path:
 def margin_sweep_figure(table: list[dict], path, band: list[float], chosen: float | None, literal: float,
                         computed: float) -> Path:
     """Pass rate of each method against the robust ellipse margin."""
-    plt = _plt()
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(7, 3.8))
     style = {"granularity": ("o", "-", 9), "single_rsmpc": ("s", "--", 6), "single_rmpc": ("^", ":", 6)}
     for m in METHODS:
@@ -334,7 +308,7 @@ def animate_run(run, scenario, path, fps: int = 10, every: int = 1) -> Path:
     import matplotlib.patches as mp
     from PIL import Image
 
-    plt = _plt()
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(8, 2.8), dpi=70)
     _landscape(ax, scenario, None, show_obstacle=False)
     regions, bounds = _geometry_context(scenario, str(run.labels.get("tightening", "computed")),

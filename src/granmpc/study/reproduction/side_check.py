@@ -6,7 +6,7 @@ with its own history) is compared with the best of IPOPT runs of the independent
 that pass the moving obstacle above, below, stay behind it, and from random ones.  A plan is
 *globally good* when its cost is at most the best IPOPT cost times ``1 + tolerance``.
 
-``python -m granmpc.study.side_check`` prints the table for the side choice on and off (needs the
+``python -m granmpc.study.reproduction.side_check`` prints the table for the side choice on and off (needs the
 ``nlp`` extra).
 """
 
@@ -18,7 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..horizon import SegmentPlan
+from ...horizon import SegmentPlan
 from .paper import study_controller, study_tightening
 
 __all__ = ["GUESSES", "guesses", "recorded_states", "check_states", "StateCheck", "FreshCheck", "fresh_states",
@@ -113,7 +113,7 @@ def check_states(scenario, method: str, states, side_choice: bool, seed: int = 0
                  margin: float | None = None) -> list[StateCheck]:
     """The controller's cost at each recorded state against the best IPOPT run from :func:`guesses`
     (``margin``: the robust ellipse margin the states were recorded with; default the study's)."""
-    from ..solvers.reference import ReferenceNLP
+    from ...solvers.reference import ReferenceNLP
 
     ctrl = study_controller(scenario, method, "paper", margin, side_choice=False)
     tt = study_tightening(scenario, "paper", margin)
@@ -185,7 +185,7 @@ def check_fresh(scenario, method: str, states, seed: int = 0, **options) -> list
     and checked by the reference NLP (:meth:`~granmpc.solvers.reference.ReferenceNLP.objective`,
     :meth:`~granmpc.solvers.reference.ReferenceNLP.constraint_values`), against the best reference run over the
     starts of :func:`guesses` and the reference's own held start — none of them built from the controller."""
-    from ..solvers.reference import ReferenceNLP
+    from ...solvers.reference import ReferenceNLP
 
     tt = study_tightening(scenario, "paper")
     out = []
@@ -223,7 +223,7 @@ def main(argv=None) -> None:  # pragma: no cover - a measurement script
     args = ap.parse_args(argv)
     opts = {} if args.solver is None else {"solver": args.solver}
     opts["ellipse_margin"] = args.margin
-    from .scenario import load_scenario
+    from ..scenario import load_scenario
 
     robot = load_scenario("robot_paper")
     t0 = time.perf_counter()

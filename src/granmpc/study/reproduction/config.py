@@ -12,16 +12,17 @@ import math
 from dataclasses import dataclass
 from enum import StrEnum
 
-from ..errors import ValidationError
-from ..settings import DEFAULT_SOLVER, SolverName, choice
-from ..simulate import DisturbanceMode
+from ...errors import ValidationError
+from ..scenario import DEFAULT_SCENARIO
+from ...settings import DEFAULT_SOLVER, SolverName, choice
+from ...simulate import DisturbanceMode
 
 __all__ = ["StudyConfig", "TighteningMode", "ColdStart", "Method", "METHODS", "STUDY_SOLVER",
            "DEFAULT_ELLIPSE_MARGIN", "SWEEP_MARGINS", "PASS_SHARE", "DEFAULT_SCENARIO", "option", "single_start_label"]
 
 
 class TighteningMode(StrEnum):
-    """How the robust segments are tightened (:mod:`granmpc.study.paper`)."""
+    """How the robust segments are tightened (:mod:`granmpc.study.reproduction.paper`)."""
 
     PAPER = "paper"  #: the published values, with the robust ellipse margin of the study
     PAPER_LITERAL = "paper-literal"  #: every published value as printed
@@ -32,7 +33,7 @@ class ColdStart(StrEnum):
     """Linearisation of the sequential-convex solver at step 0."""
 
     HOLD = "hold"  #: the controller's default: every predicted position at the current one
-    ABOVE = "above"  #: a path above the obstacle (:func:`granmpc.study.paper.above_guess`)
+    ABOVE = "above"  #: a path above the obstacle (:func:`granmpc.study.reproduction.paper.above_guess`)
 
 
 class Method(StrEnum):
@@ -55,7 +56,6 @@ DEFAULT_ELLIPSE_MARGIN = 0.7
 SWEEP_MARGINS = (0.15, 0.2, 0.25, 0.3, 0.35, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0)
 #: a method "passes" at a margin of the sweep when at least this share of its runs passes
 PASS_SHARE = 0.9
-DEFAULT_SCENARIO = "robot_paper"
 
 
 def single_start_label(mode, cold_start) -> str:

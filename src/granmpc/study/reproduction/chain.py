@@ -15,12 +15,12 @@ from __future__ import annotations
 import numpy as np
 import scipy.linalg as sla
 
-from ..controller import Controller
-from ..errors import ValidationError
-from ..horizon import Cost, Horizon, Segment
-from ..models import LinearModel
-from ..options import controller_keywords
-from ..sets import Box
+from ...controller import Controller
+from ...errors import ValidationError
+from ...horizon import Cost, Horizon, Segment
+from ...models import LinearModel
+from ...options import controller_keywords
+from ...sets import Box
 
 __all__ = ["chain_model", "chain_controller", "chain_start", "state_sweep", "CHAIN_STEPS", "SWEEP_CASES"]
 
