@@ -16,8 +16,9 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 DOC = ROOT / "docs" / "method.md"
 PACKAGE = ROOT / "src" / "granmpc"
-#: the core package: its top-level modules, the QP and the back-ends (the study packages are not covered here)
-CORE = (PACKAGE, PACKAGE / "qp", PACKAGE / "solvers")
+#: every module of the package (the core, the study engine and the reproduction) and the pages beside the code
+CORE = (PACKAGE, PACKAGE / "qp", PACKAGE / "solvers", PACKAGE / "study", PACKAGE / "study" / "reproduction")
+PAGES = (ROOT / "README.md", *sorted(p for p in (ROOT / "docs").glob("*.md") if p.name != "method.md"))
 
 #: the paper's equation numbers (IFAC 2020), each with its sub-equation letters ("" for an equation without any)
 PAPER_EQUATIONS = {
@@ -44,7 +45,7 @@ WRONG = [
 
 
 def _source_files() -> list[Path]:
-    files = [p for d in CORE for p in sorted(d.glob("*.py"))]
+    files = [p for d in CORE for p in sorted(d.glob("*.py"))] + list(PAGES)
     assert len(files) > 30, f"expected the package's modules under {PACKAGE}; found {len(files)}"
     return files
 

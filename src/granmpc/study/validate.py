@@ -4,8 +4,8 @@ For every model: its size, the spectral radius of ``Phi = A - B K``, its state a
 projected ones where the file says ``project_constraints_from``); for a model with a disturbance the
 tube set ``Z`` (Minkowski terms ``s``, ``alpha``, ``epsilon``, the support along each state).  For every
 method: its segments (model, kind, steps, first step), each robust segment's tightened state and input
-bounds (``X ⊖ Z``, ``U ⊖ (−K Z)``, paper eq. ``tightcons``), each stochastic segment's covariance at its
-first step (paper eq. ``propagation``, ``Σ`` at the switch) and the size of the method's QP.  A file the
+bounds (``X ⊖ Z``, ``U ⊖ (−K Z)``, paper eq. (10)), each stochastic segment's covariance at its
+first step (paper eq. (14), ``Σ`` at the switch) and the size of the method's QP.  A file the
 loader refuses is an error naming its key (exit 2 on the command line).
 """
 

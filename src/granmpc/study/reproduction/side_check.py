@@ -2,7 +2,7 @@
 
 At recorded closed-loop states of the paper's robot, the controller's plan (from its own closed loop,
 with its own history) is compared with the best of IPOPT runs of the independent reference NLP
-(:class:`~granmpc.solvers.reference.ReferenceNLP`, the same eq. ``modifiedocp``) started from guesses
+(:class:`~granmpc.solvers.reference.ReferenceNLP`, the same eq. (21)) started from guesses
 that pass the moving obstacle above, below, stay behind it, and from random ones.  A plan is
 *globally good* when its cost is at most the best IPOPT cost times ``1 + tolerance``.
 
