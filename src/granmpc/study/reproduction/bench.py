@@ -307,8 +307,8 @@ def _bench(horizons, steps, episodes, solvers, tightening, reference, reference_
            side_choice, states, progress, reference_states=None) -> dict:
     from tqdm.auto import tqdm
 
-    from ..scenario import load_scenario
     from ...solvers.reference import IPOPT_SETTINGS, have_casadi
+    from ..scenario import load_scenario
 
     horizons = _check_arguments(horizons, steps, episodes)
     scen = load_scenario(scenario)

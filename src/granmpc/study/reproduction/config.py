@@ -13,9 +13,9 @@ from dataclasses import dataclass
 from enum import StrEnum
 
 from ...errors import ValidationError
-from ..scenario import DEFAULT_SCENARIO
 from ...settings import DEFAULT_SOLVER, SolverName, choice
 from ...simulate import DisturbanceMode
+from ..scenario import DEFAULT_SCENARIO
 
 __all__ = ["StudyConfig", "TighteningMode", "ColdStart", "Method", "METHODS", "STUDY_SOLVER",
            "DEFAULT_ELLIPSE_MARGIN", "SWEEP_MARGINS", "PASS_SHARE", "DEFAULT_SCENARIO", "option", "single_start_label"]

@@ -13,9 +13,9 @@ from pathlib import Path
 import numpy as np
 
 from ...constraints import BoxObstacle, EllipseObstacle, LinearRows, PolytopeObstacle
+from ...settings import EnlargementCoordinates, RobustObstacles, choice
 from ..outcomes import first_box, measured_model, moving_obstacle
 from ..plotting import pyplot, support_outline
-from ...settings import EnlargementCoordinates, RobustObstacles, choice
 from .config import METHODS
 from .paper import study_tightening
 

@@ -11,8 +11,8 @@ import math
 
 import numpy as np
 
-from ..outcomes import first_box, measured_model, moving_obstacle, violations
 from .. import outcomes as engine
+from ..outcomes import first_box, measured_model, moving_obstacle, violations
 
 __all__ = ["outcome", "outcomes", "moving_obstacle", "violations", "measured_model", "first_box", "side_words",
            "STANDING_SPEED", "BOX_APPROACH", "WAITING_STEPS"]

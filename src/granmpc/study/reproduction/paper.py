@@ -29,10 +29,10 @@ import numpy as np
 from ...constraints import BoxObstacle, EllipseObstacle
 from ...errors import ValidationError
 from ...horizon import SegmentKind
-from ..outcomes import measured_model
 from ...sets import Box
 from ...settings import choice
 from ...tightening import RobustTightening
+from ..outcomes import measured_model
 from .config import DEFAULT_ELLIPSE_MARGIN, STUDY_SOLVER, ColdStart, TighteningMode
 
 __all__ = ["study_tightening", "study_controller", "paper_controller", "paper_options", "PAPER_FACTORY",

@@ -26,9 +26,9 @@ from pathlib import Path
 
 import numpy as np
 
-from ..campaign import RunSpec, campaign_specs, code_version, load_runs, run_campaigns
 from ...controller import FAILED_STATUSES
 from ...errors import ValidationError
+from ..campaign import RunSpec, campaign_specs, code_version, load_runs, run_campaigns
 from .config import METHODS, ColdStart, StudyConfig, TighteningMode, single_start_label
 from .outcomes import WAITING_STEPS, outcomes, side_words
 from .paper import PAPER_FACTORY, computed_margin, literal_margin, paper_options
