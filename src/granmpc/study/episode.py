@@ -147,7 +147,7 @@ def trajectory_figure(run: Run, scenario, ctrl, path, k: int | None = None):
     ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8, borderaxespad=0.0)
     ax.set_title(f"{scenario.name}: {run.method}, seed {run.seed}, {run.steps} steps")
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    fig.savefig(path, dpi=120, bbox_inches="tight")  # nothing clipped: the axis labels and the legend beside
     plt.close(fig)
     return Path(path)
 
