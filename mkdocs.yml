@@ -14,6 +14,7 @@ nav:
   - Performance: performance.md
   - Tried and rejected: rejected.md
   - The paper's study: paper_report.md
+  - The envelope of the R+SMPC methods: envelope_report.md
   - API reference:
       - Models: api/models.md
       - Sets and invariant sets: api/sets.md

@@ -269,3 +269,66 @@ def test_a_sweep_file_whose_name_is_no_word_gets_a_name_that_is(tmp_path):
     p = tmp_path / "my-sweep.toml"
     p.write_text('[sweep]\nruns = 1\nmethods = ["granularity"]\n')
     assert load_sweep(p).name == "my_sweep"
+
+
+def _report_sweep(tmp_path):
+    p = tmp_path / "env.toml"
+    p.write_text('[sweep]\nname = "env"\nmethods = ["granularity", "single_rsmpc"]\nruns = 1\nmax_steps = 3\n'
+                 'controller = "granmpc.study.reproduction.paper:paper_controller"\n'
+                 '[[axes]]\nname = "risk"\nkeys = ["scenario.risk"]\nvalues = [0.8, 0.95]\ncause = "the risk"\n'
+                 '[[axes]]\nname = "tightening"\nkeys = ["options.tightening"]\nvalues = ["paper", "computed"]\n'
+                 'labels = ["published", "computed"]\ncause = "the margins"\n')
+    return load_sweep(p)
+
+
+def test_an_axis_may_set_an_option_of_the_controller_factory(tmp_path):
+    sw = _report_sweep(tmp_path)
+    specs, points = sweep_specs(sw)
+    assert len(specs) == 8  # 2 x 2 points x 2 methods, 1 run
+    for s in specs:
+        assert s.overrides[0][0] == "scenario.risk" and len(s.overrides) == 1  # the option is no scenario key
+        assert s.option("tightening") == ("paper", "computed")[points[s.key]["tightening"]]
+        assert s.factory.endswith("paper:paper_controller")
+    bad = tmp_path / "bad.toml"
+    bad.write_text('[sweep]\nruns = 1\n[[axes]]\nname = "t"\nkeys = ["options.tightening"]\nvalues = ["paper"]\n')
+    with pytest.raises(ScenarioError, match="sets a controller option .* needs \\[sweep\\].controller"):
+        load_sweep(bad)
+    bad.write_text(sw.source and (tmp_path / "env.toml").read_text().replace('"computed"]', '"nonsense"]'))
+    with pytest.raises(ScenarioError, match="axis 'tightening', value 1 .*tightening must be one of"):
+        load_sweep(bad)
+
+
+def test_the_report_names_each_failing_cells_counterfactuals(tmp_path):
+    """A hand-made grid: granularity fails at (risk 0.95, published) only; the report says the cell is clean with
+    the other risk, with the computed margins and under the other method, and says when no change helps."""
+    from granmpc.study.sweep_report import cells, explanations, write_report
+
+    sw = _report_sweep(tmp_path)
+    specs, points = sweep_specs(sw)
+    rows = []
+    for s in specs:
+        if s.run:
+            continue
+        idx = points[s.key]
+        bad = s.method == "granularity" and idx == {"risk": 1, "tightening": 0}
+        rows.append({"point": s.group, "method": s.method, "runs": 1, "pass_rate": 0.0 if bad else 1.0,
+                     "fallback_steps": 2 if bad else 0, "relaxed_steps": 0, "mean_cost": 91.5 if bad else 60.6})
+    table = cells(sw, pd.DataFrame(rows), specs, points)
+    why = explanations(sw, table)
+    (sentence,) = why["granularity"]["cells"]
+    assert sentence.startswith("risk = 0.95, tightening = published: pass rate 0.00 of 1 runs, 2 fallback")
+    assert "Clean with risk = 0.8 (the risk); clean with tightening = computed (the margins); single_rsmpc is" \
+           " clean at this point (the method)." in sentence
+    assert why["single_rsmpc"] == {"cells": [], "shared": None}
+    for r in rows:  # every cell of granularity failing: nothing in the grid explains them
+        if r["method"] == "granularity":
+            r.update(pass_rate=0.5)
+    for r in rows:
+        if r["method"] == "single_rsmpc":
+            r.update(relaxed_steps=1)
+    why = explanations(sw, cells(sw, pd.DataFrame(rows), specs, points))
+    words = "no single change of risk, tightening or of the method makes it clean"
+    assert len(why["granularity"]["cells"]) == 4 and all(words in s.lower() for s in why["granularity"]["cells"])
+    assert why["granularity"]["shared"] == "The 4 share no setting; no one change makes all of them clean."
+    text = write_report(sw, table, tmp_path / "report.md").read_text()
+    assert "8 cells, 1 not clean" in text and "| 0.95 | published | 1 | 0.00 | 2 | 0 | 91.50 | **no** |" in text

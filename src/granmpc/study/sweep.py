@@ -52,17 +52,32 @@ BUNDLED = Path(__file__).with_name("sweeps")
 _SWEEP_KEYS = {"name", "description", "scenario", "methods", "runs", "base_seed", "controller", "options",
                "solver", "side_choice", "max_steps", "disturbance"}
 _TOP_KEYS = {"sweep", "axes"}
-_AXIS_KEYS = {"name", "keys", "values"}
+_AXIS_KEYS = {"name", "keys", "values", "labels", "cause"}
+_AXIS_REQUIRED = ("name", "keys", "values")
+#: a key path of an axis that sets an option of the sweep's controller factory instead of a scenario key
+OPTION_PREFIX = "options."
 _NAME = re.compile(r"[A-Za-z][A-Za-z0-9_]*")
 
 
 @dataclass(frozen=True)
 class Axis:
-    """One axis of the grid: its name, the key paths it sets, and per value one entry per key."""
+    """One axis of the grid: its name, the key paths it sets, and per value one entry per key; optionally the
+    values' names in reports (``labels``) and what the axis stands for when a cell's outcome changes along it
+    (``cause``, e.g. "the coarse noise")."""
 
     name: str
     keys: tuple[str, ...]
     values: tuple[tuple, ...]
+    labels: tuple[str, ...] = ()
+    cause: str = ""
+
+    def shown(self, i: int) -> str:
+        """Value ``i`` as a report writes it: its label, else the value."""
+        return self.labels[i] if self.labels else json.dumps(self.label(i))
+
+    def scenario_keys(self) -> list[tuple[int, str]]:
+        """The (position, key path) of the keys that set the scenario (not a factory option)."""
+        return [(j, k) for j, k in enumerate(self.keys) if not k.startswith(OPTION_PREFIX)]
 
     def label(self, i: int):
         """The value to show for index ``i`` (the first key's value)."""
@@ -138,7 +153,7 @@ def _axis(i: int, t, src: str) -> Axis:
     if not isinstance(t, dict):
         raise ScenarioError(f"{src}: {where} must be a table with name, keys and values")
     _unknown(t, _AXIS_KEYS, f"in {where}: ", src)
-    for k in _AXIS_KEYS:
+    for k in _AXIS_REQUIRED:
         if k not in t:
             raise ScenarioError(f"{src}: {where} needs the key {k!r}")
     name, keys, values = t["name"], t["keys"], t["values"]
@@ -155,7 +170,13 @@ def _axis(i: int, t, src: str) -> Axis:
         if not isinstance(row, list) or len(row) != len(keys):
             raise ScenarioError(f"{src}: {where}.values[{j}] must have one entry per key ({len(keys)}); got {v!r}")
         rows.append(tuple(tuple(x) if isinstance(x, list) else x for x in row))
-    return Axis(name, tuple(keys), tuple(rows))
+    labels, cause = t.get("labels", []), t.get("cause", "")
+    if not isinstance(labels, list) or not all(isinstance(x, str) for x in labels) or (labels and len(labels) !=
+                                                                                       len(rows)):
+        raise ScenarioError(f"{src}: {where}.labels must be one string per value ({len(rows)}); got {labels!r}")
+    if not isinstance(cause, str):
+        raise ScenarioError(f"{src}: {where}.cause must be a string; got {cause!r}")
+    return Axis(name, tuple(keys), tuple(rows), tuple(labels), cause)
 
 
 def load_sweep(name_or_path: str | Path) -> Sweep:
@@ -256,16 +277,32 @@ def _setting(sw: dict, key: str, kind: type, default, least=None):
 
 
 def _check_axes(sweep: Sweep) -> None:
-    """Every value of every axis applied to the base scenario (alone): a wrong key or value fails by its axis."""
+    """Every value of every axis applied to the base scenario (alone), and every option value to the controller
+    factory (one method's controller built): a wrong key or value fails by its axis."""
     from .scenario import load_scenario
 
     scen = load_scenario(sweep.scenario)
     for a in sweep.axes:
+        if len(a.scenario_keys()) < len(a.keys) and not sweep.factory:
+            raise ScenarioError(f"{sweep.source}: axis {a.name!r} sets a controller option ({OPTION_PREFIX}...);"
+                                " that needs [sweep].controller")
         for j in range(len(a.values)):
             try:
-                scen.with_overrides(zip(a.keys, a.values[j]))
+                scen.with_overrides([(k, a.values[j][i]) for i, k in a.scenario_keys()])
+                if len(a.scenario_keys()) < len(a.keys):
+                    opts = dict(sweep.options) | point_options(a, j)
+                    resolve_factory(sweep.factory)(scen, sweep.methods[0], solver=sweep.config.solver,
+                                                   side_choice=sweep.config.side_choice, **opts)
+            except TypeError as exc:
+                raise ScenarioError(f"{sweep.source}: axis {a.name!r}, value {j} ({a.label(j)!r}): the controller"
+                                    f" factory takes no such option: {exc}") from None
             except (ScenarioError, ValidationError) as exc:
                 raise ScenarioError(f"{sweep.source}: axis {a.name!r}, value {j} ({a.label(j)!r}): {exc}") from None
+
+
+def point_options(axis: Axis, i: int) -> dict:
+    """The controller options value ``i`` of ``axis`` sets (its ``options.NAME`` keys)."""
+    return {k[len(OPTION_PREFIX):]: axis.values[i][j] for j, k in enumerate(axis.keys) if k.startswith(OPTION_PREFIX)}
 
 
 def affects(axis: Axis, method: str, scen) -> bool:
@@ -275,6 +312,8 @@ def affects(axis: Axis, method: str, scen) -> bool:
     used = {s["model"] for s in specs}
     stochastic = any(s["kind"] == "stochastic" for s in specs)
     for key in axis.keys:
+        if key.startswith(OPTION_PREFIX):
+            return True
         parts = key.split(".")
         if parts[0] == "methods" and len(parts) > 1 and parts[1] != method:
             continue
@@ -303,11 +342,14 @@ def sweep_specs(sweep: Sweep) -> tuple[list, dict]:
     for m in sweep.methods:
         axes, idx = grid(sweep, m, scen)
         for point in idx:
-            overrides = tuple((k, v) for a, i in zip(axes, point) for k, v in zip(a.keys, a.values[i]))
+            overrides = tuple((k, a.values[i][j]) for a, i in zip(axes, point) for j, k in a.scenario_keys())
+            options = dict(sweep.options)
+            for a, i in zip(axes, point):
+                options |= point_options(a, i)
             derived = scen.with_overrides(overrides) if overrides else scen
             group = "-".join([sweep.name, *(a.token(i) for a, i in zip(axes, point))])
             for s in campaign_specs((m,), sweep.runs, sweep.config, scenario_hash=derived.content_hash, code=code,
-                                    factory=sweep.factory, options=dict(sweep.options),
+                                    factory=sweep.factory, options=options,
                                     group=group):
                 s = replace(s, overrides=overrides)
                 specs.append(s)
@@ -348,6 +390,7 @@ def run_sweep(sweep: Sweep, out_dir: str | Path, *, jobs: int | None = None, sch
     summary = write_outputs(sweep, out, specs, points, wall=wall, executor=scheduler or "local processes",
                             done=len(res.done), skipped=skipped)
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
-    log(f"wrote {out / 'runs.parquet'}, {out / 'points.csv'}, {out / 'summary.json'} and {out / 'figures'}"
+    log(f"wrote {out / 'runs.parquet'}, {out / 'points.csv'}, {out / 'report.md'}, {out / 'summary.json'} and"
+        f" {out / 'figures'}"
         f" ({wall:.1f} s for {len(res.done)} runs)")
     return summary

@@ -122,7 +122,8 @@ def _plot(points, sweep, axis, path: Path) -> Path:
 
 def write_outputs(sweep, out: Path, specs, points: dict, *, wall: float, executor: str, done: int,
                   skipped: dict) -> dict:
-    """``runs.parquet``, ``points.csv`` and ``figures/sweep_<axis>.png``; returns the summary."""
+    """``runs.parquet``, ``points.csv``, ``report.md`` (:mod:`~granmpc.study.sweep_report`) and
+    ``figures/sweep_<axis>.png``; returns the summary."""
     frame, times = tidy_runs(sweep, out, specs, points)
     frame.to_parquet(out / "runs.parquet", index=False)
     summary_points = point_summary(frame, times, sweep)
@@ -130,9 +131,13 @@ def write_outputs(sweep, out: Path, specs, points: dict, *, wall: float, executo
     fig_dir = out / "figures"
     fig_dir.mkdir(exist_ok=True)
     figures = [str(_plot(summary_points, sweep, a, fig_dir / f"sweep_{a.name}.png")) for a in sweep.axes]
-    return {"sweep": sweep.name, "source": sweep.source, "scenario": sweep.scenario, "methods": list(sweep.methods),
-            "runs_per_point": sweep.runs, "axes": {a.name: {"keys": list(a.keys), "values": [a.label(i) for i in
-                                                                                             range(len(a.values))]}
-                                                   for a in sweep.axes},
-            "skipped_axes": skipped, "total_runs": len(specs), "runs_computed": done, "wall_s": wall,
-            "executor": executor, "points": summary_points.to_dict(orient="records"), "figures": figures}
+    from .sweep_report import cells, explanations, write_report
+
+    table = cells(sweep, summary_points, specs, points)
+    report = write_report(sweep, table, out / "report.md")
+    axes = {a.name: {"keys": list(a.keys), "values": [a.label(i) for i in range(len(a.values))]} for a in sweep.axes}
+    return {"report": str(report), "not_clean": explanations(sweep, table), "sweep": sweep.name,
+            "source": sweep.source, "scenario": sweep.scenario, "methods": list(sweep.methods),
+            "runs_per_point": sweep.runs, "axes": axes, "skipped_axes": skipped, "total_runs": len(specs),
+            "runs_computed": done, "wall_s": wall, "executor": executor,
+            "points": summary_points.to_dict(orient="records"), "figures": figures}
