@@ -68,7 +68,7 @@ def test_an_unavoidable_wall_costs_the_least_slack_full_braking_leaves():
 # ---------------------------------------------------------------------------- through the controller
 
 
-def _robot(steps=8):
+def _planar(steps=8):
     """A planar double integrator (px, vx, py, vy), |a| <= 1, a wall across the road at px in [2.5, 8]."""
     A, B = np.kron(np.eye(2), A1), np.kron(np.eye(2), B1)
     Q = np.diag([1.0, 0.1, 1.0, 0.1])
@@ -82,7 +82,7 @@ def _robot(steps=8):
 
 
 def test_the_rest_point_of_a_double_integrator_is_the_position_at_rest():
-    ctrl, _ = _robot()
+    ctrl, _ = _planar()
     xs, us = ctrl.rest_point(np.array([1.5, 2.0, -0.5, -1.0]))
     np.testing.assert_allclose(xs, [1.5, 0.0, -0.5, 0.0], atol=1e-12)
     np.testing.assert_allclose(us, [0.0, 0.0], atol=1e-12)
@@ -90,7 +90,7 @@ def test_the_rest_point_of_a_double_integrator_is_the_position_at_rest():
 
 def test_heading_into_a_wall_without_a_plan_the_last_resort_brakes_within_u():
     # from vx = 3 at |a| <= 1 the robot needs 4.5 m to stop, the wall is 2.5 m ahead: no plan exists at any step
-    ctrl, U = _robot()
+    ctrl, U = _planar()
     loop = simulate(ctrl, [0.0, 3.0, 0.0, 0.0], 14, seed=0)
     assert set(loop.status) == {str(Status.NO_PLAN)}
     assert loop.fallback_steps == loop.steps == 14 and loop.relaxed_steps == 0
@@ -105,7 +105,7 @@ def test_heading_into_a_wall_without_a_plan_the_last_resort_brakes_within_u():
 
 
 def test_a_failed_step_follows_the_last_plan_then_the_last_resort():
-    ctrl, U = _robot(steps=8)
+    ctrl, U = _planar(steps=8)
     u0, info0 = ctrl.step(np.zeros(4), 0)
     assert info0.feasible
     plan = info0.plan[0]

@@ -57,3 +57,33 @@ def test_scenario_option_derived(robot):
     assert s.projections[("detailed", "coarse")].target is s.models["coarse"]  # the projections use the new model
     with pytest.raises(ScenarioError, match="must be a matrix or \"derived\""):
         robot.with_overrides((("models.coarse.noise_cov", "guess"),))
+
+
+def test_a_coarse_model_with_derived_noise_needs_no_model_built_first():
+    """``GaussianModel.derived`` from the detailed model, the projection matrix and the coarse dynamics alone equals
+    the derivation through a hand-built projection; a noiseless target (a LinearModel) gives the same covariance;
+    ``G`` defaults to the target's own."""
+    import numpy as np
+
+    from granmpc import Box, GaussianModel, LinearModel, Projection, derived_noise_cov
+
+    dt = 0.2
+    A = np.array([[1, dt, 0, 0], [0, 1, 0, 0], [0, 0, 1, dt], [0, 0, 0, 1]])
+    B = np.array([[dt**2 / 2, 0], [dt, 0], [0, dt**2 / 2], [0, dt]])
+    det = LinearModel(A, B, [[3.77, 4.67, 0, 0], [0, 0, 3.77, 4.67]], ("px", "vx", "py", "vy"), ("ax", "ay"), "d",
+                      disturbance=Box.symmetric([0.01, 0.1, 0.01, 0.1]))
+    M = np.zeros((4, 6))
+    M[0, 0] = M[1, 2] = M[2, 1] = M[3, 3] = 1
+    Kc = np.diag([2.32, 4.14])
+    coarse, proj = GaussianModel.derived(np.eye(2), dt * np.eye(2), Kc, ("px", "py"), ("vx", "vy"), "c",
+                                         source=det, matrix=M)
+    by_hand = GaussianModel(np.eye(2), dt * np.eye(2), Kc, ("px", "py"), ("vx", "vy"), "c", G=np.eye(2),
+                            noise_cov=np.eye(2))
+    expected = derived_noise_cov(Projection(M, det, by_hand))
+    assert np.allclose(coarse.noise_cov, expected, rtol=1e-12, atol=1e-15) and np.all(np.diag(expected) > 0)
+    assert proj.source is det and proj.target is coarse
+    noiseless = LinearModel(np.eye(2), dt * np.eye(2), Kc, ("px", "py"), ("vx", "vy"), "c")
+    assert np.allclose(derived_noise_cov(Projection(M, det, noiseless)), expected, rtol=1e-12, atol=1e-15)
+    scaled = GaussianModel(np.eye(2), dt * np.eye(2), Kc, ("px", "py"), ("vx", "vy"), "c", G=2 * np.eye(2),
+                           noise_cov=np.eye(2))
+    assert np.allclose(derived_noise_cov(Projection(M, det, scaled)), expected / 4, rtol=1e-12, atol=1e-15)

@@ -308,6 +308,25 @@ class GaussianModel(_Model):
         placeholder = cls(model.A, model.B, noise_cov=np.zeros((model.nx, model.nx)), **common)
         return cls(model.A, model.B, noise_cov=derived_noise_cov(Projection.identity(model, placeholder)), **common)
 
+    @classmethod
+    def derived(cls, A, B, gain, state_names, input_names, name: str = "coarse", *, source: LinearModel, matrix,
+                G=None) -> tuple[GaussianModel, Projection]:
+        """A coarse model whose noise is derived from the detailed model ``source`` through the projection
+        ``[xi; v] = matrix [x; u]`` (:func:`derived_noise_cov`), and that projection: the coarse model's own
+        ``A``, ``B``, gain (``lqr_gain(A, B, Q, R)`` for an LQR gain) and names, and ``G`` (default the identity);
+        no model to build first.
+
+        Returns
+        -------
+        (GaussianModel, Projection)
+        """
+        dynamics = LinearModel(A, B, gain, state_names, input_names, name)
+        Sigma = derived_noise_cov(Projection(matrix, source, dynamics), G)
+        G = np.eye(dynamics.nx) if G is None else G
+        model = cls(dynamics.A, dynamics.B, dynamics.gain, dynamics.state_names, dynamics.input_names, name, G=G,
+                    noise_cov=Sigma)
+        return model, Projection(matrix, source, model)
+
     def covariances(self, steps: int, initial=None) -> np.ndarray:
         """Error covariances ``Sigma_0 .. Sigma_steps`` of paper eq. (14).
 
@@ -431,7 +450,9 @@ def derived_noise_cov(projection: Projection, G=None) -> np.ndarray:
         Cov(w) = M Σ_e Mᵀ + P_x Σ_d P_xᵀ,    Σ_w = G⁺ Cov(w) G⁺ᵀ.
 
     What the coarse model ignores deterministically (for the robot: the acceleration, which it does not
-    model) is not noise and is not included.  ``G`` defaults to the target model's.
+    model) is not noise and is not included.  ``G`` defaults to the target model's (the identity for a target
+    without noise, a :class:`LinearModel`: the projection may lead to the coarse dynamics alone; see also
+    :meth:`GaussianModel.derived`).
     """
     import scipy.linalg
 
@@ -448,7 +469,9 @@ def derived_noise_cov(projection: Projection, G=None) -> np.ndarray:
     Se = scipy.linalg.solve_discrete_lyapunov(det.Phi, Sd)
     M = Px @ det.A - coarse.A @ Px - coarse.B @ Qx - (Px @ det.B - coarse.B @ Qu) @ det.gain
     cov = M @ Se @ M.T + Px @ Sd @ Px.T
-    G = np.eye(coarse.nx) if G is None else as_matrix(G, "G", shape=(coarse.nx, None))
+    if G is None:  # the target's own G where it has one, else the identity
+        G = coarse.G if isinstance(coarse, GaussianModel) else np.eye(coarse.nx)
+    G = as_matrix(G, "G", shape=(coarse.nx, None))
     Gp = np.linalg.pinv(G)
     S = Gp @ cov @ Gp.T
     return 0.5 * (S + S.T)
