@@ -69,6 +69,8 @@ def test_cost_defaults_reference_zero_and_terminal_equal_to_q():
     ({"Q": np.eye(2), "R": [[1.0]], "reference": [1.0, 2.0, 3.0]}, DimensionError, "reference"),
     ({"Q": np.eye(2), "R": [[1.0]], "reference": [1.0, np.inf]}, NotFiniteError, "reference"),
     ({"Q": np.eye(2), "R": [[1.0]], "terminal": np.eye(3)}, DimensionError, "terminal"),
+    ({"Q": np.eye(2), "R": [[1.0]], "terminal": -10 * np.eye(2)}, ValidationError, "terminal"),  # a non-convex QP
+    ({"Q": np.eye(2), "R": [[1.0]], "terminal": [[1.0, 1.0], [0.0, 1.0]]}, ValidationError, "terminal"),
 ])
 def test_cost_rejects_bad_weights_naming_the_argument(kwargs, error, name):
     with pytest.raises(error, match=rf"\b{name}\b"):

@@ -190,10 +190,10 @@ def test_the_record_holds_shapes_stage_costs_and_stops_early(tube_mpc):
     e = loop.states[:-1] - [1.8, 0.0]
     np.testing.assert_allclose(loop.stage_cost, np.einsum("ki,ij,kj->k", e, Q2, e) + 0.1 * loop.inputs[:, 0] ** 2)
     assert np.all(loop.solve_time > 0) and np.all(loop.scp_iterations >= 1)
-    # the next run does not depend on this one: simulate resets the controller (to round-off: the back-end's first
-    # QP of a run may start from the active set the previous run's last QP left)
+    # the next run does not depend on this one: simulate resets the controller, its back-ends' working sets too,
+    # so the run is the run of a fresh controller to the last bit
     full = simulate(tube_mpc, [0.0, 0.0], 30, seed=4)
-    np.testing.assert_allclose(full.states[: n + 1], loop.states, rtol=0, atol=1e-12)
+    np.testing.assert_array_equal(full.states[: n + 1], loop.states)
     assert not full.stopped and full.steps == 30
 
 

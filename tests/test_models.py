@@ -93,3 +93,14 @@ def test_segment_kind_checks():
         Segment(det, 3, "tube", c)
     with pytest.raises(ValidationError, match="steps must be a positive integer"):
         Segment(det, 0, "stochastic", c)
+
+
+def test_a_zonotope_disturbance_is_refused_at_the_model_not_later_at_the_tube():
+    import numpy as np
+    import pytest
+
+    from granmpc import LinearModel, ValidationError, Zonotope
+
+    with pytest.raises(ValidationError, match="disturbance of model 'z' must be a granmpc Box or Polytope"):
+        LinearModel(np.eye(2), np.eye(2), 0.5 * np.eye(2), ("a", "b"), ("u", "v"), "z",
+                    disturbance=Zonotope(np.zeros(2), 0.1 * np.eye(2)))

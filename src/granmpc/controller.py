@@ -258,6 +258,12 @@ class Controller:
         self._since_check = 0  # steps since that check
         self._recovery_ran = False  # (per step) whether the recovery phase ran
         self._fault = False  # (per step) whether a QP of the back-end failed by a fault (not infeasibility)
+        qp = getattr(self, "qp", None)
+        if qp is not None:  # the back-ends forget their working sets: a run after reset() is the run of a fresh one
+            qp.backend.reset()
+            elastic = getattr(self, "_elastic", None)
+            if elastic is not None and elastic._backend is not None:
+                elastic._backend.reset()
 
     # ------------------------------------------------------------------ the step
     def step(self, state, k: int = 0) -> tuple[np.ndarray, StepInfo]:

@@ -82,11 +82,14 @@ class Cost:
         Q = as_matrix(Q, "Q", shape=(n, n))
         R = as_matrix(self.R, "R")
         R = as_matrix(R, "R", shape=(R.shape[0], R.shape[0]))
-        for name, M in (("Q", Q), ("R", R)):
-            if not np.allclose(M, M.T) or np.linalg.eigvalsh(0.5 * (M + M.T)).min() < -1e-12:
-                raise ValidationError(f"{name} must be symmetric positive semidefinite")
         r = np.zeros(n) if self.reference is None else as_vector(self.reference, "reference", size=n)
         T = Q if self.terminal is None else as_matrix(self.terminal, "terminal", shape=(n, n))
+        for name, M in (("Q", Q), ("R", R), ("terminal", T)):  # a convex QP needs all three
+            if not np.allclose(M, M.T):
+                raise ValidationError(f"{name} must be symmetric; max |M - M^T| = {np.abs(M - M.T).max():.3g}")
+            lam = float(np.linalg.eigvalsh(0.5 * (M + M.T)).min())
+            if lam < -1e-12:
+                raise ValidationError(f"{name} must be positive semidefinite; its smallest eigenvalue is {lam:.6g}")
         object.__setattr__(self, "Q", Q)
         object.__setattr__(self, "R", R)
         object.__setattr__(self, "reference", r)

@@ -218,7 +218,7 @@ class LinearModel(_Model):
     ----------
     A : (n, n) array_like
     B : (n, m) array_like
-    disturbance : Box, Polytope or Zonotope, optional
+    disturbance : Box or Polytope, optional
         The bounded disturbance set ``D``; it must contain the origin.  Required for robust
         segments.
     gain : (m, n) array_like, optional
@@ -242,9 +242,9 @@ class LinearModel(_Model):
         self._check_common()
         D = self.disturbance
         if D is not None:
-            if not isinstance(D, ConvexSet):
-                raise ValidationError(f"disturbance must be a granmpc set (Box, Polytope, Zonotope); got"
-                                      f" {type(D).__name__}")
+            if not isinstance(D, Box | Polytope):  # the minimal RPI set's algorithm needs one of these
+                raise ValidationError(f"disturbance of model '{self.name}' must be a granmpc Box or Polytope"
+                                      f" (H-representation); got {type(D).__name__}")
             if D.dim != self.nx:
                 raise DimensionError(f"disturbance has dimension {D.dim}; model '{self.name}' has {self.nx}"
                                      " states")

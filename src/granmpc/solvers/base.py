@@ -89,6 +89,10 @@ class QPBackend(ABC):
     def warm_start(self, x: np.ndarray) -> None:  # noqa: B027 - optional hook
         """Optional: seed the next solve with a primal guess."""
 
+    def reset(self) -> None:  # noqa: B027 - optional hook
+        """Optional: forget what the last solves left for the next one (a working set, dual iterates), so that the
+        next solve starts as the first one after :meth:`setup` did (the controller's ``reset``)."""
+
     def prepare(self, matrix_ids: np.ndarray, bound_rows: tuple[np.ndarray, ...] = ()) -> None:  # noqa: B027
         """Optional, once after :meth:`setup`: the entries and the rows later updates will change (the very
         arrays that will be handed over), so a back-end can place them now instead of at the first step."""

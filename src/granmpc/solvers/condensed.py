@@ -217,6 +217,10 @@ class DAQPBackend(QPBackend):
         """Ignored: DAQP starts from the working set of its previous solve, which is the better guess."""
 
     # ------------------------------------------------------------------ the solve
+    def reset(self) -> None:
+        self._lam_ok = None
+        self.model.update(sense=_active_set(None, self._in.size))  # the empty working set of a fresh solver
+
     def solve(self) -> QPResult:
         model, changes = self.model, {}
         if self._dirty is not None:

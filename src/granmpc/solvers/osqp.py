@@ -59,6 +59,10 @@ class OSQPBackend(ChangeTracker, QPBackend):
         else:
             self._solver.warm_start(x=x)
 
+    def reset(self) -> None:
+        self._solver.warm_start(x=np.zeros(self.P_size), y=np.zeros(self.l.size))  # OSQP's first iterate
+        self._failed = False
+
     def solve(self) -> QPResult:
         kw = {}
         if self.changed_l:
