@@ -127,3 +127,24 @@ def test_a_failed_step_follows_the_last_plan_then_the_last_resort():
     assert "last-resort QP" in info.message
     np.testing.assert_allclose(u, ctrl.last_resort.solve(fast, 8).input, atol=1e-12)
     assert U.contains(u, tol=1e-9) and u[0] == pytest.approx(-1.0, abs=1e-6)
+
+
+def test_a_braking_path_through_an_obstacle_does_not_pull_the_robot_through_it():
+    """A unit disc 1 m ahead of a robot at 3 m/s: the braking path runs past the disc's centre, whose far-side
+    halfspace would ask for p_x >= 2; the last resort linearises such points at the measured position and brakes."""
+    from granmpc import EllipseObstacle
+
+    A, B = np.kron(np.eye(2), A1), np.kron(np.eye(2), B1)
+    Q = np.diag([1.0, 0.1, 1.0, 0.1])
+    m = LinearModel(A, B, lqr_gain(A, B, Q, 0.1 * np.eye(2)), ("px", "vx", "py", "vy"), ("ax", "ay"), "robot",
+                    disturbance=Box.symmetric([0.0, 0.02, 0.0, 0.02]))
+    X = Box([-np.inf, -4.0, -3.0, -4.0], [np.inf, 4.0, 3.0, 4.0])
+    hz = Horizon([Segment(m, 8, "robust", Cost(Q, 0.1 * np.eye(2), [10.0, 0.0, 0.0, 0.0]), X,
+                          Box([-1.0, -1.0], [1.0, 1.0]))])
+    disc = EllipseObstacle([1.3, 0.0], [1.0, 1.0], coordinates=("px", "py"), name="disc")
+
+    def at_rest(x):
+        return np.array([x[0], 0.0, x[2], 0.0]), np.zeros(2)
+
+    res = LastResort(hz, [(disc, None)], at_rest).solve(np.array([0.0, 3.0, 0.0, 0.0]), 0)
+    assert res.input[0] == pytest.approx(-1.0, abs=1e-6)  # full braking, never toward the far side

@@ -168,16 +168,24 @@ def test_the_last_resort_keeps_its_pattern_and_not_one_calls_numbers(robot):
 
     A = sp.csc_matrix((data, pat.A.indices, pat.A.indptr), shape=pat.A.shape)
     xc, _, _, soc, n_cols = used._columns()
+    steps = k + 1 + np.arange(used.steps)
+
+    def points(ob, idx):  # the braking path's positions, those inside the obstacle replaced by the measured one
+        p = traj[1:, idx].copy()
+        p[ob.distance_function(p, steps) < 0] = x[idx]
+        return p
+
+    assert any(np.any(ob.distance_function(traj[1:, idx], steps) < 0) for ob, idx in zip(used.obstacles, used.index))
     rng = np.random.default_rng(0)
     for _ in range(3):
         y = rng.normal(size=n_cols)
         Ay = A @ y
         for j, (ob, idx) in enumerate(zip(used.obstacles, used.index)):
-            n, c = ob.supporting_halfspaces(traj[1:, idx], k + 1 + np.arange(used.steps))
+            n, c = ob.supporting_halfspaces(points(ob, idx), steps)
             want = np.einsum("ij,ij->i", n, y[xc[1:][:, idx]]) - y[soc[:, j]]
             np.testing.assert_allclose(Ay[pat.ob_rows[:, j]], want, rtol=1e-12, atol=1e-12)
     # and their bounds are the obstacles' halfspaces at the points of this call, moved by the tube's margin
     for j, (ob, margin) in enumerate(zip(used.obstacles, used.margins)):
-        n, c = ob.supporting_halfspaces(traj[1:, used.index[j]], k + 1 + np.arange(used.steps))
+        n, c = ob.supporting_halfspaces(points(ob, used.index[j]), steps)
         np.testing.assert_array_equal(data[pat.ob_ids[j]], n)
         np.testing.assert_array_equal(hi[pat.ob_rows[:, j]], c - margin(n))

@@ -11,10 +11,13 @@ back-end cannot take it down):
 * state rows of ``X`` and every obstacle's supporting halfspace at its predicted position (step
   ``k + i``), moved by the tube's position margin ``h_{CZ}(n)`` where the first segment is robust,
   as soft rows: a slack ``s >= 0`` with the cost ``w (s + s^2)``, so the problem always has a
-  solution and violates as little as it must;
+  solution and violates as little as it must; the rows of ``X`` weigh 100 times more than the obstacles'
+  (:data:`STATE_SLACK_WEIGHT`): a state bound is kept first;
 * the cost ``sum ||x_i - x_s||_Q^2 + ||u_i - u_s||_R^2`` to the steady state ``(x_s, u_s)`` nearest
   the measured state (brake where it is), with the first segment's weights;
-* linearised at the braking trajectory, then re-linearised at its own solution (two more times).
+* linearised at the braking trajectory, then re-linearised at its own solution (two more times); a point that
+  lies inside an obstacle is replaced by the measured position (the side the robot is on), so that no halfspace of
+  the obstacle's far side pulls the robot through it.
 
 The first input is applied.  This is a best effort without guarantee (no plan exists that the
 tube argument covers); the step's :class:`~granmpc.controller.StepInfo` says how large the
@@ -38,6 +41,9 @@ __all__ = ["LastResort", "LastResortResult"]
 
 #: weight of the slacks of the soft rows (linear and quadratic)
 SLACK_WEIGHT = 1e4
+#: weight of the slacks of the state rows X: the most important soft rows (a bound of X is often a hard physical
+#: limit, the ground under a quadrotor, the speed a motor can give), so X is kept before an obstacle's margin
+STATE_SLACK_WEIGHT = 100 * SLACK_WEIGHT
 #: re-linearisations of the obstacles at the last resort's own solution
 RELINEARISATIONS = 2
 
@@ -96,8 +102,14 @@ class LastResort:
         for i in range(self.steps):
             T.block(xc[i + 1], xc[i + 1], 2 * Q)
             T.block(uc[i], uc[i], 2 * R)
-        T.block(slack, slack, 2 * SLACK_WEIGHT * np.eye(slack.size))
+        T.block(slack, slack, 2 * np.diag(self._slack_weights(slack.size)))
         return T.matrix((n, n))
+
+    def _slack_weights(self, count: int) -> np.ndarray:
+        """The weight of each slack: the state rows' first (:data:`STATE_SLACK_WEIGHT`), then the obstacles'."""
+        w = np.full(count, SLACK_WEIGHT)
+        w[: self.steps * self.X.count] = STATE_SLACK_WEIGHT
+        return w
 
     def _pattern(self) -> _Pattern:
         """The last resort's QP without its per-call numbers (built at the first call, kept): the matrix with
@@ -154,13 +166,19 @@ class LastResort:
         hi[pat.x0_rows] = x0
         steps = k + 1 + np.arange(self.steps)
         for j, (o, margin) in enumerate(zip(self.obstacles, self.margins)):
-            nrm, c = o.supporting_halfspaces(points[j][1:], steps)
+            at = points[j][1:].copy()
+            # a point inside the obstacle (a braking path through it, or a solution that broke a soft row) gives the
+            # halfspace of its far side, which would pull the robot through: linearise there at the measured
+            # position instead, the side the robot is on
+            inside = o.distance_function(at, steps) < 0
+            at[inside] = x0[self.index[j]]
+            nrm, c = o.supporting_halfspaces(at, steps)
             data[pat.ob_ids[j]] = nrm
             hi[pat.ob_rows[:, j]] = c - (margin(nrm) if margin is not None else 0.0)
         q = np.zeros(pat.P.shape[0])
         q[pat.xc[1:]] = -2 * self.cost.Q @ xs
         q[pat.uc] = -2 * self.cost.R @ us
-        q[pat.slack] = SLACK_WEIGHT
+        q[pat.slack] = self._slack_weights(pat.slack.size)
         return data, lo, hi, q
 
     def _braking(self, x0, xs, us) -> np.ndarray:
