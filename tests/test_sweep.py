@@ -332,3 +332,54 @@ def test_the_report_names_each_failing_cells_counterfactuals(tmp_path):
     assert why["granularity"]["shared"] == "The 4 share no setting; no one change makes all of them clean."
     text = write_report(sw, table, tmp_path / "report.md").read_text()
     assert "8 cells, 1 not clean" in text and "| 0.95 | published | 1 | 0.00 | 2 | 0 | 91.50 | **no** |" in text
+
+
+@pytest.mark.parametrize("address", ["nowhere", "tcp://[::1]:notaport", "http://host:8786", "tcp://:8786",
+                                     "tcp://host", "tcp://host:0"])
+def test_a_scheduler_address_is_checked_before_any_work(tmp_path, capsys, tiny, address):
+    assert main(["sweep", tiny.source, "--out", str(tmp_path / "o"), "--scheduler", address, "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert "--scheduler must be 'local' or a scheduler address" in err and err.count("\n") == 1, err
+    assert not (tmp_path / "o" / "runs").exists()  # refused before the first run
+
+
+def test_a_listener_that_never_answers_dask_is_refused_in_one_line_within_seconds(tmp_path, capsys, tiny):
+    import socket
+    import time
+
+    from granmpc.study import dask_executor
+
+    pytest.importorskip("distributed")
+    with socket.socket() as srv:
+        srv.bind(("127.0.0.1", 0))
+        srv.listen(5)
+        address = f"tcp://127.0.0.1:{srv.getsockname()[1]}"
+        t0 = time.perf_counter()
+        old, dask_executor.CONNECT_TIMEOUT = dask_executor.CONNECT_TIMEOUT, 2.0
+        try:
+            code = main(["sweep", tiny.source, "--out", str(tmp_path / "o"), "--scheduler", address, "--quiet"])
+        finally:
+            dask_executor.CONNECT_TIMEOUT = old
+        wall = time.perf_counter() - t0
+    err = capsys.readouterr().err
+    assert code == 2 and f"--scheduler: no Dask scheduler at {address}" in err and err.count("\n") == 1, err
+    assert wall < 60, wall  # (Dask's own timeout alone never returned: the listener accepts and stays silent)
+
+
+def test_the_local_cluster_serves_no_dashboard():
+    pytest.importorskip("distributed")
+    import urllib.error
+    import urllib.request
+
+    from granmpc.study.dask_executor import connect
+
+    client, cluster = connect("local", 1)
+    try:
+        port = cluster.scheduler.http_server.port
+        assert port != 8787
+        with pytest.raises(urllib.error.HTTPError) as exc:
+            urllib.request.urlopen(f"http://127.0.0.1:{port}/status", timeout=5)
+        assert exc.value.code == 404  # no route at all: no dashboard, no metrics
+    finally:
+        client.close()
+        cluster.close()

@@ -177,8 +177,11 @@ def _cmd_run(args) -> int:
         raise ValidationError(f"--steps must be a positive integer; got {args.steps}")
     method = args.method or next(iter(scen.methods))
     _output_folder(args.out)
-    summary = run_episode(scen, method, seed=args.seed, steps=args.steps, out=args.out,
-                          animation=not args.no_animation, log=lambda *a: print(*a, file=sys.stderr))
+    from .study.lock import folder_lock
+
+    with folder_lock(args.out, f"granmpc run {scen.name}"):
+        summary = run_episode(scen, method, seed=args.seed, steps=args.steps, out=args.out,
+                              animation=not args.no_animation, log=lambda *a: print(*a, file=sys.stderr))
     print(json.dumps(summary, indent=2))
     return 0
 
@@ -235,6 +238,7 @@ def _cmd_reproduce(args) -> int:
     from .study.reproduction.reproduce import reproduce
 
     config = _study_config(args)
+    _check_scheduler(args.scheduler)
     log = (lambda *a: None) if args.quiet else (lambda *a: print(*a, file=sys.stderr))
     try:
         _output_folder(args.out)
@@ -254,12 +258,21 @@ def _cmd_reproduce(args) -> int:
     return 0
 
 
+def _check_scheduler(scheduler: str | None) -> None:
+    """``--scheduler``: ``local`` or a well-formed address, checked before any work."""
+    if scheduler is not None and scheduler != "local":
+        from .study.dask_executor import scheduler_address
+
+        scheduler_address(scheduler)
+
+
 def _cmd_sweep(args) -> int:
     from .study.campaign import CampaignInterrupted
     from .study.sweep import load_sweep, run_sweep
 
     if args.jobs is not None and args.jobs < 1:
         raise ValidationError(f"--jobs must be at least 1; got {args.jobs}")
+    _check_scheduler(args.scheduler)
     sweep = load_sweep(args.sweep)
     out = args.out or f"granmpc-sweep-{sweep.name}"
     _output_folder(out)

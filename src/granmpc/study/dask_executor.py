@@ -14,7 +14,7 @@ import traceback
 
 from ..errors import ValidationError
 
-__all__ = ["run_dask", "connect"]
+__all__ = ["run_dask", "connect", "scheduler_address", "CONNECT_TIMEOUT"]
 
 
 def _simulate_safe(simulate, spec):
@@ -24,23 +24,82 @@ def _simulate_safe(simulate, spec):
         return spec, None, (f"{type(exc).__name__}: {exc}", traceback.format_exc())
 
 
+#: seconds a scheduler has to answer a connection (a listener that accepts and never speaks Dask is refused then)
+CONNECT_TIMEOUT = 10.0
+
+
+def scheduler_address(scheduler: str) -> tuple[str, int]:
+    """``(host, port)`` of a scheduler address ``tcp://host:port`` (``[::1]`` for an IPv6 host); a one-line error
+    naming ``--scheduler`` for anything else."""
+    from urllib.parse import urlsplit
+
+    parts = urlsplit(scheduler) if isinstance(scheduler, str) else None
+    try:
+        port = parts.port if parts is not None else None
+    except ValueError:
+        port = None
+    if parts is None or parts.scheme not in ("tcp", "tls") or not parts.hostname or port is None or port < 1:
+        raise ValidationError(f"--scheduler must be 'local' or a scheduler address like tcp://host:8786; got"
+                              f" {scheduler!r}")
+    return parts.hostname, port
+
+
+def _local_cluster(jobs: int):
+    """A ``LocalCluster`` that serves nothing over HTTP: no dashboard, no HTTP routes, its HTTP servers on random
+    loopback ports (none on 8787)."""
+    import dask
+    from dask.distributed import LocalCluster
+
+    quiet = {"distributed.scheduler.http.routes": [], "distributed.worker.http.routes": []}
+    with dask.config.set(quiet):
+        return LocalCluster(n_workers=jobs, threads_per_worker=1, processes=True, dashboard_address="127.0.0.1:0",
+                            scheduler_kwargs={"dashboard": False}, worker_dashboard_address="127.0.0.1:0")
+
+
+def _client_within(address: str, seconds: float):
+    """A ``Client`` on ``address``, or a one-line error when none answers within ``seconds`` (Dask's own timeout
+    does not cover a listener that accepts and never answers)."""
+    import threading
+
+    from dask.distributed import Client
+
+    out: dict = {}
+
+    def connect_() -> None:
+        try:
+            out["client"] = Client(address, timeout=f"{seconds}s")
+        except Exception as exc:  # reported below, in the caller's thread
+            out["error"] = exc
+
+    t = threading.Thread(target=connect_, daemon=True, name="granmpc-dask-connect")
+    t.start()
+    t.join(seconds + 2.0)
+    if "client" in out:
+        return out["client"]
+    why = f"{type(out['error']).__name__}: {out['error']}" if "error" in out else f"no answer within {seconds:g} s"
+    raise ValidationError(f"--scheduler: no Dask scheduler at {address} ({why})")
+
+
 def connect(scheduler: str, jobs: int):
     """A ``Client``: on a new ``LocalCluster`` of ``jobs`` single-threaded worker processes (``"local"``), or
-    on the scheduler at ``scheduler`` (``tcp://host:port``).  Returns ``(client, cluster or None)``."""
+    on the scheduler at ``scheduler`` (``tcp://host:port``, checked, then probed: a closed port or a listener that
+    does not answer Dask within :data:`CONNECT_TIMEOUT` is one line, not a hang).  Returns ``(client, cluster or
+    None)``."""
+    import socket
+
     try:
-        from dask.distributed import Client, LocalCluster
+        from dask.distributed import Client
     except ImportError as exc:
         raise ValidationError("--scheduler needs Dask: pip install 'granmpc[dask]'") from exc
     if scheduler == "local":
-        cluster = LocalCluster(n_workers=jobs, threads_per_worker=1, processes=True, dashboard_address=None)
+        cluster = _local_cluster(jobs)
         return Client(cluster), cluster
-    if "://" not in scheduler:
-        raise ValidationError(f"--scheduler must be 'local' or a scheduler address like tcp://host:8786; got"
-                              f" {scheduler!r}")
+    host, port = scheduler_address(scheduler)
     try:
-        return Client(scheduler, timeout="10s"), None
+        socket.create_connection((host, port), timeout=3.0).close()
     except OSError as exc:
-        raise ValidationError(f"--scheduler: no Dask scheduler at {scheduler} ({exc})") from None
+        raise ValidationError(f"--scheduler: no Dask scheduler at {scheduler} ({exc.strerror or exc})") from None
+    return _client_within(scheduler, CONNECT_TIMEOUT), None
 
 
 def run_dask(todo, scheduler: str, jobs: int, record, simulate, write) -> None:

@@ -367,12 +367,21 @@ def skipped_axes(sweep: Sweep) -> dict[str, list[str]]:
 
 def run_sweep(sweep: Sweep, out_dir: str | Path, *, jobs: int | None = None, scheduler: str | None = None,
               progress: bool = True, log=print) -> dict:
-    """Run (or resume) the sweep; write the dataset, the per-point summary and the figures; return the summary."""
+    """Run (or resume) the sweep; write the dataset, the per-point summary, the report and the figures; return the
+    summary.  The folder is locked while it runs (:func:`~granmpc.study.lock.folder_lock`): a second sweep, study or
+    episode on it is refused, naming this one."""
+
+    from .lock import folder_lock
+
+    out = Path(out_dir)
+    with folder_lock(out, f"granmpc sweep {sweep.name}"):
+        return _run_sweep(sweep, out, jobs, scheduler, progress, log)
+
+
+def _run_sweep(sweep: Sweep, out: Path, jobs, scheduler, progress: bool, log) -> dict:
     from .campaign import run_campaign
     from .sweep_data import write_outputs
 
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
     specs, points = sweep_specs(sweep)
     skipped = skipped_axes(sweep)
     for m, names in skipped.items():

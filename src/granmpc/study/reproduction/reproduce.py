@@ -311,17 +311,24 @@ def reproduce(out_dir: str | Path, config: StudyConfig | None = None, *, progres
     Returns the summary dictionary.  Finished runs are never recomputed: rerunning the same call
     after an interruption completes only the missing runs.  Each run's outcome is computed once
     and handed to the summary, the sweep table and the figures.  ``scheduler``: run on Dask (``"local"`` or a
-    scheduler address, :func:`~granmpc.study.campaign.run_campaign`), as ``granmpc sweep`` does.
+    scheduler address, :func:`~granmpc.study.campaign.run_campaign`), as ``granmpc sweep`` does.  The folder is
+    locked while it runs (:func:`~granmpc.study.lock.folder_lock`).
     """
+    from ..lock import folder_lock
     from ..scenario import load_scenario
-    from .report import FigureDrawing, write_report
 
     config = StudyConfig() if config is None else config
     if not isinstance(config, StudyConfig):
         raise ValidationError(f"config must be a StudyConfig; got {type(config).__name__}")
     scen = load_scenario(config.scenario)
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    with folder_lock(out, "granmpc reproduce"):
+        return _reproduce(out, scen, config, progress, log, scheduler)
+
+
+def _reproduce(out: Path, scen, config: StudyConfig, progress: bool, log, scheduler: str | None) -> dict:
+    from .report import FigureDrawing, write_report
+
     _check_folder(out, config, scen.source)
     _check_study_scenario(scen, config)
     parts = study_specs(scen, config)

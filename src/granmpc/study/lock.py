@@ -1,0 +1,73 @@
+"""One writer per output folder: an operating-system file lock that a second command meets and names.
+
+A command that writes a folder (``granmpc sweep``, ``reproduce``, ``run``) holds an exclusive lock on
+``FOLDER/.granmpc.lock`` while it works: ``fcntl.flock`` on POSIX systems, ``msvcrt.locking`` on Windows.  The
+operating system releases it when the process ends, however it ends (a SIGKILL included), so a lock is never left
+behind; the file itself stays, holding the last holder's description (process id, command, start time), which a
+second command reads to say who holds the folder.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+import time
+from contextlib import contextmanager
+from pathlib import Path
+
+from ..errors import ValidationError
+
+__all__ = ["folder_lock", "LOCK_NAME"]
+
+LOCK_NAME = ".granmpc.lock"
+
+
+def _try_lock(fd: int) -> bool:
+    """Take the exclusive lock of the open file ``fd`` without waiting; ``False`` when another process holds it."""
+    if sys.platform == "win32":  # pragma: no cover - exercised on Windows only
+        import msvcrt
+
+        try:
+            os.lseek(fd, 0, os.SEEK_SET)
+            msvcrt.locking(fd, msvcrt.LK_NBLCK, 1)
+            return True
+        except OSError:
+            return False
+    import fcntl
+
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        return True
+    except BlockingIOError:
+        return False
+
+
+def _holder(path: Path) -> str:
+    try:
+        info = json.loads(path.read_text() or "{}")
+    except (OSError, ValueError):
+        return "another granmpc command"
+    since = time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(info.get("since", 0)))
+    return f"{info.get('command', 'another granmpc command')} (process {info.get('pid', '?')}, since {since})"
+
+
+@contextmanager
+def folder_lock(folder: str | Path, command: str):
+    """Hold ``folder``'s lock while the block runs; a one-line :class:`ValidationError` naming the holder if another
+    process holds it."""
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    path = folder / LOCK_NAME
+    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        if not _try_lock(fd):
+            raise ValidationError(f"{folder} is in use by {_holder(path)}: one command writes a folder at a time;"
+                                  " wait for it to finish or use another --out")
+        os.ftruncate(fd, 0)
+        os.lseek(fd, 0, os.SEEK_SET)
+        os.write(fd, json.dumps({"pid": os.getpid(), "command": command, "since": time.time()}).encode())
+        os.fsync(fd)
+        yield path
+    finally:
+        os.close(fd)  # closing releases the lock (and the process's end does, however it ends)
