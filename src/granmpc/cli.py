@@ -165,7 +165,9 @@ def _cmd_validate(args) -> int:
 
     rep = validate(load_scenario(args.scenario))
     print(json.dumps(rep, indent=2) if args.json else format_validation(rep))
-    return 0
+    for p in rep["start_problems"]:
+        print(f"granmpc: warning: {p}", file=sys.stderr)
+    return 1 if rep["start_problems"] else 0
 
 
 def _cmd_run(args) -> int:

@@ -272,6 +272,7 @@ def run_episode(scenario, method: str, *, seed: int = 0, steps: int | None = Non
                "median_step_ms": float(1e3 * np.median(run.solve_time)), "wall_s": wall,
                "robust_segments": len(robust), "files": [str(f) for f in made]}
     log(f"{method}: {run.steps} steps, reached target: {run.reached_target}, fallback steps:"
-        f" {run.fallback_steps}, relaxed steps: {run.relaxed_steps},"
+        f" {run.fallback_steps}, relaxed steps: {run.relaxed_steps}, steps violating a true constraint:"
+        f" {summary['steps_violating_a_true_constraint']},"
         f" median step {summary['median_step_ms']:.2f} ms; wrote {', '.join(map(str, made))}")
     return summary

@@ -362,6 +362,7 @@ def _models(mtables: dict, src: str, dt: float) -> tuple[dict[str, Any], dict[st
                 models[name] = GaussianModel(**common, G=extra.get("G", t.get("G")),
                                              noise_cov=extra.get("noise_cov", _noise(t, where, src)))
             m = models[name]
+            _check_stable(m, t, where, src)
             for key, n in (("Q", m.nx), ("R", m.nu)):
                 shape = np.shape(_need(t, key, where, src))
                 if shape != (n, n):
@@ -373,6 +374,19 @@ def _models(mtables: dict, src: str, dt: float) -> tuple[dict[str, Any], dict[st
         except (ValidationError, ValueError, TypeError) as exc:
             raise ScenarioError(f"{src}: {where}: {exc}") from exc
     return models, costs
+
+
+def _check_stable(m, t: dict, where: str, src: str) -> None:
+    """A detailed model with a disturbance needs a stabilising gain (the tube set ``Z`` and the derived noise are
+    bounded only for a Schur-stable ``Phi = A - B K``): a one-line error naming ``gain``, not a failure later."""
+    if not isinstance(m, LinearModel) or m.disturbance is None:
+        return
+    rho = float(np.max(np.abs(np.linalg.eigvals(m.Phi))))
+    if rho >= 1:
+        given = "without a gain (K = 0, Phi = A)" if "gain" not in t else "with its gain"
+        raise ScenarioError(f"{src}: '{where}.gain': Phi = A - B K has spectral radius {rho:.6g} >= 1 {given}; a"
+                            " model with a disturbance needs a stabilising gain: a matrix K, or \"lqr\" (the LQR"
+                            " gain of the model's Q and R)")
 
 
 def _discretised(t: dict, kind: str, where: str, src: str, dt: float) -> tuple[Any, Any, dict]:

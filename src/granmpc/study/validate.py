@@ -5,8 +5,10 @@ projected ones where the file says ``project_constraints_from``); for a model wi
 tube set ``Z`` (Minkowski terms ``s``, ``alpha``, ``epsilon``, the support along each state).  For every
 method: its segments (model, kind, steps, first step), each robust segment's tightened state and input
 bounds (``X ⊖ Z``, ``U ⊖ (−K Z)``, paper eq. (10)), each stochastic segment's covariance at its
-first step (paper eq. (14), ``Σ`` at the switch) and the size of the method's QP.  A file the
-loader refuses is an error naming its key (exit 2 on the command line).
+first step (paper eq. (14), ``Σ`` at the switch) and the size of the method's QP.  The initial state is checked:
+inside ``X``, outside every obstacle's true geometry at ``k = 0``, and a plan of its own for every method
+(:func:`start_problems`; the command exits 1 when one fails).  A file the loader refuses is an error naming its
+key (exit 2 on the command line).
 """
 
 from __future__ import annotations
@@ -71,11 +73,41 @@ def _segment_entry(ctrl, j: int) -> dict:
     return out
 
 
+def start_problems(scenario, controllers: dict) -> list[str]:
+    """What is wrong with the scenario's initial state, one sentence each (empty: nothing): a coordinate outside
+    the measured model's state set ``X``, a position inside an obstacle's true geometry at ``k = 0``, a method
+    that makes no plan of its own from it (its first step's status)."""
+    from .outcomes import measured_model
+
+    x0, out = scenario.initial_state, []
+    model = measured_model(scenario)
+    X = scenario.sets[model.name][0]
+    if X is not None:
+        rows = LinearRows.from_set(X, model.nx)
+        v = rows.N @ x0
+        for i in np.flatnonzero((v < rows.lower - 1e-9) | (v > rows.upper + 1e-9)):
+            (j,) = np.flatnonzero(rows.N[i]) if np.count_nonzero(rows.N[i]) == 1 else (None,)
+            what = f"state {model.state_names[j]!r} = {x0[j]:g}" if j is not None else f"row {i} of X"
+            out.append(f"the initial state is outside X: {what} not in [{rows.lower[i]:g}, {rows.upper[i]:g}]")
+    for ob in scenario.obstacles:
+        p = x0[model.state_index(ob.coordinates)][None, :]
+        if ob.distance_function(p, np.array([0]))[0] < 0:
+            out.append(f"the initial position {p[0].tolist()} lies inside obstacle {ob.name!r} at k = 0")
+    for name, ctrl in controllers.items():
+        _, info = ctrl.step(x0, 0)
+        ctrl.reset()
+        if not info.feasible:
+            out.append(f"method {name!r} makes no plan from the initial state (its first step: {info.status}); a run"
+                       " starts on its fallback")
+    return out
+
+
 def validate(scenario) -> dict:
-    """The JSON object of ``granmpc validate`` for a loaded scenario."""
-    methods = {}
+    """The JSON object of ``granmpc validate`` for a loaded scenario (``start_problems``: what is wrong with its
+    initial state, empty when nothing is)."""
+    methods, controllers = {}, {}
     for name in scenario.methods:
-        ctrl = scenario.controller(name)
+        ctrl = controllers[name] = scenario.controller(name)
         methods[name] = {"segments": [_segment_entry(ctrl, j) for j in range(len(ctrl.horizon.segments))],
                          "qp": {"variables": int(ctrl.qp.n_variables), "constraints": int(ctrl.qp.n_constraints),
                                 "nonzeros": int(ctrl.qp.nnz)}}
@@ -84,7 +116,8 @@ def validate(scenario) -> dict:
             "positions": list(scenario.positions),
             "obstacles": [{"name": o.name, "kind": type(o).__name__, "coordinates": list(o.coordinates)}
                           for o in scenario.obstacles],
-            "models": {n: _model_entry(scenario, n) for n in scenario.models}, "methods": methods}
+            "models": {n: _model_entry(scenario, n) for n in scenario.models}, "methods": methods,
+            "start_problems": start_problems(scenario, controllers)}
 
 
 def format_validation(rep: dict) -> str:
@@ -115,4 +148,6 @@ def format_validation(rep: dict) -> str:
             else:
                 lines.append(f"{head}: risk {s['risk']:g}, Sigma at the switch (diagonal)"
                              f" {s['covariance_at_first_step_diagonal']}")
+    problems = rep.get("start_problems", [])
+    lines += [f"start: {p}" for p in problems] or ["start: inside X, outside every obstacle, every method plans"]
     return "\n".join(lines)
