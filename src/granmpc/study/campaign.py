@@ -315,29 +315,96 @@ def execute(spec: RunSpec, runs_dir: str | Path) -> Path:
 PROVENANCE = ("granmpc_run_key", "granmpc_scenario_hash", "granmpc_code")
 
 
+#: Parquet metadata key of the digest of a run file's data (:func:`data_digest`)
+DIGEST = "granmpc_data_digest"
+#: the columns of a run file that say whose run it is, and the spec's field each must equal on every row
+OWN_COLUMNS = (("method", "method"), ("seed", "seed"), ("run", "run"), ("group", "group"))
+
+
+def data_digest(table) -> str:
+    """sha256 of a table's data (its columns by name, values and types; not its metadata): what a run file holds,
+    computed when it is written and checked when it is read."""
+    import pyarrow as pa
+
+    h = hashlib.sha256()
+    for name in sorted(table.column_names):  # (the values, not the type's spelling: Parquet renames a list's item)
+        col = table.column(name)
+        h.update(f"{name}\0".encode())
+        if pa.types.is_integer(col.type) or pa.types.is_floating(col.type) or pa.types.is_boolean(col.type):
+            values = np.ascontiguousarray(col.to_numpy(zero_copy_only=False))
+            h.update(f"{values.dtype.str}\0".encode())
+            h.update(values.tobytes())
+            h.update(np.asarray(col.is_null().to_numpy(zero_copy_only=False)).tobytes())
+        else:
+            h.update(json.dumps(col.to_pylist(), allow_nan=True, default=str).encode())
+    return h.hexdigest()
+
+
+def content_problem(table, spec: RunSpec) -> str | None:
+    """Why a run's table is not ``spec``'s run by its own columns (``None``: it is): every row's method, seed, run
+    and grid point (``group``) equal the spec's."""
+    for column, field_ in OWN_COLUMNS:
+        if column not in table.column_names:
+            return f"has no column {column!r}"
+        want = getattr(spec, field_)
+        got = set(table.column(column).to_pylist())
+        if got != {want}:
+            return f"holds {column} = {sorted(got, key=str)!r} in its own column, not {want!r}"
+    return None
+
+
 def _write_with_provenance(frame, path: Path, spec: RunSpec) -> None:
-    """The run's frame as Parquet, its key, scenario hash and code version in the file's metadata."""
+    """The run's frame as Parquet, its key, scenario hash and code version and the digest of its data in the file's
+    metadata; refused (:class:`~granmpc.errors.ValidationError`) if its own columns are not the spec's run (a
+    worker's or a cluster's answer is checked like a file before it is written)."""
     import pyarrow as pa
     import pyarrow.parquet as pq
 
     table = frame if isinstance(frame, pa.Table) else pa.Table.from_pandas(frame, preserve_index=False)
+    why = content_problem(table, spec)
+    if why is not None:
+        raise ValidationError(f"the result handed back for {spec.key} {why}; not written")
     meta = dict(table.schema.metadata or {})
     meta.update({k.encode(): v.encode() for k, v in zip(PROVENANCE, (spec.key, spec.scenario_hash, spec.code))})
+    meta[DIGEST.encode()] = data_digest(table).encode()
     # every setting of the run spelled out (the key abbreviates the overrides of a sweep's grid point)
     meta[b"granmpc_run_spec"] = json.dumps(asdict(spec), default=str).encode()
     pq.write_table(table.replace_schema_metadata(meta), path)
 
 
 def check_run_file(path: Path, spec: RunSpec) -> str | None:
-    """Why the file at ``path`` is not the result of ``spec`` (``None``: it is): it does not open as Parquet,
-    or its recorded key, scenario hash or code version differ from the spec's."""
+    """Why the file at ``path`` is not the result of ``spec`` (``None``: it is), by its metadata and by its content:
+    it does not read whole (footer or data pages damaged), its recorded key, scenario hash or code version differ
+    from the spec's, its data do not match the digest written beside them, or its own columns (method, seed, run,
+    grid point) are not the spec's.  Damage and mix-ups are what this catches, not forgery: whoever can write the
+    folder can write a matching digest."""
+    try:
+        table = _read(path)
+    except Exception as exc:  # any damage: truncated, empty, not Parquet, a page that does not decode
+        return _damaged(exc)
+    return table_problem(table, spec)
+
+
+def _read(path: Path):
+    """A run file's whole table (``ParquetFile.read``: the table of ``read_table`` without the dataset layer, 2x
+    faster)."""
     import pyarrow.parquet as pq
 
-    try:
-        meta = pq.read_schema(path).metadata or {}
-    except Exception as exc:  # any damage: truncated, empty, not Parquet
-        return _damaged(exc)
-    return _provenance_problem(meta, spec)
+    with pq.ParquetFile(path) as pf:
+        return pf.read(use_threads=False)
+
+
+def table_problem(table, spec: RunSpec) -> str | None:
+    """Why a run file's table is not ``spec``'s result (``None``: it is): its metadata (key, scenario hash, code
+    version), the digest of its data, its own columns."""
+    meta = table.schema.metadata or {}
+    why = _provenance_problem(meta, spec)
+    if why is not None:
+        return why
+    recorded = meta.get(DIGEST.encode(), b"").decode()
+    if recorded != data_digest(table):
+        return f"its data do not match the digest written beside them ({recorded[:12] or 'none'})"
+    return content_problem(table, spec)
 
 
 def _damaged(exc: Exception) -> str:
@@ -564,18 +631,12 @@ def load_runs(out_dir: str | Path, specs: list[RunSpec] | None = None):
 
     With ``specs``, exactly those runs, in that order (missing files raise); otherwise every file.
     """
-    import pyarrow.parquet as pq
-
     from .results import run_from_table
-
-    def read(path: Path):  # (ParquetFile.read: the same table as read_table, without the dataset layer: 2x faster)
-        with pq.ParquetFile(path) as pf:
-            return pf.read(use_threads=False)
 
     runs_dir = Path(out_dir) / "runs"
     if specs is None:
         files = sorted(runs_dir.glob("*.parquet"))
-        return [run_from_table(read(f)) for f in files]
+        return [run_from_table(_read(f)) for f in files]
     files = [runs_dir / f"{s.key}.parquet" for s in specs]
     missing = [f.name for f in files if not f.exists()]
     if missing:
@@ -583,10 +644,10 @@ def load_runs(out_dir: str | Path, specs: list[RunSpec] | None = None):
     out = []
     for f, s in zip(files, specs):  # never count a file that is not the spec's result
         try:
-            table = read(f)  # one read: the provenance is in its metadata
+            table = _read(f)  # one read: the provenance is in its metadata
         except Exception as exc:
             raise ValidationError(f"{f}: {_damaged(exc)}; rerun the campaign to recompute it") from exc
-        why = _provenance_problem(table.schema.metadata or {}, s)
+        why = table_problem(table, s)
         if why is not None:
             raise ValidationError(f"{f}: {why}; rerun the campaign to recompute it")
         out.append(run_from_table(table))
