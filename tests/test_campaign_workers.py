@@ -90,3 +90,35 @@ def test_sweep_workers_die_with_a_killed_parent(tmp_path):
     assert not any(_alive(w) for w in workers), "sweep workers outlived their killed parent"
     assert any((tmp_path / "out" / "runs").glob("*.parquet")), "no run was finished before the kill"
     assert sum(1 for _ in (tmp_path / "out" / "runs").glob("*.parquet")) < 80, "the sweep ended before the kill"
+
+
+@pytest.mark.slow
+def test_figure_workers_die_with_a_reproduce_killed_in_its_figure_phase(tmp_path):
+    """``granmpc reproduce`` killed (SIGKILL) once its figure workers run: none outlives it (the figure pool has the
+    campaign's worker initializer: each worker watches its parent)."""
+    out = tmp_path / "study"
+    cmd = [sys.executable, "-m", "granmpc.cli", "reproduce", "--runs", "2", "--sweep-runs", "0", "--side-runs", "0",
+           "--out", str(out), "--quiet"]
+    parent = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    runs = out / "main" / "runs"
+    seen: set[int] = set()
+    figure_workers: set[int] = set()
+    deadline = time.time() + 240
+    while time.time() < deadline and parent.poll() is None:
+        kids = _children(parent.pid)
+        if len(list(runs.glob("*.parquet"))) == 6:  # every run saved: the workers alive now draw figures
+            figure_workers |= kids - seen
+            if figure_workers:
+                break
+        else:
+            seen |= kids
+        time.sleep(0.05)
+    if parent.poll() is not None:
+        pytest.fail(f"the study ended (exit {parent.returncode}) before its figure phase could be caught")
+    assert figure_workers, "no figure worker was seen"
+    os.kill(parent.pid, signal.SIGKILL)
+    parent.wait()
+    deadline = time.time() + 10
+    while time.time() < deadline and any(_alive(w) for w in figure_workers):
+        time.sleep(0.2)
+    assert not any(_alive(w) for w in figure_workers), "figure workers outlived their killed parent"

@@ -343,6 +343,21 @@ def test_a_scheduler_address_is_checked_before_any_work(tmp_path, capsys, tiny, 
     assert not (tmp_path / "o" / "runs").exists()  # refused before the first run
 
 
+def _drain_connect_threads() -> None:
+    """Let the abandoned connection attempt end (its listener is closed now) and collect its socket here, so that
+    its ResourceWarning does not surface in a later test."""
+    import gc
+    import threading
+    import warnings
+
+    for t in threading.enumerate():
+        if t.name == "granmpc-dask-connect":
+            t.join(60)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ResourceWarning)
+        gc.collect()
+
+
 def test_a_listener_that_never_answers_dask_is_refused_in_one_line_within_seconds(tmp_path, capsys, tiny):
     import socket
     import time
@@ -361,6 +376,7 @@ def test_a_listener_that_never_answers_dask_is_refused_in_one_line_within_second
         finally:
             dask_executor.CONNECT_TIMEOUT = old
         wall = time.perf_counter() - t0
+    _drain_connect_threads()
     err = capsys.readouterr().err
     assert code == 2 and f"--scheduler: no Dask scheduler at {address}" in err and err.count("\n") == 1, err
     assert wall < 60, wall  # (Dask's own timeout alone never returned: the listener accepts and stays silent)

@@ -172,11 +172,15 @@ def _cmd_validate(args) -> int:
 
 def _cmd_run(args) -> int:
     from .study.episode import run_episode
+    from .study.limits import check
     from .study.scenario import load_scenario
 
-    scen = load_scenario(args.scenario)
     if args.steps is not None and args.steps < 1:
         raise ValidationError(f"--steps must be a positive integer; got {args.steps}")
+    if args.steps is not None:
+        check("steps", args.steps, "--steps")
+    _seed(args.seed)
+    scen = load_scenario(args.scenario)
     method = args.method or next(iter(scen.methods))
     _output_folder(args.out)
     from .study.lock import folder_lock
@@ -239,6 +243,9 @@ def _cmd_reproduce(args) -> int:
     from .study.campaign import CampaignInterrupted
     from .study.reproduction.reproduce import reproduce
 
+    if args.jobs is not None and args.jobs < 1:
+        raise ValidationError(f"--jobs must be at least 1; got {args.jobs}")
+    _cap_jobs(args)
     config = _study_config(args)
     _check_scheduler(args.scheduler)
     log = (lambda *a: None) if args.quiet else (lambda *a: print(*a, file=sys.stderr))
@@ -274,6 +281,7 @@ def _cmd_sweep(args) -> int:
 
     if args.jobs is not None and args.jobs < 1:
         raise ValidationError(f"--jobs must be at least 1; got {args.jobs}")
+    _cap_jobs(args)
     _check_scheduler(args.scheduler)
     sweep = load_sweep(args.sweep)
     out = args.out or f"granmpc-sweep-{sweep.name}"
@@ -304,8 +312,16 @@ def _cmd_bench(args) -> int:
     solvers = tuple(s.strip() for s in args.solvers.split(",") if s.strip())
     if args.scp_iterations < 1:
         raise ValidationError(f"--scp-iterations must be at least 1; got {args.scp_iterations}")
-    if args.steps < 1:
-        raise ValidationError(f"--steps must be at least 1; got {args.steps}")
+    from .study.limits import check
+
+    for option, value, least in (("--steps", args.steps, 1), ("--episodes", args.episodes, 1),
+                                 ("--reference-steps", args.reference_steps, 0)):
+        if value is not None and value < least:
+            raise ValidationError(f"{option} must be at least {least}; got {value}")
+    check("steps", args.steps, "--steps")
+    check("runs", args.episodes * max(len(horizons), 1), "--episodes x --horizons")
+    for h in horizons:
+        check("horizon", h, "--horizons")
     if not solvers:
         raise ValidationError("--solvers must name at least one back-end")
     solvers = tuple(str(choice(SolverName, s, "--solvers")) for s in solvers)
@@ -333,6 +349,20 @@ def _cmd_bench(args) -> int:
         plot_bench({"side choice" if not args.single_start else "single start": out}, args.plot)
     print(text if args.json else format_bench(out))
     return 0
+
+
+def _cap_jobs(args) -> None:
+    """``--jobs`` of local processes capped at the cores, with a note on standard error."""
+    if args.jobs is not None and args.scheduler in (None, "local"):
+        from .study.limits import local_jobs
+
+        args.jobs = local_jobs(args.jobs, log=lambda m: print(f"granmpc: {m}", file=sys.stderr))
+
+
+def _seed(seed: int) -> None:
+    """``--seed``: a non-negative integer NumPy can seed with."""
+    if not 0 <= seed < 2**63:
+        raise ValidationError(f"--seed must be a non-negative integer below 2^63; got {seed}")
 
 
 def _output_folder(path, option: str = "--out") -> None:
@@ -383,6 +413,13 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:  # pragma: no cover
         print("granmpc: interrupted", file=sys.stderr)
         return 130
+    except Exception as exc:  # a bug of granmpc's, never reported as the user's bad input
+        import traceback
+
+        traceback.print_exc()
+        print(f"granmpc: internal error (a bug in granmpc, not in the input; please report it with the traceback"
+              f" above): {type(exc).__name__}: {exc}", file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -461,7 +461,8 @@ def _worker_init(parent: int) -> None:
     import time
 
     try:
-        os.setpgrp()
+        if hasattr(os, "setpgrp"):  # (POSIX; on Windows a console's Ctrl-C is ignored below, the watch does the rest)
+            os.setpgrp()
     except OSError:  # pragma: no cover - not permitted on some platforms
         pass
     signal.signal(signal.SIGINT, signal.SIG_IGN)
@@ -517,7 +518,11 @@ def run_campaigns(parts: dict, *, jobs: int | None = None, progress: bool = True
 
     if jobs is not None and int(jobs) < 1:
         raise ValidationError(f"jobs must be at least 1; got {jobs}")
-    jobs = int(jobs or os.cpu_count() or 1)
+    from .limits import local_jobs
+
+    # local processes beyond the cores only share them (a remote cluster's workers are its own)
+    jobs = local_jobs(None if jobs is None else int(jobs)) if scheduler is None or scheduler == "local" else \
+        int(jobs or os.cpu_count() or 1)
     keys = [s.key for specs, _ in parts.values() for s in specs]
     if len(set(keys)) != len(keys):
         raise ValidationError("campaign specs must be unique")

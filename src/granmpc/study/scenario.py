@@ -241,16 +241,57 @@ def load_scenario(name_or_path: str | Path = DEFAULT_SCENARIO) -> Scenario:
     if not path.exists():
         raise ScenarioError(f"scenario file not found: {path}")
     data = path.read_bytes()
+    raw = read_toml(data, path)
+    return _build(raw, str(path), hashlib.sha256(data).hexdigest())
+
+
+def read_toml(data: bytes, path) -> dict:
+    """A TOML document, or a one-line :class:`ScenarioError` naming the file: not UTF-8, not TOML, or nested
+    deeper than the ``nesting`` limit (:mod:`granmpc.study.limits`; a deeper document would exhaust the parser's
+    recursion)."""
+    from .limits import check_nesting
+
     try:
         raw = tomllib.loads(data.decode("utf-8"))
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
         raise ScenarioError(f"{path}: not valid TOML: {exc}") from exc
-    return _build(raw, str(path), hashlib.sha256(data).hexdigest())
+    except RecursionError:
+        raise ScenarioError(f"{path}: nested too deeply to parse (arrays or tables inside one another)") from None
+    try:
+        check_nesting(raw, str(path))
+    except ValidationError as exc:
+        raise ScenarioError(str(exc)) from None
+    return raw
+
+
+def _sizes(raw: dict, src: str) -> None:
+    """The sizes a scenario asks for, against the limits (:mod:`granmpc.study.limits`), before anything is built:
+    the obstacles, each model's states, each method's horizon, the step limit."""
+    from .limits import check
+
+    try:
+        obstacles = raw.get("obstacles", [])
+        check("obstacles", len(obstacles) if isinstance(obstacles, list) else 0, "obstacles")
+        for name, t in (raw.get("models") or {}).items():
+            A = t.get("A") if isinstance(t, dict) else None
+            if isinstance(A, list):
+                check("states", len(A), f"models.{name}.A")
+        for name, t in (raw.get("methods") or {}).items():
+            segs = t.get("segments") if isinstance(t, dict) else None
+            steps = [g.get("steps") for g in segs if isinstance(g, dict)] if isinstance(segs, list) else []
+            check("horizon", sum(v for v in steps if isinstance(v, int) and not isinstance(v, bool)),
+                  f"methods.{name}.segments")
+        ms = (raw.get("scenario") or {}).get("max_steps") if isinstance(raw.get("scenario"), dict) else None
+        if isinstance(ms, int) and not isinstance(ms, bool):
+            check("steps", ms, "scenario.max_steps")
+    except ValidationError as exc:
+        raise ScenarioError(f"{src}: {exc}") from None
 
 
 def _build(raw: dict, src: str, content_hash: str = "") -> Scenario:
     """Validate the tables of a scenario file in order and assemble the :class:`Scenario`."""
     _keys(raw, _TOP, "", src)
+    _sizes(raw, src)
     if "scenario" not in raw:
         raise ScenarioError(f"{src}: missing table [scenario]")
     sc = _keys(raw["scenario"], _SCENARIO, "scenario", src)

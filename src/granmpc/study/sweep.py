@@ -37,7 +37,6 @@ import itertools
 import json
 import re
 import time
-import tomllib
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -186,10 +185,9 @@ def load_sweep(name_or_path: str | Path) -> Sweep:
     if not path.exists():
         raise ScenarioError(f"sweep file not found: {path}")
     src = str(path)
-    try:
-        raw = tomllib.loads(path.read_text())
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-        raise ScenarioError(f"{src}: not valid TOML: {exc}") from exc
+    from .scenario import read_toml
+
+    raw = read_toml(path.read_bytes(), src)
     _unknown(raw, _TOP_KEYS, "", src)
     sw = raw.get("sweep")
     if not isinstance(sw, dict):
@@ -198,9 +196,29 @@ def load_sweep(name_or_path: str | Path) -> Sweep:
     axes = tuple(_axis(i, t, src) for i, t in enumerate(raw.get("axes", [])))
     if len({a.name for a in axes}) != len(axes):
         raise ScenarioError(f"{src}: axis names must differ; got {[a.name for a in axes]}")
+    _grid_size(axes, sw, src)
     sweep = _sweep(sw, axes, src, path.stem)
     _check_axes(sweep)
     return sweep
+
+
+def _grid_size(axes, sw: dict, src: str) -> None:
+    """The grid's points and its runs against the limits (:mod:`granmpc.study.limits`), before anything is planned
+    (every method counted as running every point: an upper bound)."""
+    import math
+
+    from .limits import check
+
+    points = math.prod(len(a.values) for a in axes)
+    runs = sw.get("runs", 10)
+    methods = sw.get("methods")
+    try:
+        check("grid_points", points, "[[axes]]")
+        if isinstance(runs, int) and not isinstance(runs, bool):
+            check("runs", runs * points * (len(methods) if isinstance(methods, list) and methods else 1),
+                  "[sweep].runs x grid points x methods")
+    except ValidationError as exc:
+        raise ScenarioError(f"{src}: {exc}") from None
 
 
 def _sweep(sw: dict, axes, src: str, stem: str) -> Sweep:

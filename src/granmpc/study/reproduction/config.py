@@ -163,6 +163,18 @@ class StudyConfig:
                 raise ValidationError(f"{option(name)} must be true or false; got {getattr(self, name)!r}")
         if not (isinstance(self.pass_share, int | float) and 0 < self.pass_share <= 1):
             raise ValidationError(f"{option('pass_share')} must be in (0, 1]; got {self.pass_share!r}")
+        from ..limits import check
+
+        if self.max_steps is not None:
+            check("steps", self.max_steps, option("max_steps"))
+        check("runs", self.planned_runs, "the study's runs (--runs, --sweep-runs, --side-runs)")
+
+    @property
+    def planned_runs(self) -> int:
+        """How many runs the study plans at most: its main part, its sweep (the margins and the computed and
+        published ones) and its side parts (two other tightening modes, four single-start cells), per method."""
+        methods = len(METHODS)
+        return methods * (self.runs + self.sweep_runs * (len(self.sweep_margins) + 2) + self.side_runs * 6)
 
     @property
     def draw_animations(self) -> bool:

@@ -108,12 +108,17 @@ def write_figures(out: Path, scen, runs_by: dict, outs_by: dict, extra: dict, an
 
 
 def _figure_pool():
-    """A process pool of one worker per core (``None`` on one core: the figures are drawn in this process)."""
+    """A process pool of one worker per core (``None`` on one core: the figures are drawn in this process), whose
+    workers end with the command however it ends (the campaign's worker initializer: they watch their parent)."""
     import os
     from concurrent.futures import ProcessPoolExecutor
 
+    from ..campaign import _worker_init
+
     workers = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
-    return ProcessPoolExecutor(max_workers=workers) if workers > 1 else None
+    if workers < 2:
+        return None
+    return ProcessPoolExecutor(max_workers=workers, initializer=_worker_init, initargs=(os.getpid(),))
 
 
 def _yes(ok: bool) -> str:
