@@ -24,12 +24,10 @@ import os
 import re
 import sys
 
-import numpy as np
-
 from . import __version__
 from .errors import ValidationError
-from .settings import DEFAULT_SOLVER, SCP_MAX_ITERATIONS, SolverName, choice
-from .simulate import DisturbanceMode
+
+# (nothing heavier at module level: the command's own imports run inside main(), where a Ctrl-C is one line)
 
 __all__ = ["main"]
 
@@ -53,6 +51,8 @@ def _values(enum) -> list[str]:
 
 
 def _reproduce_parser(sub) -> None:
+    from .settings import SolverName
+    from .simulate import DisturbanceMode
     from .study.reproduction.config import StudyConfig, TighteningMode
 
     d = StudyConfig()  # the study's defaults, written once in granmpc.study.reproduction.config
@@ -84,6 +84,8 @@ def _reproduce_parser(sub) -> None:
 
 
 def _bench_parser(sub) -> None:
+    from .settings import DEFAULT_SOLVER, SCP_MAX_ITERATIONS, SolverName
+
     b = sub.add_parser("bench", help="time of one controller step by method and horizon, vs an IPOPT reference")
     b.add_argument("--json", action="store_true", help="print the JSON object")
     b.add_argument("--horizons", default="20,40,80,160", help="total horizons N (Ns = 7), comma-separated")
@@ -193,6 +195,8 @@ def _cmd_run(args) -> int:
 
 
 def _cmd_step(args) -> int:
+    import numpy as np
+
     from .study.scenario import load_scenario
 
     scen = load_scenario(args.scenario)
@@ -303,6 +307,7 @@ def _cmd_sweep(args) -> int:
 
 
 def _cmd_bench(args) -> int:
+    from .settings import SolverName, choice
     from .study.reproduction.bench import bench, format_bench
 
     try:

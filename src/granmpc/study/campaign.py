@@ -623,12 +623,29 @@ def _pool_round(todo: list[tuple[RunSpec, str]], jobs: int, record: _Recorder) -
                         pending[f] = item
                         return list(pending.values())
         except KeyboardInterrupt:
-            # drop the queued runs, let the running ones finish and be saved
-            for f in pending:
-                f.cancel()
-            pool.shutdown(wait=True, cancel_futures=True)
+            _interrupt(pool, pending)
             raise
     return []
+
+
+#: seconds the runs in progress get to finish and be saved after a Ctrl-C, before their workers are ended (the
+#: command's one-line "interrupted" answer comes within about this time)
+INTERRUPT_GRACE_S = 1.0
+
+
+def _interrupt(pool: ProcessPoolExecutor, pending: dict) -> None:
+    """Ctrl-C: drop the queued runs, give the running ones :data:`INTERRUPT_GRACE_S` to finish (each saves itself
+    atomically), then end the workers; a run cut short is simply not saved and is computed by the next resume."""
+    for f in pending:
+        f.cancel()
+    wait(list(pending), timeout=INTERRUPT_GRACE_S)
+    procs = list(getattr(pool, "_processes", {}).values())  # (the executor has no public handle on them)
+    pool.shutdown(wait=False, cancel_futures=True)
+    for p in procs:
+        if p.is_alive():
+            p.terminate()
+    for p in procs:
+        p.join(2.0)
 
 
 def load_runs(out_dir: str | Path, specs: list[RunSpec] | None = None):

@@ -50,10 +50,16 @@ class FigureDrawing:
     def __enter__(self) -> FigureDrawing:
         return self
 
-    def __exit__(self, *exc) -> None:
-        if self._pool is not None:
+    def __exit__(self, kind, *exc) -> None:
+        if self._pool is None:
+            return
+        if kind is None:
             self._pool.shutdown(wait=True, cancel_futures=True)
-            self._pool = None
+        else:  # an error or a Ctrl-C: end the figure workers now, not after the figures they are drawing
+            from ..campaign import _interrupt
+
+            _interrupt(self._pool, {f: None for f in self._futures})
+        self._pool = None
 
     def _submit(self, jobs: list) -> None:
         if self._pool is None and not self._futures:
