@@ -20,7 +20,7 @@ pytestmark = [pytest.mark.slow,
 
 #: what the test allows between the SIGINT and the command's end (the command aims at about one second, its grace
 #: for the runs in progress; a loaded CI machine gets room)
-ANSWER_S = 8.0
+ANSWER_S = 4.0
 #: the console script a user runs (its start-up is what the SIGINT "while importing" meets)
 GRANMPC = str(Path(sys.executable).with_name("granmpc"))
 

@@ -356,7 +356,7 @@ def test_reproduce_cli_errors_are_one_line(tmp_path, capsys):
                          (["--solver", "cplex"], "--solver must be one of"),
                          (["--runs", "x"], "--runs: invalid int value"),
                          (["--ellipse-margin", "-1"], "ellipse_margin (--ellipse-margin) must be a non-negative"),
-                         (["--jobs", "0"], "jobs (--jobs) must be at least 1")):
+                         (["--jobs", "0"], "--jobs must be at least 1")):
         assert main(["reproduce", "--out", str(tmp_path / "x"), *argv]) == 2
         err = capsys.readouterr().err.strip()
         assert err.startswith("granmpc: error:") and needle in err and "\n" not in err

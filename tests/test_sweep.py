@@ -395,7 +395,40 @@ def test_the_local_cluster_serves_no_dashboard():
         assert port != 8787
         with pytest.raises(urllib.error.HTTPError) as exc:
             urllib.request.urlopen(f"http://127.0.0.1:{port}/status", timeout=5)
+        exc.value.close()  # (the error holds the response's socket)
         assert exc.value.code == 404  # no route at all: no dashboard, no metrics
     finally:
         client.close()
         cluster.close()
+
+
+def test_a_port_that_answers_http_is_no_scheduler_and_says_so_in_one_line(tmp_path, capsys, tiny):
+    """A web server where a scheduler should be: Dask reads its answer as a frame length (once: 'Unable to allocate
+    3.07 EiB'); the command says there is no scheduler there, in one line."""
+    import http.server
+    import threading
+
+    pytest.importorskip("distributed")
+    class Quiet(http.server.SimpleHTTPRequestHandler):
+        def log_message(self, *args):  # (no request log on the test's stderr)
+            pass
+
+    srv = http.server.ThreadingHTTPServer(("127.0.0.1", 0), Quiet)
+    threading.Thread(target=srv.serve_forever, daemon=True).start()
+    try:
+        address = f"tcp://127.0.0.1:{srv.server_address[1]}"
+        code = main(["sweep", tiny.source, "--out", str(tmp_path / "o"), "--scheduler", address, "--quiet"])
+    finally:
+        srv.shutdown()
+        srv.server_close()
+    _drain_connect_threads()
+    err = capsys.readouterr().err
+    assert code == 2 and f"--scheduler: no Dask scheduler at {address}" in err and err.count("\n") == 1, err
+
+
+def test_local_jobs_beyond_the_cores_are_capped_with_a_note(tmp_path, capsys, tiny):
+    import os
+
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    assert main(["sweep", tiny.source, "--out", str(tmp_path / "o"), "--jobs", "1000", "--quiet"]) == 0
+    assert f"granmpc: note: --jobs 1000 capped at the {cores} cores of this machine" in capsys.readouterr().err
