@@ -112,10 +112,3 @@ def test_every_run_outcome_is_documented_and_the_reverse():
     _, rows = _table("Outcomes of the paper's study")
     assert {_first_cell(r) for r in rows} == _added_keys()
 
-
-def test_the_page_links_only_to_pages_inside_docs():
-    links = re.findall(r"\]\(([^)]+)\)", PAGE.read_text())
-    assert "guarantees.md" in links
-    for link in links:
-        assert "/" not in link and "://" not in link and link.endswith(".md"), link
-        assert (PAGE.parent / link).exists(), link

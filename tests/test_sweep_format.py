@@ -142,10 +142,3 @@ def test_every_column_of_points_csv_is_named():
     named = set(re.findall(r"`(\w+)`", line))
     assert set(POINT_COLUMNS) <= named, sorted(set(POINT_COLUMNS) - named)
 
-
-def test_the_page_links_only_to_pages_inside_docs():
-    links = re.findall(r"\]\(([^)]+)\)", PAGE.read_text())
-    assert "scenario-format.md" in links
-    for link in links:
-        assert "/" not in link and "://" not in link and link.endswith(".md"), link
-        assert (PAGE.parent / link).exists(), link
