@@ -18,14 +18,27 @@ Bad input gives a one-line message on stderr and exit code 2, never a traceback.
 
 from __future__ import annotations
 
-import argparse
-import json
 import os
-import re
+import signal
 import sys
 
-from . import __version__
-from .errors import ValidationError
+
+def _interrupted_early(signum, frame) -> None:  # pragma: no cover - exercised by the interrupt tests
+    """Ctrl-C before :func:`main` has begun (the command's own start): the one line, no traceback."""
+    os.write(2, b"granmpc: interrupted\n")
+    os._exit(130)
+
+
+if os.path.basename(sys.argv[0]) in ("granmpc", "granmpc.exe", "granmpc-script.py") or __name__ == "__main__":
+    # the command itself is starting (not a program that imports this module): from here to main()'s own handling
+    signal.signal(signal.SIGINT, _interrupted_early)
+
+import argparse  # noqa: E402
+import json  # noqa: E402
+import re  # noqa: E402
+
+from . import __version__  # noqa: E402
+from .errors import ValidationError  # noqa: E402
 
 # (nothing heavier at module level: the command's own imports run inside main(), where a Ctrl-C is one line)
 
@@ -395,6 +408,8 @@ _EXTRAS = {"pandas": "study", "pyarrow": "study", "matplotlib": "study", "tqdm":
 def main(argv: list[str] | None = None) -> int:
     """The ``granmpc`` command: parse ``argv`` (default ``sys.argv[1:]``), run the subcommand, return its exit code;
     bad input is one line on standard error and exit code 2, never a traceback."""
+    if signal.getsignal(signal.SIGINT) is _interrupted_early:
+        signal.signal(signal.SIGINT, signal.default_int_handler)  # from here a Ctrl-C is handled below
     try:
         args = _parser().parse_args(argv)
         return {"sets": _cmd_sets, "step": _cmd_step, "reproduce": _cmd_reproduce, "run": _cmd_run,
