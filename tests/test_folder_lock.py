@@ -60,3 +60,17 @@ def test_the_lock_is_exclusive_within_a_process_too_and_released_after_the_block
                 pass
     with folder_lock(tmp_path, "third"):
         assert (tmp_path / LOCK_NAME).read_text().startswith('{"pid": ' + str(os.getpid()))
+
+
+def test_a_full_disk_names_the_file_it_could_not_write(tmp_path, capsys, monkeypatch):
+    """pyarrow reports a full disk without a file name; the command's one line names the file."""
+    import pandas as pd
+
+    def full(self, *a, **k):
+        raise OSError("IOError: No space left on device. Detail: [errno 28] No space left on device")
+
+    monkeypatch.setattr(pd.DataFrame, "to_parquet", full)
+    out = tmp_path / "run"
+    assert main(["run", "robot_paper", "--steps", "2", "--out", str(out), "--no-animation"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "No space left on device" in err and str(out / "run.parquet") in err, err

@@ -110,20 +110,34 @@ def test_a_killed_sweep_leaves_no_process_and_resumes_to_the_undisturbed_results
     pd.testing.assert_frame_equal(_results(out), undisturbed)
 
 
-def test_a_study_killed_once_all_its_runs_are_saved_resumes_to_the_undisturbed_summary(tmp_path):
-    def study(out):
-        return ["reproduce", "--runs", "2", "--sweep-runs", "0", "--side-runs", "0", "--no-figures", "--quiet",
-                "--out", str(out)]
+@pytest.fixture(scope="module")
+def undisturbed_study(tmp_path_factory):
+    out = tmp_path_factory.mktemp("study") / "undisturbed"
+    assert main(_study(out)) == 0
+    return _study_results(out)
 
-    assert main(study(tmp_path / "undisturbed")) == 0
+
+def _study(out, *extra):
+    return ["reproduce", "--runs", "2", "--sweep-runs", "0", "--side-runs", "0", "--no-figures", "--quiet",
+            "--out", str(out), *extra]
+
+
+def _study_results(folder):
+    s = json.loads((folder / "summary.json").read_text())
+    return {m: {k: v for k, v in d.items() if "time" not in k and "ms" not in k} for m, d in s["methods"].items()}
+
+
+@pytest.mark.parametrize("executor, moment", [("local", "first run saved"), ("local", "all runs saved"),
+                                              ("dask", "first run saved")])
+def test_a_killed_study_leaves_no_process_and_resumes_to_the_undisturbed_summary(tmp_path, undisturbed_study,
+                                                                                 executor, moment):
+    if executor == "dask":
+        pytest.importorskip("distributed")
     out = tmp_path / "killed"
-    left = _kill_at([str(Path(sys.executable).with_name("granmpc")), *study(out)],
-                    lambda: sum(1 for _ in (out / "main" / "runs").glob("*.parquet")) >= 6)
+    extra = ("--scheduler", "local") if executor == "dask" else ()
+    count = 1 if moment == "first run saved" else 6
+    left = _kill_at([str(Path(sys.executable).with_name("granmpc")), *_study(out, *extra)],
+                    lambda: sum(1 for _ in (out / "main" / "runs").glob("*.parquet")) >= count)
     assert not left, f"processes outlived the killed study: {sorted(left)}"
-    assert main(study(out)) == 0
-
-    def results(folder):
-        s = json.loads((folder / "summary.json").read_text())
-        return {m: {k: v for k, v in d.items() if "time" not in k and "ms" not in k} for m, d in s["methods"].items()}
-
-    assert results(out) == results(tmp_path / "undisturbed")
+    assert main(_study(out, *extra)) == 0
+    assert _study_results(out) == undisturbed_study

@@ -301,8 +301,11 @@ def write_run(frame, spec: RunSpec, runs_dir: str | Path) -> Path:
     """Write a run's table (or frame) to ``runs_dir/KEY.parquet`` atomically, with its provenance; returns its path."""
     out = Path(runs_dir) / f"{spec.key}.parquet"
     tmp = out.with_name(f".{spec.key}.{os.getpid()}.tmp")
-    _write_with_provenance(frame, tmp, spec)
-    os.replace(tmp, out)
+    from .lock import writing
+
+    with writing(out):
+        _write_with_provenance(frame, tmp, spec)
+        os.replace(tmp, out)
     return out
 
 

@@ -257,7 +257,10 @@ def run_episode(scenario, method: str, *, seed: int = 0, steps: int | None = Non
     run = simulate_run(scenario, ctrl, method=method, seed=seed, max_steps=steps,
                        labels={"seed": seed})
     wall = time.perf_counter() - t0
-    run.to_frame().to_parquet(out / "run.parquet", index=False)
+    from .lock import writing
+
+    with writing(out / "run.parquet"):
+        run.to_frame().to_parquet(out / "run.parquet", index=False)
     made = [out / "run.parquet"]
     if len(scenario.positions) == 2:
         made.append(trajectory_figure(run, scenario, ctrl, out / "trajectory.png", k=min(run.steps - 1, 8)))

@@ -18,7 +18,7 @@ from pathlib import Path
 
 from ..errors import ValidationError
 
-__all__ = ["folder_lock", "LOCK_NAME"]
+__all__ = ["folder_lock", "LOCK_NAME", "writing"]
 
 LOCK_NAME = ".granmpc.lock"
 
@@ -71,3 +71,15 @@ def folder_lock(folder: str | Path, command: str):
         yield path
     finally:
         os.close(fd)  # closing releases the lock (and the process's end does, however it ends)
+
+
+@contextmanager
+def writing(path: str | Path):
+    """Name ``path`` in an :class:`OSError` raised while it is written (a full disk as pyarrow reports it names no
+    file; the command's one line then says which)."""
+    try:
+        yield
+    except OSError as exc:
+        if exc.filename:
+            raise
+        raise OSError(exc.errno, exc.strerror or str(exc), str(path)) from exc

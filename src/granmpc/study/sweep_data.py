@@ -125,9 +125,13 @@ def write_outputs(sweep, out: Path, specs, points: dict, *, wall: float, executo
     """``runs.parquet``, ``points.csv``, ``report.md`` (:mod:`~granmpc.study.sweep_report`) and
     ``figures/sweep_<axis>.png``; returns the summary."""
     frame, times = tidy_runs(sweep, out, specs, points)
-    frame.to_parquet(out / "runs.parquet", index=False)
+    from .lock import writing
+
+    with writing(out / "runs.parquet"):
+        frame.to_parquet(out / "runs.parquet", index=False)
     summary_points = point_summary(frame, times, sweep)
-    summary_points.to_csv(out / "points.csv", index=False)
+    with writing(out / "points.csv"):
+        summary_points.to_csv(out / "points.csv", index=False)
     fig_dir = out / "figures"
     fig_dir.mkdir(exist_ok=True)
     figures = [str(_plot(summary_points, sweep, a, fig_dir / f"sweep_{a.name}.png")) for a in sweep.axes]
