@@ -432,3 +432,19 @@ def test_local_jobs_beyond_the_cores_are_capped_with_a_note(tmp_path, capsys, ti
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
     assert main(["sweep", tiny.source, "--out", str(tmp_path / "o"), "--jobs", "1000", "--quiet"]) == 0
     assert f"granmpc: note: --jobs 1000 capped at the {cores} cores of this machine" in capsys.readouterr().err
+
+
+def test_a_long_sweep_says_how_many_runs_and_about_how_long_before_it_starts(tmp_path):
+    from granmpc.study import campaign
+
+    lines = []
+    sw = load_sweep("sweep_risk")
+    specs, _ = sweep_specs(sw)
+    campaign.announce(specs, 2, None, lines.append)
+    (line,) = lines
+    assert line.startswith("490 runs planned: about ") and " min on " in line and "one timed run per method" in line
+    t = float(line.split("about ")[1].split(" min")[0])
+    assert 0 < t < 60  # 490 short runs: seconds to a minute, not hours
+    few = []
+    campaign.announce(specs[:campaign.ESTIMATE_FROM_RUNS - 1], 2, None, few.append)
+    assert few == []  # a short campaign starts at once

@@ -47,8 +47,9 @@ from ..settings import SolverName, choice
 from ..simulate import DisturbanceMode
 from .scenario import DEFAULT_SCENARIO
 
-__all__ = ["RunSpec", "RunSettings", "campaign_specs", "run_campaign", "run_campaigns", "CampaignResult",
-           "CampaignInterrupted", "load_runs", "execute", "code_version", "spec_controller", "resolve_factory"]
+__all__ = ["RunSpec", "RunSettings", "campaign_specs", "announce", "estimate_seconds", "run_campaign", "run_campaigns",
+           "CampaignResult", "CampaignInterrupted", "load_runs", "execute", "code_version", "spec_controller",
+           "resolve_factory"]
 
 _FACTORY = re.compile(r"[A-Za-z_][\w.]*:[A-Za-z_]\w*")
 
@@ -273,6 +274,44 @@ def simulate_spec(spec: RunSpec):
 
     with threadpool_limits(limits=1, user_api="blas"):
         return _simulate(spec)
+
+
+#: a campaign of at least this many runs gets an estimate of its time before it starts
+ESTIMATE_FROM_RUNS = 100
+
+
+def estimate_seconds(specs: list[RunSpec], jobs: int) -> float:
+    """An estimate of a campaign's wall time on ``jobs`` workers: one run per method (and controller factory and
+    options; at the first grid point that has it) timed here, times the campaign's runs of that method."""
+    import time
+
+    from .results import simulate_run
+
+    per_run: dict = {}
+    total = 0.0
+    for s in specs:
+        key = (s.method, s.factory, s.options)
+        if key not in per_run:
+            scen = spec_scenario(s)
+            ctrl = spec_controller(scen, s)
+            t0 = time.perf_counter()
+            simulate_run(scen, ctrl, method=s.method, seed=s.seed, max_steps=s.max_steps, record_plans=False)
+            per_run[key] = time.perf_counter() - t0
+        total += per_run[key]
+    return total / max(1, jobs)
+
+
+def announce(specs: list[RunSpec], jobs: int | None, scheduler: str | None, log) -> None:
+    """Before a long campaign (:data:`ESTIMATE_FROM_RUNS` runs or more): how many runs and about how long
+    (:func:`estimate_seconds`), on ``log``."""
+    from .limits import local_jobs
+
+    if len(specs) < ESTIMATE_FROM_RUNS:
+        return
+    workers = local_jobs(jobs) if scheduler in (None, "local") else (jobs or 1)
+    t = estimate_seconds(specs, workers)
+    log(f"{len(specs)} runs planned: about {t / 60:.1f} min on {workers} workers (an estimate from one timed run per"
+        " method; runs already saved are skipped)")
 
 
 def spec_controller(scen, spec: RunSpec):

@@ -43,7 +43,7 @@ from pathlib import Path
 from ..errors import ScenarioError, ValidationError
 from ..settings import SolverName, choice
 from ..simulate import DisturbanceMode
-from .campaign import RunSettings, resolve_factory
+from .campaign import RunSettings, announce, resolve_factory
 
 __all__ = ["Axis", "Sweep", "load_sweep", "sweep_specs", "run_sweep", "sweep_path", "BUNDLED"]
 
@@ -401,6 +401,7 @@ def _run_sweep(sweep: Sweep, out: Path, jobs, scheduler, progress: bool, log) ->
     from .sweep_data import write_outputs
 
     specs, points = sweep_specs(sweep)
+    announce(specs, jobs, scheduler, log)
     skipped = skipped_axes(sweep)
     for m, names in skipped.items():
         if names:

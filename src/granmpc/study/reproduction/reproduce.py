@@ -249,6 +249,9 @@ def _run_parts(out: Path, parts: dict, config: StudyConfig, progress: bool, log,
                scheduler: str | None = None) -> tuple[float, dict]:
     """Run every part's campaign; returns the wall time and the throughput.  Raises after all parts if runs
     failed."""
+    from ..campaign import announce
+
+    announce([s for specs in parts.values() for s in specs], config.jobs, scheduler, log)
     t0 = time.perf_counter()
     # every part in one pool: no core waits at the end of a part
     results = run_campaigns({part: (specs, out / part) for part, specs in parts.items()}, jobs=config.jobs,
