@@ -65,6 +65,8 @@ CASES = [
      "exceeds the limit of 100 obstacles"),
     (lambda t: ["validate", _big_model(t)], "exceeds the limit of 100 states"),
     (lambda t: ["validate", "--json", "no_such_file.toml"], "scenario file not found"),
+    (lambda t: ["run", _robot_with(t, "[methods.single_rmpc]", '[methods."../../evil"]'), "--out", str(t / "o")],
+     "method names must be words"),
     (lambda t: ["sets", "--epsilon", "-1"], "epsilon"),
     (lambda t: ["sets", "--epsilon", "nan"], "epsilon"),
     (lambda t: ["sweep", _sweep(t, "methods = []\n")], "[sweep].methods must be a non-empty list"),

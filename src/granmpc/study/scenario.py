@@ -15,6 +15,7 @@ import dataclasses
 import difflib
 import hashlib
 import math
+import re
 import tomllib
 from dataclasses import dataclass, field
 from importlib import resources
@@ -33,6 +34,8 @@ from ..tightening import RobustTightening, fitted_tube
 
 __all__ = ["Scenario", "load_scenario", "scenario_path"]
 
+#: a name that becomes part of a file name: a word
+_WORD = re.compile(r"[A-Za-z][A-Za-z0-9_-]{0,63}")
 #: the bundled scenario a command runs when none is named (the paper's robot)
 DEFAULT_SCENARIO = "robot_paper"
 _TOP = {"scenario", "models", "projections", "obstacles", "methods", "tightening", "paper"}
@@ -620,6 +623,9 @@ def _methods(tables: dict, models: dict, src: str) -> dict[str, list[dict]]:
     methods: dict[str, list[dict]] = {}
     for name, mt in tables.items():
         where = f"methods.{name}"
+        if not _WORD.fullmatch(name):  # a method's name is part of its runs' file names
+            raise ScenarioError(f"{src}: method names must be words (a letter, then letters, digits, _ or -);"
+                                f" got [methods.{name!r}]")
         _keys(mt, _METHOD, where, src)
         specs = _need(mt, "segments", where, src)
         if not isinstance(specs, list) or not specs:
