@@ -62,3 +62,18 @@ def test_a_detailed_model_without_its_gain_is_named_in_one_line(tmp_path, capsys
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "Traceback" not in err, err
     assert "'models.quad.gain': Phi = A - B K has spectral radius 1 >= 1 without a gain" in err, err
+
+
+def test_a_coarse_model_without_its_gain_and_a_too_large_disturbance_are_named(tmp_path, capsys):
+    text = scenario_path("planar_quadrotor").read_text()
+    no_gain = text.replace('noise_cov = "derived"      # from the quadrotor\'s disturbance through the projection\n'
+                           'gain = "lqr"\n', 'noise_cov = "derived"\n')
+    assert no_gain != text
+    big = text.replace("half_widths = [0.0, 0.5, 0.0, 0.5, 0.0, 0.0]", "half_widths = [0.0, 50.0, 0.0, 50.0, 0.0, 0.0]")
+    for name, body, words in (("nogain.toml", no_gain, "'models.point.gain': Phi = A - B K has spectral radius 1"),
+                              ("big.toml", big, "method 'granularity': disturbance too large for the constraints")):
+        p = tmp_path / name
+        p.write_text(body)
+        assert main(["validate", str(p)]) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and str(p) in err and words in err, err

@@ -174,8 +174,13 @@ class Scenario:
         from ..controller import Controller
         from ..options import controller_keywords
 
-        return Controller(self.horizon(method, steps), self.obstacles,
-                          **controller_keywords(options, base=controller_keywords(self.tightening)))
+        try:
+            return Controller(self.horizon(method, steps), self.obstacles,
+                              **controller_keywords(options, base=controller_keywords(self.tightening)))
+        except ScenarioError:
+            raise
+        except ValidationError as exc:  # the file and the method that ask for what cannot be built
+            raise ScenarioError(f"{self.source}: method {method!r}: {exc}") from None
 
     def with_overrides(self, overrides) -> Scenario:
         """A copy with values replaced at dotted key paths (:func:`set_key`), validated like a file.
@@ -423,14 +428,15 @@ def _models(mtables: dict, src: str, dt: float) -> tuple[dict[str, Any], dict[st
 def _check_stable(m, t: dict, where: str, src: str) -> None:
     """A detailed model with a disturbance needs a stabilising gain (the tube set ``Z`` and the derived noise are
     bounded only for a Schur-stable ``Phi = A - B K``): a one-line error naming ``gain``, not a failure later."""
-    if not isinstance(m, LinearModel) or m.disturbance is None:
+    robust = isinstance(m, LinearModel) and m.disturbance is not None
+    if not robust and not isinstance(m, GaussianModel):
         return
     rho = float(np.max(np.abs(np.linalg.eigvals(m.Phi))))
     if rho >= 1:
         given = "without a gain (K = 0, Phi = A)" if "gain" not in t else "with its gain"
-        raise ScenarioError(f"{src}: '{where}.gain': Phi = A - B K has spectral radius {rho:.6g} >= 1 {given}; a"
-                            " model with a disturbance needs a stabilising gain: a matrix K, or \"lqr\" (the LQR"
-                            " gain of the model's Q and R)")
+        what = "a model with a disturbance" if robust else "a coarse model (its error covariance, paper eq. (14))"
+        raise ScenarioError(f"{src}: '{where}.gain': Phi = A - B K has spectral radius {rho:.6g} >= 1 {given}; {what}"
+                            " needs a stabilising gain: a matrix K, or \"lqr\" (the LQR gain of the model's Q and R)")
 
 
 def _discretised(t: dict, kind: str, where: str, src: str, dt: float) -> tuple[Any, Any, dict]:
