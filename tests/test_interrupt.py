@@ -80,3 +80,30 @@ def test_sigint_in_the_figure_phase_of_reproduce(tmp_path):
     assert wall < ANSWER_S, wall
     time.sleep(0.5)
     assert not any(_alive(k) for k in kids), "a figure worker outlived the interrupted command"
+
+
+def test_a_lost_interrupt_is_delivered_again_until_it_is_taken(monkeypatch):
+    """A KeyboardInterrupt raised where Python ignores exceptions is lost; the command delivers it again every
+    quarter second until code that handles it acknowledges it, and does not print the lost one."""
+    import _thread
+    import time as time_
+
+    from granmpc import _interrupt, cli
+
+    calls = []
+    monkeypatch.setattr(time_, "sleep", lambda s: None)
+    monkeypatch.setattr(_thread, "interrupt_main", lambda: (calls.append(1), len(calls) == 3 and
+                                                            _interrupt.acknowledge()))
+    _interrupt.reset()
+    cli._redeliver()
+    assert len(calls) == 3  # delivered until taken, then no more
+    printed = []
+    monkeypatch.setattr(sys, "__unraisablehook__", printed.append)
+
+    class Info:
+        def __init__(self, exc):
+            self.exc_value = exc
+
+    cli._unraisable(Info(KeyboardInterrupt()))
+    cli._unraisable(Info(ValueError("other")))
+    assert [type(i.exc_value) for i in printed] == [ValueError]

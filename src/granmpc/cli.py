@@ -408,8 +408,54 @@ _EXTRAS = {"pandas": "study", "pyarrow": "study", "matplotlib": "study", "tqdm":
 def main(argv: list[str] | None = None) -> int:
     """The ``granmpc`` command: parse ``argv`` (default ``sys.argv[1:]``), run the subcommand, return its exit code;
     bad input is one line on standard error and exit code 2, never a traceback."""
-    if signal.getsignal(signal.SIGINT) is _interrupted_early:
-        signal.signal(signal.SIGINT, signal.default_int_handler)  # from here a Ctrl-C is handled below
+    from . import _interrupt
+
+    _interrupt.reset()
+    previous, hook = signal.getsignal(signal.SIGINT), sys.unraisablehook
+    if previous is _interrupted_early or previous is signal.default_int_handler:
+        signal.signal(signal.SIGINT, _on_sigint)  # from here a Ctrl-C is handled below (and never lost)
+        sys.unraisablehook = _unraisable
+    try:
+        return _main(argv)
+    finally:
+        if signal.getsignal(signal.SIGINT) is _on_sigint:
+            signal.signal(signal.SIGINT, signal.default_int_handler if previous is _interrupted_early else previous)
+            sys.unraisablehook = hook
+
+
+def _unraisable(info) -> None:
+    """A Ctrl-C that Python could not raise (it landed in a callback) is delivered again (:func:`_on_sigint`), not
+    printed as "Exception ignored"; anything else is reported as Python would."""
+    if not isinstance(info.exc_value, KeyboardInterrupt):
+        sys.__unraisablehook__(info)
+
+
+def _on_sigint(signum, frame) -> None:
+    """Ctrl-C during the command: a ``KeyboardInterrupt`` here, and again every quarter second until code that
+    handles it has taken it (:mod:`granmpc._interrupt`: one raised where Python ignores exceptions is lost)."""
+    import threading
+
+    if not any(t.name == "granmpc-interrupt" for t in threading.enumerate()):
+        threading.Thread(target=_redeliver, daemon=True, name="granmpc-interrupt").start()
+    raise KeyboardInterrupt
+
+
+def _redeliver() -> None:
+    import _thread
+    import time
+
+    from . import _interrupt
+
+    for _ in range(40):
+        time.sleep(0.25)
+        if _interrupt.acknowledged():
+            return
+        _thread.interrupt_main()
+
+
+def _main(argv: list[str] | None) -> int:
+    from . import _interrupt
+
     try:
         args = _parser().parse_args(argv)
         return {"sets": _cmd_sets, "step": _cmd_step, "reproduce": _cmd_reproduce, "run": _cmd_run,
@@ -431,6 +477,7 @@ def main(argv: list[str] | None = None) -> int:
               f" pip install 'granmpc[{extra}]'", file=sys.stderr)
         return 2
     except KeyboardInterrupt:  # pragma: no cover
+        _interrupt.acknowledge()
         print("granmpc: interrupted", file=sys.stderr)
         return 130
     except Exception as exc:  # a bug of granmpc's, never reported as the user's bad input

@@ -590,6 +590,9 @@ def run_campaigns(parts: dict, *, jobs: int | None = None, progress: bool = True
         else:
             _run_all(todo, jobs, recorder)
     except KeyboardInterrupt:
+        from .._interrupt import acknowledge
+
+        acknowledge()
         bar.close()
         # what is on disk counts (runs finished while the pool shut down included)
         merged = CampaignResult()
@@ -665,6 +668,9 @@ def _pool_round(todo: list[tuple[RunSpec, str]], jobs: int, record: _Recorder) -
                         pending[f] = item
                         return list(pending.values())
         except KeyboardInterrupt:
+            from .._interrupt import acknowledge
+
+            acknowledge()
             _interrupt(pool, pending)
             raise
     return []

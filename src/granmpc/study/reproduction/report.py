@@ -56,7 +56,11 @@ class FigureDrawing:
         if kind is None:
             self._pool.shutdown(wait=True, cancel_futures=True)
         else:  # an error or a Ctrl-C: end the figure workers now, not after the figures they are drawing
+            from ..._interrupt import acknowledge
             from ..campaign import _interrupt
+
+            if kind is KeyboardInterrupt:
+                acknowledge()
 
             _interrupt(self._pool, {f: None for f in self._futures})
         self._pool = None
