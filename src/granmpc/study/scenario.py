@@ -179,8 +179,12 @@ class Scenario:
                               **controller_keywords(options, base=controller_keywords(self.tightening)))
         except ScenarioError:
             raise
-        except ValidationError as exc:  # the file and the method that ask for what cannot be built
-            raise ScenarioError(f"{self.source}: method {method!r}: {exc}") from None
+        except ValidationError as exc:  # the file and the method that ask for what cannot be built (same class)
+            try:
+                named = type(exc)(f"{self.source}: method {method!r}: {exc}")
+            except TypeError:  # pragma: no cover - a class that takes more than a message
+                named = ScenarioError(f"{self.source}: method {method!r}: {exc}")
+            raise named from None
 
     def with_overrides(self, overrides) -> Scenario:
         """A copy with values replaced at dotted key paths (:func:`set_key`), validated like a file.
