@@ -110,3 +110,12 @@ def test_a_result_that_is_not_its_specs_run_is_not_written(campaign, tmp_path):
         write_run(other, specs[0], tmp_path)
     assert not list(tmp_path.glob("*.parquet"))
     assert json.loads(pq.read_schema(files[0]).metadata[b"granmpc_run_spec"])["seed"] == 0
+
+
+def test_an_options_text_cannot_lead_a_run_file_out_of_its_folder():
+    from granmpc.study.campaign import RunSpec
+
+    spec = RunSpec(method="granularity", run=0, seed=0, disturbance="uniform", max_steps=4, group="g", solver="auto",
+                   side_choice=True, scenario="robot_paper", scenario_hash="0" * 64, code="test",
+                   factory="mylab.controllers:tuned", options=(("where", "../../../etc/x"), ("w", 0.5)))
+    assert "/" not in spec.key and "\\\\" not in spec.key and "__.._.._.._etc_x-0.5000__" in spec.key

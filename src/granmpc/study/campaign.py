@@ -151,7 +151,10 @@ class RunSpec:
 
 
 def _option_text(v) -> str:
-    return "none" if v is None else f"{v:.4f}" if isinstance(v, float) else str(v)
+    """An option's value in a file name: every character that is not a letter, digit or one of ``._,=+-`` as ``_``
+    (an option is the user's text: no separator may lead the file out of its folder)."""
+    text = "none" if v is None else f"{v:.4f}" if isinstance(v, float) else str(v)
+    return re.sub(r"[^A-Za-z0-9._,=+-]", "_", text)[:48]
 
 
 def _label(v):
