@@ -1,10 +1,10 @@
 """One writer per output folder: an operating-system file lock that a second command meets and names.
 
 A command that writes a folder (``granmpc sweep``, ``reproduce``, ``run``) holds an exclusive lock on
-``FOLDER/.granmpc.lock`` while it works: ``fcntl.flock`` on POSIX systems, ``msvcrt.locking`` on Windows.  The
-operating system releases it when the process ends, however it ends (a SIGKILL included), so a lock is never left
-behind; the file itself stays, holding the last holder's description (process id, command, start time), which a
-second command reads to say who holds the folder.
+``FOLDER/.granmpc.lock`` while it works: a POSIX record lock (``fcntl.lockf``: the process's own, not inherited by
+the workers it forks) or ``msvcrt.locking`` on Windows.  The operating system releases it when the process ends,
+however it ends (a SIGKILL included), so a lock is never left behind; the file itself stays, holding the last
+holder's description (process id, command, start time), which a second command reads to say who holds the folder.
 """
 
 from __future__ import annotations
@@ -21,6 +21,8 @@ from ..errors import ValidationError
 __all__ = ["folder_lock", "LOCK_NAME", "writing"]
 
 LOCK_NAME = ".granmpc.lock"
+#: the folders this process holds
+_HELD: set[str] = set()
 
 
 def _try_lock(fd: int) -> bool:
@@ -36,10 +38,10 @@ def _try_lock(fd: int) -> bool:
             return False
     import fcntl
 
-    try:
-        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    try:  # a POSIX record lock: the process's own (a worker it forks does not inherit it), gone when it ends
+        fcntl.lockf(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         return True
-    except BlockingIOError:
+    except OSError:  # (EACCES or EAGAIN: another process holds it)
         return False
 
 
@@ -59,16 +61,24 @@ def folder_lock(folder: str | Path, command: str):
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     path = folder / LOCK_NAME
+    key = str(path.resolve())
+    if key in _HELD:  # (a record lock does not exclude its own process: a second writer here is refused here)
+        raise ValidationError(f"{folder} is in use by {_holder(path)}: one command writes a folder at a time;"
+                              " wait for it to finish or use another --out")
     fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
     try:
         if not _try_lock(fd):
             raise ValidationError(f"{folder} is in use by {_holder(path)}: one command writes a folder at a time;"
                                   " wait for it to finish or use another --out")
+        _HELD.add(key)
         os.ftruncate(fd, 0)
         os.lseek(fd, 0, os.SEEK_SET)
         os.write(fd, json.dumps({"pid": os.getpid(), "command": command, "since": time.time()}).encode())
         os.fsync(fd)
-        yield path
+        try:
+            yield path
+        finally:
+            _HELD.discard(key)
     finally:
         os.close(fd)  # closing releases the lock (and the process's end does, however it ends)
 
