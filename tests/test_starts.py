@@ -64,16 +64,22 @@ def test_a_detailed_model_without_its_gain_is_named_in_one_line(tmp_path, capsys
     assert "'models.quad.gain': Phi = A - B K has spectral radius 1 >= 1 without a gain" in err, err
 
 
-def test_a_coarse_model_without_its_gain_and_a_too_large_disturbance_are_named(tmp_path, capsys):
+def test_a_coarse_model_without_a_gain_runs_and_a_too_large_disturbance_is_named(tmp_path, capsys):
+    """A coarse model needs no gain (its covariance is propagated over a finite horizon), with its noise derived or
+    given; a disturbance too large for the constraints is one line naming the file and the method."""
     text = scenario_path("planar_quadrotor").read_text()
     no_gain = text.replace('noise_cov = "derived"      # from the quadrotor\'s disturbance through the projection\n'
                            'gain = "lqr"\n', 'noise_cov = "derived"\n')
     assert no_gain != text
-    big = text.replace("half_widths = [0.0, 0.5, 0.0, 0.5, 0.0, 0.0]", "half_widths = [0.0, 50.0, 0.0, 50.0, 0.0, 0.0]")
-    for name, body, words in (("nogain.toml", no_gain, "'models.point.gain': Phi = A - B K has spectral radius 1"),
-                              ("big.toml", big, "method 'granularity': disturbance too large for the constraints")):
+    given = no_gain.replace('noise_cov = "derived"', "noise_cov = [[0.01, 0.0], [0.0, 0.01]]")
+    for name, body in (("derived.toml", no_gain), ("given.toml", given)):
         p = tmp_path / name
         p.write_text(body)
-        assert main(["validate", str(p)]) == 2
-        err = capsys.readouterr().err
-        assert err.count("\n") == 1 and str(p) in err and words in err, err
+        assert main(["validate", str(p)]) == 0, capsys.readouterr().err
+        capsys.readouterr()
+    big = text.replace("half_widths = [0.0, 0.5, 0.0, 0.5, 0.0, 0.0]", "half_widths = [0.0, 50.0, 0.0, 50.0, 0.0, 0.0]")
+    p = tmp_path / "big.toml"
+    p.write_text(big)
+    assert main(["validate", str(p)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and str(p) in err and "method 'granularity': disturbance too large for the" in err, err

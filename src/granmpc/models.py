@@ -167,7 +167,7 @@ class _Model:
         K = np.zeros((m, n)) if self.gain is None else as_matrix(self.gain, "gain", shape=(m, n))
         Phi = A - B @ K
         rho = spectral_radius(Phi)
-        if self.gain is not None and rho >= 1:
+        if self.gain is not None and np.any(K) and rho >= 1:  # (a zero gain is no feedback, as no gain)
             raise StabilityError(f"gain does not stabilise model '{self.name}': spectral radius of"
                                  f" Phi = A - B K is {rho:.6g}, expected < 1 (granmpc uses u = -K x;"
                                  " a gain written for u = +K x must be negated)")

@@ -49,7 +49,7 @@ from .scenario import DEFAULT_SCENARIO
 
 __all__ = ["RunSpec", "RunSettings", "campaign_specs", "announce", "estimate_seconds", "run_campaign", "run_campaigns",
            "CampaignResult", "CampaignInterrupted", "load_runs", "execute", "code_version", "spec_controller",
-           "resolve_factory"]
+           "build_controller", "resolve_factory"]
 
 _FACTORY = re.compile(r"[A-Za-z_][\w.]*:[A-Za-z_]\w*")
 
@@ -317,12 +317,18 @@ def announce(specs: list[RunSpec], jobs: int | None, scheduler: str | None, log)
         " method; runs already saved are skipped)")
 
 
+def build_controller(scen, method: str, *, factory: str = "", options=(), solver, side_choice: bool):
+    """A run's controller: ``factory(scen, method, solver=, side_choice=, **options)``, else (no factory) the
+    scenario's own."""
+    if not factory:
+        return scen.controller(method, solver=solver, side_choice=side_choice)
+    return resolve_factory(factory)(scen, method, solver=solver, side_choice=side_choice, **dict(options))
+
+
 def spec_controller(scen, spec: RunSpec):
-    """The controller of a spec's run: its factory's, else the scenario's own."""
-    if not spec.factory:
-        return scen.controller(spec.method, solver=spec.solver, side_choice=spec.side_choice)
-    return resolve_factory(spec.factory)(scen, spec.method, solver=spec.solver, side_choice=spec.side_choice,
-                                         **dict(spec.options))
+    """The controller of a spec's run (:func:`build_controller`)."""
+    return build_controller(scen, spec.method, factory=spec.factory, options=spec.options, solver=spec.solver,
+                            side_choice=spec.side_choice)
 
 
 def _simulate(spec: RunSpec):
@@ -367,8 +373,8 @@ OWN_COLUMNS = (("method", "method"), ("seed", "seed"), ("run", "run"), ("group",
 
 
 def data_digest(table) -> str:
-    """sha256 of a table's data (its columns by name, values and types; not its metadata): what a run file holds,
-    computed when it is written and checked when it is read."""
+    """sha256 of a table's data (its columns by name and value, numbers with their dtype; not its metadata): what a
+    run file holds, computed when it is written and checked when it is read."""
     import pyarrow as pa
 
     h = hashlib.sha256()

@@ -1,4 +1,5 @@
-"""One writer per output folder: an operating-system file lock that a second command meets and names.
+"""One writer per output folder: an operating-system file lock that a second command meets and names (and
+:func:`writing`, which names the file in a write error that does not).
 
 A command that writes a folder (``granmpc sweep``, ``reproduce``, ``run``) holds an exclusive lock on
 ``FOLDER/.granmpc.lock`` while it works: a POSIX record lock (``fcntl.lockf``: the process's own, not inherited by

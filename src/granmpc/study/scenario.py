@@ -431,16 +431,16 @@ def _models(mtables: dict, src: str, dt: float) -> tuple[dict[str, Any], dict[st
 
 def _check_stable(m, t: dict, where: str, src: str) -> None:
     """A detailed model with a disturbance needs a stabilising gain (the tube set ``Z`` and the derived noise are
-    bounded only for a Schur-stable ``Phi = A - B K``): a one-line error naming ``gain``, not a failure later."""
-    robust = isinstance(m, LinearModel) and m.disturbance is not None
-    if not robust and not isinstance(m, GaussianModel):
+    bounded only for a Schur-stable ``Phi = A - B K``): a one-line error naming ``gain``, not a failure later.  (A
+    coarse model needs none: its covariance is propagated over a finite horizon.)"""
+    if not isinstance(m, LinearModel) or m.disturbance is None:
         return
     rho = float(np.max(np.abs(np.linalg.eigvals(m.Phi))))
     if rho >= 1:
         given = "without a gain (K = 0, Phi = A)" if "gain" not in t else "with its gain"
-        what = "a model with a disturbance" if robust else "a coarse model (its error covariance, paper eq. (14))"
-        raise ScenarioError(f"{src}: '{where}.gain': Phi = A - B K has spectral radius {rho:.6g} >= 1 {given}; {what}"
-                            " needs a stabilising gain: a matrix K, or \"lqr\" (the LQR gain of the model's Q and R)")
+        raise ScenarioError(f"{src}: '{where}.gain': Phi = A - B K has spectral radius {rho:.6g} >= 1 {given}; a"
+                            " model with a disturbance needs a stabilising gain: a matrix K, or \"lqr\" (the LQR"
+                            " gain of the model's Q and R)")
 
 
 def _discretised(t: dict, kind: str, where: str, src: str, dt: float) -> tuple[Any, Any, dict]:

@@ -43,7 +43,7 @@ from pathlib import Path
 from ..errors import ScenarioError, ValidationError
 from ..settings import SolverName, choice
 from ..simulate import DisturbanceMode
-from .campaign import RunSettings, announce, resolve_factory
+from .campaign import RunSettings, announce, build_controller, resolve_factory
 
 __all__ = ["Axis", "Sweep", "load_sweep", "sweep_specs", "run_sweep", "sweep_path", "BUNDLED"]
 
@@ -228,7 +228,7 @@ def _sweep(sw: dict, axes, src: str, stem: str) -> Sweep:
     if not isinstance(scenario, str):
         raise ScenarioError(f"{src}: [sweep].scenario must be a scenario file or bundled name; got {scenario!r}")
     scen = load_scenario(scenario)
-    # the defaults fit the scenario: its own methods, the published tightening only where it has a [paper] table
+    # the defaults fit the scenario: its own methods and its own controllers
     methods = sw.get("methods", list(scen.methods))
     if not isinstance(methods, list) or not methods or not all(isinstance(m, str) for m in methods):
         raise ScenarioError(f"{src}: [sweep].methods must be a non-empty list of the scenario's method names"
@@ -268,10 +268,11 @@ def _factory(sw: dict, scen, methods, config: RunSettings) -> tuple[str, tuple]:
         raise ValidationError("[sweep].options needs [sweep].controller (the scenario's own controller takes none)")
     if not factory:
         return "", ()
-    fn = resolve_factory(factory)
+    resolve_factory(factory)  # (a path that does not import is named as such)
     for m in methods:
         try:
-            fn(scen, m, solver=config.solver, side_choice=config.side_choice, **options)
+            build_controller(scen, m, factory=factory, options=options, solver=config.solver,
+                             side_choice=config.side_choice)
         except TypeError as exc:
             raise ValidationError(f"[sweep].options {sorted(options)} do not fit {factory!r}: {exc}") from None
         except ValidationError as exc:
@@ -308,9 +309,9 @@ def _check_axes(sweep: Sweep) -> None:
             try:
                 scen.with_overrides([(k, a.values[j][i]) for i, k in a.scenario_keys()])
                 if len(a.scenario_keys()) < len(a.keys):
-                    opts = dict(sweep.options) | point_options(a, j)
-                    resolve_factory(sweep.factory)(scen, sweep.methods[0], solver=sweep.config.solver,
-                                                   side_choice=sweep.config.side_choice, **opts)
+                    build_controller(scen, sweep.methods[0], factory=sweep.factory,
+                                     options=dict(sweep.options) | point_options(a, j), solver=sweep.config.solver,
+                                     side_choice=sweep.config.side_choice)
             except TypeError as exc:
                 raise ScenarioError(f"{sweep.source}: axis {a.name!r}, value {j} ({a.label(j)!r}): the controller"
                                     f" factory takes no such option: {exc}") from None
