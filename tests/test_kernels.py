@@ -183,3 +183,20 @@ def test_a_closed_loop_loads_no_kernel_after_the_set_up(robot, method, monkeypat
         u, _ = ctrl.step(x, k)
         x = det.A @ x + det.B @ u + rng.uniform(det.disturbance.lower, det.disturbance.upper)
     assert {f.__name__: len(d.signatures) for f, d in _jit._CACHE.items()} == loaded
+
+
+def test_kernels_load_only_for_a_qp_with_obstacle_rows(robot):
+    """A QP without obstacle rows (one convex QP a step) leaves numba unloaded; the robot's QP, whose
+    iterations solve several a step, uses the compiled residual, objective and point difference."""
+    import subprocess
+    import sys
+
+    code = ("import sys\nfrom granmpc.study.reproduction.chain import chain_controller, chain_start\n"
+            "c = chain_controller(4)\nc.step(chain_start(4), 0)\n"
+            "assert 'numba' not in sys.modules, 'numba loaded'\nassert c.qp._residual is None\nprint('ok')\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0 and out.stdout.strip() == "ok", out.stderr[-2000:]
+    ctrl = study_controller(robot, "granularity", "paper")
+    assert ctrl.qp._residual is not None and ctrl.qp._objective is not None
+    a, b = np.zeros(3), np.array([0.0, -2.0, 1.0])
+    assert ctrl._difference(a, b) == 2.0 and type(ctrl._difference).__name__ == "CPUDispatcher"

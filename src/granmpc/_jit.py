@@ -4,7 +4,9 @@ Each kernel is a plain Python function written for numba's subset; :func:`compil
 compiled version (compiled on first use, cached on disk), or ``None`` when numba is missing or
 ``GRANMPC_KERNEL=numpy`` is set, and the caller then keeps its NumPy path (which the tests check the
 kernels against).  numba is imported only when a kernel is first asked for, so ``import granmpc``
-and the command line do not pay for it.
+and the command line do not pay for it; and only a QP with obstacle rows asks (its sequential-convex
+iterations solve several QPs a step, where the kernels pay): a QP without them is one convex QP a step,
+where numba's loading (about 0.8 s and 100 MB in a process) would cost more than its kernels save.
 """
 
 from __future__ import annotations
@@ -73,9 +75,10 @@ def scratch_like(a: np.ndarray) -> np.ndarray:
     return wide
 
 
-def max_abs_difference():
-    """A function ``(a, b) -> max |a - b|`` (0 for empty vectors): compiled, or NumPy's (the same number)."""
-    kernel = compiled(_max_abs_difference)
+def max_abs_difference(compiled_kernel: bool = True):
+    """A function ``(a, b) -> max |a - b|`` (0 for empty vectors): compiled (unless ``compiled_kernel`` is false), or
+    NumPy's (the same number)."""
+    kernel = compiled(_max_abs_difference) if compiled_kernel else None
     if kernel is not None and works(kernel, np.zeros(2), np.ones(2)):
         return kernel
     return lambda a, b: float(np.abs(a - b).max(initial=0.0))

@@ -220,7 +220,8 @@ class Controller:
         # the side choice's frames (they may run LPs, and load a compiled kernel): built here when it is on, not in
         # the first step; else at its first use
         self._flat_frames = self._new_frames() if self.side_choice is not None and self.qp.obstacle_rows else None
-        self._difference = max_abs_difference()  # how far the linearisation points moved (compiled where it can)
+        # how far the linearisation points moved (compiled where there are obstacle rows, so iterations, to compare)
+        self._difference = max_abs_difference(compiled_kernel=bool(self.qp.obstacle_rows))
         self.reset()
 
     # ------------------------------------------------------------------ properties
