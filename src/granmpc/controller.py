@@ -201,7 +201,7 @@ class Controller:
         self.shift_warm_start = its.shift_warm_start
         self.side_choice = its.side_choice
         self.recovery = its.recovery
-        self._elastic: ElasticQP | None = None  # the recovery phase's QP, built at its first use
+        self._elastic: ElasticQP | None = None  # the recovery phase's QP (below, or at its first use)
         # basis of the steady states {(x, u): x = A x + B u} of the measured model, for the fallbacks
         m = self.model
         _, sv, Vt = np.linalg.svd(np.hstack([m.A - np.eye(m.nx), m.B]))
@@ -220,6 +220,11 @@ class Controller:
         # the side choice's frames (they may run LPs, and load a compiled kernel): built here when it is on, not in
         # the first step; else at its first use
         self._flat_frames = self._new_frames() if self.side_choice is not None and self.qp.obstacle_rows else None
+        if self.recovery is not None and self.qp.obstacle_rows:
+            # the recovery phase's elastic QP and its PIQP instance, set up here rather than in the first step that
+            # meets an infeasible linearisation (a fresh controller's first step does, through the side choice)
+            self._elastic = ElasticQP(self.qp)
+            self._elastic.prepare()
         # how far the linearisation points moved (compiled where there are obstacle rows, so iterations, to compare)
         self._difference = max_abs_difference(compiled_kernel=bool(self.qp.obstacle_rows))
         self.reset()
@@ -466,53 +471,54 @@ class Controller:
         Plans are ordered by :meth:`SCPResult.rank` (every row met, then relaxed by chance violation; then cost).
         The incumbent (``res``, from the shifted plan or the cold start) is replaced only by a better plan, of equal
         rank by a cost lower by more than the hysteresis; the effort of every run is counted in the result.
-        ``recover``: a start whose linearisation is infeasible goes through the recovery phase.  ``due``: the
-        sides must be weighed (no plan was followed); otherwise they are only when an obstacle within reach was
-        not weighed at the last check or that check is ``recheck_steps`` old (:mod:`granmpc.sides`).
+        ``recover``: a start whose linearisation is infeasible goes through the recovery phase, once every other
+        start has run (its run is screened against the best of them, and stops where it joins one of their plans).
+        ``due``: the sides must be weighed (no plan was followed); otherwise they are only when an obstacle within
+        reach was not weighed at the last check or that check is ``recheck_steps`` old (:mod:`granmpc.sides`).
         """
-        qp, sc = self.qp, self.side_choice
+        sc = self.side_choice
         weighed = self._sides_to_weigh(k, res, start, due)
         if weighed is None:
             res.candidates = 0
             return res
-        near, flat, frames = weighed
-        # each start is screened by one QP against the best plan so far (the incumbent's, where its iterations made
-        # one): the iterations descend (each iterate meets the next linearisation), so one QP's cost bounds the
-        # start's converged cost above; a start no better than that plan by then is not converged
-        incumbent = self._rank(res) if res.status in (Status.OPTIMAL, Status.MAX_ITERATIONS) and \
-            res.solution is not None else None
-        best, best_rank, tried = None, (3, np.inf, np.inf), 0
-        # the positions of this step's converged plans: a start whose iterate reaches one of them within the
-        # convergence tolerance would repeat that plan's last iterations, so it stops there (``_iterate``)
-        known = [qp.flat_positions(res.solution)] if res.status is Status.OPTIMAL else []
+        w = _Weighing(self, res)
+        deferred = []  # the starts whose first linearisation is infeasible: recovered once the others are weighed
+        for pts in self._side_starts(k, res, *weighed):
+            r, screened_in = self._run_start(x0, k, pts, res.solution, w.known, w.incumbent)
+            w.tried += 1
+            res.add_effort(r)
+            if recover and r.solution is None and r.qp_status is QPStatus.INFEASIBLE:
+                deferred.append(pts)
+            elif screened_in:
+                w.weigh(r)
+        for pts in deferred:
+            # the recoveries after every feasible start: screened against the best of them (and joining their plans)
+            r = self._recover_from(x0, k, pts, True, w.known, w.incumbent)
+            res.add_effort(r)
+            if not r.screened_out:
+                w.weigh(r)
+        chosen = res
+        if w.best is not None and _better(w.best_rank, self._rank(res), sc.hysteresis):
+            w.best.scp_iterations, w.best.qp_iterations = res.scp_iterations, res.qp_iterations
+            w.best.recovered = w.best.recovered or res.recovered
+            chosen = w.best
+        chosen.candidates = w.tried
+        return chosen
+
+    def _side_starts(self, k: int, res: SCPResult, near: list, flat: np.ndarray, frames: tuple):
+        """The side choice's starts: the plan's points pushed to each side of each nearby obstacle, each distinct
+        start once, none that is the incumbent's own."""
         started = set()  # the starts run in this step: the same start again would repeat its run
         for o in near:
             for axis in range(o.dim):
                 for sign in (1, -1):
-                    pts = self._frames.push(flat, *frames, o, axis, sign, sc.clearance)
+                    pts = self._frames.push(flat, *frames, o, axis, sign, self.side_choice.clearance)
                     if res.solution is not None and np.array_equal(pts, flat):
                         continue  # the incumbent is on that side already: its own start, nothing new
                     if (key := pts.tobytes()) in started:
                         continue  # another obstacle's or axis's push gave this very start
                     started.add(key)
-                    r, weighed = self._run_start(x0, k, pts, res.solution, known, recover, incumbent)
-                    tried += 1
-                    res.add_effort(r)
-                    if not weighed or r.joined or r.solution is None:
-                        continue  # screened out, a plan already weighed, or none
-                    if r.status is Status.OPTIMAL:
-                        known.append(qp.flat_positions(r.solution))
-                    if (rank := self._rank(r)) < best_rank:
-                        best, best_rank = r, rank
-                        if incumbent is None or rank < incumbent:
-                            incumbent = rank  # the later starts are screened against it
-        chosen = res
-        if best is not None and _better(best_rank, self._rank(res), sc.hysteresis):
-            best.scp_iterations, best.qp_iterations = res.scp_iterations, res.qp_iterations
-            best.recovered = best.recovered or res.recovered
-            chosen = best
-        chosen.candidates = tried
-        return chosen
+                    yield pts
 
     def _sides_to_weigh(self, k: int, res: SCPResult, start, due: bool):
         """``(near obstacles, flat positions, frames)`` where the sides are to be weighed in this step, else ``None``
@@ -535,20 +541,13 @@ class Controller:
         self._weighed, self._since_check = weigh, 0
         return near, flat, frames
 
-    def _run_start(self, x0, k: int, pts: np.ndarray, warm, known: list, recover: bool,
+    def _run_start(self, x0, k: int, pts: np.ndarray, warm, known: list,
                    incumbent: tuple | None) -> tuple[SCPResult, bool]:
         """The iterations from one side-choice start (``warm``: the incumbent's solution as primal guess); with an
         ``incumbent`` rank, screened by one QP first: a start no better by then is not converged (returns
-        ``(run, False)``).  ``recover``: an infeasible first linearisation goes through the recovery phase."""
+        ``(run, False)``)."""
         self.qp.set_initial_state(x0)  # a fresh attempt, as at the start of the step
         r = self._screened_iterate(pts, k, warm, known, incumbent)
-        if recover and r.solution is None and r.qp_status is QPStatus.INFEASIBLE:
-            rr = self._recover_from(x0, k, pts, True, known, incumbent)
-            if rr.solution is None:
-                r.add_effort(rr)
-            else:
-                rr.add_effort(r)  # (the failed start's iterations too)
-                r = rr
         return r, not r.screened_out
 
     def _screened_iterate(self, points, k: int, warm, known: list | None, incumbent: tuple | None) -> SCPResult:
@@ -652,6 +651,34 @@ class Controller:
         xs, us = self.rest_point(x0)
         brake = us - self.model.gain @ (x0 - xs)
         return brake, f"{why}; {lr.message}: tube feedback to the nearest steady state (brake)"
+
+
+class _Weighing:
+    """The side choice's running best in one step: the best plan and its rank, the rank later starts are screened
+    against, the positions of the plans converged so far, the starts tried."""
+
+    def __init__(self, ctrl: Controller, res: SCPResult):
+        self.ctrl, self.tried = ctrl, 0
+        self.best, self.best_rank = None, (3, np.inf, np.inf)
+        # each start is screened by one QP against the best plan so far (the incumbent's, where its iterations made
+        # one): the iterations descend (each iterate meets the next linearisation), so one QP's cost bounds the
+        # start's converged cost above; a start no better than that plan by then is not converged
+        self.incumbent = ctrl._rank(res) if res.status in (Status.OPTIMAL, Status.MAX_ITERATIONS) and \
+            res.solution is not None else None
+        # the positions of this step's converged plans: a start whose iterate reaches one of them within the
+        # convergence tolerance would repeat that plan's last iterations, so it stops there (``_iterate``)
+        self.known = [ctrl.qp.flat_positions(res.solution)] if res.status is Status.OPTIMAL else []
+
+    def weigh(self, r: SCPResult) -> None:
+        """Take a start's run into account (joined or failed runs are not plans to weigh)."""
+        if r.joined or r.solution is None:
+            return
+        if r.status is Status.OPTIMAL:
+            self.known.append(self.ctrl.qp.flat_positions(r.solution))
+        if (rank := self.ctrl._rank(r)) < self.best_rank:
+            self.best, self.best_rank = r, rank
+            if self.incumbent is None or rank < self.incumbent:
+                self.incumbent = rank  # the later starts are screened against it
 
 
 def _better(a: tuple, b: tuple, hysteresis: float) -> bool:

@@ -24,8 +24,9 @@ penalty is exact).  Any solution meets every hard row; one with zero robust slac
 so the tube's guarantee for the robust segments holds for it whatever its chance slacks.
 
 The QP goes to a PIQP instance of its own (an interior point method takes the LP-like penalty terms well
-and needs no positive definite Hessian), set up at the first solve and afterwards handed only the changed
-numbers.  The robust rows' weight per unit of position is ``robust_weight · τ / min(1, σ_min)`` with ``σ_min`` the
+and needs no positive definite Hessian), set up with the controller (:meth:`ElasticQP.prepare`) and afterwards
+handed only the changed numbers.  The robust rows' weight per unit of position is
+``robust_weight · τ / min(1, σ_min)`` with ``σ_min`` the
 smallest chance row's standard deviation (at least :data:`ROBUST_SIGMA_FLOOR`), so that a robust row stays
 ``robust_weight`` times dearer than any chance row per unit of position.
 """
@@ -154,13 +155,30 @@ class ElasticQP:
         parts += [fixed[up], fixed[lo]]
         return np.maximum(np.concatenate(parts), SIGMA_FLOOR)
 
+    def _setup(self, coef: np.ndarray, q: np.ndarray, l: np.ndarray, u: np.ndarray):
+        data = np.concatenate([self.qp.A.data, np.column_stack([coef, np.ones(self.ns)]).ravel()])
+        A = sp.csc_matrix((data, self._indices, self._indptr), shape=(self.m + self.ns, self.n + self.ns))
+        backend = make_backend(SolverName.PIQP)
+        backend.setup(self._P, q, A, l, u)
+        self._backend = backend
+        return backend
+
+    def prepare(self) -> None:
+        """Set the PIQP instance up now (at the controller's set-up), so that no step pays for it: the numbers are
+        the QP's present ones and a unit penalty; every solve hands over its own."""
+        if self._backend is None and self.ns:
+            qp = self.qp
+            self._setup(self._sign, np.concatenate([qp.q, np.ones(self.ns)]), np.concatenate([qp.l, np.zeros(self.ns)]),
+                        np.concatenate([qp.u, np.full(self.ns, np.inf)]))
+
     def solve(self, tau: float, warm: np.ndarray | None = None) -> ElasticSolution:
         """Solve the elastic QP with the chance rows' weight ``tau`` at the QP's current rows and bounds.
 
-        The PIQP instance is set up at the first solve and afterwards handed only what changes: the obstacle rows'
+        The PIQP instance is set up at the first solve (unless :meth:`prepare` did) and afterwards handed only what
+        changes: the obstacle rows'
         coefficients, the chance slacks' ``σ``, every row's bounds, the penalty."""
         qp = self.qp
-        n, m, ns = self.n, self.m, self.ns
+        n, ns = self.n, self.ns
         sigma = self._sigmas()
         coef = self._sign * np.where(np.arange(ns) < self._n_robust, 1.0, sigma)
         chance_sigma = sigma[self._n_robust:]
@@ -171,11 +189,7 @@ class ElasticQP:
         u = np.concatenate([qp.u, np.full(ns, np.inf)])
         try:
             if self._backend is None:
-                data = np.concatenate([qp.A.data, np.column_stack([coef, np.ones(ns)]).ravel()])
-                A = sp.csc_matrix((data, self._indices, self._indptr), shape=(m + ns, n + ns))
-                backend = make_backend(SolverName.PIQP)
-                backend.setup(self._P, q, A, l, u)
-                self._backend = backend
+                backend = self._setup(coef, q, l, u)
             else:
                 backend = self._backend
                 backend.update_matrix(self._changing, np.concatenate([qp.A.data[self._obstacle_ids], coef]))
