@@ -54,3 +54,31 @@ def test_bad_risk():
     for p in (0.5, 1.0, 0.2, 1.5):
         with pytest.raises(ValidationError, match="0.5 < risk < 1"):
             quantile(p)
+
+
+def test_interior_of_axis_rows_without_a_linear_program_matches_chebyshev():
+    """Rows that each bound one coordinate are intervals: their interior check (no LP) equals the Chebyshev ball
+    LP's answer on random sets, empty, touching and unbounded ones included."""
+    from scipy.optimize import linprog
+
+    from granmpc.tightening import _chebyshev_interior
+
+    rng = np.random.default_rng(0)
+    answers = set()
+    for _ in range(300):
+        n, m = int(rng.integers(1, 5)), int(rng.integers(1, 8))
+        N = np.zeros((m, n))
+        N[np.arange(m), rng.integers(0, n, m)] = rng.choice([-2.0, -1.0, 0.5, 1.0, 3.0], m)
+        lo = rng.normal(size=m) - rng.uniform(0, 1, m)
+        hi = lo + rng.uniform(-0.5, 2, m)
+        lo[rng.uniform(size=m) < 0.2], hi[rng.uniform(size=m) < 0.2] = -np.inf, np.inf
+        if not np.all(lo < hi):
+            continue
+        norms, up, dn = np.linalg.norm(N, axis=1), np.isfinite(hi), np.isfinite(lo)
+        A = np.vstack([np.hstack([N[up], norms[up, None]]), np.hstack([-N[dn], norms[dn, None]])])
+        res = linprog(np.r_[np.zeros(n), -1.0], A_ub=A, b_ub=np.concatenate([hi[up], -lo[dn]]),
+                      bounds=[(None, None)] * n + [(0, 1.0)], method="highs")
+        expected = bool(res.status == 0 and -res.fun > 1e-12)
+        assert _chebyshev_interior(N, lo, hi) == expected
+        answers.add(expected)
+    assert answers == {True, False}  # both answers met

@@ -128,7 +128,6 @@ def _scaled_invariant(Phi: np.ndarray, w: np.ndarray, G: np.ndarray) -> tuple[np
     Solved by PIQP (:func:`_lp`), HiGHS where PIQP does not solve it.
     """
     import scipy.sparse as sp
-    from scipy.optimize import linprog
 
     n, p = G.shape
     q = p + n  # columns of [Φ G_σ, W]
@@ -161,6 +160,8 @@ def _scaled_invariant(Phi: np.ndarray, w: np.ndarray, G: np.ndarray) -> tuple[np
     cost = np.concatenate([np.abs(d @ G).mean(axis=0), np.zeros(2 * m)])
     x = _lp(cost, A_eq.tocsc(), b_eq, A_ub.tocsc())
     if x is None:
+        from scipy.optimize import linprog  # (SciPy's optimiser is slow to import: only where PIQP did not solve)
+
         res = linprog(cost, A_ub=A_ub, b_ub=np.zeros(p), A_eq=A_eq, b_eq=b_eq, bounds=(0, None), method="highs-ipm")
         if res.status != 0:
             return None
@@ -217,14 +218,25 @@ def _certified(Gs: np.ndarray, Phi: np.ndarray, w: np.ndarray, Gamma: np.ndarray
 
 def support_ratio(outer: Zonotope, inner: Zonotope, count: int = 2000, seed: int = 0) -> tuple[float, float]:
     """Mean and largest ratio of the supports ``h_outer(d) / h_inner(d)`` over random unit directions."""
-    d = np.random.default_rng(seed).normal(size=(count, outer.dim))
-    d /= np.linalg.norm(d, axis=1, keepdims=True)
-    # in blocks of directions: the products with thousands of generators stay small
-    hi = np.concatenate([inner.support(b) for b in np.array_split(d, max(1, count // 200))])
-    ho = np.concatenate([outer.support(b) for b in np.array_split(d, max(1, count // 200))])
-    ok = hi > 1e-12 * max(1.0, float(np.max(hi)))
-    r = ho[ok] / hi[ok]
-    return float(r.mean()), float(r.max())
+    return _RatioTo(inner, count, seed)(outer)
+
+
+class _RatioTo:
+    """:func:`support_ratio` against one ``inner`` set, its supports computed once: the exact ``Z``'s thousands of
+    generators make them the cost, and :func:`reduced_rpi` compares several candidates with it."""
+
+    def __init__(self, inner: Zonotope, count: int = 2000, seed: int = 0):
+        d = np.random.default_rng(seed).normal(size=(count, inner.dim))
+        d /= np.linalg.norm(d, axis=1, keepdims=True)
+        # in blocks of directions: the products with thousands of generators stay small
+        self._blocks = np.array_split(d, max(1, count // 200))
+        self._hi = np.concatenate([inner.support(b) for b in self._blocks])
+        self._ok = self._hi > 1e-12 * max(1.0, float(np.max(self._hi)))
+
+    def __call__(self, outer: Zonotope) -> tuple[float, float]:
+        ho = np.concatenate([outer.support(b) for b in self._blocks])
+        r = ho[self._ok] / self._hi[self._ok]
+        return float(r.mean()), float(r.max())
 
 
 def _shapes(Phi: np.ndarray, exact: Zonotope | None) -> dict[str, np.ndarray]:
@@ -296,13 +308,14 @@ def reduced_rpi(Phi, disturbance: Box, terms: int | None = 0, exact: Zonotope | 
     if terms is not None and int(terms) < 0:
         raise ValidationError(f"terms must be a non-negative integer; got {terms}")
     w = np.asarray(disturbance.upper, dtype=float)
+    ratio_to = _RatioTo(exact) if exact is not None else None
     best = None
     for name, T in _shapes(Phi, exact).items():
         fit = _fit(Phi, w, T)
         if fit is not None and (best is None or abs(np.linalg.det(fit[0])) < abs(np.linalg.det(best[1]))):
             best = (name, *fit)
     if best is None:
-        found = _without_parallelotope(Phi, w, exact, max_ratio) if exact is not None and terms is None else None
+        found = _without_parallelotope(Phi, w, ratio_to, max_ratio) if exact is not None and terms is None else None
         if found is None:
             raise ValidationError("no invariant parallelotope found (rho(|T^-1 Phi T|) >= 1 for every shape tried)"
                                   " and no scaled zonotope certified; use the exact tube set")
@@ -313,8 +326,8 @@ def reduced_rpi(Phi, disturbance: Box, terms: int | None = 0, exact: Zonotope | 
     cert = parallelotope_certificate(G, Phi, w)
     if not cert <= 1.0 + 1e-12:
         raise ValidationError(f"the reduced tube set failed its invariance certificate ({cert:.6g} > 1)")
-    k, Zk, ratio = _terms(Phi, w, G, terms, exact, max_ratio)
-    Zs = _scaled_form(Phi, w, Zk, exact, max_ratio) if terms is None and Zk.order > ORDER * n else None
+    k, Zk, ratio = _terms(Phi, w, G, terms, ratio_to, max_ratio)
+    Zs = _scaled_form(Phi, w, Zk, ratio_to, max_ratio) if terms is None and Zk.order > ORDER * n else None
     if Zs is not None:  # form 3: fewer generators within the same support ratio
         Zk, ratio, cert, witness = Zs
         return ReducedRPI(Zk, Zonotope(np.zeros(n), G), k, name, rho, cert, ratio, time.perf_counter() - t0,
@@ -322,7 +335,7 @@ def reduced_rpi(Phi, disturbance: Box, terms: int | None = 0, exact: Zonotope | 
     return ReducedRPI(Zk, Zonotope(np.zeros(n), G), k, name, rho, cert, ratio, time.perf_counter() - t0)
 
 
-def _scaled_form(Phi, w, Zk: Zonotope, exact: Zonotope, max_ratio: float):
+def _scaled_form(Phi, w, Zk: Zonotope, ratio_to: _RatioTo, max_ratio: float):
     """``(Z, support ratio, certificate, witness)`` of the scaled zonotope of ``Z'_k`` (module docstring, form 3),
     or ``None`` when it does not certify, leaves ``max_ratio`` or is not smaller.  Only for a zonotope of full
     dimension: its certificate needs generators of full row rank."""
@@ -334,11 +347,11 @@ def _scaled_form(Phi, w, Zk: Zonotope, exact: Zonotope, max_ratio: float):
     if done is None:
         return None
     Zs = Zonotope(np.zeros(n), done[0])
-    r = support_ratio(Zs, exact)
+    r = ratio_to(Zs)
     return (Zs, r, done[2], done[1]) if r[1] <= max_ratio and Zs.order < Zk.order else None
 
 
-def _without_parallelotope(Phi, w, exact: Zonotope, max_ratio: float):
+def _without_parallelotope(Phi, w, ratio_to: _RatioTo, max_ratio: float):
     """Form 3 from the exact partial sum ``F_k`` alone, where no parallelotope is invariant (lightly damped modes:
     ``ρ(|T⁻¹ Φ T|) >= 1`` for every shape): the generators of ``F_k`` (``k`` in :data:`FREE_TERMS`) reduced to
     ``ORDER n`` and then ``2 ORDER n`` (:data:`FREE_ORDERS`), scaled by the linear program until invariant by the
@@ -355,24 +368,24 @@ def _without_parallelotope(Phi, w, exact: Zonotope, max_ratio: float):
             if done is None:
                 continue
             Z = Zonotope(np.zeros(n), done[0])
-            ratio = support_ratio(Z, exact)
+            ratio = ratio_to(Z)
             if ratio[1] <= max_ratio:
                 return k, Z, ratio, done[2], done[1]
     return None
 
 
-def _terms(Phi, w, G, terms, exact, max_ratio) -> tuple[int, Zonotope, tuple[float, float] | None]:
-    """``k``, ``Z'_k`` and its support ratio against ``exact`` (``terms=None``: the smallest ``k`` within
-    ``max_ratio``)."""
+def _terms(Phi, w, G, terms, ratio_to: _RatioTo | None, max_ratio) -> tuple[int, Zonotope, tuple[float, float] | None]:
+    """``k``, ``Z'_k`` and its support ratio against the exact set (``ratio_to``; ``terms=None``: the smallest ``k``
+    within ``max_ratio``)."""
     if terms is not None:
         Zk = _with_terms(Phi, w, G, int(terms))
-        return int(terms), Zk, support_ratio(Zk, exact) if exact is not None else None
-    if exact is None:
+        return int(terms), Zk, ratio_to(Zk) if ratio_to is not None else None
+    if ratio_to is None:
         raise ValidationError("terms=None chooses k by the support ratio against the exact set: give exact")
     k = 0
     while True:
         Zk = _with_terms(Phi, w, G, k)
-        ratio = support_ratio(Zk, exact)
+        ratio = ratio_to(Zk)
         if ratio[1] <= max_ratio or k >= 4096:
             return k, Zk, ratio
         k = max(1, 2 * k)

@@ -436,6 +436,16 @@ def _has_interior(N: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> bool:
 
 
 def _chebyshev_interior(N: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> bool:
+    nonzero = N != 0
+    if np.all(nonzero.sum(axis=1) == 1):  # every row bounds one coordinate: an interval per coordinate, no LP
+        col = np.argmax(nonzero, axis=1)
+        a = N[np.arange(N.shape[0]), col]
+        with np.errstate(invalid="ignore"):
+            low, high = np.where(a > 0, lo / a, hi / a), np.where(a > 0, hi / a, lo / a)
+        lower, upper = np.full(N.shape[1], -np.inf), np.full(N.shape[1], np.inf)
+        np.maximum.at(lower, col, low)
+        np.minimum.at(upper, col, high)
+        return bool(np.all(lower < upper))
     from scipy.optimize import linprog
 
     norms = np.linalg.norm(N, axis=1)
