@@ -200,3 +200,39 @@ def test_kernels_load_only_for_a_qp_with_obstacle_rows(robot):
     assert ctrl.qp._residual is not None and ctrl.qp._objective is not None
     a, b = np.zeros(3), np.array([0.0, -2.0, 1.0])
     assert ctrl._difference(a, b) == 2.0 and type(ctrl._difference).__name__ == "CPUDispatcher"
+
+
+_FIRST_RUN = """
+import resource, sys
+import granmpc._jit as j
+from granmpc._warm import warm_up
+warm_up()
+misses = sum(sum(d.stats.cache_misses.values()) for d in j._CACHE.values())
+hits = sum(sum(d.stats.cache_hits.values()) for d in j._CACHE.values())
+print(misses, hits, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss // 1024,
+      resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss // 1024)
+"""
+
+
+@pytest.mark.slow
+def test_a_first_run_compiles_the_kernels_in_a_child_and_loads_them(tmp_path):
+    """With numba's cache empty, the kernels are compiled by a child process and this process only loads them
+    (every kernel a cache hit, none compiled here), staying lighter than a process that compiles them itself."""
+    import os
+    import subprocess
+    import sys
+
+    def run(cache, child):
+        env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path / cache), "GRANMPC_KERNEL_CHILD": child}
+        out = subprocess.run([sys.executable, "-c", _FIRST_RUN], capture_output=True, text=True, timeout=600, env=env)
+        assert out.returncode == 0, out.stderr[-2000:]
+        return [int(v) for v in out.stdout.split()]
+
+    misses, hits, peak, child_peak = run("a", "1")
+    assert misses == 0 and hits >= 7, (misses, hits)  # every kernel loaded from the cache the child wrote
+    assert child_peak > 0
+    misses_here, _, peak_here, no_child = run("b", "0")
+    assert misses_here >= 7 and no_child == 0  # the process compiled them itself, no child
+    assert peak < peak_here - 20, (peak, peak_here)  # the compiler's heap stayed in the child
+    again = run("a", "1")  # the cache is warm: no child is started
+    assert again[0] == 0 and again[3] == 0, again

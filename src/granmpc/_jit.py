@@ -43,12 +43,58 @@ def _numba():
 
 
 def compiled(function):
-    """The compiled ``function`` (one dispatcher per function), or ``None`` on the NumPy path."""
+    """The compiled ``function`` (one dispatcher per function), or ``None`` on the NumPy path.
+
+    The first kernel a process asks for that numba's cache lacks has every kernel compiled in a child process first
+    (:mod:`granmpc._warm`), so that this process loads them from the cache and never holds the compiler's heap."""
     if kernel_choice() != "numba":
         return None
     if function not in _CACHE:
-        _CACHE[function] = _numba().njit(cache=True, nogil=True)(function)
+        _CACHE[function] = _dispatcher(function)
+        if not _WARMED and not _cached(_CACHE[function]):
+            _warm_cache()
     return _CACHE[function]
+
+
+def _dispatcher(function):
+    return _numba().njit(cache=True, nogil=True)(function)
+
+
+#: seconds the child compile may take before the process compiles in itself
+WARM_TIMEOUT = 600.0
+
+
+def _cached(dispatcher) -> bool:
+    """Whether numba's cache holds an entry of ``dispatcher``'s function for its present source (read from the
+    cache's index; ``True`` where this numba keeps its index elsewhere, so that nothing is spawned on a guess)."""
+    load = getattr(getattr(getattr(dispatcher, "_cache", None), "_cache_file", None), "_load_index", None)
+    if load is None:
+        return True
+    try:
+        return bool(load())
+    except Exception:  # noqa: BLE001 - an unreadable index: numba compiles where the kernel is called
+        return True
+
+
+_WARMED = False  # whether this process ran (or tried) the child compile
+
+
+def _warm_cache() -> None:
+    """Compile every kernel in a child process (:mod:`granmpc._warm`), once per process, the first time one is asked
+    for that numba's cache lacks.  ``GRANMPC_KERNEL_CHILD=0``: no child (each kernel compiles where first called)."""
+    global _WARMED
+    _WARMED = True
+    if os.environ.get("GRANMPC_KERNEL_CHILD", "1").strip() == "0":
+        return
+    import subprocess
+    import sys
+
+    env = {**os.environ, "GRANMPC_KERNEL_CHILD": "0"}  # (the child compiles in itself)
+    try:
+        subprocess.run([sys.executable, "-m", "granmpc._warm"], env=env, timeout=WARM_TIMEOUT, check=False,
+                       stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    except (OSError, subprocess.SubprocessError):  # no child (or too slow): the kernels compile where first called
+        return
 
 
 def works(call, *args) -> bool:

@@ -307,9 +307,7 @@ def reduced_rpi(Phi, disturbance: Box, terms: int | None = 0, exact: Zonotope | 
                               f" {type(disturbance).__name__}")
     if terms is not None and int(terms) < 0:
         raise ValidationError(f"terms must be a non-negative integer; got {terms}")
-    w = np.asarray(disturbance.upper, dtype=float)
-    ratio_to = _RatioTo(exact) if exact is not None else None
-    best = None
+    w, ratio_to, best = np.asarray(disturbance.upper, dtype=float), _RatioTo(exact) if exact is not None else None, None
     for name, T in _shapes(Phi, exact).items():
         fit = _fit(Phi, w, T)
         if fit is not None and (best is None or abs(np.linalg.det(fit[0])) < abs(np.linalg.det(best[1]))):

@@ -104,6 +104,17 @@ def _sizes(problem) -> dict:
             "nnz": int(problem.nnz)}
 
 
+def _load_kernels(scen, N: int, case: tuple, mode: str, tt) -> float:
+    """Seconds to load the compiled kernels (numba compiles them on a first run, then loads them from its cache): one
+    controller of ``case`` built untraced and dropped, so that no traced set-up holds numba's compiler (under
+    tracemalloc its millions of small allocations cost tens of MB that the set-up itself does not)."""
+    t0 = time.perf_counter()
+    ctrl = study_controller(scen, case[0], mode, tightening=tt, solver=case[1], steps=_steps(case[0], N))
+    del ctrl
+    gc.collect()
+    return time.perf_counter() - t0
+
+
 def _controllers(scen, N: int, names, mode: str, tt, scp_max_iterations: int, side_choice: bool = True):
     """The controllers of every (method, solver) case at horizon ``N`` and their set-up peak memory."""
     ctrls, peak, seconds = {}, {}, {}
@@ -316,6 +327,7 @@ def _bench(horizons, steps, episodes, solvers, tightening, reference, reference_
     tt = study_tightening(scen, tightening)
     do_ref = reference and have_casadi()
     names = [(str(m), s) for s in solvers for m in METHODS]
+    kernel_seconds = _load_kernels(scen, horizons[0], names[0], tightening, tt)
     bar = tqdm(total=len(horizons) * episodes * steps, desc="bench", unit="step", disable=not progress,
                dynamic_ncols=True)
     cases, refs = [], []
@@ -331,9 +343,10 @@ def _bench(horizons, steps, episodes, solvers, tightening, reference, reference_
         write_frozen_states(reference_states, frozen)
     horizons_peak, sweep = _peak_mb(), _states(states, progress)  # (in this order: the peak before the sweep)
     out = {"cases": cases, "reference": refs, "rpi_seconds": rpi_seconds, "states": sweep, "peak_rss_mb": _peak_mb(),
-           "peak_rss_mb_horizons": horizons_peak, "solvers": list(solvers), "tightening": tightening, "steps": steps,
+           "peak_rss_mb_horizons": horizons_peak, "peak_rss_mb_children": _peak_mb(resource.RUSAGE_CHILDREN),
+           "solvers": list(solvers), "tightening": tightening, "steps": steps,
            "episodes": episodes, "scp_max_iterations": scp_max_iterations, "side_choice": bool(side_choice),
-           "obstacle_kernel": kernel_choice(), "blas_threads": BLAS_THREADS,
+           "obstacle_kernel": kernel_choice(), "kernel_load_s": kernel_seconds, "blas_threads": BLAS_THREADS,
            "reference_settings": {"solver": "ipopt", "ipopt": dict(IPOPT_SETTINGS), "start": REFERENCE_START,
                                   "states": ("frozen: " + str(reference_states) + (" (" + ", ".join(
                                       f"N={N}" for N in sorted(set(frozen) - known)) + " recorded in this run)"
@@ -343,9 +356,20 @@ def _bench(horizons, steps, episodes, solvers, tightening, reference, reference_
     return out
 
 
-def _peak_mb() -> float:
-    """Peak resident memory of this process so far, MB."""
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+def _memory_line(out: dict) -> str:
+    return (f"Z: {out['rpi_seconds'] * 1e3:.1f} ms; peak RSS {out['peak_rss_mb']:.0f} MB"
+            f" ({out.get('peak_rss_mb_horizons', out['peak_rss_mb']):.0f} MB before the state sweep);"
+            f" obstacle rows: {out.get('obstacle_kernel', 'numpy')}"
+            + (f" (kernels loaded in {out['kernel_load_s']:.2f} s, before the set-ups above)"
+               if "kernel_load_s" in out else "")
+            + (f"; a child process compiled them first (numba's first run here): peak RSS"
+               f" {out['peak_rss_mb_children']:.0f} MB" if out.get("peak_rss_mb_children") else ""))
+
+
+def _peak_mb(who: int = resource.RUSAGE_SELF) -> float:
+    """Peak resident memory of this process so far (``RUSAGE_CHILDREN``: of the largest of its finished child
+    processes, the compile of numba's kernels on a first run), MB."""
+    return resource.getrusage(who).ru_maxrss / 1024.0
 
 
 def _rpi_seconds(scen) -> float:
@@ -434,9 +458,7 @@ def format_bench(out: dict) -> str:
             f"{m} " + ", ".join(f"N={k}: {v:.1f}x" for k, v in d.items()) for m, d in by_cpu.items() if d))
     if "exponent" in out:
         lines.append("fitted exponent (median vs N): " + ", ".join(f"{k} {v:.2f}" for k, v in out["exponent"].items()))
-    lines.append(f"Z: {out['rpi_seconds'] * 1e3:.1f} ms; peak RSS {out['peak_rss_mb']:.0f} MB"
-                 f" ({out.get('peak_rss_mb_horizons', out['peak_rss_mb']):.0f} MB before the state sweep);"
-                 f" obstacle rows: {out.get('obstacle_kernel', 'numpy')}")
+    lines.append(_memory_line(out))
     for r in out.get("states", []):
         ratio = "" if r["support_ratio_max"] is None else (
             f", {r.get('reduced_form', 'terms')}, k = {r['reduced_terms']},"
