@@ -38,6 +38,12 @@ made one, or a converged start's): it is converged only if already cheaper by mo
 that would descend from above the best plan to below it is missed; measured on the paper's study, the plans stay
 within 0.1 % of the best of five IPOPT starts at every recorded state (docs/performance.md).
 
+**Starts that need the recovery phase.**  A fresh controller's start whose first linearisation is infeasible (the
+points of an early step pushed where the present state cannot reach) goes through the recovery phase
+(:mod:`granmpc.recovery`), after every other start has run: its run is then screened against the best of them
+and stops where it joins one of their plans (measured at the 81 fresh-controller states: 18–23 ms mean fresh step
+against 24–35 ms when each start recovered in turn, the same 79 of 81 within 1 % of the best reference start).
+
 **When no obstacle binds.**  Every candidate's QP has the incumbent's rows but for the obstacle rows
 (the same state, cost, dynamics and bounds; only the linearisation points differ), so the QP without
 any obstacle row is a relaxation of all of them.  When no obstacle row is active at the incumbent
