@@ -4,9 +4,10 @@
 
 Each horizon's six controllers (three methods, each with the side choice and with a single start) run the
 bench's closed-loop episodes interleaved (:func:`granmpc.study.reproduction.bench._episodes`: at every step each
-controller
-steps once on its own trajectory), BLAS on one thread.  Per method and ``N``: QPs per step (mean, p90), step
-time (mean, p90; wall and CPU) of both, and their ratios side choice / single start.  The side choice weighs
+controller steps once on its own trajectory), BLAS on one thread.  Per method and ``N``: QPs per step (mean, p90),
+step time (mean, p90; wall and CPU) of both, and their ratios side choice / single start; and the episodes' first
+steps (each a fresh controller's): their CPU time with and without the side choice, their share of the side
+choice's extra CPU time, and the mean CPU-time ratio over the other steps.  The side choice weighs
 the sides at a fresh start, after a fallback, when the own start did not converge, when an obstacle within reach
 was not weighed, and every ``recheck_steps`` steps (:mod:`granmpc.sides`); ``--recheck`` sets that period.
 """
@@ -54,8 +55,21 @@ def price(N: int, steps: int, episodes: int, recheck: int | None, solver: str = 
         a, b = _stats(data[(m, True)]), _stats(data[(m, False)])
         rows.append({"method": m, "N": N, "side_choice": a, "single_start": b,
                      **{f"ratio_{k}": a[k] / b[k] for k in ("qps_mean", "qps_p90", "time_mean_ms", "time_p90_ms",
-                                                             "cpu_mean_ms", "cpu_p90_ms")}})
+                                                             "cpu_mean_ms", "cpu_p90_ms")},
+                     **_first_steps(data[(m, True)]["cpu"], data[(m, False)]["cpu"], steps)})
     return rows
+
+
+def _first_steps(side, single, steps: int) -> dict:
+    """How much of the side choice's extra CPU time the episodes' first steps (fresh controllers) carry, and the
+    mean CPU-time ratio over the other steps."""
+    a, b = np.asarray(side, dtype=float), np.asarray(single, dtype=float)
+    first = np.zeros(a.size, dtype=bool)
+    first[::steps] = True
+    extra = float((a - b).sum())
+    return {"first_step_share_of_extra": float((a - b)[first].sum()) / extra if extra > 0 else float("nan"),
+            "ratio_cpu_mean_after_first": float(a[~first].mean() / b[~first].mean()),
+            "first_step_cpu_ms": 1e3 * float(a[first].mean()), "first_step_cpu_ms_single": 1e3 * float(b[first].mean())}
 
 
 def main(argv=None) -> None:
@@ -68,7 +82,7 @@ def main(argv=None) -> None:
     a = ap.parse_args(argv)
     rows = []
     print(f"{'method':<14}{'N':>4}  QPs/step side (p90) single (p90) ratio mean p90 | time ms side (p90) single (p90)"
-          f" ratio mean p90 | CPU ratio mean p90 | fallback")
+          f" ratio mean p90 | CPU ratio mean p90 | fallback | the episodes' first steps (fresh controllers)")
     with threadpool_limits(limits=BLAS_THREADS, user_api="blas"):
         for N in (int(n) for n in a.horizons.split(",")):
             for r in price(N, a.steps, a.episodes, a.recheck):
@@ -79,7 +93,9 @@ def main(argv=None) -> None:
                       f" {s['time_mean_ms']:6.2f} ({s['time_p90_ms']:6.2f}) {o['time_mean_ms']:6.2f}"
                       f" ({o['time_p90_ms']:6.2f}) {r['ratio_time_mean_ms']:5.2f} {r['ratio_time_p90_ms']:5.2f} |"
                       f" {r['ratio_cpu_mean_ms']:5.2f} {r['ratio_cpu_p90_ms']:5.2f} |"
-                      f" {s['fallback_steps']} {o['fallback_steps']}", flush=True)
+                      f" {s['fallback_steps']} {o['fallback_steps']} | first steps {r['first_step_cpu_ms']:.1f} /"
+                      f" {r['first_step_cpu_ms_single']:.1f} ms, {100 * r['first_step_share_of_extra']:.0f} % of the"
+                      f" extra; CPU ratio after them {r['ratio_cpu_mean_after_first']:.2f}", flush=True)
     if a.json:
         with open(a.json, "w") as f:
             json.dump(rows, f, indent=1)
