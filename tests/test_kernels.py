@@ -209,12 +209,15 @@ from granmpc._warm import warm_up
 warm_up()
 misses = sum(sum(d.stats.cache_misses.values()) for d in j._CACHE.values())
 hits = sum(sum(d.stats.cache_hits.values()) for d in j._CACHE.values())
-print(misses, hits, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss // 1024,
-      resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss // 1024)
+# this process image's own peak (VmHWM: Linux carries ru_maxrss across exec, so a child of a large process reads the
+# parent's peak there)
+peak = next(int(line.split()[1]) // 1024 for line in open("/proc/self/status") if line.startswith("VmHWM"))
+print(misses, hits, peak, resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss // 1024)
 """
 
 
 @pytest.mark.slow
+@pytest.mark.skipif(not __import__("os").path.exists("/proc/self/status"), reason="reads the peak from /proc")
 def test_a_first_run_compiles_the_kernels_in_a_child_and_loads_them(tmp_path):
     """With numba's cache empty, the kernels are compiled by a child process and this process only loads them
     (every kernel a cache hit, none compiled here), staying lighter than a process that compiles them itself."""

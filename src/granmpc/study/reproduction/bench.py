@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import gc
 import resource
+import sys
 import time
 import tracemalloc
 
@@ -367,9 +368,18 @@ def _memory_line(out: dict) -> str:
 
 
 def _peak_mb(who: int = resource.RUSAGE_SELF) -> float:
-    """Peak resident memory of this process so far (``RUSAGE_CHILDREN``: of the largest of its finished child
-    processes, the compile of numba's kernels on a first run), MB."""
-    return resource.getrusage(who).ru_maxrss / 1024.0
+    """Peak resident memory of this process so far, MB: its own image's (``VmHWM`` where Linux has it, since Linux
+    carries ``ru_maxrss`` across ``exec``, so that a bench started by a large process would read that one's peak),
+    else ``ru_maxrss`` (bytes on macOS, KiB elsewhere).  ``RUSAGE_CHILDREN``: the largest of its finished child
+    processes (the compile of numba's kernels on a first run; an upper bound, from the fork of this process)."""
+    if who == resource.RUSAGE_SELF:
+        try:
+            with open("/proc/self/status") as f:
+                return next(int(line.split()[1]) for line in f if line.startswith("VmHWM")) / 1024.0
+        except (OSError, StopIteration, ValueError):
+            pass
+    peak = resource.getrusage(who).ru_maxrss
+    return peak / 2**20 if sys.platform == "darwin" else peak / 1024.0
 
 
 def _rpi_seconds(scen) -> float:
