@@ -239,3 +239,53 @@ def test_a_first_run_compiles_the_kernels_in_a_child_and_loads_them(tmp_path):
     assert peak < peak_here - 20, (peak, peak_here)  # the compiler's heap stayed in the child
     again = run("a", "1")  # the cache is warm: no child is started
     assert again[0] == 0 and again[3] == 0, again
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not __import__("os").path.exists("/proc/self/status"), reason="finds the child through /proc")
+def test_the_compile_child_ends_with_its_killed_parent(tmp_path):
+    """A controller killed (SIGKILL) while its kernels compile in the child leaves no child running."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path / "cache"), "GRANMPC_KERNEL_CHILD": "1"}
+    parent = subprocess.Popen([sys.executable, "-c", "from granmpc._warm import warm_up; warm_up()"], env=env,
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+
+    def children():
+        found = []
+        for pid in filter(str.isdigit, os.listdir("/proc")):
+            try:
+                with open(f"/proc/{pid}/stat") as f:
+                    ppid = int(f.read().rsplit(")", 1)[1].split()[1])
+                with open(f"/proc/{pid}/cmdline", "rb") as f:
+                    cmd = f.read()
+            except (OSError, ValueError, IndexError):
+                continue
+            if cmd.split(b"\0")[1:3] == [b"-m", b"granmpc._warm"] and ppid == parent.pid:
+                found.append(pid)
+        return found
+
+    seen: list = []
+    deadline = time.monotonic() + 60
+    while not seen and time.monotonic() < deadline and parent.poll() is None:
+        seen = children()
+        time.sleep(0.05)
+    assert seen, "no compile child started"
+    parent.send_signal(signal.SIGKILL)
+    parent.wait(timeout=10)
+    deadline = time.monotonic() + 5
+    while time.monotonic() < deadline and any(os.path.exists(f"/proc/{p}") and _alive(p) for p in seen):
+        time.sleep(0.1)
+    assert not any(os.path.exists(f"/proc/{p}") and _alive(p) for p in seen), "the compile child outlived its parent"
+
+
+def _alive(pid: str) -> bool:
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False

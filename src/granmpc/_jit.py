@@ -89,7 +89,8 @@ def _warm_cache() -> None:
     import subprocess
     import sys
 
-    env = {**os.environ, "GRANMPC_KERNEL_CHILD": "0"}  # (the child compiles in itself)
+    # (the child compiles in itself, and ends with this process)
+    env = {**os.environ, "GRANMPC_KERNEL_CHILD": "0", "GRANMPC_WARM_PARENT": str(os.getpid())}
     try:
         subprocess.run([sys.executable, "-m", "granmpc._warm"], env=env, timeout=WARM_TIMEOUT, check=False,
                        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)

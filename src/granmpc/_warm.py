@@ -8,7 +8,8 @@ small controller of the same shape as the robot's (an ellipse and a box, a robus
 condensed back-end, the side choice), so that every kernel is compiled with the signatures the controllers call it
 with and written to numba's cache; the parent then loads them from the cache (``GRANMPC_KERNEL_CHILD=0``: compile
 in the process itself, as before).  A kernel the child did not compile for some signature is compiled where it is
-first called, as without the child.
+first called, as without the child.  The child ends with its parent (a killed controller leaves no compile running;
+numba writes each cache file whole, by renaming it into place).
 """
 
 from __future__ import annotations
@@ -58,5 +59,30 @@ def _horizon():
     ], [proj], risk=0.8), A, B
 
 
+#: the child checks this often (seconds) whether its parent is still there
+PARENT_POLL_S = 0.2
+
+
+def _end_with_parent() -> None:
+    """End this process when its parent is gone (a killed controller leaves no compile behind it): a daemon thread
+    polls ``getppid`` (numba's compiler, Python, lets it run between its steps)."""
+    import os
+    import threading
+    import time
+
+    # the parent's id as it started this child (it may be gone already, this one handed to another parent)
+    parent = int(os.environ.get("GRANMPC_WARM_PARENT", os.getppid()))
+    if os.getppid() != parent:
+        os._exit(1)
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(PARENT_POLL_S)
+        os._exit(1)
+
+    threading.Thread(target=watch, daemon=True, name="granmpc-warm-parent-watch").start()
+
+
 if __name__ == "__main__":  # pragma: no cover - run as a child process by granmpc._jit
+    _end_with_parent()
     warm_up()
