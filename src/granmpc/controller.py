@@ -225,8 +225,8 @@ class Controller:
             # meets an infeasible linearisation (a fresh controller's first step does, through the side choice)
             self._elastic = ElasticQP(self.qp)
             self._elastic.prepare()
-        # how far the linearisation points moved (compiled where there are obstacle rows, so iterations, to compare)
-        self._difference = max_abs_difference(compiled_kernel=bool(self.qp.obstacle_rows))
+        # how far the linearisation points moved (compiled where the QP's kernels are)
+        self._difference = max_abs_difference(compiled_kernel=self.qp.compiled_kernels)
         self.reset()
 
     # ------------------------------------------------------------------ properties

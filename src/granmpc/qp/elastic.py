@@ -163,13 +163,16 @@ class ElasticQP:
         self._backend = backend
         return backend
 
+    def _bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """The elastic QP's row bounds: the QP's rows as they are, then ``s >= 0`` for every slack."""
+        qp = self.qp
+        return np.concatenate([qp.l, np.zeros(self.ns)]), np.concatenate([qp.u, np.full(self.ns, np.inf)])
+
     def prepare(self) -> None:
         """Set the PIQP instance up now (at the controller's set-up), so that no step pays for it: the numbers are
         the QP's present ones and a unit penalty; every solve hands over its own."""
         if self._backend is None and self.ns:
-            qp = self.qp
-            self._setup(self._sign, np.concatenate([qp.q, np.ones(self.ns)]), np.concatenate([qp.l, np.zeros(self.ns)]),
-                        np.concatenate([qp.u, np.full(self.ns, np.inf)]))
+            self._setup(self._sign, np.concatenate([self.qp.q, np.ones(self.ns)]), *self._bounds())
 
     def solve(self, tau: float, warm: np.ndarray | None = None) -> ElasticSolution:
         """Solve the elastic QP with the chance rows' weight ``tau`` at the QP's current rows and bounds.
@@ -185,8 +188,7 @@ class ElasticQP:
         scale = 1.0 / min(1.0, max(float(chance_sigma.min(initial=1.0)), ROBUST_SIGMA_FLOOR))
         weight = np.where(np.arange(ns) < self._n_robust, self.robust_weight * tau * scale, tau)
         q = np.concatenate([qp.q, weight])
-        l = np.concatenate([qp.l, np.zeros(ns)])
-        u = np.concatenate([qp.u, np.full(ns, np.inf)])
+        l, u = self._bounds()
         try:
             if self._backend is None:
                 backend = self._setup(coef, q, l, u)

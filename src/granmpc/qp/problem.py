@@ -109,11 +109,11 @@ class HorizonQP:
         self._obstacle_values = np.zeros(self._obstacle_ids.size)
         self._obstacle_upper = np.zeros(self._obstacle_row_ids.size)
         self._x0, self._excluded, self._rows_pending = None, None, False
-        # the compiled residual and objective pay where the sequential-convex iterations solve several QPs a step; a
-        # QP without obstacle rows is one convex QP a step, where loading numba (about 0.8 s, 100 MB) would not
-        fast = bool(self.obstacle_rows)
-        self._residual = CSCResidual.of(self.A) if fast else None
-        self._objective = CSCQuadratic.of(self.P, self.q, self.cost_constant) if fast else None
+        # the compiled kernels pay where the sequential-convex iterations solve several QPs a step; a QP without
+        # obstacle rows is one convex QP a step, where loading numba (about 0.8 s, 100 MB) would not
+        self.compiled_kernels = bool(self.obstacle_rows)
+        self._residual = CSCResidual.of(self.A) if self.compiled_kernels else None
+        self._objective = CSCQuadratic.of(self.P, self.q, self.cost_constant) if self.compiled_kernels else None
         # valid numbers for the rows that change per step: x0 = 0, obstacles linearised at the origin
         self._write_initial(np.zeros(horizon.segments[0].model.nx))
         self._write_obstacles([np.zeros(ob.cols.shape) for ob in self.obstacle_rows], 0)
