@@ -7,7 +7,9 @@ bench's closed-loop episodes interleaved (:func:`granmpc.study.reproduction.benc
 controller steps once on its own trajectory), BLAS on one thread.  Per method and ``N``: QPs per step (mean, p90),
 step time (mean, p90; wall and CPU) of both, and their ratios side choice / single start; and the episodes' first
 steps (each a fresh controller's): their CPU time with and without the side choice, their share of the side
-choice's extra CPU time, and the mean CPU-time ratio over the other steps.  The side choice weighs
+choice's extra CPU time, and the mean CPU-time ratio over the other steps.  ``same steps``: the side choice's price on
+its own closed loop (:func:`granmpc.study.reproduction.bench.side_price`: each step against its own start, what a
+single start runs at that state), over all steps and after the first ones.  The side choice weighs
 the sides at a fresh start, after a fallback, when the own start did not converge, when an obstacle within reach
 was not weighed, and every ``recheck_steps`` steps (:mod:`granmpc.sides`); ``--recheck`` sets that period.
 """
@@ -23,7 +25,7 @@ from threadpoolctl import threadpool_limits
 from granmpc.options import Iterations
 from granmpc.settings import DEFAULT_SOLVER
 from granmpc.sides import SideChoice
-from granmpc.study.reproduction.bench import BLAS_THREADS, _episodes, _steps
+from granmpc.study.reproduction.bench import BLAS_THREADS, _episodes, _steps, side_price
 from granmpc.study.reproduction.config import METHODS
 from granmpc.study.reproduction.paper import study_controller, study_tightening
 from granmpc.study.scenario import load_scenario
@@ -56,8 +58,17 @@ def price(N: int, steps: int, episodes: int, recheck: int | None, solver: str = 
         rows.append({"method": m, "N": N, "side_choice": a, "single_start": b,
                      **{f"ratio_{k}": a[k] / b[k] for k in ("qps_mean", "qps_p90", "time_mean_ms", "time_p90_ms",
                                                              "cpu_mean_ms", "cpu_p90_ms")},
-                     **_first_steps(data[(m, True)]["cpu"], data[(m, False)]["cpu"], steps)})
+                     **_first_steps(data[(m, True)]["cpu"], data[(m, False)]["cpu"], steps),
+                     "same_steps": side_price(data[(m, True)]),
+                     "same_steps_after_first": side_price(_after_first(data[(m, True)], steps))})
     return rows
+
+
+def _after_first(d: dict, steps: int) -> dict:
+    """``d``'s per-step lists without each episode's first step (a fresh controller's)."""
+    keep = np.ones(len(d["scp"]), dtype=bool)
+    keep[::steps] = False
+    return {k: np.asarray(d[k], dtype=float)[keep] for k in ("scp", "cpu", "t", "side_scp", "side_cpu", "side_t")}
 
 
 def _first_steps(side, single, steps: int) -> dict:
@@ -96,6 +107,12 @@ def main(argv=None) -> None:
                       f" {s['fallback_steps']} {o['fallback_steps']} | first steps {r['first_step_cpu_ms']:.1f} /"
                       f" {r['first_step_cpu_ms_single']:.1f} ms, {100 * r['first_step_share_of_extra']:.0f} % of the"
                       f" extra; CPU ratio after them {r['ratio_cpu_mean_after_first']:.2f}", flush=True)
+                q, q1 = r["same_steps"], r["same_steps_after_first"]
+                print(f"{'':<18}same steps (whole / own start): QPs {q['ratio_qps_mean']:.2f} /"
+                      f" {q['ratio_qps_p90']:.2f},"
+                      f" CPU {q['ratio_cpu_mean']:.2f} / {q['ratio_cpu_p90']:.2f} (mean / p90); after the first steps:"
+                      f" QPs {q1['ratio_qps_mean']:.2f} / {q1['ratio_qps_p90']:.2f},"
+                      f" CPU {q1['ratio_cpu_mean']:.2f} / {q1['ratio_cpu_p90']:.2f}", flush=True)
     if a.json:
         with open(a.json, "w") as f:
             json.dump(rows, f, indent=1)

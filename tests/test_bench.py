@@ -7,7 +7,7 @@ import pytest
 
 from granmpc.cli import main
 from granmpc.errors import ValidationError
-from granmpc.study.reproduction.bench import REFERENCE_START, bench, format_bench
+from granmpc.study.reproduction.bench import REFERENCE_START, bench, format_bench, side_price
 
 KEYS = {"method", "N", "median_step_s", "p95_step_s", "p99_step_s", "scp_iterations", "qp_iterations",
         "n_variables", "n_constraints"}
@@ -204,3 +204,16 @@ def test_frozen_reference_states_are_recorded_once_and_then_solved(monkeypatch, 
     (tmp_path / "bad.json").write_text("{}")
     with pytest.raises(ValidationError, match="reference-states"):
         B.bench((12,), 2, 1, reference_states=tmp_path / "bad.json", progress=False)
+
+
+def test_the_side_choices_price_compares_each_step_with_its_own_start():
+    """Whole steps against their own starts, on the same steps: means and p90s of the QPs, CPU and wall time."""
+    d = {"scp": [10, 2, 2, 4], "side_scp": [8, 0, 0, 1], "cpu": [0.010, 0.001, 0.001, 0.003],
+         "side_cpu": [0.008, 0.0, 0.0, 0.001], "t": [0.010, 0.001, 0.001, 0.003], "side_t": [0.008, 0.0, 0.0, 0.001]}
+    p = side_price(d)
+    assert p["own_qps_mean"] == pytest.approx(2.25) and p["ratio_qps_mean"] == pytest.approx(18 / 9)
+    assert p["own_qps_p90"] == pytest.approx(np.percentile([2, 2, 2, 3], 90))
+    assert p["ratio_qps_p90"] == pytest.approx(np.percentile([10, 2, 2, 4], 90) / np.percentile([2, 2, 2, 3], 90))
+    assert p["own_cpu_mean"] == pytest.approx(1.5) and p["ratio_cpu_mean"] == pytest.approx(15 / 6)
+    assert p["ratio_time_mean"] == pytest.approx(p["ratio_cpu_mean"])
+    assert side_price({**d, "side_scp": [0] * 4, "side_cpu": [0.0] * 4, "side_t": [0.0] * 4})["ratio_qps_mean"] == 1.0

@@ -69,6 +69,26 @@ def test_the_single_start_stays_behind_and_the_side_choice_passes():
     assert b.scp_iterations > a.scp_iterations  # every start's effort is counted
 
 
+def test_the_side_choices_part_of_a_step_is_counted_apart_from_its_own_start():
+    """``StepInfo.side_scp_iterations`` is the side choice's part of the step: the rest is the step's own start,
+    which at a fresh controller's state is exactly a single start's run (the same cold start, the same QPs); on a step
+    where the sides are not weighed the part is 0; the side choice's time is part of the step's."""
+    ctrl = _readme_controller()
+    single = Controller(ctrl.horizon, ctrl.obstacles, formulation=TANGENT, iterations=Iterations(side_choice=False))
+    chosen = Controller(ctrl.horizon, ctrl.obstacles, formulation=TANGENT)
+    _, a = single.step(np.zeros(4), 0)
+    _, b = chosen.step(np.zeros(4), 0)
+    assert a.side_scp_iterations == 0 and a.side_time == 0.0 and a.side_cpu_time == 0.0
+    assert b.side_scp_iterations > 0
+    assert b.scp_iterations - b.side_scp_iterations == a.scp_iterations
+    assert 0.0 < b.side_time <= b.solve_time
+    u, x = b.input, np.zeros(4)
+    for k in range(1, 4):  # following its own plan, before the recheck is due: no side weighed
+        x = ctrl.horizon.segments[0].model.A @ x + ctrl.horizon.segments[0].model.B @ u
+        u, info = chosen.step(x, k)
+        assert info.side_candidates == 0 and info.side_scp_iterations == 0, k
+
+
 def test_hysteresis_keeps_the_incumbent():
     """A candidate must be cheaper by more than the hysteresis: at 10 % the single start's plan is kept."""
     ctrl = _readme_controller()

@@ -92,6 +92,11 @@ class StepInfo:
     message: str = ""
     saturated: bool = False  #: the input left U and was projected onto it (last resort; never on a planned step)
     side_candidates: int = 0  #: side-choice starts tried in this step (0: side choice off or nothing near)
+    #: the side choice's part of ``scp_iterations`` (its starts and their recoveries; the rest is the step's own start,
+    #: what a single start would have run at this state)
+    side_scp_iterations: int = 0
+    side_time: float = 0.0  #: wall time of the side choice in this step, seconds (its part of ``solve_time``)
+    side_cpu_time: float = 0.0  #: CPU time of the side choice in this step, seconds
     side_source: Callable[[], dict[str, str]] | None = field(default=None, repr=False)  #: computes ``sides``
     recovered: bool = False  #: the recovery phase ran in this step (an infeasible linearisation on the way)
     chance_violation: float = 0.0  #: relaxed plan: sum over violated chance rows of violation / sigma
@@ -145,6 +150,8 @@ class SCPResult:
     duals: np.ndarray | None = None  #: the multipliers of the QP that gave ``solution``
     recovered: bool = False  #: the run went through the recovery phase
     screened_out: bool = False  #: a side-choice start stopped after one QP no better than the best plan so far
+    side_scp_iterations: int = 0  #: the side choice's part of ``scp_iterations``
+    side_time: tuple[float, float] = (0.0, 0.0)  #: the side choice's wall and CPU seconds
     violation: ElasticSolution | None = None  #: a relaxed plan's violations (status RELAXED)
 
     def rank(self, cost: float) -> tuple:
@@ -327,7 +334,10 @@ class Controller:
             # the sides are weighed without a plan to follow (fresh, after a fallback) or when the own start did not
             # converge; otherwise when an obstacle not weighed comes within reach or the last check is old
             due = fresh or self._since_plan > 0 or retried or res.recovered or res.status is not Status.OPTIMAL
+            t0, c0, own = time.perf_counter(), time.process_time(), res.scp_iterations
             res = self._choose_side(x0, k, res, points, recover, due)
+            res.side_scp_iterations = res.scp_iterations - own
+            res.side_time = (time.perf_counter() - t0, time.process_time() - c0)
         if res.status is Status.RELAXED and not self.recovery.relaxed_plans:
             res.solution, res.qp_status = None, QPStatus.INFEASIBLE
             res.message = "no plan keeps every chance row; a relaxed one was found, but relaxed plans are off"
@@ -428,6 +438,8 @@ class Controller:
                         res.qp_status, cost=self.qp.objective(best) - self.qp.handover_penalty(best),
                         nominal_state=x_nom0, plan=self._plan, residual=res.residual, message=msg,
                         side_candidates=res.candidates, side_source=lambda: self.sides(best, k),
+                        side_scp_iterations=res.side_scp_iterations, side_time=res.side_time[0],
+                        side_cpu_time=res.side_time[1],
                         recovered=self._recovery_ran, handover_slack=self.qp.handover_slack(best))
         if res.recovered:
             info.message = "; ".join(m for m in (msg, "an infeasible linearisation recovered (elastic rows)") if m)
@@ -640,7 +652,9 @@ class Controller:
             u, msg = self._last_resort(x0, k, f"QP {qs} and {why}")
         info = StepInfo(status, u, 0.0, res.scp_iterations, res.qp_iterations, res.qp_status,
                         plan=self._plan or [], fallback_steps=self._since_plan if self._plan else 1, message=msg,
-                        recovered=self._recovery_ran)
+                        recovered=self._recovery_ran, side_candidates=res.candidates,
+                        side_scp_iterations=res.side_scp_iterations, side_time=res.side_time[0],
+                        side_cpu_time=res.side_time[1])
         return u, info
 
     def _last_resort(self, x0, k, why: str) -> tuple[np.ndarray, str]:

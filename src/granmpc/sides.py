@@ -210,6 +210,9 @@ class FlatFrames:
             self.c0[sl], self.v[sl], self.ext[sl] = np.tile(c0, st.size), np.tile(v, st.size), np.tile(ext, st.size)
         self.point_starts = np.cumsum([0] + [d for c, d in zip(counts, dims) for _ in range(c)])[:-1]
         self.group_points = np.cumsum([0] + counts)  # each group's first point (its index among all points)
+        self._filled = np.diff(self.group_points) > 0  # the groups with points, and their first points
+        self._filled_starts = self.group_points[:-1][self._filled]
+        self._no_points = np.full(len(self.groups), np.inf)
         self._masks: dict = {}  # per (obstacle, axis): the entries it moves (the obstacle kept: its id stays its)
         self._kernel = compiled_push()
 
@@ -228,12 +231,11 @@ class FlatFrames:
 
     def closeness(self, flat: np.ndarray, C: np.ndarray, E: np.ndarray) -> np.ndarray:
         """Per group, the smallest :func:`closeness_in_frame` of its points (``inf`` for a group without points)."""
-        out = np.full(len(self.groups), np.inf)
+        out = self._no_points.copy()
         if flat.size == 0:
             return out
         per_point = np.maximum.reduceat(np.abs((flat - C) / E), self.point_starts)
-        filled = np.diff(self.group_points) > 0
-        out[filled] = np.minimum.reduceat(per_point, self.group_points[:-1][filled])
+        out[self._filled] = np.minimum.reduceat(per_point, self._filled_starts)
         return out
 
     def push(self, flat: np.ndarray, C: np.ndarray, E: np.ndarray, source, axis: int, sign: int,

@@ -30,7 +30,7 @@ from ...sides import SideChoice
 from .config import DEFAULT_SCENARIO, METHODS, TighteningMode
 from .paper import study_controller, study_tightening
 
-__all__ = ["bench", "format_bench", "REFERENCE_START", "read_frozen_states", "write_frozen_states"]
+__all__ = ["bench", "format_bench", "side_price", "REFERENCE_START", "read_frozen_states", "write_frozen_states"]
 
 #: how the bench starts IPOPT at each visited state (a failed solve is no guess: from the one after it, IPOPT rarely
 #: recovered — at N = 20, 18 of 40 solves failed that way, and 14 of those 18 states solve from the held start)
@@ -135,8 +135,8 @@ def _episodes(scen, ctrls: dict, steps: int, episodes: int, recorded, bar):
     """Interleaved closed loops; returns per case the step times (wall and CPU), iterations, whether each step made a
     plan, the applied inputs, and the states ``recorded`` saw."""
     det = scen.models["detailed"]
-    data = {c: {"t": [], "cpu": [], "scp": [], "qp": [], "planned": [], "u": [], "status": [], "recovered": []}
-            for c in ctrls}
+    data = {c: {"t": [], "cpu": [], "scp": [], "qp": [], "planned": [], "u": [], "status": [], "recovered": [],
+                "side_scp": [], "side_t": [], "side_cpu": []} for c in ctrls}
     visited = []
     for ep in range(episodes):
         xs = {c: scen.initial_state.copy() for c in ctrls}
@@ -156,6 +156,9 @@ def _episodes(scen, ctrls: dict, steps: int, episodes: int, recorded, bar):
                 data[c]["planned"].append(info.feasible)
                 data[c]["status"].append(str(info.status))
                 data[c]["recovered"].append(info.recovered)
+                data[c]["side_scp"].append(info.side_scp_iterations)
+                data[c]["side_t"].append(info.side_time)
+                data[c]["side_cpu"].append(info.side_cpu_time)
                 data[c]["u"].append(u)
                 xs[c] = det.A @ xs[c] + det.B @ u + rng[c].uniform(det.disturbance.lower, det.disturbance.upper)
             bar.update(1)
@@ -222,6 +225,26 @@ def _summary(out: dict, horizons: list[int], reference: bool) -> None:
                                                                        1)[0])
 
 
+def side_price(d: dict) -> dict:
+    """The side choice's price on the steps it ran (``d``: per step ``scp``, ``cpu``, ``t`` and their side-choice
+    parts ``side_scp``, ``side_cpu``, ``side_t``): each step's own start (the iterations from the shifted plan or the
+    cold start, with its retry and recovery: what a single start runs at that state after that plan) against the
+    whole step, mean and p90 over the steps, and their ratios whole / own.  Unlike a closed loop with a single start,
+    whose trajectory differs (a single start that stays behind an obstacle steps through cheaper QPs than one that
+    passes it), both sides of these ratios are the same steps."""
+    out = {}
+    for key, part, name in (("scp", "side_scp", "qps"), ("cpu", "side_cpu", "cpu"), ("t", "side_t", "time")):
+        whole = np.asarray(d[key], dtype=float)
+        own = whole - np.asarray(d[part], dtype=float)
+        scale = 1.0 if key == "scp" else 1e3
+        out[f"own_{name}_mean"] = scale * float(own.mean())
+        out[f"own_{name}_p90"] = scale * float(np.percentile(own, 90))
+        out[f"ratio_{name}_mean"] = float(whole.mean() / own.mean()) if own.mean() > 0 else float("nan")
+        p90 = float(np.percentile(own, 90))
+        out[f"ratio_{name}_p90"] = float(np.percentile(whole, 90) / p90) if p90 > 0 else float("nan")
+    return out
+
+
 def _horizon(scen, N: int, names, tightening, tt, loop: tuple, bar, reference_steps: int | None,
              frozen: dict | None = None):
     """The cases of one horizon ``N`` and, unless ``reference_steps == -1``, its reference row (at ``frozen[N]``,
@@ -232,7 +255,8 @@ def _horizon(scen, N: int, names, tightening, tt, loop: tuple, bar, reference_st
     cases = [{"method": c[0], "N": N, "solver": c[1],
               **_stats(d["t"], d["scp"], d["qp"], _sizes(ctrls[c].qp), d["planned"], d["cpu"], d["status"],
                       d["recovered"]),
-              "setup_peak_memory_mb": peak[c] / 2**20, "setup_s": seconds[c]} for c, d in data.items()]
+              "setup_peak_memory_mb": peak[c] / 2**20, "setup_s": seconds[c],
+              **({"side_price": side_price(d)} if side_choice else {})} for c, d in data.items()]
     if reference_steps == -1:
         return cases, []
     del ctrls, data  # (the controllers' memory back before the reference builds its NLP: one peak, not the sum)
@@ -422,6 +446,17 @@ def _recovery_lines(cases: list[dict]) -> list[str]:
     return lines
 
 
+def _price_lines(cases: list[dict]) -> list[str]:
+    """The table's sentence on the side choice's price on the same steps (from the cases' :func:`side_price`)."""
+    priced = [c for c in cases if "side_price" in c]
+    if not priced:
+        return []
+    return ["the side choice's price on the same steps (whole step / the step's own start; QPs and CPU time, mean and"
+            " p90): " + "; ".join(f"{c['method']} N={c['N']}: QPs {p['ratio_qps_mean']:.2f} / {p['ratio_qps_p90']:.2f},"
+                                  f" CPU {p['ratio_cpu_mean']:.2f} / {p['ratio_cpu_p90']:.2f}"
+                                  for c in priced for p in [c["side_price"]])]
+
+
 def format_bench(out: dict) -> str:
     """Plain-text table of a bench result."""
     lines = [f"{'method':<14}{'solver':<8}{'N':>5}{'median ms':>11}{'p95 ms':>9}{'p99 ms':>9}{'CPU p99':>9}"
@@ -442,7 +477,7 @@ def format_bench(out: dict) -> str:
         lines.append("set-up per case (s, MB traced): " + "; ".join(
             f"{c['method']} {c['solver']} N={c['N']}: {c['setup_s']:.2f}, {c['setup_peak_memory_mb']:.1f}"
             for c in out["cases"]))
-    lines += _recovery_lines(out["cases"])
+    lines += _recovery_lines(out["cases"]) + _price_lines(out["cases"])
     fell = [c for c in out["cases"] if c.get("fallback_steps")]
     if fell:
         lines.append("steps without a plan of their own (fallback or last resort), and the median of the planned ones: "
