@@ -44,6 +44,11 @@ def main() -> None:
     for r in rows:
         statuses[r.status] = statuses.get(r.status, 0) + 1
     print("statuses of the fresh steps: " + ", ".join(f"{k} {v}" for k, v in sorted(statuses.items())))
+    starts: dict[str, int] = {}
+    for r in rows:
+        starts[r.start or "no plan"] = starts.get(r.start or "no plan", 0) + 1
+    print("where the fresh plans came from (the step's own start, a side-choice start, one through the recovery"
+          " phase): " + ", ".join(f"{k} {v}" for k, v in sorted(starts.items())))
     for r in ref:
         if r.within > a.tolerance:
             print(f"  {r.method:13s} seed {r.seed} k = {r.k:2d}: {r.status:16s} cost {r.cost:9.2f} vs {r.best:9.2f}"

@@ -81,6 +81,7 @@ def test_the_side_choices_part_of_a_step_is_counted_apart_from_its_own_start():
     assert a.side_scp_iterations == 0 and a.side_time == 0.0 and a.side_cpu_time == 0.0
     assert b.side_scp_iterations > 0
     assert b.scp_iterations - b.side_scp_iterations == a.scp_iterations
+    assert a.chosen_start == "own" and b.chosen_start == "side"  # the plan over the top: a side-choice start's
     assert 0.0 < b.side_time <= b.solve_time
     u, x = b.input, np.zeros(4)
     for k in range(1, 4):  # following its own plan, before the recheck is due: no side weighed

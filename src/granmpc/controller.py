@@ -97,6 +97,10 @@ class StepInfo:
     side_scp_iterations: int = 0
     side_time: float = 0.0  #: wall time of the side choice in this step, seconds (its part of ``solve_time``)
     side_cpu_time: float = 0.0  #: CPU time of the side choice in this step, seconds
+    #: where the plan came from: ``"own"`` (the step's own start: the shifted plan or the cold start, with its retry and
+    #: recovery), ``"side"`` (a side-choice start) or ``"recovered side"`` (a side-choice start through the recovery
+    #: phase); ``""`` for a step without a plan of its own
+    chosen_start: str = ""
     side_source: Callable[[], dict[str, str]] | None = field(default=None, repr=False)  #: computes ``sides``
     recovered: bool = False  #: the recovery phase ran in this step (an infeasible linearisation on the way)
     chance_violation: float = 0.0  #: relaxed plan: sum over violated chance rows of violation / sigma
@@ -152,6 +156,7 @@ class SCPResult:
     screened_out: bool = False  #: a side-choice start stopped after one QP no better than the best plan so far
     side_scp_iterations: int = 0  #: the side choice's part of ``scp_iterations``
     side_time: tuple[float, float] = (0.0, 0.0)  #: the side choice's wall and CPU seconds
+    start: str = "own"  #: which start the plan came from (``StepInfo.chosen_start``)
     violation: ElasticSolution | None = None  #: a relaxed plan's violations (status RELAXED)
 
     def rank(self, cost: float) -> tuple:
@@ -439,7 +444,7 @@ class Controller:
                         nominal_state=x_nom0, plan=self._plan, residual=res.residual, message=msg,
                         side_candidates=res.candidates, side_source=lambda: self.sides(best, k),
                         side_scp_iterations=res.side_scp_iterations, side_time=res.side_time[0],
-                        side_cpu_time=res.side_time[1],
+                        side_cpu_time=res.side_time[1], chosen_start=res.start,
                         recovered=self._recovery_ran, handover_slack=self.qp.handover_slack(best))
         if res.recovered:
             info.message = "; ".join(m for m in (msg, "an infeasible linearisation recovered (elastic rows)") if m)
@@ -502,13 +507,13 @@ class Controller:
             if recover and r.solution is None and r.qp_status is QPStatus.INFEASIBLE:
                 deferred.append(pts)
             elif screened_in:
-                w.weigh(r)
+                w.weigh(r, "side")
         for pts in deferred:
             # the recoveries after every feasible start: screened against the best of them (and joining their plans)
             r = self._recover_from(x0, k, pts, True, w.known, w.incumbent)
             res.add_effort(r)
             if not r.screened_out:
-                w.weigh(r)
+                w.weigh(r, "recovered side")
         chosen = res
         if w.best is not None and _better(w.best_rank, self._rank(res), sc.hysteresis):
             w.best.scp_iterations, w.best.qp_iterations = res.scp_iterations, res.qp_iterations
@@ -683,14 +688,15 @@ class _Weighing:
         # convergence tolerance would repeat that plan's last iterations, so it stops there (``_iterate``)
         self.known = [ctrl.qp.flat_positions(res.solution)] if res.status is Status.OPTIMAL else []
 
-    def weigh(self, r: SCPResult) -> None:
-        """Take a start's run into account (joined or failed runs are not plans to weigh)."""
+    def weigh(self, r: SCPResult, start: str) -> None:
+        """Take a start's run into account (joined or failed runs are not plans to weigh); ``start``: which kind of
+        start it was (:attr:`StepInfo.chosen_start`)."""
         if r.joined or r.solution is None:
             return
         if r.status is Status.OPTIMAL:
             self.known.append(self.ctrl.qp.flat_positions(r.solution))
         if (rank := self.ctrl._rank(r)) < self.best_rank:
-            self.best, self.best_rank = r, rank
+            self.best, self.best_rank, r.start = r, rank, start
             if self.incumbent is None or rank < self.incumbent:
                 self.incumbent = rank  # the later starts are screened against it
 

@@ -157,6 +157,7 @@ class FreshCheck:
     best: float  #: the best reference cost over the starts (nan: none converged)
     best_guess: str
     converged: int
+    start: str = ""  #: where the fresh plan came from (:attr:`~granmpc.controller.StepInfo.chosen_start`)
 
     @property
     def within(self) -> float:
@@ -209,7 +210,7 @@ def check_fresh(scenario, method: str, states, seed: int = 0, **options) -> list
                 if ref.objective < best:
                     best, name = ref.objective, g
         out.append(FreshCheck(method, seed, k, str(info.status), cost, bool(ok), best if conv else np.nan, name,
-                              conv))
+                              conv, info.chosen_start))
     return out
 
 
