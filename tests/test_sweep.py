@@ -403,24 +403,31 @@ def test_the_local_cluster_serves_no_dashboard():
 
 
 def test_a_port_that_answers_http_is_no_scheduler_and_says_so_in_one_line(tmp_path, capsys, tiny):
-    """A web server where a scheduler should be: Dask reads its answer as a frame length (once: 'Unable to allocate
-    3.07 EiB'); the command says there is no scheduler there, in one line."""
-    import http.server
+    """A web server where a scheduler should be, answering every connection at once with an HTTP error and closing
+    it: Dask reads the answer as a frame length (once: 'Unable to allocate 3.07 EiB'); the command says there is no
+    scheduler there, in one line.  (A server that waits for a request line, as http.server's does, never answers
+    Dask's binary frame: that is the silent listener of the test above.)"""
+    import socket
     import threading
 
     pytest.importorskip("distributed")
-    class Quiet(http.server.SimpleHTTPRequestHandler):
-        def log_message(self, *args):  # (no request log on the test's stderr)
-            pass
+    srv = socket.create_server(("127.0.0.1", 0))
 
-    srv = http.server.ThreadingHTTPServer(("127.0.0.1", 0), Quiet)
-    threading.Thread(target=srv.serve_forever, daemon=True).start()
+    def serve() -> None:
+        while True:
+            try:
+                conn, _ = srv.accept()
+            except OSError:  # closed: the test is over
+                return
+            with conn:
+                conn.sendall(b"HTTP/1.1 400 Bad Request\r\nContent-Length: 0\r\nConnection: close\r\n\r\n")
+
+    threading.Thread(target=serve, daemon=True).start()
     try:
-        address = f"tcp://127.0.0.1:{srv.server_address[1]}"
+        address = f"tcp://127.0.0.1:{srv.getsockname()[1]}"
         code = main(["sweep", tiny.source, "--out", str(tmp_path / "o"), "--scheduler", address, "--quiet"])
     finally:
-        srv.shutdown()
-        srv.server_close()
+        srv.close()
     _drain_connect_threads()
     err = capsys.readouterr().err
     assert code == 2 and f"--scheduler: no Dask scheduler at {address}" in err and err.count("\n") == 1, err
