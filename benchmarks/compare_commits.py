@@ -34,8 +34,13 @@ def _export(rev: str, dest: Path) -> Path:
     return dest / "src"
 
 
+def child_env(src: Path) -> dict:
+    """The environment of a child process that imports granmpc from ``src``, BLAS and OpenMP on one thread."""
+    return {**os.environ, "PYTHONPATH": str(src), "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"}
+
+
 def _bench(src: Path, args, out: Path) -> dict:
-    env = {**os.environ, "PYTHONPATH": str(src), "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"}
+    env = child_env(src)
     cmd = [sys.executable, "-m", "granmpc.cli", "bench", "--json", "--quiet", "--no-reference",
            "--horizons", args.horizons, "--steps", str(args.steps), "--episodes", str(args.episodes),
            "--solvers", args.solvers, "--out", str(out)]

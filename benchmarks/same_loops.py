@@ -14,14 +14,13 @@ every line equal; the script exits 1 when any differs.  Run from the project roo
 from __future__ import annotations
 
 import argparse
-import os
 import subprocess
 import sys
 import tempfile
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from compare_commits import _export  # noqa: E402
+from compare_commits import _export, child_env  # noqa: E402
 
 _RUN = r"""
 import hashlib, sys
@@ -57,9 +56,8 @@ with threadpool_limits(1, user_api="blas"):
 
 
 def _loops(src: Path, args) -> list[str]:
-    env = {**os.environ, "PYTHONPATH": str(src), "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"}
     out = subprocess.run([sys.executable, "-c", _RUN, args.horizons, str(args.steps), str(args.episodes)],
-                         check=True, env=env, capture_output=True, text=True).stdout
+                         check=True, env=child_env(src), capture_output=True, text=True).stdout
     return out.splitlines()
 
 

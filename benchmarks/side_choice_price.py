@@ -64,10 +64,16 @@ def price(N: int, steps: int, episodes: int, recheck: int | None, solver: str = 
     return rows
 
 
+def _first(n: int, steps: int) -> np.ndarray:
+    """Which of ``n`` interleaved-episode steps are an episode's first (a fresh controller's)."""
+    first = np.zeros(n, dtype=bool)
+    first[::steps] = True
+    return first
+
+
 def _after_first(d: dict, steps: int) -> dict:
-    """``d``'s per-step lists without each episode's first step (a fresh controller's)."""
-    keep = np.ones(len(d["scp"]), dtype=bool)
-    keep[::steps] = False
+    """``d``'s per-step lists without each episode's first step."""
+    keep = ~_first(len(d["scp"]), steps)
     return {k: np.asarray(d[k], dtype=float)[keep] for k in ("scp", "cpu", "t", "side_scp", "side_cpu", "side_t")}
 
 
@@ -75,8 +81,7 @@ def _first_steps(side, single, steps: int) -> dict:
     """How much of the side choice's extra CPU time the episodes' first steps (fresh controllers) carry, and the
     mean CPU-time ratio over the other steps."""
     a, b = np.asarray(side, dtype=float), np.asarray(single, dtype=float)
-    first = np.zeros(a.size, dtype=bool)
-    first[::steps] = True
+    first = _first(a.size, steps)
     extra = float((a - b).sum())
     return {"first_step_share_of_extra": float((a - b)[first].sum()) / extra if extra > 0 else float("nan"),
             "ratio_cpu_mean_after_first": float(a[~first].mean() / b[~first].mean()),

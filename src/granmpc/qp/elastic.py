@@ -118,6 +118,7 @@ class ElasticQP:
         rows = np.concatenate([self._upper, self._lower])
         ns = rows.size
         self.n, self.m, self.ns = n, m, ns
+        self._robust_slack = np.arange(ns) < self._n_robust  # the slacks of robust rows (the others: chance rows)
         self._slack_rows = rows
         self._sign = np.concatenate([-np.ones(self._upper.size), np.ones(self._lower.size)])
         # per chance slack (in the order of the slacks after the robust ones): Phi^-1(p) of its segment's risk
@@ -183,10 +184,10 @@ class ElasticQP:
         qp = self.qp
         n, ns = self.n, self.ns
         sigma = self._sigmas()
-        coef = self._sign * np.where(np.arange(ns) < self._n_robust, 1.0, sigma)
+        coef = self._sign * np.where(self._robust_slack, 1.0, sigma)
         chance_sigma = sigma[self._n_robust:]
         scale = 1.0 / min(1.0, max(float(chance_sigma.min(initial=1.0)), ROBUST_SIGMA_FLOOR))
-        weight = np.where(np.arange(ns) < self._n_robust, self.robust_weight * tau * scale, tau)
+        weight = np.where(self._robust_slack, self.robust_weight * tau * scale, tau)
         q = np.concatenate([qp.q, weight])
         l, u = self._bounds()
         try:

@@ -237,11 +237,10 @@ def side_price(d: dict) -> dict:
         whole = np.asarray(d[key], dtype=float)
         own = whole - np.asarray(d[part], dtype=float)
         scale = 1.0 if key == "scp" else 1e3
-        out[f"own_{name}_mean"] = scale * float(own.mean())
-        out[f"own_{name}_p90"] = scale * float(np.percentile(own, 90))
-        out[f"ratio_{name}_mean"] = float(whole.mean() / own.mean()) if own.mean() > 0 else float("nan")
-        p90 = float(np.percentile(own, 90))
-        out[f"ratio_{name}_p90"] = float(np.percentile(whole, 90) / p90) if p90 > 0 else float("nan")
+        mean, p90 = float(own.mean()), float(np.percentile(own, 90))
+        out[f"own_{name}_mean"], out[f"own_{name}_p90"] = scale * mean, scale * p90
+        out[f"ratio_{name}_mean"] = float(whole.mean()) / mean if mean > 0 else float("nan")
+        out[f"ratio_{name}_p90"] = float(np.percentile(whole, 90)) / p90 if p90 > 0 else float("nan")
     return out
 
 
