@@ -65,6 +65,55 @@ def test_the_elastic_penalty_is_exact_at_a_feasible_linearisation(robot):
     assert qp.objective(res.x) == pytest.approx(qp.objective(sol), rel=1e-5)
 
 
+
+def test_the_elastic_qp_matches_an_independent_solve_with_its_slacks_as_rows(robot):
+    """At an infeasible linearisation (a side start pushed through the moving obstacle) the elastic QP — its slacks
+    bounded as PIQP's own variable bounds — has the optimum of the same problem written out independently, slacks
+    ``s >= 0`` as rows, solved by Clarabel: objective within 1e-6 relative, the same robust and chance violations."""
+    import clarabel
+    import scipy.sparse as sp
+
+    ctrl = study_controller(robot, "granularity", side_choice=False, solver="piqp")
+    x = robot.initial_state.copy()
+    ctrl.step(x, 0)
+    qp = ctrl.qp
+    pts = qp.flat_positions(ctrl.solution).reshape(-1, 2) + np.array([0.0, -6.0])  # through the obstacle, below
+    qp.set_initial_state(x)
+    qp.write_rows(pts.ravel(), 0)
+    el = ElasticQP(qp)
+    tau = 10.0
+    res = el.solve(tau)
+    assert res.x is not None and res.chance_violation > 0  # a linearisation the ordinary QP cannot meet
+    # the same elastic QP from the QP's rows: min 1/2 y'Py + q'y + w's  s.t.  l <= A y - c s <= u (slack rows only),
+    # s >= 0; the slack coefficients and weights as the module docstring states them
+    n, rows = qp.n_variables, el._slack_rows
+    sigma = el._sigmas()
+    coef = el._sign * np.where(el._robust_slack, 1.0, sigma)
+    scale = 1.0 / min(1.0, max(float(sigma[el._n_robust:].min(initial=1.0)), 1e-3))
+    w = np.where(el._robust_slack, el.robust_weight * tau * scale, tau)
+    ns = rows.size
+    S = sp.csc_matrix((coef, (rows, np.arange(ns))), shape=(qp.n_constraints, ns))
+    A = sp.hstack([qp.A, S]).tocsc()
+    P = sp.block_diag([qp.P, sp.identity(ns) * 1e-6]).tocsc()
+    q = np.concatenate([qp.q, w])
+    eq = np.isfinite(qp.l) & (qp.l == qp.u)
+    up, lo = ~eq & np.isfinite(qp.u), ~eq & np.isfinite(qp.l)
+    G = sp.vstack([A[eq], A[up], -A[lo], sp.hstack([sp.csc_matrix((ns, n)), -sp.identity(ns)])]).tocsc()
+    h = np.concatenate([qp.l[eq], qp.u[up], -qp.l[lo], np.zeros(ns)])
+    cones = [clarabel.ZeroConeT(int(eq.sum())), clarabel.NonnegativeConeT(int(up.sum() + lo.sum() + ns))]
+    settings = clarabel.DefaultSettings()
+    settings.verbose, settings.tol_gap_abs, settings.tol_gap_rel = False, 1e-10, 1e-10
+    ref = clarabel.DefaultSolver(sp.triu(P).tocsc(), q, G, h, cones, settings).solve()
+    y = np.asarray(ref.x)[:n]
+    objective = lambda v, s: 0.5 * v @ (qp.P @ v) + qp.q @ v + w @ s + 0.5e-6 * s @ s  # noqa: E731
+    s_ref = np.asarray(ref.x)[n:]
+    Ay = qp.A @ res.x
+    s_el = np.maximum(np.where(el._sign < 0, Ay[rows] - qp.u[rows], qp.l[rows] - Ay[rows]), 0.0) / np.abs(coef)
+    assert objective(res.x, s_el) == pytest.approx(objective(y, s_ref), rel=1e-6)
+    check = el.measure(y)
+    assert check.chance_violation == pytest.approx(res.chance_violation, rel=1e-3, abs=1e-6)
+    assert check.robust_violation == pytest.approx(res.robust_violation, abs=1e-6)
+
 def test_recovery_settings_are_checked():
     with pytest.raises(ValueError, match="iterations"):
         Recovery(iterations=0)

@@ -25,7 +25,9 @@ so the tube's guarantee for the robust segments holds for it whatever its chance
 
 The QP goes to a PIQP instance of its own (an interior point method takes the LP-like penalty terms well
 and needs no positive definite Hessian), set up with the controller (:meth:`ElasticQP.prepare`) and afterwards
-handed only the changed numbers.  The robust rows' weight per unit of position is
+handed only the changed numbers; the slacks' ``s >= 0`` are PIQP's own variable bounds, not rows (3–7 % of a fresh
+step's time at N = 20 to 160, the same iterations: docs/rejected.md lists the KKT choices measured beside it).
+The robust rows' weight per unit of position is
 ``robust_weight · τ / min(1, σ_min)`` with ``σ_min`` the
 smallest chance row's standard deviation (at least :data:`ROBUST_SIGMA_FLOOR`), so that a robust row stays
 ``robust_weight`` times dearer than any chance row per unit of position.
@@ -130,15 +132,17 @@ class ElasticQP:
         self._quantiles = ndtri(risks)
         self._hard = np.ones(m, dtype=bool)
         self._hard[rows] = False
-        self._indptr = np.concatenate([qp.A.indptr, qp.A.nnz + 2 * np.arange(1, ns + 1)])
-        self._indices = np.concatenate([qp.A.indices, np.column_stack([rows, m + np.arange(ns)]).ravel()])
+        # the slack columns: one entry each, in its row (``s >= 0`` is a bound on the variable, PIQP's own box)
+        self._indptr = np.concatenate([qp.A.indptr, qp.A.nnz + np.arange(1, ns + 1)])
+        self._indices = np.concatenate([qp.A.indices, rows])
         self._P = sp.block_diag([qp.P, sp.identity(ns, format="csc") * SLACK_REGULARISATION], format="csc")
         self._backend = None
         # what changes between solves: the obstacle rows' entries (their places in A.data, the same in the elastic
         # matrix: its slack columns come after the QP's) and the slacks' coefficients
         self._obstacle_ids = qp.obstacle_entry_ids
-        self._changing = np.concatenate([self._obstacle_ids, qp.A.nnz + 2 * np.arange(ns)]).astype(np.int64)
-        self._all_rows = np.arange(m + ns)
+        self._changing = np.concatenate([self._obstacle_ids, qp.A.nnz + np.arange(ns)]).astype(np.int64)
+        self._all_rows = np.arange(m)
+        self._x_lower = np.concatenate([np.full(n, -np.inf), np.zeros(ns)])  # s >= 0; the QP's variables free
 
     # ------------------------------------------------------------------ the current sigmas
     def _sigmas(self) -> np.ndarray:
@@ -157,17 +161,16 @@ class ElasticQP:
         return np.maximum(np.concatenate(parts), SIGMA_FLOOR)
 
     def _setup(self, coef: np.ndarray, q: np.ndarray, l: np.ndarray, u: np.ndarray):
-        data = np.concatenate([self.qp.A.data, np.column_stack([coef, np.ones(self.ns)]).ravel()])
-        A = sp.csc_matrix((data, self._indices, self._indptr), shape=(self.m + self.ns, self.n + self.ns))
+        data = np.concatenate([self.qp.A.data, coef])
+        A = sp.csc_matrix((data, self._indices, self._indptr), shape=(self.m, self.n + self.ns))
         backend = make_backend(SolverName.PIQP)
-        backend.setup(self._P, q, A, l, u)
+        backend.setup(self._P, q, A, l, u, x_lower=self._x_lower)
         self._backend = backend
         return backend
 
     def _bounds(self) -> tuple[np.ndarray, np.ndarray]:
-        """The elastic QP's row bounds: the QP's rows as they are, then ``s >= 0`` for every slack."""
-        qp = self.qp
-        return np.concatenate([qp.l, np.zeros(self.ns)]), np.concatenate([qp.u, np.full(self.ns, np.inf)])
+        """The elastic QP's row bounds: the QP's rows as they are (``s >= 0`` bounds the slacks themselves)."""
+        return self.qp.l, self.qp.u
 
     def prepare(self) -> None:
         """Set the PIQP instance up now (at the controller's set-up), so that no step pays for it: the numbers are

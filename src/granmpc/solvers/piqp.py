@@ -50,7 +50,9 @@ class PIQPBackend(QPBackend):
         self.settings = {**DEFAULT_SETTINGS, **settings}
         self._given = set(settings)
 
-    def setup(self, P, q, A, l, u):
+    def setup(self, P, q, A, l, u, x_lower=None, x_upper=None):
+        """As :meth:`QPBackend.setup`; ``x_lower``, ``x_upper``: bounds on the variables themselves (PIQP's own box,
+        cheaper than rows of ``A``; ``None``: unbounded)."""
         import piqp
 
         A = sp.csc_matrix(A)
@@ -86,8 +88,11 @@ class PIQPBackend(QPBackend):
                 if v is None:  # (an older PIQP without it: its own default)
                     continue
             setattr(self.solver.settings, k, v)
+        box = {} if x_lower is None and x_upper is None else {
+            "x_l": np.full(A.shape[1], -np.inf) if x_lower is None else np.asarray(x_lower, dtype=float),
+            "x_u": np.full(A.shape[1], np.inf) if x_upper is None else np.asarray(x_upper, dtype=float)}
         self.solver.setup(sp.triu(sp.csc_matrix(P), format="csc"), np.asarray(q, dtype=float), self._Ae,
-                          self._b, self._G, self._hl, self._hu)
+                          self._b, self._G, self._hl, self._hu, **box)
         self.n_rows = n_rows
 
     def _split(self, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
