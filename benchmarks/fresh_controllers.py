@@ -1,13 +1,15 @@
 """Fresh controllers at recorded closed-loop states against the multi-start reference NLP.
 
-    python benchmarks/fresh_controllers.py [--off] [--tolerance 0.01]
+    python benchmarks/fresh_controllers.py [--off] [--tolerance 0.01] [--horizon N]
 
 At the states of :data:`granmpc.study.reproduction.side_check.FRESH_SEEDS` x
 :data:`~granmpc.study.reproduction.side_check.FRESH_STEPS`
 (the study controller's own closed loops, three methods, 81 states), a controller is made fresh and asked for one
 step; its plan is priced and checked by the reference NLP, against the best IPOPT run over the starts above, below,
 behind, two random walks and the held state.  ``--off``: the same with the recovery phase off (the iterations as
-they were before it).  Prints the share within the tolerance and every state outside it, computed from the run.
+they were before it).  ``--horizon N``: the controllers and the reference NLP over ``N`` steps (``Ns = 7`` robust
+ones, as ``granmpc bench``; single-model RMPC robust throughout) at the same states, recorded in the study's closed
+loops.  Prints the share within the tolerance and every state outside it, computed from the run.
 """
 
 from __future__ import annotations
@@ -17,6 +19,7 @@ import time
 
 import numpy as np
 
+from granmpc.study.reproduction.bench import _steps
 from granmpc.study.reproduction.side_check import FRESH_SEEDS, check_fresh, fresh_states
 from granmpc.study.scenario import load_scenario
 
@@ -25,6 +28,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--off", action="store_true", help="the recovery phase off")
     ap.add_argument("--tolerance", type=float, default=0.01)
+    ap.add_argument("--horizon", type=int, default=None, help="N of the fresh controllers (default: the study's)")
     a = ap.parse_args()
     robot = load_scenario("robot_paper")
     opts = {"recovery": False} if a.off else {}
@@ -32,7 +36,8 @@ def main() -> None:
     rows = []
     for method in ("granularity", "single_rsmpc", "single_rmpc"):
         for seed in FRESH_SEEDS:
-            rows += check_fresh(robot, method, fresh_states(robot, method, seed), seed, **opts)
+            steps = {} if a.horizon is None else {"steps": _steps(method, a.horizon)}
+            rows += check_fresh(robot, method, fresh_states(robot, method, seed), seed, **opts, **steps)
     ref = [r for r in rows if np.isfinite(r.best)]
     good = [r for r in ref if r.within <= a.tolerance]
     missing = [r for r in ref if not r.feasible]

@@ -190,11 +190,11 @@ def check_fresh(scenario, method: str, states, seed: int = 0, **options) -> list
 
     tt = study_tightening(scenario, "paper")
     out = []
-    key = (scenario.content_hash, method)
-    nlp = _NLPS.get(key)
     for k, x in states:
         ctrl = study_controller(scenario, method, "paper", tightening=tt, **options)
-        if nlp is None:  # one reference NLP per (scenario, method) and process: its build is the slow part
+        # one reference NLP per (scenario, method, horizon) and process: its build is the slow part
+        key = (scenario.content_hash, method, tuple(s.steps for s in ctrl.horizon.segments))
+        if (nlp := _NLPS.get(key)) is None:
             robust = {j: tt for j, s in enumerate(ctrl.horizon.segments) if s.kind == "robust"}
             nlp = _NLPS[key] = ReferenceNLP(ctrl.horizon, scenario.obstacles, tightening=robust)
         _, info = ctrl.step(x, k)
