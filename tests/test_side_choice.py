@@ -64,7 +64,8 @@ def test_the_single_start_stays_behind_and_the_side_choice_passes():
     _, a = single.step(np.zeros(4), 0)
     _, b = chosen.step(np.zeros(4), 0)
     assert a.sides == {"ellipse": "-px"} and a.side_candidates == 0
-    assert "+py" in b.sides["ellipse"].split() and b.side_candidates == 4  # 2 sides x 2 axes of one obstacle
+    # 2 sides x 2 axes of one obstacle, from the cold start's points and from the unobstructed plan's
+    assert "+py" in b.sides["ellipse"].split() and b.side_candidates == 8
     assert b.cost < 0.96 * a.cost
     assert b.scp_iterations > a.scp_iterations  # every start's effort is counted
 
@@ -96,7 +97,7 @@ def test_hysteresis_keeps_the_incumbent():
     lazy = Controller(ctrl.horizon, ctrl.obstacles, formulation=TANGENT,
                       iterations=Iterations(side_choice={"hysteresis": 0.1}))
     _, info = lazy.step(np.zeros(4), 0)
-    assert info.sides == {"ellipse": "-px"} and info.side_candidates == 4
+    assert info.sides == {"ellipse": "-px"} and info.side_candidates == 8
 
 
 @pytest.mark.slow
@@ -301,6 +302,8 @@ def test_the_sides_are_weighed_when_due_and_at_least_every_recheck_steps(robot):
     assert len(every) >= 20 and len(rare) <= 40 // SideChoice().recheck_steps + 2 < len(every)
     with pytest.raises(ValidationError, match="recheck_steps"):
         SideChoice(recheck_steps=0)
+    with pytest.raises(ValidationError, match="side_choice.unobstructed must be True or False; got 'no'"):
+        SideChoice(unobstructed="no")
 
 
 def test_the_one_qp_screen_keeps_the_plans_in_fewer_qps(robot, monkeypatch):
@@ -330,3 +333,43 @@ def test_the_one_qp_screen_keeps_the_plans_in_fewer_qps(robot, monkeypatch):
     assert s_screen == s_all
     np.testing.assert_allclose(c_screen, c_all, rtol=1e-4)
     assert q_screen <= 0.7 * q_all
+
+
+def _rmpc40(robot, **side):
+    from granmpc.sides import SideChoice
+    from granmpc.study.reproduction.bench import _steps
+    from granmpc.study.reproduction.paper import study_controller
+
+    return study_controller(robot, "single_rmpc", steps=_steps("single_rmpc", 40),
+                            iterations=Iterations(side_choice=SideChoice(**side)))
+
+
+def test_a_fresh_controller_pushes_the_unobstructed_plan_over_and_ahead_of_the_moving_obstacle(robot):
+    """Single-model RMPC at N = 40, made fresh at step 8 of the study's closed loop (seed 4): the pushes of its cold
+    start pass the moving obstacle where it stands (over it, ``"-px +py"``); the unobstructed plan's pushes find
+    the class over and then ahead of it (``"-px +py +px"``), 28 % cheaper (measured 3 450 against 4 811; the
+    best of six IPOPT starts of the reference NLP 3 432, ``benchmarks/fresh_controllers.py --horizon 40``)."""
+    from granmpc.study.reproduction.side_check import fresh_states
+
+    k, x = fresh_states(robot, "single_rmpc", 4)[2]
+    assert k == 8
+    _, a = _rmpc40(robot, unobstructed=False).step(x, k)
+    _, b = _rmpc40(robot).step(x, k)
+    assert a.sides["moving obstacle"] == "-px +py" and b.sides["moving obstacle"] == "-px +py +px"
+    assert b.cost < 0.75 * a.cost
+    assert b.side_candidates > a.side_candidates
+
+
+def test_with_the_unobstructed_plan_single_model_rmpc_at_n40_reaches_the_target(robot):
+    """The closed loop of single-model RMPC at N = 40 from the paper's start (seed 0): with the unobstructed plan's
+    starts at its fresh step it passes over and ahead of the moving obstacle and reaches the target (measured in
+    44 steps); without them it stays over the obstacle and has not reached it after the scenario's 100 steps."""
+    from granmpc.simulate import simulate
+
+    reached = []
+    for side in ({}, {"unobstructed": False}):
+        ctrl = _rmpc40(robot, **side)
+        stop = robot.stop_at_target(ctrl.model)
+        loop = simulate(ctrl, robot.initial_state, robot.max_steps, seed=0, stop=stop, record_plans=False)
+        reached.append(len(loop.stage_cost) < robot.max_steps)
+    assert reached == [True, False]

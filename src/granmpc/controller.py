@@ -41,7 +41,7 @@ from .settings import (
     STATE_RANGE,
     SolverName,
 )
-from .sides import UNBOUND_DUAL, UNBOUND_SLACK, FlatFrames, side_label
+from .sides import UNBOUND_DUAL, UNBOUND_SLACK, UNOBSTRUCTED_REACH, FlatFrames, side_label
 from .solvers import SOLUTION_PRESENT, QPBackend, QPStatus
 
 __all__ = ["Controller", "StepInfo", "Status", "SegmentPlan", "FEASIBLE_STATUSES", "FAILED_STATUSES",
@@ -232,6 +232,9 @@ class Controller:
         # the side choice's frames (they may run LPs, and load a compiled kernel): built here when it is on, not in
         # the first step; else at its first use
         self._flat_frames = self._new_frames() if self.side_choice is not None and self.qp.obstacle_rows else None
+        # the unobstructed plan's QP (eq. (21) without its obstacle rows), whose plan the side choice also pushes
+        self._unobstructed = self._unobstructed_qp(solver, solver_settings) if self._flat_frames is not None and \
+            self.side_choice.unobstructed else None
         if self.recovery is not None and self.qp.obstacle_rows:
             # the recovery phase's elastic QP and its PIQP instance, set up here rather than in the first step that
             # meets an infeasible linearisation (a fresh controller's first step does, through the side choice)
@@ -282,6 +285,8 @@ class Controller:
             elastic = getattr(self, "_elastic", None)
             if elastic is not None and elastic._backend is not None:
                 elastic._backend.reset()
+            if getattr(self, "_unobstructed", None) is not None:
+                self._unobstructed.backend.reset()
 
     # ------------------------------------------------------------------ the step
     def step(self, state, k: int = 0) -> tuple[np.ndarray, StepInfo]:
@@ -500,7 +505,8 @@ class Controller:
             return res
         w = _Weighing(self, res)
         deferred = []  # the starts whose first linearisation is infeasible: recovered once the others are weighed
-        for pts in self._side_starts(k, res, *weighed):
+        # a controller without a plan to follow (fresh, or its own start recovered) also pushes the unobstructed plan
+        for pts in self._side_starts(x0, k, res, *weighed, unobstructed=recover):
             r, screened_in = self._run_start(x0, k, pts, res.solution, w.known, w.incumbent)
             w.tried += 1
             res.add_effort(r)
@@ -522,20 +528,52 @@ class Controller:
         chosen.candidates = w.tried
         return chosen
 
-    def _side_starts(self, k: int, res: SCPResult, near: list, flat: np.ndarray, frames: tuple):
-        """The side choice's starts: the plan's points pushed to each side of each nearby obstacle, each distinct
-        start once, none that is the incumbent's own."""
+    def _side_starts(self, x0, k: int, res: SCPResult, near: list, flat: np.ndarray, frames: tuple,
+                     unobstructed: bool = False):
+        """The side choice's starts: the plan's points pushed to each side of each nearby obstacle, then
+        (``unobstructed``) the unobstructed plan's points near each of them likewise
+        (:meth:`_unobstructed_positions`, its QP counted in ``res``), each distinct start once, none that is the
+        incumbent's own."""
         started = set()  # the starts run in this step: the same start again would repeat its run
-        for o in near:
-            for axis in range(o.dim):
-                for sign in (1, -1):
-                    pts = self._frames.push(flat, *frames, o, axis, sign, self.side_choice.clearance)
-                    if res.solution is not None and np.array_equal(pts, flat):
-                        continue  # the incumbent is on that side already: its own start, nothing new
-                    if (key := pts.tobytes()) in started:
-                        continue  # another obstacle's or axis's push gave this very start
-                    started.add(key)
-                    yield pts
+        sc = self.side_choice
+        for base in (flat, None) if unobstructed else (flat,):
+            if base is None and (base := self._unobstructed_positions(x0, res)) is None:
+                return
+            within = np.inf if base is flat else UNOBSTRUCTED_REACH
+            for o in near:
+                for axis in range(o.dim):
+                    for sign in (1, -1):
+                        pts = self._frames.push(base, *frames, o, axis, sign, sc.clearance, within)
+                        if res.solution is not None and np.array_equal(pts, flat):
+                            continue  # the incumbent is on that side already: its own start, nothing new
+                        if (key := pts.tobytes()) in started:
+                            continue  # another obstacle's or axis's push gave this very start
+                        started.add(key)
+                        yield pts
+
+    def _unobstructed_qp(self, solver, solver_settings) -> HorizonQP | None:
+        """The QP of eq. (21) without obstacle rows: the same tube, cost and layout (``None`` where the layout
+        differs); a back-end given as an instance serves the controller's own QP, this one gets the default."""
+        own = isinstance(solver, QPBackend)
+        rq = HorizonQP(self.horizon, (), tightening=self.qp.tightening, solver=DEFAULT_SOLVER if own else solver,
+                       solver_settings=None if own else solver_settings, **self.formulation.qp_keywords())
+        same = rq.n_variables == self.qp.n_variables and all(
+            np.array_equal(a, b) for a, b in zip(rq.layout.x_cols, self.qp.layout.x_cols))
+        return rq if same else None
+
+    def _unobstructed_positions(self, x0, res: SCPResult) -> np.ndarray | None:
+        """The positions (flat, as :meth:`HorizonQP.flat_positions`) of the unobstructed plan at ``x0``: the optimum of
+        eq. (21) without the obstacles, the path at the pace the obstacles do not bend.  Its points near an obstacle,
+        pushed to each side of it (:meth:`_side_starts`), give starts in classes that the pushes of the incumbent,
+        which keep the incumbent's timing, miss: over and then ahead of a moving obstacle that the incumbent waits
+        behind (:mod:`granmpc.sides`).  ``None`` without its QP, or where its solve fails."""
+        if self._unobstructed is None:
+            return None
+        self._unobstructed.set_initial_state(x0)
+        r = self._unobstructed.solve()
+        res.scp_iterations += 1
+        res.qp_iterations += r.iterations
+        return self.qp.flat_positions(r.x) if r.status in SOLUTION_PRESENT else None
 
     def _sides_to_weigh(self, k: int, res: SCPResult, start, due: bool):
         """``(near obstacles, flat positions, frames)`` where the sides are to be weighed in this step, else ``None``

@@ -15,9 +15,22 @@ each side and keeps the cheapest feasible plan.
 that side, ``r_axis <- sign * max(sign * r_axis, clearance * extent_axis)`` with ``r`` the point
 relative to the centre, and leaves the other obstacles' points as they are.
 
-**Which obstacles.**  Those the incumbent plan comes near: within :data:`SIDE_REACH` frame
-half-extents (box norm) at some step, nearest first, at most ``max_obstacles`` of them.  At most
-``1 + 2 d * max_obstacles`` iteration runs per step.
+**Which obstacles.** Those the incumbent plan comes near: within :data:`SIDE_REACH` frame half-extents (box norm) at
+some step, nearest first, at most ``max_obstacles`` of them. At most ``1 + 2 d * max_obstacles`` iteration runs per
+step (``1 + 4 d * max_obstacles`` with the unobstructed plan's starts).
+
+**Starts from the unobstructed plan.** The incumbent's pushes keep the incumbent's timing: a cold start (every point
+at the present position) pushed to a side of a moving obstacle puts every point beside the obstacle, which can leave
+out the classes that pass it and then get ahead of it (at N = 40, single-model RMPC's pushes from the cold start
+stay over the moving obstacle, where the plan over and then ahead of it is 12–40 % cheaper). A controller without a
+plan to follow (fresh, or its own start recovered) therefore also pushes the *unobstructed plan*, the optimum of eq.
+(21) without obstacle rows (one QP of its own, set up with the controller): its points within
+:data:`UNOBSTRUCTED_REACH` half-extents of each nearby obstacle go to each side, the others stay on the unobstructed
+path. Measured at the 81 fresh-controller states (``benchmarks/fresh_controllers.py``): within 1 % of the best
+reference start at 81 of 81 states at N = 20 (79 without), 80 of 81 at N = 40 (67 without), and single-model RMPC at
+N = 40 reaches the target in 44 steps instead of not at all in the scenario's 100. Along a closed loop that follows
+its own plans the incumbent's pushes suffice (the same closed-loop costs at N = 40 with the unobstructed plan's
+starts at every check).
 
 **Which plan.**  The cheapest feasible candidate replaces the incumbent (the plan from the shifted
 previous solution) only if it is cheaper by more than the relative hysteresis, so two plans of
@@ -60,13 +73,14 @@ from dataclasses import dataclass
 import numpy as np
 
 from ._jit import compiled_push
-from ._validate import positive_integer, settings_of
+from ._validate import is_bool, positive_integer, settings_of
 from .constraints import Obstacle
 from .errors import ValidationError
 
 __all__ = ["SideChoice", "FlatFrames", "side_label", "closeness", "closeness_in_frame", "pushed", "pushed_in_frame",
            "SIDE_REACH", "SIDE_MAX_OBSTACLES",
-           "SIDE_HYSTERESIS", "SIDE_CLEARANCE", "SIDE_RECHECK_STEPS", "UNBOUND_SLACK", "UNBOUND_DUAL"]
+           "SIDE_HYSTERESIS", "SIDE_CLEARANCE", "SIDE_RECHECK_STEPS", "UNBOUND_SLACK", "UNBOUND_DUAL",
+           "UNOBSTRUCTED_REACH"]
 
 #: an obstacle is a candidate when a planned position comes within this many frame half-extents of it
 SIDE_REACH = 3.0
@@ -78,6 +92,8 @@ SIDE_HYSTERESIS = 1e-4
 SIDE_RECHECK_STEPS = 10
 #: a start for a side puts the linearisation points this many half-extents out on that side
 SIDE_CLEARANCE = 1.1
+#: the unobstructed plan's starts move only its points within this many frame half-extents (box norm) of the obstacle
+UNOBSTRUCTED_REACH = 2.0
 #: an obstacle row with more slack than this at the incumbent (and a small multiplier, UNBOUND_DUAL) does not bind
 #: it (above every back-end's feasibility tolerance; the rows are backed off by 1e-4)
 UNBOUND_SLACK = 1e-6
@@ -103,6 +119,10 @@ class SideChoice:
     recheck_steps : int
         While the controller follows its own plans, the sides are weighed again at least every this many steps
         (and whenever an obstacle not weighed at the last check comes within reach); 1: at every step.
+    unobstructed : bool
+        A controller without a plan to follow (fresh, or its own start recovered) also pushes the unobstructed plan, the
+        optimum without obstacles, to each side of each nearby obstacle (see "Starts from the unobstructed plan" above);
+        ``False``: only the incumbent's points (cheaper fresh steps, classes missed at longer horizons).
     """
 
     max_obstacles: int = SIDE_MAX_OBSTACLES
@@ -110,6 +130,7 @@ class SideChoice:
     hysteresis: float = SIDE_HYSTERESIS
     clearance: float = SIDE_CLEARANCE
     recheck_steps: int = SIDE_RECHECK_STEPS
+    unobstructed: bool = True
 
     def __post_init__(self) -> None:
         if isinstance(self.max_obstacles, bool) or int(self.max_obstacles) != self.max_obstacles \
@@ -121,6 +142,9 @@ class SideChoice:
         if not (0 <= self.hysteresis < 1):
             raise ValidationError(f"side_choice.hysteresis must lie in [0, 1); got {self.hysteresis!r}")
         object.__setattr__(self, "recheck_steps", positive_integer(self.recheck_steps, "side_choice.recheck_steps"))
+        if not is_bool(self.unobstructed):
+            raise ValidationError(f"side_choice.unobstructed must be True or False; got {self.unobstructed!r}")
+        object.__setattr__(self, "relaxed", bool(self.unobstructed))
 
     @classmethod
     def of(cls, value) -> SideChoice | None:
@@ -239,8 +263,15 @@ class FlatFrames:
         return out
 
     def push(self, flat: np.ndarray, C: np.ndarray, E: np.ndarray, source, axis: int, sign: int,
-             clearance: float) -> np.ndarray:
-        """``flat`` with the points of every group of ``source`` moved to its side ``(axis, sign)``."""
+             clearance: float, within: float = np.inf) -> np.ndarray:
+        """``flat`` with the points of every group of ``source`` moved to its side ``(axis, sign)``; with ``within``
+        finite, only those within that many half-extents of its frame (box norm), the others as they are."""
+        if within < np.inf:
+            out = self.push(flat, C, E, source, axis, sign, clearance)
+            per_point = np.maximum.reduceat(np.abs((flat - C) / E), self.point_starts) if flat.size else flat
+            far = np.repeat(per_point > within, np.diff(np.append(self.point_starts, flat.size)))
+            out[far] = flat[far]
+            return out
         key = (id(source), axis)
         if key not in self._masks:
             mine = np.zeros(flat.size, dtype=bool)
