@@ -6,7 +6,8 @@ and after the
 moving obstacle), a controller made with the study's defaults is asked for one step.  Its plan is priced by the
 reference NLP's objective and checked against the reference's exact constraints; the reference runs IPOPT from
 six starts none of which comes from the controller (above, below, behind, two random walks, the held state).
-Measured: 79 of 81 within 1 % (the two others +2.8 % and +2.2 %), every plan accepted; with the recovery phase off
+Measured: 81 of 81 within 1 % (79 before the side choice's unobstructed plan's starts, the two others then +2.8 % and
++2.2 %), every plan accepted; with the recovery phase off
 (the iterations as before it) 47 of 81 and 14 states without a plan the reference accepts.
 """
 
@@ -19,7 +20,7 @@ from granmpc.study.reproduction.side_check import FRESH_SEEDS, check_fresh, fres
 pytestmark = [pytest.mark.slow, pytest.mark.skipif(not have_casadi(), reason="needs casadi (extra granmpc[nlp])")]
 
 TOLERANCE = 0.01  #: a plan within 1 % of the best reference start
-SHARE = 0.95  #: ... at this share of the states at least
+SHARE = 0.98  #: ... at this share of the states at least (81 of 81 measured; 79 without the unobstructed plan)
 
 
 def test_fresh_controllers_find_the_best_plan(robot):
