@@ -335,13 +335,12 @@ def test_the_one_qp_screen_keeps_the_plans_in_fewer_qps(robot, monkeypatch):
     assert q_screen <= 0.7 * q_all
 
 
-def _rmpc40(robot, **side):
-    from granmpc.sides import SideChoice
+def _rmpc40(robot, recovery=True, **side):
     from granmpc.study.reproduction.bench import _steps
     from granmpc.study.reproduction.paper import study_controller
 
     return study_controller(robot, "single_rmpc", steps=_steps("single_rmpc", 40),
-                            iterations=Iterations(side_choice=SideChoice(**side)))
+                            iterations=Iterations(side_choice=SideChoice(**side), recovery=recovery))
 
 
 def test_a_fresh_controller_pushes_the_unobstructed_plan_over_and_ahead_of_the_moving_obstacle(robot):
@@ -358,6 +357,10 @@ def test_a_fresh_controller_pushes_the_unobstructed_plan_over_and_ahead_of_the_m
     assert a.sides["moving obstacle"] == "-px +py" and b.sides["moving obstacle"] == "-px +py +px"
     assert b.cost < 0.75 * a.cost
     assert b.side_candidates > a.side_candidates
+    # a fresh controller has no plan to follow with the recovery phase off too: the unobstructed plan is pushed
+    _, c = _rmpc40(robot, recovery=False, unobstructed=False).step(x, k)
+    _, d = _rmpc40(robot, recovery=False).step(x, k)
+    assert d.side_candidates > c.side_candidates
 
 
 def test_with_the_unobstructed_plan_single_model_rmpc_at_n40_reaches_the_target(robot):

@@ -345,7 +345,7 @@ class Controller:
             # converge; otherwise when an obstacle not weighed comes within reach or the last check is old
             due = fresh or self._since_plan > 0 or retried or res.recovered or res.status is not Status.OPTIMAL
             t0, c0, own = time.perf_counter(), time.process_time(), res.scp_iterations
-            res = self._choose_side(x0, k, res, points, recover, due)
+            res = self._choose_side(x0, k, res, points, recover, due, unobstructed=fresh or res.recovered)
             res.side_scp_iterations = res.scp_iterations - own
             res.side_time = (time.perf_counter() - t0, time.process_time() - c0)
         if res.status is Status.RELAXED and not self.recovery.relaxed_plans:
@@ -487,7 +487,7 @@ class Controller:
         return [by_id[i] for _, i in ranked[: sc.max_obstacles]]
 
     def _choose_side(self, x0, k: int, res: SCPResult, start: list[np.ndarray] | np.ndarray,
-                     recover: bool = False, due: bool = True) -> SCPResult:
+                     recover: bool = False, due: bool = True, unobstructed: bool = False) -> SCPResult:
         """Run the iterations from a start on each side of each nearby obstacle; keep the best plan.
 
         Plans are ordered by :meth:`SCPResult.rank` (every row met, then relaxed by chance violation; then cost).
@@ -497,6 +497,8 @@ class Controller:
         start has run (its run is screened against the best of them, and stops where it joins one of their plans).
         ``due``: the sides must be weighed (no plan was followed); otherwise they are only when an obstacle within
         reach was not weighed at the last check or that check is ``recheck_steps`` old (:mod:`granmpc.sides`).
+        ``unobstructed``: the controller has no plan to follow (fresh, or its own start recovered): the unobstructed
+        plan's pushes are starts too (:meth:`_side_starts`).
         """
         sc = self.side_choice
         weighed = self._sides_to_weigh(k, res, start, due)
@@ -505,8 +507,7 @@ class Controller:
             return res
         w = _Weighing(self, res)
         deferred = []  # the starts whose first linearisation is infeasible: recovered once the others are weighed
-        # a controller without a plan to follow (fresh, or its own start recovered) also pushes the unobstructed plan
-        for pts in self._side_starts(x0, k, res, *weighed, unobstructed=recover):
+        for pts in self._side_starts(x0, k, res, *weighed, unobstructed=unobstructed):
             r, screened_in = self._run_start(x0, k, pts, res.solution, w.known, w.incumbent)
             w.tried += 1
             res.add_effort(r)
