@@ -173,12 +173,17 @@ def test_where_no_recovery_runs_the_iterations_are_bit_for_bit_the_same(robot):
 
 
 def test_a_long_stochastic_segment_no_longer_strands_the_controller(robot):
-    """Granularity R+SMPC at N = 40 (Ns = 7, Nl = 33), the bench's episode 0: 30 of 40 steps fell back before (the
-    plan kept its stochastic points in a gap the robust tightening closes); now every step has a fresh plan."""
+    """Granularity R+SMPC at N = 40 (Ns = 7, Nl = 33), the bench's episode 0: 30 of 40 steps fell back before the
+    recovery phase (the plan kept its stochastic points in a gap the robust tightening closes); now every step has a
+    fresh plan. Without the recovery phase, the fresh controller's starts from the unobstructed plan alone also
+    keep this loop from falling back (measured: no fallback step); without both it falls back as before."""
+    from granmpc.sides import SideChoice
+
     det = robot.models["detailed"]
     counts = {}
-    for recovery in (True, False):
-        ctrl = study_controller(robot, "granularity", steps=_steps("granularity", 40), recovery=recovery)
+    for recovery, unobstructed in ((True, True), (False, True), (False, False)):
+        ctrl = study_controller(robot, "granularity", steps=_steps("granularity", 40), recovery=recovery,
+                                side_choice=SideChoice(unobstructed=unobstructed))
         x, rng = robot.initial_state.copy(), np.random.default_rng(0)
         fell = relaxed = 0
         for k in range(40):
@@ -186,9 +191,10 @@ def test_a_long_stochastic_segment_no_longer_strands_the_controller(robot):
             fell += info.status in FAILED_STATUSES
             relaxed += info.status in RELAXED_STATUSES
             x = det.A @ x + det.B @ u + rng.uniform(det.disturbance.lower, det.disturbance.upper)
-        counts[recovery] = (fell, relaxed)
-    assert counts[True] == (0, 0), counts
-    assert counts[False][0] > 10, counts
+        counts[recovery, unobstructed] = (fell, relaxed)
+    assert counts[True, True] == (0, 0), counts
+    assert counts[False, True] == (0, 0), counts
+    assert counts[False, False][0] > 10, counts
 
 
 # ---------------------------------------------------------------------------------------------- the counters
