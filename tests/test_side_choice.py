@@ -237,7 +237,8 @@ def test_no_start_runs_twice_in_a_step(robot, monkeypatch):
 
 def test_flat_frames_give_the_per_group_closeness_and_pushes_bit_for_bit(robot):
     """The side choice's whole-array frames (moving ellipse, box, and a subclass moving on a curve, whose frame the
-    inherited linear motion would get wrong) equal closeness_in_frame and pushed_in_frame per group, exactly."""
+    inherited linear motion would get wrong) equal closeness_in_frame and pushed_in_frame per group, exactly; a push
+    of the points near the frame only leaves the others where they are."""
     from granmpc.sides import FlatFrames, closeness_in_frame, pushed_in_frame
     from granmpc.study.reproduction.paper import study_controller
 
@@ -264,6 +265,10 @@ def test_flat_frames_give_the_per_group_closeness_and_pushes_bit_for_bit(robot):
                     want = np.concatenate([pushed_in_frame(p, *g.frame(k + st), axis, sign, 1.1).ravel() if s is src
                                            else p.ravel() for p, (g, st, s) in zip(pts, groups)])
                     assert np.array_equal(frames.push(flat, C, E, src, axis, sign, 1.1), want)
+                    # only the points within 2 half-extents of their group's frame (the unobstructed plan's pushes)
+                    near = np.concatenate([np.repeat(c <= 2.0, p.shape[1]) for c, p in zip(per_group, pts)])
+                    assert np.array_equal(frames.push(flat, C, E, src, axis, sign, 1.1, 2.0),
+                                          np.where(near, want, flat))
 
 
 def test_a_controller_without_side_choice_needs_no_obstacle_frames(robot):
@@ -304,6 +309,7 @@ def test_the_sides_are_weighed_when_due_and_at_least_every_recheck_steps(robot):
         SideChoice(recheck_steps=0)
     with pytest.raises(ValidationError, match="side_choice.unobstructed must be True or False; got 'no'"):
         SideChoice(unobstructed="no")
+    assert SideChoice(unobstructed=np.False_).unobstructed is False
 
 
 def test_the_one_qp_screen_keeps_the_plans_in_fewer_qps(robot, monkeypatch):

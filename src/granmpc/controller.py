@@ -552,18 +552,15 @@ class Controller:
                         started.add(key)
                         yield pts
 
-    def _unobstructed_qp(self, solver, solver_settings) -> HorizonQP | None:
-        """The QP of eq. (21) without obstacle rows: the same tube, cost and layout (``None`` where the layout
-        differs), on the back-end the controller's own QP uses (``"auto"`` would condense a QP without linearised
-        rows up to far larger sizes: a dense copy per controller); a back-end given as an instance serves the
-        controller's own QP, this one gets PIQP."""
+    def _unobstructed_qp(self, solver, solver_settings) -> HorizonQP:
+        """The QP of eq. (21) without obstacle rows: the same tube, cost and layout (the layout does not depend on the
+        obstacles, so the controller's QP reads its solutions' positions), on the back-end the controller's own QP
+        uses (``"auto"`` would condense a QP without linearised rows up to far larger sizes: a dense copy per
+        controller); a back-end given as an instance serves the controller's own QP, this one gets PIQP."""
         own = isinstance(solver, QPBackend)
         name = SolverName.PIQP if own else SolverName(self.qp.backend.name)
-        rq = HorizonQP(self.horizon, (), tightening=self.qp.tightening, solver=name,
-                       solver_settings=None if own else solver_settings, **self.formulation.qp_keywords())
-        same = rq.n_variables == self.qp.n_variables and all(
-            np.array_equal(a, b) for a, b in zip(rq.layout.x_cols, self.qp.layout.x_cols))
-        return rq if same else None
+        return HorizonQP(self.horizon, (), tightening=self.qp.tightening, solver=name,
+                         solver_settings=None if own else solver_settings, **self.formulation.qp_keywords())
 
     def _unobstructed_positions(self, x0, res: SCPResult) -> np.ndarray | None:
         """The positions (flat, as :meth:`HorizonQP.flat_positions`) of the unobstructed plan at ``x0``: the optimum of

@@ -144,7 +144,7 @@ class SideChoice:
         object.__setattr__(self, "recheck_steps", positive_integer(self.recheck_steps, "side_choice.recheck_steps"))
         if not is_bool(self.unobstructed):
             raise ValidationError(f"side_choice.unobstructed must be True or False; got {self.unobstructed!r}")
-        object.__setattr__(self, "relaxed", bool(self.unobstructed))
+        object.__setattr__(self, "unobstructed", bool(self.unobstructed))
 
     @classmethod
     def of(cls, value) -> SideChoice | None:
@@ -232,7 +232,8 @@ class FlatFrames:
                 continue
             c0, v, ext = (np.asarray(a, dtype=float) for a in motion)
             self.c0[sl], self.v[sl], self.ext[sl] = np.tile(c0, st.size), np.tile(v, st.size), np.tile(ext, st.size)
-        self.point_starts = np.cumsum([0] + [d for c, d in zip(counts, dims) for _ in range(c)])[:-1]
+        self.point_dims = np.array([d for c, d in zip(counts, dims) for _ in range(c)], dtype=np.int64)
+        self.point_starts = np.cumsum(np.r_[0, self.point_dims])[:-1]
         self.group_points = np.cumsum([0] + counts)  # each group's first point (its index among all points)
         self._filled = np.diff(self.group_points) > 0  # the groups with points, and their first points
         self._filled_starts = self.group_points[:-1][self._filled]
@@ -258,18 +259,20 @@ class FlatFrames:
         out = self._no_points.copy()
         if flat.size == 0:
             return out
-        per_point = np.maximum.reduceat(np.abs((flat - C) / E), self.point_starts)
-        out[self._filled] = np.minimum.reduceat(per_point, self._filled_starts)
+        out[self._filled] = np.minimum.reduceat(self._per_point(flat, C, E), self._filled_starts)
         return out
+
+    def _per_point(self, flat: np.ndarray, C: np.ndarray, E: np.ndarray) -> np.ndarray:
+        """Every point's :func:`closeness_in_frame` (``flat`` not empty)."""
+        return np.maximum.reduceat(np.abs((flat - C) / E), self.point_starts)
 
     def push(self, flat: np.ndarray, C: np.ndarray, E: np.ndarray, source, axis: int, sign: int,
              clearance: float, within: float = np.inf) -> np.ndarray:
         """``flat`` with the points of every group of ``source`` moved to its side ``(axis, sign)``; with ``within``
         finite, only those within that many half-extents of its frame (box norm), the others as they are."""
-        if within < np.inf:
+        if within < np.inf and flat.size:
             out = self.push(flat, C, E, source, axis, sign, clearance)
-            per_point = np.maximum.reduceat(np.abs((flat - C) / E), self.point_starts) if flat.size else flat
-            far = np.repeat(per_point > within, np.diff(np.append(self.point_starts, flat.size)))
+            far = np.repeat(self._per_point(flat, C, E) > within, self.point_dims)
             out[far] = flat[far]
             return out
         key = (id(source), axis)
