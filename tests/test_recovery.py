@@ -154,6 +154,32 @@ def test_a_relaxed_plan_keeps_every_robust_row(robot):
     assert info.status in FAILED_STATUSES and "relaxed plans are off" in info.message
 
 
+def test_a_stalled_side_recovery_is_given_up_once_a_plan_keeps_every_row(robot, monkeypatch):
+    """The bench's fresh step (granularity R+SMPC, N = 20, k = 0): several side-choice starts recover to a chance
+    violation that stops falling while the penalty grows, and end relaxed, of no use beside the plans that keep every
+    row.  Given up at that stall, they take fewer elastic QPs; the chosen plan is the same to the last bit."""
+    import granmpc.controller as controller
+    from granmpc.qp import elastic
+
+    def fresh_step(give_up: bool):
+        solves = []
+        real = elastic.ElasticQP.solve
+        monkeypatch.setattr(elastic.ElasticQP, "solve", lambda self, *a, **kw: solves.append(1) or real(self, *a, **kw))
+        if not give_up:
+            inner = controller.recover
+            monkeypatch.setattr(controller, "recover", lambda *a, **kw: inner(*a, **{**kw, "relaxed_useless": False}))
+        ctrl = study_controller(robot, "granularity")
+        u, info = ctrl.step(robot.initial_state, 0)
+        monkeypatch.undo()
+        return u, info, ctrl.solution, len(solves)
+
+    u_off, info_off, plan_off, solves_off = fresh_step(False)
+    u_on, info_on, plan_on, solves_on = fresh_step(True)
+    assert info_on.status is Status.OPTIMAL and info_on.chosen_start == info_off.chosen_start
+    assert np.array_equal(u_on, u_off) and np.array_equal(plan_on, plan_off)
+    assert solves_on <= solves_off - 3, (solves_on, solves_off)
+
+
 # ---------------------------------------------------------------------------------------------- the iterations
 def test_where_no_recovery_runs_the_iterations_are_bit_for_bit_the_same(robot):
     """Two controllers with the same first plan (made without the recovery), one with the recovery phase from then on:

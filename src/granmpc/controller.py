@@ -384,7 +384,8 @@ class Controller:
         self._recovery_ran = True
         rc = self.recovery
         run = recover(qp, self._elastic, rc, qp.flatten(points), k, None, self.scp_tolerance, self._difference,
-                      rc.candidate_iterations if candidate else rc.iterations)
+                      rc.candidate_iterations if candidate else rc.iterations,
+                      relaxed_useless=candidate and incumbent is not None and incumbent[0] == 0)
         if run.feasible:
             qp.set_initial_state(x0)  # a fresh attempt, as at the start of the step
             r = self._screened_iterate(run.points, k, run.best.x, known, incumbent)

@@ -96,15 +96,21 @@ STALL_FRACTION = 0.05
 
 
 def recover(qp, elastic: ElasticQP, settings: Recovery, points: np.ndarray, k: int, warm: np.ndarray | None,
-            tolerance: float, difference, iterations: int | None = None) -> RecoveryRun:
+            tolerance: float, difference, iterations: int | None = None, relaxed_useless: bool = False) -> RecoveryRun:
     """One run of the penalty convex–concave procedure from ``points`` (see the module docstring), of at most
     ``iterations`` (default ``settings.iterations``) elastic QPs; at the penalty's cap it ends when the points stop
-    moving or the chance violation stalls (falls by less than :data:`STALL_FRACTION`)."""
+    moving or the chance violation stalls (falls by less than :data:`STALL_FRACTION`).
+
+    ``relaxed_useless``: the caller already holds a plan that keeps every row, so a relaxed plan is of no use to it;
+    the run then also ends as soon as the chance violation stalls below the cap (every robust row kept at two
+    successive iterates, the chance violation positive and fallen by less than :data:`STALL_FRACTION` while the
+    penalty grew), where it would end relaxed (measured at the 81 fresh-controller states: no run that stalls so
+    reached zero slack and gave the chosen plan; about a tenth of the fresh step's elastic QPs saved)."""
     scale = max(1.0, float(np.abs(qp.P.data).max(initial=0.0)))
     tau = settings.initial_weight * scale
     cap = settings.max_weight * scale
     elastic.robust_weight = settings.robust_weight
-    best, its, qp_its, last = None, 0, 0, np.inf
+    best, its, qp_its, last, kept = None, 0, 0, np.inf, False
     for _ in range(settings.iterations if iterations is None else iterations):
         qp.write_rows(points, k)
         sol = elastic.solve(tau, warm)
@@ -123,8 +129,11 @@ def recover(qp, elastic: ElasticQP, settings: Recovery, points: np.ndarray, k: i
                 best = sol
         points = new
         violation = sol.chance_violation if sol.robust_feasible(qp.backoff) else np.inf
-        if tau >= cap and (moved <= tolerance or violation > (1.0 - STALL_FRACTION) * last):
+        stalled = violation > (1.0 - STALL_FRACTION) * last
+        if tau >= cap and (moved <= tolerance or stalled):
             break
-        last = violation
+        if relaxed_useless and kept and np.isfinite(violation) and stalled:
+            break  # where it would end relaxed (the docstring)
+        last, kept = violation, np.isfinite(violation)
         tau = min(tau * settings.growth, cap)
     return RecoveryRun(points, best, False, its, qp_its)
