@@ -373,7 +373,8 @@ class Controller:
                       known: list | None = None, incumbent: tuple | None = None) -> SCPResult:
         """The recovery phase from ``points`` (``candidate``: a side-choice start); the ordinary iterations from where
         it reaches zero slack (``known``: this step's converged plans, where they stop as ``joined``; ``incumbent``:
-        screened by one QP against that rank, :meth:`_screened_iterate`)."""
+        screened by one QP against that rank, :meth:`_screened_iterate`; a candidate's run with an incumbent that
+        keeps every row gives up where it could only end relaxed, :func:`~granmpc.recovery.recover`)."""
         qp = self.qp
         if self._fault:  # the back-end failed in this step: its failed QPs stay failed steps, as without recovery
             return SCPResult(None, None, QPStatus.ERROR, 0, 0, message="no recovery after a fault of the back-end")

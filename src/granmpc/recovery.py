@@ -13,6 +13,8 @@ obstacle rows' ``robust_weight · τ``), re-linearise at the solution, ``τ ← 
   solution (the one of least chance violation, Σ sᵢ/σᵢ, of the run) is a **relaxed** plan: every hard
   and robust row holds (the tube's guarantee for the robust segments), the chance rows it violates
   hold with the smaller probabilities it reports.
+* A side-choice start's run, once the step holds a plan that keeps every row, has no use for a relaxed plan: it ends
+  as soon as its chance violation stops falling while the penalty grows (:func:`recover`, ``relaxed_useless``).
 
 ``τ`` is in units of the cost's scale (the largest entry of the Hessian, at least 1), so that the
 procedure does not depend on the units the user's cost is written in.
