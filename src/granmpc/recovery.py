@@ -105,14 +105,15 @@ def recover(qp, elastic: ElasticQP, settings: Recovery, points: np.ndarray, k: i
 
     ``relaxed_useless``: the caller already holds a plan that keeps every row, so a relaxed plan is of no use to it;
     the run then also ends as soon as the chance violation stalls below the cap (every robust row kept at two
-    successive iterates, the chance violation positive and fallen by less than :data:`STALL_FRACTION` while the
-    penalty grew), where it would end relaxed (measured at the 81 fresh-controller states: no run that stalls so
-    reached zero slack and gave the chosen plan; about a tenth of the fresh step's elastic QPs saved)."""
+    successive iterates, the chance violation positive and fallen by less than :data:`STALL_FRACTION` from one
+    iterate to the next, the penalty grown by ``settings.growth`` between them), where it would end relaxed
+    (measured at the 81 fresh-controller states: no run that stalls so reached zero slack and gave the chosen plan;
+    about a tenth of the fresh step's elastic QPs saved)."""
     scale = max(1.0, float(np.abs(qp.P.data).max(initial=0.0)))
     tau = settings.initial_weight * scale
     cap = settings.max_weight * scale
     elastic.robust_weight = settings.robust_weight
-    best, its, qp_its, last, kept = None, 0, 0, np.inf, False
+    best, its, qp_its, last = None, 0, 0, np.inf
     for _ in range(settings.iterations if iterations is None else iterations):
         qp.write_rows(points, k)
         sol = elastic.solve(tau, warm)
@@ -134,8 +135,8 @@ def recover(qp, elastic: ElasticQP, settings: Recovery, points: np.ndarray, k: i
         stalled = violation > (1.0 - STALL_FRACTION) * last
         if tau >= cap and (moved <= tolerance or stalled):
             break
-        if relaxed_useless and kept and np.isfinite(violation) and stalled:
-            break  # where it would end relaxed (the docstring)
-        last, kept = violation, np.isfinite(violation)
+        if relaxed_useless and stalled and np.isfinite(violation):
+            break  # where it would end relaxed (``stalled``, finite: both iterates kept every robust row)
+        last = violation
         tau = min(tau * settings.growth, cap)
     return RecoveryRun(points, best, False, its, qp_its)
