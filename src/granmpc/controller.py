@@ -273,6 +273,7 @@ class Controller:
     def reset(self) -> None:
         """Forget the last plan (next step is a cold start)."""
         self._x: np.ndarray | None = None  # last successful QP solution
+        self._duals: np.ndarray | None = None  # the multipliers of its last QP
         self._plan: list[SegmentPlan] | None = None
         self._since_plan = 0  # steps since the plan was made
         self._weighed: set[int] = set()  # the obstacles whose sides the last side check weighed
@@ -320,6 +321,7 @@ class Controller:
             if self.shift_warm_start and self._since_plan == 0:
                 # the one-step shift matches only a plan made at the previous step (not after a fallback)
                 warm = self.qp.shift(self._x)
+                self.qp.seed_shifted_duals(self._duals)  # (for an active-set back-end: its working set)
         else:
             points = self._cold_points(x0, k)
         res = self._iterate(points, k, warm)
@@ -440,7 +442,7 @@ class Controller:
 
     def _accept(self, x0, k, res: SCPResult, retried: bool) -> tuple[np.ndarray, StepInfo]:
         best = res.solution
-        self._x = best
+        self._x, self._duals = best, res.duals
         self._plan = self.qp.plan(best, k)
         self._since_plan = 0
         x_nom0, nu0 = self.qp.nominal_start(best)
@@ -632,7 +634,7 @@ class Controller:
 
         ``known``: the positions of this step's converged plans; an iterate whose positions lie within
         ``scp_tolerance`` of one of them ends the run as ``joined`` (its next linearisation would be that plan's
-        last one, up to the tolerance the iterations stop at).
+        last one, up to the tolerance the iterations stop at).  ``warm``: the first QP's primal guess.
         """
         qp = self.qp
         out = SCPResult(None, Status.MAX_ITERATIONS, QPStatus.SOLVED, 0, 0)

@@ -32,6 +32,7 @@ from ..settings import (
 )
 from ..solvers import SOLUTION_PRESENT, QPBackend, QPResult, QPStatus, make_backend
 from .obstacles import ShiftTables
+from .shift import row_shift
 from .structure import QPStructure
 
 __all__ = ["HorizonQP"]
@@ -126,6 +127,9 @@ class HorizonQP:
         else:
             self.backend = self._setup_backend(choice(SolverName, solver, "solver"), solver_settings or {})
         self._shift = self.layout.primal_shift()
+        # the rows' one-stage shift, for a back-end that starts from the shifted working set (set-up work)
+        self._row_shift = (row_shift(self.A, self.l, self.u, self._shift, self.obstacle_rows, self.initial_rows)
+                           if self.backend.takes_shifted_duals else None)
         self._shifted = ShiftTables(self.obstacle_rows)
         # the back-end places the rows that change per step and per iteration now (set-up work, not a step's)
         self.backend.prepare(self._obstacle_ids, (self.initial_rows, self._obstacle_row_ids))
@@ -356,6 +360,13 @@ class HorizonQP:
     def shift(self, x: np.ndarray) -> np.ndarray:
         """``x`` with every segment's states and inputs moved one step earlier (primal warm start)."""
         return x[self._shift]
+
+    def seed_shifted_duals(self, y: np.ndarray | None) -> None:
+        """Hand the back-end, for its next solve, the multipliers ``y`` of the last plan's rows moved one stage on
+        (:func:`~granmpc.qp.shift.row_shift`), where it takes them (:attr:`QPBackend.takes_shifted_duals`) and ``y``
+        has one multiplier per row."""
+        if self._row_shift is not None and y is not None and y.shape == (self.n_constraints,):
+            self.backend.warm_start_duals(y[self._row_shift])
 
     def plan(self, x: np.ndarray, k: int) -> list[SegmentPlan]:
         """The nominal trajectory of every segment in ``x`` (a step at absolute time ``k``)."""

@@ -86,8 +86,15 @@ class QPBackend(ABC):
     def solve(self) -> QPResult:
         """Solve with the current numbers."""
 
+    #: whether :meth:`warm_start_duals` is used (the QP then maps the last plan's multipliers one stage on)
+    takes_shifted_duals = False
+
     def warm_start(self, x: np.ndarray) -> None:  # noqa: B027 - optional hook
         """Optional: seed the next solve with a primal guess."""
+
+    def warm_start_duals(self, y: np.ndarray) -> None:  # noqa: B027 - optional hook
+        """Optional (with :attr:`takes_shifted_duals`): seed the next solve with multipliers of every row (the last
+        plan's, shifted one stage: :meth:`~granmpc.qp.problem.HorizonQP.seed_shifted_duals`)."""
 
     def reset(self) -> None:  # noqa: B027 - optional hook
         """Optional: forget what the last solves left for the next one (a working set, dual iterates), so that the

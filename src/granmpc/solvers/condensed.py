@@ -38,6 +38,14 @@ DEFAULT_SETTINGS = dict(primal_tol=1e-7, iter_limit=2000)
 #: what an infinite bound becomes for DAQP (its own infinity)
 INFINITY = 1e30
 
+#: active-set iterations a shifted working set gets before the solve goes on from the unshifted one instead
+SHIFT_ITERATIONS = 10
+#: the shifted working set is tried only where a step's first QP last took more iterations than this from the
+#: unshifted one (setting a working set costs its factorisation: where the unshifted start is good it does not pay)
+SHIFT_WORTH = 20
+#: after ``f`` failed shifted starts in a row the next ``2**min(f, SHIFT_BACKOFF)`` shifted guesses are skipped
+SHIFT_BACKOFF = 6
+
 _STATUS = {1: QPStatus.SOLVED, 2: QPStatus.SOLVED, -1: QPStatus.INFEASIBLE, -4: QPStatus.MAX_ITER}
 
 
@@ -46,6 +54,7 @@ class DAQPBackend(QPBackend):
 
     name = SolverName.DAQP
     repeated_bounds_matter = False  # update_bounds compares, and an unchanged row changes nothing
+    takes_shifted_duals = True  # a step's first QP may start from the last plan's working set shifted one stage
 
     def __init__(self, **settings):
         try:
@@ -84,6 +93,9 @@ class DAQPBackend(QPBackend):
         self._block_written = False  # update_rows wrote a block's coefficients, products and shifted bounds
         self._new_b = self._new_bounds = False
         self._lam_ok: np.ndarray | None = None  # multipliers of the last solved QP (its active set)
+        self._guess: np.ndarray | None = None  # (warm_start_duals) the shifted working set for the next solve
+        self._shift_failures = self._shift_skip = 0
+        self._first, self._unshifted_iterations = False, 0  # a step's first QP; its last count from the unshifted set
         self._offset = None  # (allocated by the first refresh, then written in place)
         self._refresh_offsets()
         self._build_model()
@@ -214,11 +226,25 @@ class DAQPBackend(QPBackend):
         return block
 
     def warm_start(self, x: np.ndarray) -> None:
-        """Ignored: DAQP starts from the working set of its previous solve, which is the better guess."""
+        """Ignored: DAQP starts from a working set (:meth:`warm_start_duals`, else its previous solve's)."""
+
+    def warm_start_duals(self, y: np.ndarray) -> None:
+        """The next solve starts from the working set of ``y`` (the last plan's multipliers shifted one stage) for at
+        most :data:`SHIFT_ITERATIONS` active-set iterations, then from the previous solve's as without it.  Where the
+        shifted set does not pay (a shift that moves the active rows, as where a plan's segments differ), the
+        failures back it off: after ``f`` in a row the next ``2**f`` guesses (at most ``2**SHIFT_BACKOFF``) are
+        skipped, so the price of a useless guess stays a few iterations in many steps."""
+        self._first = True
+        if self._shift_skip > 0:
+            self._shift_skip -= 1
+        elif self._unshifted_iterations > SHIFT_WORTH and y.shape == self._slot.shape:
+            self._guess = _active_set(y[self._in], self._in.size)
 
     # ------------------------------------------------------------------ the solve
     def reset(self) -> None:
-        self._lam_ok = None
+        self._lam_ok, self._guess = None, None
+        self._shift_failures = self._shift_skip = 0
+        self._first, self._unshifted_iterations = False, 0
         self.model.update(sense=_active_set(None, self._in.size))  # the empty working set of a fresh solver
 
     def solve(self) -> QPResult:
@@ -247,9 +273,18 @@ class DAQPBackend(QPBackend):
             changes["bupper"], changes["blower"] = self._bounds()
             self._new_bounds = False
         t0 = time.perf_counter()
+        guess, self._guess = self._guess, None
+        if guess is not None:
+            changes["sense"] = guess
+            model.settings = {"iter_limit": SHIFT_ITERATIONS}
         if changes:
             model.update(**changes)
         v, fval, flag, info = model.solve()
+        if guess is not None:
+            v, fval, flag, info = self._after_guess(v, fval, flag, info)
+        elif self._first:
+            self._unshifted_iterations = int(info["iterations"])
+        self._first = False
         dt = time.perf_counter() - t0
         status = _STATUS.get(int(flag), QPStatus.ERROR)
         lam = info["lam"]
@@ -266,6 +301,23 @@ class DAQPBackend(QPBackend):
         return QPResult(x, y, status, int(info["iterations"]), float(fval) + self._constant, dt,
                         message="" if status is QPStatus.SOLVED else f"DAQP exit flag {int(flag)}")
 
+
+    def _after_guess(self, v, fval, flag, info):
+        """A solve from the shifted working set: where it did not finish in :data:`SHIFT_ITERATIONS`, go on from the
+        last optimum's working set (as without the guess; the iterations of both counted) and back the guesses off."""
+        model = self.model
+        model.settings = {"iter_limit": self.settings["iter_limit"]}
+        if int(flag) != -4:
+            self._shift_failures = 0
+            return v, fval, flag, info
+        self._shift_failures += 1
+        self._shift_skip = 2 ** min(self._shift_failures, SHIFT_BACKOFF)
+        spent = int(info["iterations"])
+        model.update(sense=_active_set(self._lam_ok, self._in.size))
+        v, fval, flag, info = model.solve()
+        self._unshifted_iterations = int(info["iterations"])
+        info = {**info, "iterations": self._unshifted_iterations + spent}
+        return v, fval, flag, info
 
 def _changed(kept: np.ndarray, at, new: np.ndarray, of) -> bool:
     """Whether ``new[of]`` differs from ``kept[at]`` (nothing to compare: no change)."""
