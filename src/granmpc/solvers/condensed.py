@@ -41,8 +41,9 @@ INFINITY = 1e30
 #: active-set iterations a shifted working set gets before the solve goes on from the unshifted one instead
 SHIFT_ITERATIONS = 10
 #: the shifted working set is tried only where a step's first QP last took more iterations than this from the
-#: unshifted one (setting a working set costs its factorisation: where the unshifted start is good it does not pay)
-SHIFT_WORTH = 20
+#: unshifted one (setting a working set costs its factorisation: where the unshifted start is good it does not pay;
+#: measured: single-model RMPC's waiting plans take 60–87 from the unshifted set and gain, granularity's 25–40 not)
+SHIFT_WORTH = 40
 #: after ``f`` failed shifted starts in a row the next ``2**min(f, SHIFT_BACKOFF)`` shifted guesses are skipped
 SHIFT_BACKOFF = 6
 
