@@ -66,14 +66,17 @@ def test_the_elastic_penalty_is_exact_at_a_feasible_linearisation(robot):
 
 
 
-def test_the_elastic_qp_matches_an_independent_solve_with_its_slacks_as_rows(robot):
-    """At an infeasible linearisation (a side start pushed through the moving obstacle) the elastic QP — its slacks
-    bounded as PIQP's own variable bounds — has the optimum of the same problem written out independently, slacks
-    ``s >= 0`` as rows, solved by Clarabel: objective within 1e-6 relative, the same robust and chance violations."""
+@pytest.mark.parametrize("solver", ["piqp", "daqp"])
+def test_the_elastic_qp_matches_an_independent_solve_with_its_slacks_as_rows(robot, solver):
+    """At an infeasible linearisation (a side start pushed through the moving obstacle) the elastic QP — on PIQP its
+    slacks bounded as PIQP's own variable bounds, on DAQP the rows soft as DAQP's own soft constraints (their weights
+    per unit of violation, no slack variable) — has the optimum of the same problem written out independently,
+    slacks ``s >= 0`` as rows, solved by Clarabel: objective within 1e-6 relative, the same robust and chance
+    violations."""
     import clarabel
     import scipy.sparse as sp
 
-    ctrl = study_controller(robot, "granularity", side_choice=False, solver="piqp")
+    ctrl = study_controller(robot, "granularity", side_choice=False, solver=solver)
     x = robot.initial_state.copy()
     ctrl.step(x, 0)
     qp = ctrl.qp
@@ -81,6 +84,7 @@ def test_the_elastic_qp_matches_an_independent_solve_with_its_slacks_as_rows(rob
     qp.set_initial_state(x)
     qp.write_rows(pts.ravel(), 0)
     el = ElasticQP(qp)
+    assert el.native == (solver == "daqp")
     tau = 10.0
     res = el.solve(tau)
     assert res.x is not None and res.chance_violation > 0  # a linearisation the ordinary QP cannot meet

@@ -23,10 +23,16 @@ it exceeds every multiplier of the QP (then a feasible linearisation gives a zer
 penalty is exact).  Any solution meets every hard row; one with zero robust slack meets every robust row,
 so the tube's guarantee for the robust segments holds for it whatever its chance slacks.
 
-The QP goes to a PIQP instance of its own (an interior point method takes the LP-like penalty terms well
-and needs no positive definite Hessian), set up with the controller (:meth:`ElasticQP.prepare`) and afterwards
-handed only the changed numbers; the slacks' ``s >= 0`` are PIQP's own variable bounds, not rows (3–7 % of a fresh
-step's time at N = 20 to 160, the same iterations: docs/rejected.md lists the KKT choices measured beside it).
+Where the QP's own back-end solves soft rows itself (``QPBackend.takes_soft_rows``: DAQP, whose soft constraints
+price a row's violation ``v`` by ``w v + ½ q v²`` in its dual active set, with no slack variable), the elastic QP
+goes to it: per unit of violation ``v = c s`` (``c`` the slack's coefficient, 1 or ``σ``) the weight ``w / c`` and
+the regularisation ``ε / c²`` of the slack form below — the same problem (``tests/test_recovery.py`` checks both
+forms against an independent solve), at a fraction of the interior point's time (a fresh controller's first step
+at N = 20 in about half the time: docs/performance.md).  Else it goes to a PIQP instance of its own (an interior
+point method takes the LP-like penalty terms well and needs no positive definite Hessian), set up with the
+controller (:meth:`ElasticQP.prepare`) and afterwards handed only the changed numbers; the slacks' ``s >= 0`` are
+PIQP's own variable bounds, not rows (3–7 % of a fresh step's time at N = 20 to 160, the same iterations:
+docs/rejected.md lists the KKT choices measured beside it).
 The robust rows' weight per unit of position is
 ``robust_weight · τ / min(1, σ_min)`` with ``σ_min`` the
 smallest chance row's standard deviation (at least :data:`ROBUST_SIGMA_FLOOR`), so that a robust row stays
@@ -137,6 +143,10 @@ class ElasticQP:
         self._indices = np.concatenate([qp.A.indices, rows])
         self._P = sp.block_diag([qp.P, sp.identity(ns, format="csc") * SLACK_REGULARISATION], format="csc")
         self._backend = None
+        #: the QP's own back-end solves the elastic QP on soft rows of its own (DAQP's soft constraints: the same
+        #: penalties per unit of violation, no slack variables), else a PIQP instance of the elastic QP's own does
+        self.native = bool(getattr(qp.backend, "takes_soft_rows", False)) and ns > 0
+        self._soft_ready = False
         # what changes between solves: the obstacle rows' entries (their places in A.data, the same in the elastic
         # matrix: its slack columns come after the QP's) and the slacks' coefficients
         self._obstacle_ids = qp.obstacle_entry_ids
@@ -173,17 +183,43 @@ class ElasticQP:
         return self.qp.l, self.qp.u
 
     def prepare(self) -> None:
-        """Set the PIQP instance up now (at the controller's set-up), so that no step pays for it: the numbers are
-        the QP's present ones and a unit penalty; every solve hands over its own."""
-        if self._backend is None and self.ns:
+        """Set the back-end's soft rows (:attr:`native`) or the PIQP instance up now (at the controller's set-up), so
+        that no step pays for it: the numbers are the QP's present ones and a unit penalty; every solve hands over its
+        own."""
+        if self.native:
+            if not self._soft_ready:
+                self.qp.backend.soft_rows(self._upper, self._lower)
+                self._soft_ready = True
+        elif self._backend is None and self.ns:
             self._setup(self._sign, np.concatenate([self.qp.q, np.ones(self.ns)]), *self._bounds())
 
+    def _solve_soft(self, weight: np.ndarray, sigma: np.ndarray, restart: bool) -> ElasticSolution:
+        """The elastic QP on the back-end's own soft rows: per unit of a row's violation ``v = c s`` (``c``: 1 for a
+        robust row, ``σ`` for a chance row) the slack's weight ``w / c`` and its regularisation ``ε / c²`` — the same
+        objective as the slack form's ``w s + ½ ε s²``."""
+        qp, nu = self.qp, self._upper.size
+        self.prepare()
+        qp.hand_rows()
+        c = np.where(self._robust_slack, 1.0, sigma)
+        w, quad = weight / c, SLACK_REGULARISATION / (c * c)
+        try:
+            res = qp.backend.solve_soft(w[:nu], w[nu:], quad[:nu], quad[nu:], restart)
+        except Exception as exc:  # a back-end fault is a failed solve
+            return ElasticSolution(None, QPStatus.ERROR, 0, np.inf, np.inf, np.inf, 0.0,
+                                   f"elastic QP: {qp.backend.name} raised {type(exc).__name__}: {exc}")
+        if res.status not in SOLUTION_PRESENT or not np.isfinite(res.x).all():
+            return ElasticSolution(None, res.status if res.status not in SOLUTION_PRESENT else QPStatus.ERROR,
+                                   res.iterations, np.inf, np.inf, np.inf, 0.0, f"elastic QP: {res.message}")
+        return self.measure(res.x, res.status, res.iterations, sigma)
+
     def solve(self, tau: float, warm: np.ndarray | None = None) -> ElasticSolution:
-        """Solve the elastic QP with the chance rows' weight ``tau`` at the QP's current rows and bounds.
+        """Solve the elastic QP with the chance rows' weight ``tau`` at the QP's current rows and bounds (``warm``: the
+        last solution of the same run; ``None`` at a run's first solve).
 
         The PIQP instance is set up at the first solve (unless :meth:`prepare` did) and afterwards handed only what
         changes: the obstacle rows'
-        coefficients, the chance slacks' ``σ``, every row's bounds, the penalty."""
+        coefficients, the chance slacks' ``σ``, every row's bounds, the penalty.  On the back-end's soft rows
+        (:attr:`native`) a run's first solve starts from the working set of the back-end's last optimum."""
         qp = self.qp
         n, ns = self.n, self.ns
         sigma = self._sigmas()
@@ -191,6 +227,8 @@ class ElasticQP:
         chance_sigma = sigma[self._n_robust:]
         scale = 1.0 / min(1.0, max(float(chance_sigma.min(initial=1.0)), ROBUST_SIGMA_FLOOR))
         weight = np.where(self._robust_slack, self.robust_weight * tau * scale, tau)
+        if self.native:
+            return self._solve_soft(weight, sigma, warm is None)
         q = np.concatenate([qp.q, weight])
         l, u = self._bounds()
         try:

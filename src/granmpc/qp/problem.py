@@ -242,6 +242,12 @@ class HorizonQP:
         self._excluded = None
         self._rows_pending = True
 
+    def hand_rows(self) -> None:
+        """Hand the back-end the rows :meth:`write_rows` wrote, if any are still pending (before a solve of its own that
+        does not go through :meth:`solve`: the elastic QP on the back-end's soft rows)."""
+        if self._rows_pending:
+            self._hand_rows()
+
     def _hand_rows(self) -> None:
         if self._obstacle_values.size:
             self.backend.update_rows(self._obstacle_ids, self._obstacle_values, self._obstacle_row_ids,

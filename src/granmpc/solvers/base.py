@@ -88,6 +88,9 @@ class QPBackend(ABC):
 
     #: whether :meth:`warm_start_duals` is used (the QP then maps the last plan's multipliers one stage on)
     takes_shifted_duals = False
+    #: whether the back-end solves the QP with some rows soft itself (``soft_rows``, ``solve_soft``: the recovery's
+    #: elastic QP then goes to it instead of a PIQP instance of its own)
+    takes_soft_rows = False
 
     def warm_start(self, x: np.ndarray) -> None:  # noqa: B027 - optional hook
         """Optional: seed the next solve with a primal guess."""

@@ -47,6 +47,9 @@ SHIFT_WORTH = 40
 #: after ``f`` failed shifted starts in a row the next ``2**min(f, SHIFT_BACKOFF)`` shifted guesses are skipped
 SHIFT_BACKOFF = 6
 
+#: DAQP's flag of a soft row (its ``sense``)
+SOFT = 8
+
 _STATUS = {1: QPStatus.SOLVED, 2: QPStatus.SOLVED, -1: QPStatus.INFEASIBLE, -4: QPStatus.MAX_ITER}
 
 
@@ -56,6 +59,7 @@ class DAQPBackend(QPBackend):
     name = SolverName.DAQP
     repeated_bounds_matter = False  # update_bounds compares, and an unchanged row changes nothing
     takes_shifted_duals = True  # a step's first QP may start from the last plan's working set shifted one stage
+    takes_soft_rows = True  # soft_rows / solve_soft: the recovery's elastic QP on DAQP's own soft constraints
 
     def __init__(self, **settings):
         try:
@@ -95,6 +99,8 @@ class DAQPBackend(QPBackend):
         self._new_b = self._new_bounds = False
         self._lam_ok: np.ndarray | None = None  # multipliers of the last solved QP (its active set)
         self._guess: np.ndarray | None = None  # (warm_start_duals) the shifted working set for the next solve
+        self._owed: dict = {}  # changes a soft solve brought in that the main model has not been given yet
+        self._soft = None  # (soft_rows) the model of the QP with soft rows, and their slots
         self._shift_failures = self._shift_skip = 0
         self._first, self._unshifted_iterations = False, 0  # a step's first QP; its last count from the unshifted set
         self._offset = None  # (allocated by the first refresh, then written in place)
@@ -242,14 +248,61 @@ class DAQPBackend(QPBackend):
             self._guess = _active_set(y[self._in], self._in.size)
 
     # ------------------------------------------------------------------ the solve
+    # ------------------------------------------------------------------ soft rows (the recovery's elastic QP)
+    def soft_rows(self, upper: np.ndarray, lower: np.ndarray) -> None:
+        """Set up, once, a second DAQP model of the same condensed QP whose rows ``upper`` (their upper bounds) and
+        ``lower`` (their lower bounds) are soft — DAQP's own soft constraints: a violation ``v`` costs
+        ``w v + ½ q v²`` (:meth:`solve_soft`), with no slack variable; the rows stay as they are for :meth:`solve`."""
+        import daqp
+
+        up, lo = self._slot[np.asarray(upper, dtype=np.int64)], self._slot[np.asarray(lower, dtype=np.int64)]
+        sense = np.zeros(self._in.size, np.int32)
+        sense[up] = sense[lo] = SOFT
+        self._owed.update(self._pending())
+        model = daqp.Model()
+        model.settings = self.settings
+        flag, _ = model.setup(np.eye(self._G.shape[1]), self._f, self._G, self._hi_out, self._lo_out, sense)
+        if flag < 0:
+            raise ValidationError(f"DAQP set-up of the soft rows failed (exit flag {flag})")
+        weights = [np.zeros(self._in.size) for _ in range(2)] + [np.full(self._in.size, 1.0) for _ in range(2)]
+        self._soft = (model, up, lo, sense, weights)
+
+    def solve_soft(self, w_upper: np.ndarray, w_lower: np.ndarray, q_upper: np.ndarray,
+                   q_lower: np.ndarray, restart: bool = False) -> QPResult:
+        """Solve the QP with the rows of :meth:`soft_rows` soft: per unit of violation of an upper (lower) bound the
+        linear weight ``w_upper`` (``w_lower``) and the quadratic ``q_upper`` (``q_lower``, positive), in the order
+        the rows were given.  The current numbers (rows, bounds, cost) are the ones :meth:`solve` would use; the
+        model keeps its working set from its last solve, as the main one does, unless ``restart``."""
+        model, up, lo, _, (wu, wl, ru, rl) = self._soft
+        self._owed.update(self._pending())  # (the main model takes them at its next solve)
+        wu[up], wl[lo] = w_upper, w_lower
+        ru[up], rl[lo] = 1.0 / np.asarray(q_upper), 1.0 / np.asarray(q_lower)
+        t0 = time.perf_counter()
+        # ``restart`` (a new recovery run, from other points than the last solve's): start from the main model's last
+        # optimum's working set (its rows bounding the incumbent's plan), not from the last run's end (measured at the
+        # bench's first state, N = 40: 820 against 871 active-set iterations for granularity, 10.4 against 15.1 ms)
+        start = {"sense": self._soft[3] | _active_set(self._lam_ok, self._in.size)} if restart else {}
+        model.update(A=self._G, f=self._f, bupper=self._hi_out, blower=self._lo_out, **start)
+        model.soft_weights(rho_l=rl, rho_u=ru, w_l=wl, w_u=wu)
+        v, fval, flag, info = model.solve()
+        dt = time.perf_counter() - t0
+        status = _STATUS.get(int(flag), QPStatus.ERROR)
+        return QPResult(self._c.expand(v, self._xp), np.zeros(0), status, int(info["iterations"]),
+                        float(fval) + self._constant, dt,
+                        message="" if status is QPStatus.SOLVED else f"DAQP exit flag {int(flag)}")
+
     def reset(self) -> None:
+        if self._soft is not None:
+            self._soft[0].update(sense=self._soft[3])  # its working set forgotten too
         self._lam_ok, self._guess = None, None
         self._shift_failures = self._shift_skip = 0
         self._first, self._unshifted_iterations = False, 0
         self.model.update(sense=_active_set(None, self._in.size))  # the empty working set of a fresh solver
 
-    def solve(self) -> QPResult:
-        model, changes = self.model, {}
+    def _pending(self) -> dict:
+        """Bring the condensed rows, linear cost and bounds up to the handed-over numbers; what the DAQP model must be
+        given for them (the arrays, written in place)."""
+        changes = {}
         if self._dirty is not None:
             rows, self._dirty = self._dirty, None
             changed = self._Ain[rows]
@@ -273,6 +326,11 @@ class DAQPBackend(QPBackend):
         if self._new_bounds:
             changes["bupper"], changes["blower"] = self._bounds()
             self._new_bounds = False
+        return changes
+
+    def solve(self) -> QPResult:
+        model = self.model
+        changes, self._owed = {**self._owed, **self._pending()}, {}  # (with what a soft solve took in before)
         t0 = time.perf_counter()
         guess, self._guess = self._guess, None
         if guess is not None:
