@@ -118,6 +118,33 @@ def test_the_elastic_qp_matches_an_independent_solve_with_its_slacks_as_rows(rob
     assert check.chance_violation == pytest.approx(res.chance_violation, rel=1e-3, abs=1e-6)
     assert check.robust_violation == pytest.approx(res.robust_violation, abs=1e-6)
 
+def test_a_failed_solve_on_the_soft_rows_goes_to_the_slack_form(robot, monkeypatch):
+    """Where DAQP's soft rows give no solution (here: its iteration limit), that elastic QP is solved in the slack form
+    on PIQP instead: the same solution as the slack form's own, the failure named in its message."""
+    from granmpc.solvers import QPResult, QPStatus
+    from granmpc.solvers.condensed import DAQPBackend
+
+    ctrl = study_controller(robot, "granularity", side_choice=False, solver="daqp")
+    x = robot.initial_state.copy()
+    ctrl.step(x, 0)
+    qp = ctrl.qp
+    pts = qp.flat_positions(ctrl.solution).reshape(-1, 2) + np.array([0.0, -6.0])  # through the obstacle, below
+    qp.set_initial_state(x)
+    qp.write_rows(pts.ravel(), 0)
+    slack = ElasticQP(qp)
+    slack.native = False
+    want = slack.solve(10.0)
+    failed = QPResult(np.full(qp.n_variables, np.nan), np.zeros(0), QPStatus.MAX_ITER, 2000, np.nan, 0.0,
+                      message="DAQP exit flag -4")
+    monkeypatch.setattr(DAQPBackend, "solve_soft", lambda self, *a, **kw: failed)
+    el = ElasticQP(qp)
+    assert el.native
+    got = el.solve(10.0)
+    assert got.x is not None and "exit flag -4" in got.message
+    np.testing.assert_allclose(got.x, want.x, atol=1e-9)
+    assert got.chance_violation == pytest.approx(want.chance_violation)
+
+
 def test_recovery_settings_are_checked():
     with pytest.raises(ValueError, match="iterations"):
         Recovery(iterations=0)

@@ -220,15 +220,26 @@ class ElasticQP:
         changes: the obstacle rows'
         coefficients, the chance slacks' ``σ``, every row's bounds, the penalty.  On the back-end's soft rows
         (:attr:`native`) a run's first solve starts from the working set of the back-end's last optimum."""
-        qp = self.qp
-        n, ns = self.n, self.ns
         sigma = self._sigmas()
         coef = self._sign * np.where(self._robust_slack, 1.0, sigma)
         chance_sigma = sigma[self._n_robust:]
         scale = 1.0 / min(1.0, max(float(chance_sigma.min(initial=1.0)), ROBUST_SIGMA_FLOOR))
         weight = np.where(self._robust_slack, self.robust_weight * tau * scale, tau)
         if self.native:
-            return self._solve_soft(weight, sigma, warm is None)
+            soft = self._solve_soft(weight, sigma, warm is None)
+            if soft.x is not None:
+                return soft
+            # the soft rows gave no solution (an iteration limit, a fault): this solve goes to the slack form on PIQP
+            fallback = self._solve_slack(coef, weight, warm, sigma)
+            fallback.iterations += soft.iterations
+            fallback.message = "; ".join(m for m in (f"after the soft rows ({soft.message})", fallback.message) if m)
+            return fallback
+        return self._solve_slack(coef, weight, warm, sigma)
+
+    def _solve_slack(self, coef: np.ndarray, weight: np.ndarray, warm: np.ndarray | None,
+                     sigma: np.ndarray) -> ElasticSolution:
+        """The elastic QP in its slack form on the PIQP instance of its own (set up at its first use)."""
+        qp, n, ns = self.qp, self.n, self.ns
         q = np.concatenate([qp.q, weight])
         l, u = self._bounds()
         try:
