@@ -236,9 +236,9 @@ class Controller:
         self._unobstructed = self._unobstructed_qp(solver, solver_settings) if self._flat_frames is not None and \
             self.side_choice.unobstructed else None
         if self.recovery is not None and self.qp.obstacle_rows:
-            # the recovery phase's elastic QP and its back-end (DAQP's soft rows or a PIQP instance), set up here rather
-            # than in the first step that meets an infeasible linearisation (a fresh controller's first step does, through
-            # the side choice)
+            # the recovery phase's elastic QP and its back-end (DAQP's soft rows or a PIQP instance), set up here
+            # rather than in the first step that meets an infeasible linearisation (a fresh controller's first step
+            # does, through the side choice)
             self._elastic = ElasticQP(self.qp)
             self._elastic.prepare()
         # how far the linearisation points moved (compiled where the QP's kernels are)
