@@ -247,7 +247,6 @@ class DAQPBackend(QPBackend):
         elif self._unshifted_iterations > SHIFT_WORTH and y.shape == self._slot.shape:
             self._guess = _active_set(y[self._in], self._in.size)
 
-    # ------------------------------------------------------------------ the solve
     # ------------------------------------------------------------------ soft rows (the recovery's elastic QP)
     def soft_rows(self, upper: np.ndarray, lower: np.ndarray) -> None:
         """Set up, once, a second DAQP model of the same condensed QP whose rows ``upper`` (their upper bounds) and
@@ -291,6 +290,7 @@ class DAQPBackend(QPBackend):
                         float(fval) + self._constant, dt,
                         message="" if status is QPStatus.SOLVED else f"DAQP exit flag {int(flag)}")
 
+    # ------------------------------------------------------------------ the solve
     def reset(self) -> None:
         if self._soft is not None:
             self._soft[0].update(sense=self._soft[3])  # its working set forgotten too
@@ -360,7 +360,6 @@ class DAQPBackend(QPBackend):
         return QPResult(x, y, status, int(info["iterations"]), float(fval) + self._constant, dt,
                         message="" if status is QPStatus.SOLVED else f"DAQP exit flag {int(flag)}")
 
-
     def _after_guess(self, v, fval, flag, info):
         """A solve from the shifted working set: where it did not finish in :data:`SHIFT_ITERATIONS`, go on from the
         last optimum's working set (as without the guess; the iterations of both counted) and back the guesses off."""
@@ -377,6 +376,7 @@ class DAQPBackend(QPBackend):
         self._unshifted_iterations = int(info["iterations"])
         info = {**info, "iterations": self._unshifted_iterations + spent}
         return v, fval, flag, info
+
 
 def _changed(kept: np.ndarray, at, new: np.ndarray, of) -> bool:
     """Whether ``new[of]`` differs from ``kept[at]`` (nothing to compare: no change)."""
