@@ -27,6 +27,8 @@ def test_bench_json_shape_small():
         assert 0 < c["median_cpu_step_s"] <= c["p99_cpu_step_s"] and 0 <= c["preempted_steps"] <= c["steps"]
         assert c["median_step_s"] <= c["p90_step_s"] <= c["p95_step_s"] and c["p90_scp_iterations"] >= 1
         assert 0 < c["setup_s"] < 60
+        # the back-end `auto` resolved to, and where the recovery's elastic QP goes (DAQP's soft rows on DAQP)
+        assert c["backend"] == "daqp" and c["elastic_form"] == "soft rows"
     # problem sizes grow with N; the coarse tail is smaller than the detailed one
     size = {(c["method"], c["N"]): c["n_variables"] for c in out["cases"]}
     assert size["granularity", 16] - size["granularity", 12] == 4 * 4  # 4 coarse steps of (z, c): 2 + 2

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from granmpc import FAILED_STATUSES, NotFiniteError, Status
+from granmpc import FAILED_STATUSES, Iterations, NotFiniteError, Status
 from granmpc.controller import RELAXED_STATUSES
 from granmpc.qp.elastic import ElasticQP
 from granmpc.recovery import Recovery
@@ -270,3 +270,11 @@ def test_relaxed_steps_are_counted_apart_and_never_as_feasible():
     out = _stats([1e-3] * 7, [1] * 7, [1] * 7, {}, planned, None, statuses, [False, True] + [False] * 5)
     assert (out["fallback_steps"], out["relaxed_steps"], out["recovered_steps"]) == (3, 2, 1)
     assert "relaxed_steps" in POINT_COLUMNS and "fallback_steps" in POINT_COLUMNS
+
+
+@pytest.mark.parametrize("solver, form", [("daqp", "soft rows"), ("piqp", "slack form")])
+def test_the_controller_says_how_its_elastic_qp_is_solved(robot, solver, form):
+    """``Controller.elastic_form``: DAQP's soft rows on DAQP, the slack form on PIQP; none without the recovery."""
+    assert study_controller(robot, "granularity", solver=solver).elastic_form == form
+    off = study_controller(robot, "granularity", solver=solver, iterations=Iterations(recovery=False))
+    assert off.elastic_form is None

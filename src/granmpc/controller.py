@@ -267,6 +267,15 @@ class Controller:
         return self.qp.tightening[min(self.qp.tightening)].Z if self.qp.tightening else None
 
     @property
+    def elastic_form(self) -> str | None:
+        """How the recovery phase's elastic QP is solved: ``"soft rows"`` (on the QP's own back-end, DAQP's soft
+        constraints), ``"slack form"`` (a PIQP instance of its own), ``None`` (no recovery phase or no row to relax)."""
+        elastic = getattr(self, "_elastic", None)
+        if elastic is None or elastic.ns == 0:
+            return None
+        return "soft rows" if elastic.native else "slack form"
+
+    @property
     def solution(self) -> np.ndarray | None:
         """The last successful QP solution (a copy), or ``None``."""
         return None if self._x is None else self._x.copy()

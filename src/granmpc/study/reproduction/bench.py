@@ -255,6 +255,7 @@ def _horizon(scen, N: int, names, tightening, tt, loop: tuple, bar, reference_st
               **_stats(d["t"], d["scp"], d["qp"], _sizes(ctrls[c].qp), d["planned"], d["cpu"], d["status"],
                       d["recovered"]),
               "setup_peak_memory_mb": peak[c] / 2**20, "setup_s": seconds[c],
+              "backend": str(ctrls[c].qp.backend.name), "elastic_form": ctrls[c].elastic_form,
               **({"side_price": side_price(d)} if side_choice else {})} for c, d in data.items()]
     if reference_steps == -1:
         return cases, []
