@@ -66,6 +66,19 @@ def test_the_elastic_penalty_is_exact_at_a_feasible_linearisation(robot):
 
 
 
+def _infeasible_linearisation(robot, solver: str):
+    """The QP of a granularity controller on ``solver`` after its first step at the start, its rows written at that
+    plan's points moved through the moving obstacle (a linearisation the ordinary QP cannot meet)."""
+    ctrl = study_controller(robot, "granularity", side_choice=False, solver=solver)
+    x = robot.initial_state.copy()
+    ctrl.step(x, 0)
+    qp = ctrl.qp
+    pts = qp.flat_positions(ctrl.solution).reshape(-1, 2) + np.array([0.0, -6.0])  # through the obstacle, below
+    qp.set_initial_state(x)
+    qp.write_rows(pts.ravel(), 0)
+    return qp
+
+
 @pytest.mark.parametrize("solver", ["piqp", "daqp"])
 def test_the_elastic_qp_matches_an_independent_solve_with_its_slacks_as_rows(robot, solver):
     """At an infeasible linearisation (a side start pushed through the moving obstacle) the elastic QP — on PIQP its
@@ -76,13 +89,7 @@ def test_the_elastic_qp_matches_an_independent_solve_with_its_slacks_as_rows(rob
     import clarabel
     import scipy.sparse as sp
 
-    ctrl = study_controller(robot, "granularity", side_choice=False, solver=solver)
-    x = robot.initial_state.copy()
-    ctrl.step(x, 0)
-    qp = ctrl.qp
-    pts = qp.flat_positions(ctrl.solution).reshape(-1, 2) + np.array([0.0, -6.0])  # through the obstacle, below
-    qp.set_initial_state(x)
-    qp.write_rows(pts.ravel(), 0)
+    qp = _infeasible_linearisation(robot, solver)
     el = ElasticQP(qp)
     assert el.native == (solver == "daqp")
     tau = 10.0
@@ -124,13 +131,7 @@ def test_a_failed_solve_on_the_soft_rows_goes_to_the_slack_form(robot, monkeypat
     from granmpc.solvers import QPResult, QPStatus
     from granmpc.solvers.condensed import DAQPBackend
 
-    ctrl = study_controller(robot, "granularity", side_choice=False, solver="daqp")
-    x = robot.initial_state.copy()
-    ctrl.step(x, 0)
-    qp = ctrl.qp
-    pts = qp.flat_positions(ctrl.solution).reshape(-1, 2) + np.array([0.0, -6.0])  # through the obstacle, below
-    qp.set_initial_state(x)
-    qp.write_rows(pts.ravel(), 0)
+    qp = _infeasible_linearisation(robot, "daqp")
     slack = ElasticQP(qp)
     slack.native = False
     want = slack.solve(10.0)
