@@ -2,6 +2,7 @@
 """``granmpc bench`` of an earlier commit beside the working tree's, in one command, on one machine.
 
     python benchmarks/compare_commits.py 289e61b [--horizons 20,40] [--steps 40] [--episodes 2] [--rounds 2]
+                                         [--single-start] [--cpu]
 
 The earlier commit's ``src/`` is exported with ``git archive`` into a temporary folder and its own
 ``granmpc bench`` runs from there (``PYTHONPATH``), alternating with the current code round by round
@@ -43,7 +44,7 @@ def _bench(src: Path, args, out: Path) -> dict:
     env = child_env(src)
     cmd = [sys.executable, "-m", "granmpc.cli", "bench", "--json", "--quiet", "--no-reference",
            "--horizons", args.horizons, "--steps", str(args.steps), "--episodes", str(args.episodes),
-           "--solvers", args.solvers, "--out", str(out)]
+           "--solvers", args.solvers, "--out", str(out)] + (["--single-start"] if args.single_start else [])
     subprocess.run(cmd, check=True, env=env, stdout=subprocess.DEVNULL)
     return json.loads(out.read_text())
 
@@ -56,8 +57,11 @@ def main() -> int:
     p.add_argument("--episodes", type=int, default=2)
     p.add_argument("--solvers", default="piqp")
     p.add_argument("--rounds", type=int, default=2)
+    p.add_argument("--single-start", action="store_true", help="controllers without the side choice")
+    p.add_argument("--cpu", action="store_true", help="compare the CPU-time medians (median_cpu_step_s)")
     p.add_argument("--out", default=None)
     args = p.parse_args()
+    field = "median_cpu_step_s" if args.cpu else "median_step_s"
     here = Path("src").resolve()
     runs: dict[str, list[dict]] = {"old": [], "new": []}
     with tempfile.TemporaryDirectory() as tmp:
@@ -72,7 +76,7 @@ def main() -> int:
         key = (case["method"], case["N"], case["solver"])
 
         def med(label, key=key):
-            return float(np.median([c["median_step_s"] for res in runs[label] for c in res["cases"]
+            return float(np.median([c[field] for res in runs[label] for c in res["cases"]
                                     if (c["method"], c["N"], c["solver"]) == key]))
 
         def newest(field, key=key):
