@@ -205,12 +205,8 @@ class ElasticQP:
         try:
             res = qp.backend.solve_soft(w[:nu], w[nu:], quad[:nu], quad[nu:], restart)
         except Exception as exc:  # a back-end fault is a failed solve
-            return ElasticSolution(None, QPStatus.ERROR, 0, np.inf, np.inf, np.inf, 0.0,
-                                   f"elastic QP: {qp.backend.name} raised {type(exc).__name__}: {exc}")
-        if res.status not in SOLUTION_PRESENT or not np.isfinite(res.x).all():
-            return ElasticSolution(None, res.status if res.status not in SOLUTION_PRESENT else QPStatus.ERROR,
-                                   res.iterations, np.inf, np.inf, np.inf, 0.0, f"elastic QP: {res.message}")
-        return self.measure(res.x, res.status, res.iterations, sigma)
+            return _raised(qp.backend.name, exc)
+        return _unusable(res) or self.measure(res.x, res.status, res.iterations, sigma)
 
     def solve(self, tau: float, warm: np.ndarray | None = None) -> ElasticSolution:
         """Solve the elastic QP with the chance rows' weight ``tau`` at the QP's current rows and bounds (``warm``: the
@@ -255,12 +251,8 @@ class ElasticQP:
             res = backend.solve()
         except Exception as exc:  # a back-end fault is a failed solve; the next one sets up afresh
             self._backend = None
-            return ElasticSolution(None, QPStatus.ERROR, 0, np.inf, np.inf, np.inf, 0.0,
-                                   f"elastic QP: PIQP raised {type(exc).__name__}: {exc}")
-        if res.status not in SOLUTION_PRESENT or not np.isfinite(res.x).all():
-            return ElasticSolution(None, res.status if res.status not in SOLUTION_PRESENT else QPStatus.ERROR,
-                                   res.iterations, np.inf, np.inf, np.inf, 0.0, f"elastic QP: {res.message}")
-        return self.measure(res.x[:n], res.status, res.iterations, sigma)
+            return _raised("PIQP", exc)
+        return _unusable(res) or self.measure(res.x[:n], res.status, res.iterations, sigma)
 
     def measure(self, x: np.ndarray, status: QPStatus = QPStatus.SOLVED, iterations: int = 0,
                 sigma: np.ndarray | None = None) -> ElasticSolution:
@@ -280,3 +272,17 @@ class ElasticQP:
         implied = ndtr(self._quantiles[violated] - viol[violated])
         return ElasticSolution(x, status, iterations, max(hard, robust), float(viol.sum()),
                                float(viol.max(initial=0.0)), float(implied.min(initial=1.0)))
+
+
+def _raised(who, exc: Exception) -> ElasticSolution:
+    """The failed solve of a back-end that raised."""
+    return ElasticSolution(None, QPStatus.ERROR, 0, np.inf, np.inf, np.inf, 0.0,
+                           f"elastic QP: {who} raised {type(exc).__name__}: {exc}")
+
+
+def _unusable(res) -> ElasticSolution | None:
+    """The failed solve for a back-end result without a usable solution (none, or not finite), else ``None``."""
+    if res.status in SOLUTION_PRESENT and np.isfinite(res.x).all():
+        return None
+    return ElasticSolution(None, res.status if res.status not in SOLUTION_PRESENT else QPStatus.ERROR,
+                           res.iterations, np.inf, np.inf, np.inf, 0.0, f"elastic QP: {res.message}")
