@@ -1,7 +1,7 @@
 """Where granularity pays: granularity R+SMPC against single-model R+SMPC on detailed models of 4 to 20 states.
 
     python benchmarks/granularity_pays.py [--states 4,6,12,20] [--horizons 20,40,80] [--steps 40] [--solver piqp]
-                                          [--single-start] [--json out.json]
+                                          [--single-start] [--repeats 3] [--json out.json]
 
 The paper claims that the coarse model of the long-term predictions saves computation (granularity R+SMPC needed
 73 % of single-model R+SMPC's time).  On its robot the detailed model has 4 states and the coarse one 2, so the
@@ -20,6 +20,9 @@ actuator lag when the axis has an odd number of states) must pass the paper's mo
   model (``derived_noise_cov``); single-model R+SMPC: the detailed model with Gaussian noise of the disturbance's
   bounding-box variance on the velocities, identity projection.  The same back-end for both (``--solver``).
 
+Each case's two controllers are set up once; their closed loops (the same seed) then run in turn, ``--repeats``
+times each with the order alternating, and the step times of the repeats are pooled, so that a drift of the
+machine's speed between the two methods' loops does not set their ratio (BLAS on one thread, as ``granmpc bench``).
 Per case: median step time, QPs per step (sequential-convex iterations, side-choice starts included), time per QP,
 the QP's size (variables, rows, non-zeros), fallback and relaxed steps, and whether the tool ended ahead of the
 moving obstacle;
@@ -35,6 +38,7 @@ import time
 
 import numpy as np
 import scipy.linalg
+from threadpoolctl import threadpool_limits
 
 from granmpc import Box, BoxObstacle, Controller, Cost, EllipseObstacle, Formulation, Horizon, Iterations, Segment
 from granmpc.models import GaussianModel, LinearModel, Projection, derived_noise_cov, lqr_gain
@@ -123,20 +127,33 @@ def controller(n: int, N: int, method: str, solver: str, side_choice: bool) -> C
                       solver=solver)
 
 
-def case(n: int, N: int, method: str, steps: int, solver: str, side_choice: bool) -> dict:
-    t = time.perf_counter()
-    ctrl = controller(n, N, method, solver, side_choice)
-    setup = time.perf_counter() - t
-    loop = simulate(ctrl, np.zeros(n), steps, seed=0)
+def pair(n: int, N: int, steps: int, solver: str, side_choice: bool, repeats: int) -> dict[str, dict]:
+    """Both methods at ``(n, N)``: each controller set up once, then their closed loops (the same seed) run in turn,
+    ``repeats`` times each, the order alternating (A B, B A, ...), so that a drift of the machine's speed hits both;
+    the step times of all repeats pooled (the loops are the same each time: the same steps, timed again)."""
+    ctrls, setup = {}, {}
+    for method in ("granularity", "single_rsmpc"):
+        t = time.perf_counter()
+        ctrls[method] = controller(n, N, method, solver, side_choice)
+        setup[method] = time.perf_counter() - t
+    loops: dict[str, list] = {m: [] for m in ctrls}
+    for r in range(repeats):
+        for method in (tuple(ctrls) if r % 2 == 0 else tuple(ctrls)[::-1]):
+            loops[method].append(simulate(ctrls[method], np.zeros(n), steps, seed=0))
+    return {m: _summary(n, N, m, ctrls[m], loops[m], steps, setup[m]) for m in ctrls}
+
+
+def _summary(n: int, N: int, method: str, ctrl, loops: list, steps: int, setup: float) -> dict:
+    loop = loops[0]
     qps = loop.scp_iterations.astype(float)
-    times = loop.solve_time
+    times = np.concatenate([lp.solve_time for lp in loops])
     tool = loop.states[:, [0, n // 2]]
     ahead = bool(tool[-1, 0] > 6.0 + 0.6 * steps * DT)  # ahead of the moving obstacle's centre at the end
     return dict(states=n, N=N, method=method, median_ms=1e3 * float(np.median(times)),
                 p90_ms=1e3 * float(np.percentile(times, 90)), qps_per_step=float(np.mean(qps)),
-                ms_per_qp=1e3 * float(times.sum() / max(qps.sum(), 1.0)), variables=ctrl.qp.n_variables,
+                ms_per_qp=1e3 * float(times.sum() / max(len(loops) * qps.sum(), 1.0)), variables=ctrl.qp.n_variables,
                 rows=ctrl.qp.n_constraints, nnz=ctrl.qp.nnz, fallback=loop.fallback_steps,
-                relaxed=loop.relaxed_steps, ahead=ahead, setup_s=setup, tube_terms=_terms(ctrl))
+                relaxed=loop.relaxed_steps, ahead=ahead, setup_s=setup, tube_terms=_terms(ctrl), repeats=len(loops))
 
 
 def _terms(ctrl) -> int:
@@ -151,21 +168,29 @@ def main(argv=None) -> None:
     ap.add_argument("--steps", type=int, default=40)
     ap.add_argument("--solver", default="piqp")
     ap.add_argument("--single-start", action="store_true")
+    ap.add_argument("--repeats", type=int, default=3, help="closed loops per case, the two methods' in turn")
     ap.add_argument("--json", default=None)
+    ap.add_argument("--markdown", default=None, help="print the README's table from this JSON file (no run)")
     a = ap.parse_args(argv)
+    if a.markdown:
+        with open(a.markdown) as f:
+            print(markdown(json.load(f)))
+        return
+    with threadpool_limits(limits=1, user_api="blas"):  # (as granmpc bench: no spinning BLAS workers)
+        _run(a)
+
+
+def _run(a) -> None:
     rows = []
     print(f"{'n':>3} {'N':>3} {'method':>12} {'median ms':>9} {'p90 ms':>8} {'QPs/step':>8} {'ms/QP':>7} {'vars':>5}"
           f" {'rows':>5} {'nnz':>6} {'fallback':>8} {'relaxed':>7} {'ahead':>6} {'ratio':>6}")
     for n in (int(v) for v in a.states.split(",")):
         for N in (int(v) for v in a.horizons.split(",")):
-            pair = {}
-            for method in ("granularity", "single_rsmpc"):
-                r = case(n, N, method, a.steps, a.solver, not a.single_start)
-                pair[method] = r
-                rows.append(r)
-            ratio = pair["granularity"]["median_ms"] / pair["single_rsmpc"]["median_ms"]
-            pair["granularity"]["ratio"] = ratio
-            for method, r in pair.items():
+            both = pair(n, N, a.steps, a.solver, not a.single_start, a.repeats)
+            rows += list(both.values())
+            ratio = both["granularity"]["median_ms"] / both["single_rsmpc"]["median_ms"]
+            both["granularity"]["ratio"] = ratio
+            for method, r in both.items():
                 rt = f"{ratio:6.2f}" if method == "granularity" else ""
                 print(f"{n:>3} {N:>3} {method:>12} {r['median_ms']:>9.2f} {r['p90_ms']:>8.2f} {r['qps_per_step']:>8.2f}"
                       f" {r['ms_per_qp']:>7.3f} {r['variables']:>5} {r['rows']:>5} {r['nnz']:>6} {r['fallback']:>8}"
@@ -178,6 +203,19 @@ def main(argv=None) -> None:
     if a.json:
         with open(a.json, "w") as f:
             json.dump(rows, f, indent=1)
+
+
+def markdown(rows: list[dict]) -> str:
+    """The README's table of a run's rows (``--json``): per (states, N) both methods side by side."""
+    out = ["| states | N | granularity median step | single-model median step | ratio | QPs per step (gran. / single)"
+           " | ms per QP (gran. / single) | QP variables (gran. / single) |", "|---|---|---|---|---|---|---|---|"]
+    cases = {(r["states"], r["N"], r["method"]): r for r in rows}
+    for n, N in dict.fromkeys((r["states"], r["N"]) for r in rows):
+        g, s = cases[(n, N, "granularity")], cases[(n, N, "single_rsmpc")]
+        out.append(f"| {n} | {N} | {g['median_ms']:.1f} ms | {s['median_ms']:.1f} ms | {g['ratio']:.2f} |"
+                   f" {g['qps_per_step']:.1f} / {s['qps_per_step']:.1f} | {g['ms_per_qp']:.2f} / {s['ms_per_qp']:.2f} |"
+                   f" {g['variables']:,} / {s['variables']:,} |".replace(",", " "))
+    return "\n".join(out)
 
 
 if __name__ == "__main__":
