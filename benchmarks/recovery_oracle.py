@@ -23,6 +23,7 @@ from __future__ import annotations
 import argparse
 import json
 import time
+from pathlib import Path
 
 import numpy as np
 from threadpoolctl import threadpool_limits
@@ -141,8 +142,7 @@ def main(argv=None) -> None:
                       f" {r['oracle_ratio_qps_mean']:6.2f} {r['one_qp_ratio_qps_mean']:6.2f} |"
                       f" {r['fresh_step_cpu_ms']:8.1f}  {100 * r['fresh_step_waste_share']:4.0f} %", flush=True)
     if a.json:
-        with open(a.json, "w") as f:
-            json.dump(rows, f, indent=1)
+        Path(a.json).write_text(json.dumps(rows, indent=1))
 
 
 if __name__ == "__main__":
