@@ -116,15 +116,7 @@ def _row(method: str, N: int, d: dict) -> dict:
             "waste_share_of_side_cpu": d["waste_cpu"].sum() / max(d["side_cpu"].sum(), 1e-12)}
 
 
-def main(argv=None) -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--horizons", default="20,40,80,160")
-    ap.add_argument("--steps", type=int, default=40)
-    ap.add_argument("--episodes", type=int, default=2)
-    ap.add_argument("--json", default=None, help="also write the rows to this JSON file")
-    a = ap.parse_args(argv)
-    _controller.Controller._recover_from = _recording
-    _controller.Controller._run_start = _recording_start
+def _measure(a) -> list[dict]:
     scen = load_scenario("robot_paper")
     tt = study_tightening(scen, "paper")
     rows = []
@@ -141,6 +133,21 @@ def main(argv=None) -> None:
                       f" {r['one_qp_ratio_cpu_mean']:6.2f} | {r['ratio_qps_mean']:24.2f}"
                       f" {r['oracle_ratio_qps_mean']:6.2f} {r['one_qp_ratio_qps_mean']:6.2f} |"
                       f" {r['fresh_step_cpu_ms']:8.1f}  {100 * r['fresh_step_waste_share']:4.0f} %", flush=True)
+    return rows
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--horizons", default="20,40,80,160")
+    ap.add_argument("--steps", type=int, default=40)
+    ap.add_argument("--episodes", type=int, default=2)
+    ap.add_argument("--json", default=None, help="also write the rows to this JSON file")
+    a = ap.parse_args(argv)
+    _controller.Controller._recover_from, _controller.Controller._run_start = _recording, _recording_start
+    try:
+        rows = _measure(a)
+    finally:  # (the controller's own methods back, for a caller that goes on in this process)
+        _controller.Controller._recover_from, _controller.Controller._run_start = _recover, _start
     if a.json:
         Path(a.json).write_text(json.dumps(rows, indent=1))
 
