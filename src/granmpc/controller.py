@@ -270,10 +270,9 @@ class Controller:
     def elastic_form(self) -> str | None:
         """How the recovery phase's elastic QP is solved: ``"soft rows"`` (on the QP's own back-end, DAQP's soft
         constraints), ``"slack form"`` (a PIQP instance of its own), ``None`` (no recovery phase or no row to relax)."""
-        elastic = getattr(self, "_elastic", None)
-        if elastic is None or elastic.ns == 0:
+        if self._elastic is None or self._elastic.ns == 0:
             return None
-        return "soft rows" if elastic.native else "slack form"
+        return "soft rows" if self._elastic.native else "slack form"
 
     @property
     def solution(self) -> np.ndarray | None:

@@ -145,7 +145,7 @@ class ElasticQP:
         self._backend = None
         #: the QP's own back-end solves the elastic QP on soft rows of its own (DAQP's soft constraints: the same
         #: penalties per unit of violation, no slack variables), else a PIQP instance of the elastic QP's own does
-        self.native = bool(getattr(qp.backend, "takes_soft_rows", False)) and ns > 0
+        self.native = qp.backend.takes_soft_rows and ns > 0
         self._soft_ready = False
         # what changes between solves: the obstacle rows' entries (their places in A.data, the same in the elastic
         # matrix: its slack columns come after the QP's) and the slacks' coefficients
