@@ -114,6 +114,29 @@ def test_residual_and_sparse_row_product_equal_numpy():
         quad(x[:29])
 
 
+def test_the_second_stops_kernels_equal_numpy():
+    """The cost's gradient norm ``|P x + q|_inf`` and the moved rows with their largest multiplier, against NumPy."""
+    import scipy.sparse as sp
+
+    rng = np.random.default_rng(6)
+    P = sp.random(30, 30, density=0.2, format="csc", random_state=7)
+    P = sp.csc_matrix(P + P.T)
+    q, x = rng.normal(size=30), rng.normal(size=30)
+    assert _jit.CSCGradientNorm.of(P, q)(x) == pytest.approx(np.abs(P @ x + q).max(), rel=1e-14)
+    starts, rows = np.array([0, 2, 4, 7]), np.array([5, 1, 8, 3])  # rows of 2, 2, 3 and 1 points
+    y = rng.normal(size=10)
+    new = rng.normal(size=8)
+    points = new.copy()
+    points[[3, 5]] += [0.5, -2e-3]  # the second row moves by 0.5, the third by 2e-3; the others stay
+    moved = _jit.MovedRows.of(starts, rows, 8)
+    assert moved(new, points, y, 1e-3) == pytest.approx(max(abs(y[1]), abs(y[8])), rel=1e-15)
+    np.testing.assert_array_equal(moved.moved, [False, True, True, False])
+    assert moved(new, points, y, 1e-2) == pytest.approx(abs(y[1]), rel=1e-15)
+    assert moved(new, new, y, 1e-3) == -1.0 and not moved.moved.any()  # nothing moved
+    with pytest.raises(ValueError, match="do not match"):
+        moved(new[:7], points[:7], y, 1e-3)
+
+
 def test_the_qp_objective_is_the_compiled_one_and_equals_numpy(robot):
     """The cost of eq. ``modifiedocp`` at a plan: the compiled pass against ``½ xᵀ P x + qᵀ x + c`` in NumPy."""
     ctrl = study_controller(robot, "granularity", "paper")

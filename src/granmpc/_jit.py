@@ -17,7 +17,7 @@ import warnings
 import numpy as np
 
 __all__ = ["kernel_choice", "compiled", "works", "scratch_like", "CSCResidual", "CSCQuadratic", "SparseRowProduct",
-           "RowBlock", "max_abs_difference", "compiled_push"]
+           "RowBlock", "max_abs_difference", "compiled_push", "CSCGradientNorm", "MovedRows"]
 
 _NUMBA = None
 _CACHE: dict = {}
@@ -204,6 +204,56 @@ class CSCQuadratic:
         return float(self.kernel(P.indptr, P.indices, P.data, self.q, x)) + self.constant
 
 
+class CSCGradientNorm:
+    """``|P x + q|_inf`` for a CSC matrix ``P`` (all of it, not a triangle) in one compiled pass."""
+
+    def __init__(self, P, q: np.ndarray, kernel):
+        self.P, self.q, self.kernel = P, q, kernel
+        self._Px = np.empty(P.shape[0])
+
+    @classmethod
+    def of(cls, P, q: np.ndarray) -> CSCGradientNorm | None:
+        """The compiled norm, or ``None`` (NumPy: ``P @ x``) when the kernels are off."""
+        kernel = compiled(_gradient_norm) if P.format == "csc" else None
+        if kernel is None:
+            return None
+        out = cls(P, q, kernel)
+        return out if works(out, np.zeros(P.shape[1])) else None  # loaded now, not at a step
+
+    def __call__(self, x: np.ndarray) -> float:
+        P = self.P
+        if x.shape != (P.shape[1],):  # (the kernel reads without bounds checks)
+            raise ValueError(f"x must have shape ({P.shape[1]},); got {x.shape}")
+        return float(self.kernel(P.indptr, P.indices, P.data, self.q, x, self._Px))
+
+
+class MovedRows:
+    """Which rows' points moved by more than a tolerance (each row's points a run of a flat vector starting at
+    ``starts[r]``), and the largest ``|y[rows[r]]|`` over those rows (``-1`` where none moved), in one compiled
+    pass; the mask is a scratch array, overwritten by the next call."""
+
+    def __init__(self, starts: np.ndarray, rows: np.ndarray, size: int, kernel):
+        self.starts, self.rows, self.size, self.kernel = starts, rows, int(size), kernel
+        self.moved = np.zeros(starts.size, dtype=np.bool_)
+        self._last_row = int(rows.max(initial=-1))
+
+    @classmethod
+    def of(cls, starts: np.ndarray, rows: np.ndarray, size: int) -> MovedRows | None:
+        """The compiled pass over flat vectors of ``size`` entries, or ``None`` when the kernels are off."""
+        kernel = compiled(_moved_rows)
+        if kernel is None:
+            return None
+        out = cls(np.ascontiguousarray(starts, dtype=np.int64), np.ascontiguousarray(rows, dtype=np.int64), size,
+                  kernel)
+        z, y = np.zeros(out.size), np.zeros(int(rows.max(initial=-1)) + 1)
+        return out if works(out, z, z, y, 1.0) else None  # loaded now, not at a step
+
+    def __call__(self, new: np.ndarray, points: np.ndarray, y: np.ndarray, tolerance: float) -> float:
+        if new.shape != (self.size,) or points.shape != (self.size,) or y.size <= self._last_row:
+            raise ValueError("MovedRows: the vectors do not match the rows it was built for")
+        return float(self.kernel(self.starts, self.rows, new, points, y, float(tolerance), self.moved))
+
+
 class _AtEntries:
     """A compiled kernel over a block of dense rows whose non-zeros lie at known (row, column) places."""
 
@@ -291,6 +341,40 @@ def _quadratic(indptr, indices, data, q, x):  # pragma: no cover - compiled by n
         quad += col * xj
         lin += q[j] * xj
     return 0.5 * quad + lin
+
+
+def _gradient_norm(indptr, indices, data, q, x, Px):  # pragma: no cover - compiled by numba
+    for i in range(Px.size):
+        Px[i] = q[i]
+    for j in range(indptr.size - 1):
+        xj = x[j]
+        for p in range(indptr[j], indptr[j + 1]):
+            Px[indices[p]] += data[p] * xj
+    worst = 0.0
+    for i in range(Px.size):
+        v = abs(Px[i])
+        if not v <= worst:  # (a NaN stays NaN)
+            worst = v
+    return worst
+
+
+def _moved_rows(starts, rows, new, points, y, tolerance, moved):  # pragma: no cover - compiled by numba
+    worst = -1.0
+    n = starts.size
+    for r in range(n):
+        end = starts[r + 1] if r + 1 < n else new.size
+        m = 0.0
+        for i in range(starts[r], end):
+            d = abs(new[i] - points[i])
+            if not d <= m:  # (a NaN counts as moved)
+                m = d
+        hit = not m <= tolerance
+        moved[r] = hit
+        if hit:
+            v = abs(y[rows[r]])
+            if not v <= worst:
+                worst = v
+    return worst
 
 
 def _sparse_rows(rows, cols, S, T, v, out, out_v):  # pragma: no cover - compiled by numba

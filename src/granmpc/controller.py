@@ -38,6 +38,7 @@ from .qp.elastic import ElasticQP, ElasticSolution
 from .recovery import recover
 from .settings import (
     DEFAULT_SOLVER,
+    RELINEARISED_DUAL,
     STATE_RANGE,
     SolverName,
 )
@@ -209,6 +210,11 @@ class Controller:
         # the resolved settings the step reads (the option objects are their source)
         self.scp_tolerance = float(its.scp_tolerance)
         self.scp_max_iterations = int(its.scp_max_iterations)
+        #: whether the iterations also stop where the last QP's solution solves the QP re-linearised at its own
+        #: positions (:meth:`~granmpc.qp.problem.HorizonQP.solves_relinearised`: the same conclusion as a next QP that
+        #: moves by at most ``scp_tolerance``); on where that next QP would start afresh (an interior point), off
+        #: where it starts from the last working set (DAQP), whose next QP costs about as much as the test
+        self.relinearised_stop = not self.qp.backend.resolves_warm
         self.initial_guess = initial_guess
         self.shift_warm_start = its.shift_warm_start
         self.side_choice = its.side_choice
@@ -665,8 +671,9 @@ class Controller:
                 break
             new = qp.flat_positions(res.x)
             moved = self._difference(new, points)
-            out.solution, out.residual, out.duals, points = res.x, res.residual, res.y, new
-            if moved <= self.scp_tolerance:
+            out.solution, out.residual, out.duals, lin, points = res.x, res.residual, res.y, points, new
+            if moved <= self.scp_tolerance or (self.relinearised_stop and qp.solves_relinearised(
+                    res.x, res.y, lin, k, self.scp_tolerance, RELINEARISED_DUAL)):
                 out.status = Status.OPTIMAL
                 break
             if known and any(self._difference(new, ep) <= self.scp_tolerance for ep in known):

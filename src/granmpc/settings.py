@@ -12,7 +12,7 @@ from .errors import ValidationError
 
 __all__ = ["SolverName", "RobustObstacles", "ChanceObstacles", "EnlargementCoordinates", "DEFAULT_SOLVER",
            "CONDENSED_LIMIT", "FIXED_ROWS_CONDENSED_LIMIT", "RPI_EPSILON", "BACKOFF", "SCP_TOLERANCE", "SQP_TOLERANCE",
-           "SCP_MAX_ITERATIONS", "SQP_MAX_ITERATIONS", "RESIDUAL_TOLERANCE",
+           "RELINEARISED_DUAL", "SCP_MAX_ITERATIONS", "SQP_MAX_ITERATIONS", "RESIDUAL_TOLERANCE",
            "SCREEN_TOLERANCE", "LIFT_REGULARISATION", "HANDOVER_PENALTY", "AUTO_TUBE_ROWS", "AUTO_TUBE_GENERATORS",
            "TubeSet", "VIOLATION_TOLERANCE",
            "STATE_RANGE", "choice"]
@@ -88,6 +88,10 @@ RESIDUAL_TOLERANCE = 1e-7
 SCREEN_TOLERANCE = 1e-6
 #: sequential-convex iterations stop when the predicted positions move less than this (inf-norm)
 SCP_TOLERANCE = 1e-3
+#: the sequential-convex iterations also stop where the last QP's solution solves the QP re-linearised at its own
+#: positions (:meth:`~granmpc.qp.problem.HorizonQP.solves_relinearised`): every row whose point moved had a
+#: multiplier of at most this times the cost's gradient and holds re-linearised
+RELINEARISED_DUAL = 1e-7
 #: sequential-convex iterations per step (10: converged; 1: real-time iteration)
 SCP_MAX_ITERATIONS = 10
 #: the former names of the two above (deprecated; the iterations are sequential convex programming)

@@ -12,7 +12,7 @@ from __future__ import annotations
 import numpy as np
 import scipy.sparse as sp
 
-from .._jit import CSCQuadratic, CSCResidual
+from .._jit import CSCGradientNorm, CSCQuadratic, CSCResidual, MovedRows
 from ..errors import ValidationError
 from ..horizon import Horizon, SegmentPlan
 from ..settings import (
@@ -109,12 +109,17 @@ class HorizonQP:
         self.A, self.l, self.u = st.A.copy(), st.l.copy(), st.u.copy()
         self._obstacle_values = np.zeros(self._obstacle_ids.size)
         self._obstacle_upper = np.zeros(self._obstacle_row_ids.size)
+        self._relinearised = (np.zeros(self._obstacle_ids.size), np.zeros(self._obstacle_row_ids.size))
         self._x0, self._excluded, self._rows_pending = None, None, False
         # the compiled kernels pay where the sequential-convex iterations solve several QPs a step; a QP without
         # obstacle rows is one convex QP a step, where loading numba (about 0.8 s, 100 MB) would not
         self.compiled_kernels = bool(self.obstacle_rows)
         self._residual = CSCResidual.of(self.A) if self.compiled_kernels else None
         self._objective = CSCQuadratic.of(self.P, self.q, self.cost_constant) if self.compiled_kernels else None
+        # the second stop's test (solves_relinearised), compiled where the other kernels are
+        self._gradient_norm = CSCGradientNorm.of(self.P, self.q) if self.compiled_kernels else None
+        self._moved_rows = MovedRows.of(self._flat_row_starts, self._obstacle_row_ids, self._flat_cols.size) \
+            if self.compiled_kernels else None
         # valid numbers for the rows that change per step: x0 = 0, obstacles linearised at the origin
         self._write_initial(np.zeros(horizon.segments[0].model.nx))
         self._write_obstacles([np.zeros(ob.cols.shape) for ob in self.obstacle_rows], 0)
@@ -182,8 +187,10 @@ class HorizonQP:
         self.u[self.initial_rows] = hi
         return lo, hi
 
-    def _write_obstacles(self, points: list[np.ndarray] | np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
-        values, upper = self._obstacle_values, self._obstacle_upper  # written in place
+    def _halfspaces(self, points: list[np.ndarray] | np.ndarray, k: int, values: np.ndarray,
+                    upper: np.ndarray) -> None:
+        """Every obstacle row linearised at ``points``: its coefficients into ``values`` (flat, as
+        :attr:`obstacle_entry_ids`) and its upper bound into ``upper`` (in place)."""
         if self._fused is not None:  # all groups in one compiled pass
             self._fused(self.flatten(points).reshape(-1, self._fused.d), k, self.backoff, values, upper)
         else:
@@ -193,6 +200,10 @@ class HorizonQP:
                 n, c = ob.halfspaces(p, k, self.backoff)
                 values[vs] = n.ravel()
                 upper[us] = c
+
+    def _write_obstacles(self, points: list[np.ndarray] | np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+        values, upper = self._obstacle_values, self._obstacle_upper  # written in place
+        self._halfspaces(points, k, values, upper)
         self.A.data[self._obstacle_ids] = values
         self.u[self._obstacle_row_span] = upper
         return values, upper
@@ -404,6 +415,46 @@ class HorizonQP:
         gradient = float(np.abs(self.P @ x + self.q).max(initial=0.0))
         return bool(np.abs(y[rows]).max() <= dual * gradient)
 
+    def solves_relinearised(self, x: np.ndarray, y: np.ndarray | None, points: np.ndarray, k: int,
+                            tolerance: float, dual: float) -> bool:
+        """Whether ``x``, the solution (multipliers ``y``) of the rows linearised at the flat ``points``, also solves
+        the QP linearised at points within ``tolerance`` of its own positions.
+
+        That QP keeps the rows whose point moved by at most ``tolerance`` and re-linearises the others at ``x``'s
+        positions.  ``x`` solves it where every re-linearised row (a) had a multiplier of at most ``dual`` times the
+        cost's gradient ``|P x + q|_inf`` (the scale of an active row's multiplier), so that leaving it out keeps
+        ``x`` stationary, and (b) holds at ``x`` as re-linearised: ``x`` then meets that QP's rows and its
+        optimality conditions with the same multipliers (the new rows' zero), and the QP is convex.  The same
+        conclusion as a further iteration that moves by at most ``tolerance`` (the sequential-convex stop),
+        without solving it."""
+        rows = self._obstacle_row_ids
+        if rows.size == 0 or y is None or y.size != self.n_constraints:
+            return False
+        new = self.flat_positions(x)
+        if self._moved_rows is not None:
+            worst = self._moved_rows(new, points, y, tolerance)
+            moved = self._moved_rows.moved
+        else:
+            moved = np.maximum.reduceat(np.abs(new - points), self._flat_row_starts) > tolerance
+            worst = float(np.abs(y[rows[moved]]).max(initial=-1.0))
+        if worst < 0.0:  # no point moved by more than the tolerance
+            return True
+        gradient = self._gradient_norm(x) if self._gradient_norm is not None else \
+            float(np.abs(self.P @ x + self.q).max(initial=0.0))
+        if not worst <= dual * gradient:
+            return False
+        values, upper = self._relinearised  # scratch
+        self._halfspaces(new, k, values, upper)
+        products = np.add.reduceat(values * new, self._flat_row_starts) + self._row_extras(x)
+        return bool(np.all(products[moved] <= upper[moved]))
+
+    def _row_extras(self, x: np.ndarray) -> np.ndarray | float:
+        """The obstacle rows' products with ``x`` outside their position entries (a hand-over row's slack)."""
+        if self._obstacle_rows_linearised_only:
+            return 0.0
+        return self._obstacle_products(x) - np.add.reduceat(self._obstacle_values * self.flat_positions(x),
+                                                            self._flat_row_starts)
+
     def _obstacle_products(self, x: np.ndarray) -> np.ndarray:
         """``(A x)`` of the obstacle rows: from their linearised entries alone where those are all their non-zeros."""
         if not self._obstacle_rows_linearised_only:
@@ -439,4 +490,4 @@ _FIXED = ("horizon", "obstacles", "chance_obstacles", "backoff", "tightening", "
           "P", "q", "cost_constant", "_handover_cols", "_handover_weights", "initial_rows", "obstacle_rows",
           "chance_bound_rows", "chance_bound_segments", "_obstacle_ids", "_obstacle_row_ids", "_obstacle_entry_cols",
           "_obstacle_entry_rows", "_obstacle_rows_linearised_only", "_obstacle_row_span", "_value_slices",
-          "_upper_slices", "_fused", "_screen", "_flat_cols", "_flat_slices")
+          "_upper_slices", "_fused", "_screen", "_flat_cols", "_flat_slices", "_flat_row_starts")

@@ -118,6 +118,9 @@ class QPStructure:
         # every group's position columns in one flat index (the iterations compare and hand over points flat)
         self._flat_cols = np.concatenate([ob.cols.ravel() for ob in self.obstacle_rows] or [np.zeros(0, int)])
         self._flat_slices = _slices([ob.cols.size for ob in self.obstacle_rows])
+        # where each obstacle row's point starts in a flat vector (rows in the order of the flat points)
+        self._flat_row_starts = np.concatenate([s.start + ob.cols.shape[1] * np.arange(ob.cols.shape[0]) for ob, s in
+                                                zip(self.obstacle_rows, self._flat_slices)] or [np.zeros(0, int)])
 
     def _segment_bounds(self, R: assemble.Rows) -> None:
         """The tightened bounds of every segment; the stochastic segments' chance-tightened state rows recorded

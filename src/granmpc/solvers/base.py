@@ -91,6 +91,10 @@ class QPBackend(ABC):
     #: whether the back-end solves the QP with some rows soft itself (``soft_rows``, ``solve_soft``: the recovery's
     #: elastic QP then goes to it instead of a PIQP instance of its own)
     takes_soft_rows = False
+    #: whether a solve after a re-linearisation costs a few iterations from the last one's working set (an active
+    #: set); where it does not (an interior point starts afresh), the sequential-convex iterations first test whether
+    #: the last solution already solves the re-linearised QP (:meth:`~granmpc.qp.problem.HorizonQP.solves_relinearised`)
+    resolves_warm = False
 
     def warm_start(self, x: np.ndarray) -> None:  # noqa: B027 - optional hook
         """Optional: seed the next solve with a primal guess."""
