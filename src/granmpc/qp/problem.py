@@ -426,7 +426,9 @@ class HorizonQP:
         ``x`` stationary, and (b) holds at ``x`` as re-linearised: ``x`` then meets that QP's rows and its
         optimality conditions with the same multipliers (the new rows' zero), and the QP is convex.  The same
         conclusion as a further iteration that moves by at most ``tolerance`` (the sequential-convex stop),
-        without solving it."""
+        without solving it.  It also asks that every other row, re-linearised at ``x``'s position, hold there up to
+        the back-off: a binding row linearised up to ``tolerance`` away keeps its cut, but the chance margin of its
+        normal can differ there by a few 10⁻⁴ (:mod:`granmpc.qp.obstacles`), which a further iteration would mend."""
         rows = self._obstacle_row_ids
         if rows.size == 0 or y is None or y.size != self.n_constraints:
             return False
@@ -446,7 +448,9 @@ class HorizonQP:
         values, upper = self._relinearised  # scratch
         self._halfspaces(new, k, values, upper)
         products = np.add.reduceat(values * new, self._flat_row_starts) + self._row_extras(x)
-        return bool(np.all(products[moved] <= upper[moved]))
+        # (and every other row, linearised at x's own point, holds there without its back-off: the plan meets the
+        # obstacle constraints themselves, eq. (20) and (10) at its own points, as a plan that converged further)
+        return bool(np.all(products[moved] <= upper[moved]) and np.all(products <= upper + self.backoff))
 
     def _row_extras(self, x: np.ndarray) -> np.ndarray | float:
         """The obstacle rows' products with ``x`` outside their position entries (a hand-over row's slack)."""
