@@ -128,3 +128,20 @@ def test_the_loop_with_the_stop_keeps_the_plans_and_solves_fewer_qps(robot):
     (u_new, q_new), (u_old, q_old) = runs[True], runs[False]
     assert q_new < q_old
     np.testing.assert_allclose(u_new, u_old, atol=1e-2)  # the same plans up to the iterations' tolerance
+
+
+def test_the_rows_products_count_a_hand_over_rows_slack(robot):
+    """With the hand-over option its rows carry a slack besides their position entries: the test's products of the
+    rows (position entries and the rest) equal the rows' own products ``A x``."""
+    from granmpc import Formulation
+
+    scen, det = robot
+    ctrl = study_controller(scen, "granularity", "paper", steps=[7, N - 7], solver="auto", side_choice=False,
+                            formulation=Formulation(handover=True))
+    qp = ctrl.qp
+    assert not qp._obstacle_rows_linearised_only and ctrl.relinearised_stop
+    ctrl.step(scen.initial_state.copy(), 0)
+    sol = ctrl.solution.copy()
+    sol[qp._handover_cols] += 0.5  # a slack that counts
+    ours = np.add.reduceat(qp._obstacle_values * qp.flat_positions(sol), qp._flat_row_starts) + qp._row_extras(sol)
+    np.testing.assert_allclose(ours, (qp.A @ sol)[qp._obstacle_row_ids], rtol=0, atol=1e-12)
