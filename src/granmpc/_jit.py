@@ -205,16 +205,18 @@ class CSCQuadratic:
 
 
 class CSCGradientNorm:
-    """``|P x + q|_inf`` for a CSC matrix ``P`` (all of it, not a triangle) in one compiled pass."""
+    """``|P x + q|_inf`` for a CSC matrix ``P`` (all of it, not a triangle): the product by the residual's compiled
+    pass (its bounds infinite), the norm by NumPy."""
 
     def __init__(self, P, q: np.ndarray, kernel):
         self.P, self.q, self.kernel = P, q, kernel
         self._Px = np.empty(P.shape[0])
+        self._free = (np.full(P.shape[0], -np.inf), np.full(P.shape[0], np.inf))
 
     @classmethod
     def of(cls, P, q: np.ndarray) -> CSCGradientNorm | None:
         """The compiled norm, or ``None`` (NumPy: ``P @ x``) when the kernels are off."""
-        kernel = compiled(_gradient_norm) if P.format == "csc" else None
+        kernel = compiled(_residual) if P.format == "csc" else None
         if kernel is None:
             return None
         out = cls(P, q, kernel)
@@ -224,7 +226,8 @@ class CSCGradientNorm:
         P = self.P
         if x.shape != (P.shape[1],):  # (the kernel reads without bounds checks)
             raise ValueError(f"x must have shape ({P.shape[1]},); got {x.shape}")
-        return float(self.kernel(P.indptr, P.indices, P.data, self.q, x, self._Px))
+        self.kernel(P.indptr, P.indices, P.data, x, *self._free, self._Px)  # (writes P x into the scratch)
+        return float(np.max(np.abs(self._Px + self.q), initial=0.0))
 
 
 class MovedRows:
@@ -341,21 +344,6 @@ def _quadratic(indptr, indices, data, q, x):  # pragma: no cover - compiled by n
         quad += col * xj
         lin += q[j] * xj
     return 0.5 * quad + lin
-
-
-def _gradient_norm(indptr, indices, data, q, x, Px):  # pragma: no cover - compiled by numba
-    for i in range(Px.size):
-        Px[i] = q[i]
-    for j in range(indptr.size - 1):
-        xj = x[j]
-        for p in range(indptr[j], indptr[j + 1]):
-            Px[indices[p]] += data[p] * xj
-    worst = 0.0
-    for i in range(Px.size):
-        v = abs(Px[i])
-        if not v <= worst:  # (a NaN stays NaN)
-            worst = v
-    return worst
 
 
 def _moved_rows(starts, rows, new, points, y, tolerance, moved):  # pragma: no cover - compiled by numba
