@@ -3,9 +3,10 @@
     python benchmarks/relinearised_stop.py [--methods granularity,single_rsmpc,single_rmpc] [--horizons 80,160]
                                            [--rounds 3] [--side-choice] [--json FILE]
 
-Two copies of each controller (the paper's robot, back-end ``auto``: PIQP at these horizons), one with
-``relinearised_stop`` (the default there) and one without; rounds of two 40-step closed loops each (the bench's
-episodes and noise), the copies' loops interleaved in alternating order, BLAS on one thread.  Prints per case the
+Two copies of each controller (the paper's robot, back-end ``auto``: PIQP at the default horizons, where the stop is
+on by default; DAQP at N <= 40, where this script forces it on), one with ``relinearised_stop`` and one without;
+rounds of two 40-step closed loops each (the bench's episodes and noise), the copies' loops interleaved in
+alternating order, BLAS on one thread.  Prints per case the
 QPs per step, the total and median CPU time per step of both and their ratio (pooled over the rounds, and the range
 of the per-round ratios), the QPs per step of the first round's loops in step order, and the largest difference of
 the applied inputs (the iterations' tolerance bounds it for one step; a single start's loop may then drift).

@@ -123,6 +123,8 @@ def test_the_second_stops_kernels_equal_numpy():
     P = sp.csc_matrix(P + P.T)
     q, x = rng.normal(size=30), rng.normal(size=30)
     assert _jit.CSCGradientNorm.of(P, q)(x) == pytest.approx(np.abs(P @ x + q).max(), rel=1e-14)
+    cols = np.arange(0, 30, 3)
+    assert _jit.CSCGradientNorm.of(P, q, cols)(x) == pytest.approx(np.abs((P @ x + q)[cols]).max(), rel=1e-14)
     starts, rows = np.array([0, 2, 4, 7]), np.array([5, 1, 8, 3])  # rows of 2, 2, 3 and 1 points
     y = rng.normal(size=10)
     new = rng.normal(size=8)
@@ -135,6 +137,20 @@ def test_the_second_stops_kernels_equal_numpy():
     assert moved(new, new, y, 1e-3) == -1.0 and not moved.moved.any()  # nothing moved
     with pytest.raises(ValueError, match="do not match"):
         moved(new[:7], points[:7], y, 1e-3)
+    # against the NumPy path of HorizonQP.solves_relinearised, at random points, and with NaNs (moved; refused)
+    for _ in range(20):
+        pts = new + rng.normal(scale=2e-3, size=8)
+        ref = ~(np.maximum.reduceat(np.abs(new - pts), starts) <= 1e-3)
+        worst = moved(new, pts, y, 1e-3)
+        np.testing.assert_array_equal(moved.moved, ref)
+        assert worst == (np.abs(y[rows[ref]]).max() if ref.any() else -1.0)
+    bad = points.copy()
+    bad[2] = np.nan  # the first entry of row 1, its second one not moved: the row counts as moved
+    bad[3] = new[3]
+    assert moved(new, bad, y, 1e-3) == pytest.approx(max(abs(y[1]), abs(y[8])), rel=1e-15) and moved.moved[1]
+    y_nan = y.copy()
+    y_nan[1] = np.nan
+    assert np.isnan(moved(new, bad, y_nan, 1e-3))  # (no threshold accepts it)
 
 
 def test_the_qp_objective_is_the_compiled_one_and_equals_numpy(robot):

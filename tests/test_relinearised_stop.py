@@ -89,8 +89,7 @@ def test_an_active_row_that_moved_is_refused(robot):
     start = qp._flat_row_starts[active[0]]
     moved[start] += 0.1  # that row's linearisation point, not x's position
     assert not qp.solves_relinearised(x, y, moved, 0, ctrl.scp_tolerance, RELINEARISED_DUAL)
-    inactive = np.flatnonzero(np.abs(y[rows]) == 0.0) if qp.backend.resolves_warm else \
-        np.flatnonzero(np.abs(y[rows]) < 1e-3 * RELINEARISED_DUAL * gradient)
+    inactive = np.flatnonzero(np.abs(y[rows]) < 1e-3 * RELINEARISED_DUAL * gradient)
     free = points.copy()
     free[qp._flat_row_starts[inactive[-1]]] += 0.1  # a row that does not bind (its re-linearisation at x holds)
     verdicts = [qp.solves_relinearised(x, y, p, 0, ctrl.scp_tolerance, RELINEARISED_DUAL) for p in (moved, free)]
@@ -101,7 +100,7 @@ def test_an_active_row_that_moved_is_refused(robot):
 
 
 def _converged(ctrl, scen):
-    """A converged run at the bench's first state (the last plan's points as the start, iterated to convergence)."""
+    """A converged run at the bench's first state (from the cold start's points, iterated on to convergence)."""
     qp = ctrl.qp
     qp.set_initial_state(scen.initial_state.copy())
     res = ctrl._iterate(qp.cold_positions(scen.initial_state.copy(), None), 0, None)
@@ -132,7 +131,7 @@ def test_the_loop_with_the_stop_keeps_the_plans_and_solves_fewer_qps(robot):
 
 def test_the_rows_products_count_a_hand_over_rows_slack(robot):
     """With the hand-over option its rows carry a slack besides their position entries: the test's products of the
-    rows (position entries and the rest) equal the rows' own products ``A x``."""
+    rows re-linearised at other points (position entries and the rest) equal those rows' own products ``A' x``."""
     from granmpc import Formulation
 
     scen, det = robot
@@ -141,7 +140,14 @@ def test_the_rows_products_count_a_hand_over_rows_slack(robot):
     qp = ctrl.qp
     assert not qp._obstacle_rows_linearised_only and ctrl.relinearised_stop
     ctrl.step(scen.initial_state.copy(), 0)
-    sol = ctrl.solution.copy()
-    sol[qp._handover_cols] += 0.5  # a slack that counts
-    ours = np.add.reduceat(qp._obstacle_values * qp.flat_positions(sol), qp._flat_row_starts) + qp._row_extras(sol)
-    np.testing.assert_allclose(ours, (qp.A @ sol)[qp._obstacle_row_ids], rtol=0, atol=1e-12)
+    x = ctrl.solution.copy()
+    x[qp._handover_cols] += 0.5  # a slack that counts
+    new = qp.flat_positions(x)
+    other = new + 0.05  # points other than those the rows are linearised at now
+    values, upper = np.zeros(qp._obstacle_ids.size), np.zeros(qp._obstacle_row_ids.size)
+    qp._halfspaces(other, 0, values, upper)
+    assert np.abs(values - qp._obstacle_values).max() > 1e-3
+    relinearised = qp.A.copy()
+    relinearised.data[qp._obstacle_ids] = values
+    ours = np.add.reduceat(values * new, qp._flat_row_starts) + qp._row_extras(x, new)
+    np.testing.assert_allclose(ours, (relinearised @ x)[qp._obstacle_row_ids], rtol=0, atol=1e-12)

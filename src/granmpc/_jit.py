@@ -182,52 +182,72 @@ class CSCResidual:
         return float(self.kernel(A.indptr, A.indices, A.data, x, lower, upper, self._Ax))
 
 
-class CSCQuadratic:
-    """``½ xᵀ P x + qᵀ x + c`` for a CSC matrix ``P`` in one compiled pass (no product vector allocated)."""
+class _CSCPass:
+    """A compiled pass over a CSC matrix ``P`` and a vector ``q``, with one option of its own (the base of the two
+    below): built by :meth:`of`, which loads the kernel now rather than at a step."""
 
-    def __init__(self, P, q: np.ndarray, constant: float, kernel):
-        self.P, self.q, self.constant, self.kernel = P, q, float(constant), kernel
+    @staticmethod
+    def _function():  # pragma: no cover - each subclass names its kernel
+        raise NotImplementedError
+
+    def __init__(self, P, q: np.ndarray, option, kernel):
+        self.P, self.q, self.kernel = P, q, kernel
+        self._take(option)
+
+    def _take(self, option) -> None:  # pragma: no cover - each subclass reads its option
+        raise NotImplementedError
 
     @classmethod
-    def of(cls, P, q: np.ndarray, constant: float) -> CSCQuadratic | None:
-        """The compiled quadratic form, or ``None`` (NumPy: ``P @ x``) when the kernels are off."""
-        kernel = compiled(_quadratic) if P.format == "csc" else None
+    def of(cls, P, q: np.ndarray, option=None):
+        """The compiled pass, or ``None`` (NumPy: ``P @ x``) when the kernels are off."""
+        kernel = compiled(cls._function()) if P.format == "csc" else None
         if kernel is None:
             return None
-        out = cls(P, q, constant, kernel)
+        out = cls(P, q, option, kernel)
         return out if works(out, np.zeros(P.shape[1])) else None  # loaded now, not at a step
 
-    def __call__(self, x: np.ndarray) -> float:
+    def _matrix(self, x: np.ndarray):
         P = self.P
         if x.shape != (P.shape[1],):  # (the kernel reads without bounds checks)
             raise ValueError(f"x must have shape ({P.shape[1]},); got {x.shape}")
+        return P
+
+
+class CSCQuadratic(_CSCPass):
+    """``½ xᵀ P x + qᵀ x + c`` for a CSC matrix ``P`` in one compiled pass (no product vector allocated); the option
+    is the constant ``c``."""
+
+    @staticmethod
+    def _function():
+        return _quadratic
+
+    def _take(self, constant) -> None:
+        self.constant = float(constant or 0.0)
+
+    def __call__(self, x: np.ndarray) -> float:
+        P = self._matrix(x)
         return float(self.kernel(P.indptr, P.indices, P.data, self.q, x)) + self.constant
 
 
-class CSCGradientNorm:
-    """``|P x + q|_inf`` for a CSC matrix ``P`` (all of it, not a triangle): the product by the residual's compiled
-    pass (its bounds infinite), the norm by NumPy."""
+class CSCGradientNorm(_CSCPass):
+    """``|P x + q|_inf`` for a CSC matrix ``P`` (all of it, not a triangle), over the entries of the option
+    ``columns`` (all where ``None``): the product by the residual's compiled pass (its bounds infinite), the norm by
+    NumPy."""
 
-    def __init__(self, P, q: np.ndarray, kernel):
-        self.P, self.q, self.kernel = P, q, kernel
-        self._Px = np.empty(P.shape[0])
-        self._free = (np.full(P.shape[0], -np.inf), np.full(P.shape[0], np.inf))
+    @staticmethod
+    def _function():
+        return _residual
 
-    @classmethod
-    def of(cls, P, q: np.ndarray) -> CSCGradientNorm | None:
-        """The compiled norm, or ``None`` (NumPy: ``P @ x``) when the kernels are off."""
-        kernel = compiled(_residual) if P.format == "csc" else None
-        if kernel is None:
-            return None
-        out = cls(P, q, kernel)
-        return out if works(out, np.zeros(P.shape[1])) else None  # loaded now, not at a step
+    def _take(self, columns) -> None:
+        self.columns = columns
+        n = self.P.shape[0]
+        self._Px, self._free = np.empty(n), (np.full(n, -np.inf), np.full(n, np.inf))
 
     def __call__(self, x: np.ndarray) -> float:
-        P = self.P
-        if x.shape != (P.shape[1],):  # (the kernel reads without bounds checks)
-            raise ValueError(f"x must have shape ({P.shape[1]},); got {x.shape}")
+        P = self._matrix(x)
         self.kernel(P.indptr, P.indices, P.data, x, *self._free, self._Px)  # (writes P x into the scratch)
-        return float(np.max(np.abs(self._Px + self.q), initial=0.0))
+        g = self._Px + self.q
+        return float(np.max(np.abs(g if self.columns is None else g[self.columns]), initial=0.0))
 
 
 class MovedRows:
@@ -351,16 +371,17 @@ def _moved_rows(starts, rows, new, points, y, tolerance, moved):  # pragma: no c
     n = starts.size
     for r in range(n):
         end = starts[r + 1] if r + 1 < n else new.size
-        m = 0.0
+        hit = False
         for i in range(starts[r], end):
-            d = abs(new[i] - points[i])
-            if not d <= m:  # (a NaN counts as moved)
-                m = d
-        hit = not m <= tolerance
+            if not abs(new[i] - points[i]) <= tolerance:  # (a NaN counts as moved)
+                hit = True
+                break
         moved[r] = hit
         if hit:
             v = abs(y[rows[r]])
-            if not v <= worst:
+            if v != v:  # a NaN multiplier: NaN, which no threshold accepts
+                worst = v
+            elif worst == worst and v > worst:
                 worst = v
     return worst
 

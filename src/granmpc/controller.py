@@ -212,9 +212,9 @@ class Controller:
         self.scp_max_iterations = int(its.scp_max_iterations)
         #: whether the iterations also stop where the last QP's solution solves the QP re-linearised at its own
         #: positions (:meth:`~granmpc.qp.problem.HorizonQP.solves_relinearised`: the same conclusion as a next QP that
-        #: moves by at most ``scp_tolerance``); on where that next QP would start afresh (an interior point), off
-        #: where it starts from the last working set (DAQP), whose next QP costs about as much as the test
-        self.relinearised_stop = not self.qp.backend.resolves_warm
+        #: moves by at most ``scp_tolerance``); the back-end's :attr:`~granmpc.solvers.base.QPBackend.relinearised_stop`
+        #: (PIQP, Clarabel), and settable here (``benchmarks/relinearised_stop.py`` compares both)
+        self.relinearised_stop = bool(self.qp.backend.relinearised_stop)
         self.initial_guess = initial_guess
         self.shift_warm_start = its.shift_warm_start
         self.side_choice = its.side_choice
@@ -647,6 +647,8 @@ class Controller:
                  known: list | None = None, limit: int | None = None) -> SCPResult:
         """Sequential-convex iterations from the linearisation ``points`` (per group, or flat).
 
+        A run ends where a QP's positions moved by at most ``scp_tolerance`` from its linearisation points, or (with
+        :attr:`relinearised_stop`) where its solution already solves the QP re-linearised at its own positions.
         ``known``: the positions of this step's converged plans; an iterate whose positions lie within
         ``scp_tolerance`` of one of them ends the run as ``joined`` (its next linearisation would be that plan's
         last one, up to the tolerance the iterations stop at).  ``warm``: the first QP's primal guess.
@@ -671,9 +673,9 @@ class Controller:
                 break
             new = qp.flat_positions(res.x)
             moved = self._difference(new, points)
-            out.solution, out.residual, out.duals, lin, points = res.x, res.residual, res.y, points, new
+            out.solution, out.residual, out.duals, linearised_at, points = res.x, res.residual, res.y, points, new
             if moved <= self.scp_tolerance or (self.relinearised_stop and qp.solves_relinearised(
-                    res.x, res.y, lin, k, self.scp_tolerance, RELINEARISED_DUAL)):
+                    res.x, res.y, linearised_at, k, self.scp_tolerance, RELINEARISED_DUAL)):
                 out.status = Status.OPTIMAL
                 break
             if known and any(self._difference(new, ep) <= self.scp_tolerance for ep in known):

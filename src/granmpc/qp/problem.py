@@ -117,7 +117,10 @@ class HorizonQP:
         self._residual = CSCResidual.of(self.A) if self.compiled_kernels else None
         self._objective = CSCQuadratic.of(self.P, self.q, self.cost_constant) if self.compiled_kernels else None
         # the second stop's test (solves_relinearised), compiled where the other kernels are
-        self._gradient_norm = CSCGradientNorm.of(self.P, self.q) if self.compiled_kernels else None
+        self._gradient_columns = (np.setdiff1d(np.arange(self.n_variables), self._handover_cols)
+                                  if self._handover_cols.size else None)
+        self._gradient_norm = CSCGradientNorm.of(self.P, self.q, self._gradient_columns) if self.compiled_kernels \
+            else None
         self._moved_rows = MovedRows.of(self._flat_row_starts, self._obstacle_row_ids, self._flat_cols.size) \
             if self.compiled_kernels else None
         # valid numbers for the rows that change per step: x0 = 0, obstacles linearised at the origin
@@ -412,8 +415,15 @@ class HorizonQP:
         left = self.u[rows] - self._obstacle_products(x)
         if left.min() <= slack:
             return False
-        gradient = float(np.abs(self.P @ x + self.q).max(initial=0.0))
-        return bool(np.abs(y[rows]).max() <= dual * gradient)
+        return bool(np.abs(y[rows]).max() <= dual * self.gradient_norm(x))
+
+    def gradient_norm(self, x: np.ndarray) -> float:
+        """``|P x + q|_inf`` over the plan's own variables (the hand-over's slack, whose linear penalty would set the
+        scale, left out): the scale of an active row's multiplier."""
+        if self._gradient_norm is not None:
+            return self._gradient_norm(x)
+        g = self.P @ x + self.q
+        return float(np.abs(g if self._gradient_columns is None else g[self._gradient_columns]).max(initial=0.0))
 
     def solves_relinearised(self, x: np.ndarray, y: np.ndarray | None, points: np.ndarray, k: int,
                             tolerance: float, dual: float) -> bool:
@@ -422,9 +432,10 @@ class HorizonQP:
 
         That QP keeps the rows whose point moved by at most ``tolerance`` and re-linearises the others at ``x``'s
         positions.  ``x`` solves it where every re-linearised row (a) had a multiplier of at most ``dual`` times the
-        cost's gradient ``|P x + q|_inf`` (the scale of an active row's multiplier), so that leaving it out keeps
-        ``x`` stationary, and (b) holds at ``x`` as re-linearised: ``x`` then meets that QP's rows and its
-        optimality conditions with the same multipliers (the new rows' zero), and the QP is convex.  The same
+        cost's gradient (:meth:`gradient_norm`, the scale of an active row's multiplier), so that leaving it out moves
+        ``x``'s stationarity by no more than that, and (b) holds at ``x`` as re-linearised: ``x`` then meets that
+        QP's rows and, to that amount, its optimality conditions with the same multipliers (the new rows' zero), and
+        the QP is convex.  The same
         conclusion as a further iteration that moves by at most ``tolerance`` (the sequential-convex stop),
         without solving it.  It also asks that every other row, re-linearised at ``x``'s position, hold there up to
         the back-off: a binding row linearised up to ``tolerance`` away keeps its cut, but the chance margin of its
@@ -437,27 +448,25 @@ class HorizonQP:
             worst = self._moved_rows(new, points, y, tolerance)
             moved = self._moved_rows.moved
         else:
-            moved = np.maximum.reduceat(np.abs(new - points), self._flat_row_starts) > tolerance
-            worst = float(np.abs(y[rows[moved]]).max(initial=-1.0))
+            moved = ~(np.maximum.reduceat(np.abs(new - points), self._flat_row_starts) <= tolerance)  # (NaN: moved)
+            worst = float(np.abs(y[rows[moved]]).max(initial=-1.0))  # (a NaN multiplier: NaN)
         if worst < 0.0:  # no point moved by more than the tolerance
             return True
-        gradient = self._gradient_norm(x) if self._gradient_norm is not None else \
-            float(np.abs(self.P @ x + self.q).max(initial=0.0))
-        if not worst <= dual * gradient:
+        if not worst <= dual * self.gradient_norm(x):
             return False
         values, upper = self._relinearised  # scratch
         self._halfspaces(new, k, values, upper)
-        products = np.add.reduceat(values * new, self._flat_row_starts) + self._row_extras(x)
+        products = np.add.reduceat(values * new, self._flat_row_starts) + self._row_extras(x, new)
         # (and every other row, linearised at x's own point, holds there without its back-off: the plan meets the
         # obstacle constraints themselves, eq. (20) and (10) at its own points, as a plan that converged further)
         return bool(np.all(products[moved] <= upper[moved]) and np.all(products <= upper + self.backoff))
 
-    def _row_extras(self, x: np.ndarray) -> np.ndarray | float:
-        """The obstacle rows' products with ``x`` outside their position entries (a hand-over row's slack)."""
+    def _row_extras(self, x: np.ndarray, positions: np.ndarray) -> np.ndarray | float:
+        """The obstacle rows' products with ``x`` outside their position entries (a hand-over row's slack);
+        ``positions``: ``x``'s flat positions."""
         if self._obstacle_rows_linearised_only:
             return 0.0
-        return self._obstacle_products(x) - np.add.reduceat(self._obstacle_values * self.flat_positions(x),
-                                                            self._flat_row_starts)
+        return self._obstacle_products(x) - np.add.reduceat(self._obstacle_values * positions, self._flat_row_starts)
 
     def _obstacle_products(self, x: np.ndarray) -> np.ndarray:
         """``(A x)`` of the obstacle rows: from their linearised entries alone where those are all their non-zeros."""

@@ -91,10 +91,11 @@ class QPBackend(ABC):
     #: whether the back-end solves the QP with some rows soft itself (``soft_rows``, ``solve_soft``: the recovery's
     #: elastic QP then goes to it instead of a PIQP instance of its own)
     takes_soft_rows = False
-    #: whether a solve after a re-linearisation costs a few iterations from the last one's working set (an active
-    #: set); where it does not (an interior point starts afresh), the sequential-convex iterations first test whether
-    #: the last solution already solves the re-linearised QP (:meth:`~granmpc.qp.problem.HorizonQP.solves_relinearised`)
-    resolves_warm = False
+    #: whether the sequential-convex iterations first test if the last solution already solves the re-linearised QP
+    #: (:meth:`~granmpc.qp.problem.HorizonQP.solves_relinearised`) before asking for another: worth it where the next
+    #: QP starts afresh and the multipliers are accurate (the interior points PIQP and Clarabel); off for DAQP (its
+    #: next QP starts from the last working set), OSQP (ADMM multipliers) and, unless it says so, a user's back-end
+    relinearised_stop = False
 
     def warm_start(self, x: np.ndarray) -> None:  # noqa: B027 - optional hook
         """Optional: seed the next solve with a primal guess."""

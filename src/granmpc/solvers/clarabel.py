@@ -18,6 +18,7 @@ class ClarabelBackend(ChangeTracker, QPBackend):
     """Clarabel; rows with ``l = u`` become equalities.  Extra ``granmpc[clarabel]``."""
 
     name = SolverName.CLARABEL
+    relinearised_stop = True  # an interior point: each QP starts afresh, and its multipliers are accurate
 
     def __init__(self, **settings):
         try:

@@ -60,7 +60,6 @@ class DAQPBackend(QPBackend):
     repeated_bounds_matter = False  # update_bounds compares, and an unchanged row changes nothing
     takes_shifted_duals = True  # a step's first QP may start from the last plan's working set shifted one stage
     takes_soft_rows = True  # soft_rows / solve_soft: the recovery's elastic QP on DAQP's own soft constraints
-    resolves_warm = True  # the next QP starts from the working set of the last one
 
     def __init__(self, **settings):
         try:

@@ -41,6 +41,7 @@ class PIQPBackend(QPBackend):
     """PIQP sparse solver; see the module docstring."""
 
     name = SolverName.PIQP
+    relinearised_stop = True  # an interior point: each QP starts afresh, and its multipliers are accurate
 
     def __init__(self, **settings):
         try:
