@@ -22,9 +22,9 @@ def robot():
     return scen, scen.models["detailed"]
 
 
-def _controller(scen, stop: bool):
-    ctrl = study_controller(scen, "granularity", "paper", steps=[7, N - 7], solver="auto", side_choice=False)
-    assert ctrl.relinearised_stop  # on by default beyond DAQP's horizons
+def _controller(scen, stop: bool, solver: str = "auto"):
+    ctrl = study_controller(scen, "granularity", "paper", steps=[7, N - 7], solver=solver, side_choice=False)
+    assert ctrl.relinearised_stop  # on by default for PIQP (auto beyond DAQP's horizons) and Clarabel
     ctrl.relinearised_stop = stop
     return ctrl
 
@@ -36,9 +36,9 @@ def _moved_rows(qp, x, points, tol):
     return np.repeat(per_row, sizes)
 
 
-def _record_claims(scen, det, steps=30):
+def _record_claims(scen, det, steps=30, solver="auto"):
     """Run the granularity loop and record every iterate the stop accepted: (k, x, points it was linearised at)."""
-    ctrl = _controller(scen, True)
+    ctrl = _controller(scen, True, solver)
     qp, claims = ctrl.qp, []
     test = qp.solves_relinearised
 
@@ -56,11 +56,14 @@ def _record_claims(scen, det, steps=30):
     return ctrl, claims
 
 
-def test_an_accepted_iterate_solves_the_relinearised_qp(robot):
+@pytest.mark.parametrize("solver", ["auto", "clarabel"])
+def test_an_accepted_iterate_solves_the_relinearised_qp(robot, solver):
+    """Each claim of PIQP's (auto at N = 80) or Clarabel's loop against PIQP's own solve of the QP it is about."""
     scen, det = robot
-    ctrl, claims = _record_claims(scen, det)
+    ctrl, claims = _record_claims(scen, det, solver=solver)
     assert len(claims) >= 3, "the loop should end some steps on the new stop"
-    qp, tol = ctrl.qp, ctrl.scp_tolerance
+    tol = ctrl.scp_tolerance
+    qp = ctrl.qp if solver == "auto" else _controller(scen, True, "piqp").qp  # (an independent PIQP solve)
     for k, x0, x, points, cost in claims:
         qp.set_initial_state(x0)
         moved = _moved_rows(qp, x, points, tol)
