@@ -268,7 +268,7 @@ class MovedRows:
             return None
         out = cls(np.ascontiguousarray(starts, dtype=np.int64), np.ascontiguousarray(rows, dtype=np.int64), size,
                   kernel)
-        z, y = np.zeros(out.size), np.zeros(int(rows.max(initial=-1)) + 1)
+        z, y = np.zeros(out.size), np.zeros(out._last_row + 1)
         return out if works(out, z, z, y, 1.0) else None  # loaded now, not at a step
 
     def __call__(self, new: np.ndarray, points: np.ndarray, y: np.ndarray, tolerance: float) -> float:

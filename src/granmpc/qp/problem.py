@@ -435,11 +435,11 @@ class HorizonQP:
         cost's gradient (:meth:`gradient_norm`, the scale of an active row's multiplier), so that leaving it out moves
         ``x``'s stationarity by no more than that, and (b) holds at ``x`` as re-linearised: ``x`` then meets that
         QP's rows and, to that amount, its optimality conditions with the same multipliers (the new rows' zero), and
-        the QP is convex.  The same
-        conclusion as a further iteration that moves by at most ``tolerance`` (the sequential-convex stop),
-        without solving it.  It also asks that every other row, re-linearised at ``x``'s position, hold there up to
-        the back-off: a binding row linearised up to ``tolerance`` away keeps its cut, but the chance margin of its
-        normal can differ there by a few 10⁻⁴ (:mod:`granmpc.qp.obstacles`), which a further iteration would mend."""
+        the QP is convex.  The same conclusion as a further iteration that moves by at most ``tolerance`` (the
+        sequential-convex stop), without solving it.  It also asks that every other row, re-linearised at ``x``'s
+        position, hold there up to the back-off: a binding row linearised up to ``tolerance`` away keeps its cut, but
+        the chance margin of its normal can differ there by a few 10⁻⁴ (:mod:`granmpc.qp.obstacles`), which a further
+        iteration would mend."""
         rows = self._obstacle_row_ids
         if rows.size == 0 or y is None or y.size != self.n_constraints:
             return False
