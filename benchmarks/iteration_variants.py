@@ -1,13 +1,15 @@
-"""Variants of the sequential-convex iterations at long horizons, measured and not taken (docs/rejected.md).
+"""Variants of the sequential-convex iterations at long horizons (docs/rejected.md; the chance rows at their fixed point
+near it are the library's since, ``CUT_FIXED_POINT_BAND``).
 
     python benchmarks/iteration_variants.py [--methods granularity,single_rsmpc,single_rmpc] [--horizon 80]
                                             [--seeds 6] [--variants plain,curvature,fixed_point,fixed_point_near]
-                                            [--side-choice]
+                                            [--side-choice] [--solver piqp] [--band 0]
 
-Each variant is a controller of the paper's robot (single start unless ``--side-choice``, PIQP) whose iterations are
-changed from outside, without touching the library:
+Each variant is a controller of the paper's robot (single start unless ``--side-choice``; PIQP unless ``--solver``)
+whose iterations are changed from outside, without touching the library:
 
-* ``plain``: the library's iterations.
+* ``plain``: the library's iterations (``--band``: with that ``CUT_FIXED_POINT_BAND``; the variants below were
+  measured with ``--band 0``, the paper's cut at every point, before the library took the fixed point near it).
 * ``curvature``: every QP's cost gains ``1/2 (p - p̂)ᵀ W (p - p̂)`` on each stage's position, with ``W`` the obstacle
   rows' multipliers times the symmetrised Jacobian of their normals (central differences) — the Newton term of the
   stationarity ``∇f + Σ y n(p̂) = 0``, which leaves every fixed point of the iterations where it is.  Per stage it is
@@ -19,6 +21,7 @@ changed from outside, without touching the library:
   gradient's scale along the ray): the same normal, and the same row wherever the point is a fixed point already.
 * ``fixed_point_near``: the same, only for rows whose point lies within ``NEAR`` (unit coordinates) of ``r*``.
 * ``fixed_point_later``: the same for every row, from a run's second QP on (its first QP keeps the paper's cuts).
+* ``fixed_point_warm``: the same for every row, except in a fresh controller's step (the cold start's).
 
 Per variant: QPs over ``seeds`` 40-step closed loops (seed i: the bench's noise), their median and mean per step,
 steps at the cap of 10 and steps not ``optimal``, QPs the back-end did not solve, and each loop's closed-loop cost
@@ -35,6 +38,7 @@ import numpy as np
 import scipy.sparse as sp
 from threadpoolctl import threadpool_limits
 
+from granmpc import settings
 from granmpc.constraints import EllipseObstacle
 from granmpc.controller import RELINEARISED_DUAL, SOLUTION_PRESENT, QPStatus, SCPResult, Status
 from granmpc.qp.obstacles import ObstacleRows
@@ -120,11 +124,12 @@ class Curvature:
 
 def fixed_point_rows(near: float | None, state: dict | None = None):
     """``ObstacleRows.halfspaces`` with the chance rows of an ellipse linearised at their ray's fixed point (with a
-    ``state``: only where ``state["later"]``, a run's QPs after its first)."""
+    ``state``: only where ``state[state["when"]]``: ``"later"``, a run's QPs after its first; ``"warm"``, a step of a
+    controller with a plan)."""
     def halfspaces(self, points, k, backoff):
         normals, upper = ObstacleRows.halfspaces(self, points, k, backoff)
         if not (self.first_order and isinstance(self.geometry, EllipseObstacle)) or (
-                state is not None and not state.get("later")):
+                state is not None and not state.get(state["when"])):
             return normals, upper
         geo, steps = self.geometry, k + self.steps
         centre, a = geo.centers(steps), geo.semi_axes
@@ -183,14 +188,17 @@ def iterate_with(ctrl, curvature: Curvature | None, counts: dict):
     return _iterate
 
 
-def controller(scen, method: str, N: int, variant: str, side_choice: bool):
+def controller(scen, method: str, N: int, variant: str, side_choice: bool, solver: str = "piqp"):
     steps = [N] if method == "single_rmpc" else [7, N - 7]
-    ctrl = study_controller(scen, method, "paper", steps=steps, solver="piqp", side_choice=side_choice)
+    ctrl = study_controller(scen, method, "paper", steps=steps, solver=solver, side_choice=side_choice)
     counts = {"unsolved": 0}
+    if variant == "curvature" and solver != "piqp":
+        raise SystemExit("the curvature variant needs --solver piqp (it widens PIQP's cost pattern)")
     curvature = Curvature(ctrl) if variant == "curvature" else None
     if variant.startswith("fixed_point"):
+        counts["when"] = {"fixed_point_later": "later", "fixed_point_warm": "warm"}.get(variant)
         rows = fixed_point_rows(NEAR if variant == "fixed_point_near" else None,
-                                counts if variant == "fixed_point_later" else None)
+                                counts if counts["when"] else None)
         for ob in ctrl.qp.obstacle_rows:
             ob.halfspaces = types.MethodType(rows, ob)
         ctrl.qp._fused = None  # (the compiled pass would bypass the rows' own method)
@@ -198,8 +206,8 @@ def controller(scen, method: str, N: int, variant: str, side_choice: bool):
     return ctrl, curvature, counts
 
 
-def loops(scen, method: str, N: int, variant: str, seeds: int, side_choice: bool) -> dict:
-    ctrl, curvature, counts = controller(scen, method, N, variant, side_choice)
+def loops(scen, method: str, N: int, variant: str, seeds: int, side_choice: bool, solver: str = "piqp") -> dict:
+    ctrl, curvature, counts = controller(scen, method, N, variant, side_choice, solver)
     det, cost = scen.models["detailed"], scen.costs["detailed"]
     qps, not_optimal, costs = [], 0, []
     for seed in range(seeds):
@@ -208,6 +216,7 @@ def loops(scen, method: str, N: int, variant: str, seeds: int, side_choice: bool
         for k in range(40):
             if curvature is not None and ctrl._duals is not None:
                 counts["seed"] = ctrl._duals[curvature.shift]
+            counts["warm"] = ctrl._x is not None  # (fixed_point_warm: not in a fresh controller's step)
             u, info = ctrl.step(x, k)
             qps.append(info.scp_iterations)
             not_optimal += info.status is not Status.OPTIMAL
@@ -227,12 +236,18 @@ def main(argv=None) -> None:
     ap.add_argument("--seeds", type=int, default=6)
     ap.add_argument("--variants", default="plain,curvature,fixed_point,fixed_point_near")
     ap.add_argument("--side-choice", action="store_true")
+    ap.add_argument("--solver", default="piqp", help="the back-end (curvature: PIQP only)")
+    ap.add_argument("--band", type=float, default=None,
+                    help="granmpc.settings.CUT_FIXED_POINT_BAND for every variant (default: the library's; 0: the"
+                         " paper's cut at every point, on which the other variants were measured)")
     a = ap.parse_args(argv)
     scen = load_scenario("robot_paper")
+    if a.band is not None:
+        settings.CUT_FIXED_POINT_BAND = a.band
     with threadpool_limits(1, user_api="blas"):
         for method in a.methods.split(","):
             for variant in a.variants.split(","):
-                r = loops(scen, method, a.horizon, variant, a.seeds, a.side_choice)
+                r = loops(scen, method, a.horizon, variant, a.seeds, a.side_choice, a.solver)
                 print(f"{method:12s} N={a.horizon} {variant:17s} QPs {r['qps']:4d} (per step median {r['median']:.1f},"
                       f" mean {r['mean']:.2f}), at the cap {r['cap']}, not optimal {r['not_optimal']}, unsolved QPs"
                       f" {r['unsolved']}; closed-loop costs " + " ".join(f"{c:.1f}" for c in r["costs"]), flush=True)

@@ -226,6 +226,30 @@ class EllipseObstacle(Obstacle):
         c[ok] = np.einsum("ij,ij->i", n[ok], p[ok]) + g[ok] / norm[ok]
         return n, c
 
+    def cuts_at_fixed_points(self, points, steps, normals, upper, margins, band):
+        """The upper bounds ``upper`` of the first-order cuts at ``points`` (normals ``normals``, each tightened by
+        ``margins``: ``n^T p <= c - margin``), where a point lies within ``band`` of its ray's fixed point replaced by
+        the bound of the cut taken at that fixed point.
+
+        Along the ray ``m + r u a`` (``|u| = 1``, unit coordinates) the cut's normal is the same, and the cut at the
+        point of radius ``r`` holds with equality there where ``r^2 - 1 = 2 M κ r`` (``M`` the margin, ``κ = |u / a|``):
+        at ``r* = M κ + sqrt((M κ)^2 + 1)``.  The paper's cut at ``r`` lies at ``(r^2 + 1) / (2 r) + ...``, so its
+        iterations approach ``r*`` by a factor ``(1 - 1 / r*^2) / 2`` per step (for a circle); the cut at the fixed
+        point is the row they converge to.  At the centre (no ray) the bound stays.
+        """
+        p = np.asarray(points, dtype=float)
+        m = self.centers(steps)
+        rel = (p - m) / self.semi_axes
+        r = np.sqrt(np.einsum("ij,ij->i", rel, rel))
+        ok = r > 1e-9
+        u = rel / np.where(ok, r, 1.0)[:, None]
+        kappa = np.sqrt(np.einsum("ij,ij->i", u / self.semi_axes, u / self.semi_axes))
+        mk = margins * kappa
+        r_star = mk + np.sqrt(mk * mk + 1.0)
+        near = ok & (np.abs(r - r_star) <= band)
+        at_fixed = np.einsum("ij,ij->i", normals, m + r_star[:, None] * u * self.semi_axes)
+        return np.where(near, at_fixed, upper)
+
     def distance_function(self, points, steps):
         rel = (np.asarray(points, dtype=float) - self.centers(steps)) / self.semi_axes
         return np.sum(rel**2, axis=1) - 1.0

@@ -12,9 +12,9 @@ from .errors import ValidationError
 
 __all__ = ["SolverName", "RobustObstacles", "ChanceObstacles", "EnlargementCoordinates", "DEFAULT_SOLVER",
            "CONDENSED_LIMIT", "FIXED_ROWS_CONDENSED_LIMIT", "RPI_EPSILON", "BACKOFF", "SCP_TOLERANCE", "SQP_TOLERANCE",
-           "RELINEARISED_DUAL", "SCP_MAX_ITERATIONS", "SQP_MAX_ITERATIONS", "RESIDUAL_TOLERANCE",
-           "SCREEN_TOLERANCE", "LIFT_REGULARISATION", "HANDOVER_PENALTY", "AUTO_TUBE_ROWS", "AUTO_TUBE_GENERATORS",
-           "TubeSet", "VIOLATION_TOLERANCE",
+           "RELINEARISED_DUAL", "CUT_FIXED_POINT_BAND", "SCP_MAX_ITERATIONS", "SQP_MAX_ITERATIONS",
+           "RESIDUAL_TOLERANCE", "SCREEN_TOLERANCE", "LIFT_REGULARISATION", "HANDOVER_PENALTY", "AUTO_TUBE_ROWS",
+           "AUTO_TUBE_GENERATORS", "TubeSet", "VIOLATION_TOLERANCE",
            "STATE_RANGE", "choice"]
 
 
@@ -92,6 +92,13 @@ SCP_TOLERANCE = 1e-3
 #: positions (:meth:`~granmpc.qp.problem.HorizonQP.solves_relinearised`): every row whose point moved had a
 #: multiplier of at most this times the cost's gradient and holds re-linearised
 RELINEARISED_DUAL = 1e-7
+#: a chance row of an ellipse (the paper's first-order cut, :attr:`ChanceObstacles.GRADIENT`) whose point lies within
+#: this distance (in the ellipse's unit coordinates) of the point of its ray where the cut holds with equality at its
+#: own point is linearised at that point (:mod:`granmpc.qp.obstacles`): the same normal, and the same row wherever
+#: the iterate is a fixed point already, without the paper's cut's slow contraction toward it; 0: the paper's cut at
+#: every point.  Beyond it the paper's cut stays (without a band a single start's cold first linearisation reaches
+#: another class; 0.3 to 3 give the same iterations: docs/performance.md)
+CUT_FIXED_POINT_BAND = 1.0
 #: sequential-convex iterations per step (10: converged; 1: real-time iteration)
 SCP_MAX_ITERATIONS = 10
 #: the former names of the two above (deprecated; the iterations are sequential convex programming)

@@ -9,16 +9,18 @@ dozen small array operations per group, each costing more in the interpreter tha
 loop.
 
 Supported: :class:`~granmpc.constraints.EllipseObstacle` (tangent at the radial boundary point,
-or the first-order cut of eq. (16)) and :class:`~granmpc.constraints.BoxObstacle`, with
-zonotope, chance or no margins.  Other geometries (and an environment without numba, or with
-``GRANMPC_KERNEL=numpy``) keep the per-group NumPy path, the same arithmetic written with array
-operations (``tests/test_kernels.py`` checks the two against each other, the corner cases included).
+or the first-order cut of eq. (16), at its ray's fixed point near it) and
+:class:`~granmpc.constraints.BoxObstacle`, with zonotope, chance or no margins.  Other geometries (and an
+environment without numba, or with ``GRANMPC_KERNEL=numpy``) keep the per-group NumPy path, the same arithmetic
+written with array operations (``tests/test_kernels.py`` checks the two against each other, the corner cases
+included).
 """
 
 from __future__ import annotations
 
 import numpy as np
 
+from .. import settings
 from .._jit import compiled, kernel_choice, works
 from ..constraints import BoxObstacle, EllipseObstacle
 from ..tightening import ChanceMargin, RobustMargin
@@ -90,17 +92,17 @@ class FusedRows:
 
     def __call__(self, points: np.ndarray, k: int, backoff: float, values: np.ndarray, upper: np.ndarray) -> None:
         """Write the rows linearised at ``points`` ((rows, d), the groups stacked) at absolute step ``k``."""
-        self.kernel(points, float(k), float(backoff), self.kind, self.steps, self.center, self.velocity, self.a,
-                    self.b, self.fallback, self.fallback_norm2, self.margin, self.g0, self.g1, self.generators,
-                    self.cov, self.quantile, values, upper)
+        self.kernel(points, float(k), float(backoff), float(settings.CUT_FIXED_POINT_BAND), self.kind, self.steps,
+                    self.center, self.velocity, self.a, self.b, self.fallback, self.fallback_norm2, self.margin,
+                    self.g0, self.g1, self.generators, self.cov, self.quantile, values, upper)
 
 
-def _rows(P, k, backoff, kind, steps, center, velocity, a, b, fallback, fallback_norm2, margin, g0, g1, G, cov,
-          quantile, values, upper):  # pragma: no cover - compiled by numba (the NumPy path is the groups' own methods)
+def _rows(P, k, backoff, band, kind, steps, center, velocity, a, b, fallback, fallback_norm2, margin, g0, g1, G,
+          cov, quantile, values, upper):  # pragma: no cover - compiled by numba (the NumPy path: the groups' methods)
     rows, d = P.shape
     n, rel, q = np.empty(d), np.empty(d), np.empty(d)
     for i in range(rows):
-        c, s, m = 0.0, 0.0, 0.0
+        c, s, m, g2 = 0.0, 0.0, 0.0, 0.0
         if kind[i] == 2:  # box: through the closest box point; inside: the face of least penetration
             for j in range(d):
                 q[j] = min(max(P[i, j], a[i, j]), b[i, j])
@@ -119,7 +121,6 @@ def _rows(P, k, backoff, kind, steps, center, velocity, a, b, fallback, fallback
                 n[face % d] = -1.0 if face < d else 1.0
                 c = -b[i, face] if face < d else a[i, face - d]
         else:
-            g2 = 0.0
             for j in range(d):
                 q[j] = center[i, j] + (k + steps[i]) * velocity[i, j]  # the centre at the row's step
                 rel[j] = (P[i, j] - q[j]) / a[i, j]
@@ -151,4 +152,8 @@ def _rows(P, k, backoff, kind, steps, center, velocity, a, b, fallback, fallback
                     m += n[j] * cov[i, j, l] * n[l]
             m = quantile[i] * np.sqrt(max(m, 0.0))
         upper[i] = c - m - backoff
+        if kind[i] == 1 and np.sqrt(g2) > 1e-9 and band > 0.0:  # near its ray's fixed point r*: the cut taken there
+            r, mk = np.sqrt(s), (m + backoff) * np.sqrt(g2) / (2.0 * np.sqrt(s))  # M κ: κ = |u / a| = |grad g| / (2 r)
+            r_star = mk + np.sqrt(mk * mk + 1.0)  # (EllipseObstacle.cuts_at_fixed_points; the same normal, closed form)
+            upper[i] = c + (s + 1.0 - 2.0 * r_star * r) / np.sqrt(g2) if abs(r - r_star) <= band else upper[i]
         values[i * d:(i + 1) * d] = n

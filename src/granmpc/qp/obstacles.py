@@ -19,7 +19,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..constraints import Obstacle
+from .. import settings
+from ..constraints import EllipseObstacle, Obstacle
 from ..horizon import Horizon, SegmentKind
 from ..settings import ChanceObstacles, EnlargementCoordinates, RobustObstacles
 from ..tightening import ChanceMargin, RobustTightening, quantile
@@ -48,11 +49,16 @@ class ObstacleRows:
     def halfspaces(self, points: np.ndarray, k: int, backoff: float) -> tuple[np.ndarray, np.ndarray]:
         """Normals (k, d) and upper bounds (k,) of the rows linearised at ``points``, absolute step ``k``."""
         steps = k + self.steps
-        if self.first_order:
-            normals, offsets = self.geometry.first_order_cuts(points, steps)
-        else:
+        if not self.first_order:
             normals, offsets = self.geometry.supporting_halfspaces(points, steps)
-        return normals, offsets - self.margin(normals) - backoff
+            return normals, offsets - self.margin(normals) - backoff
+        normals, offsets = self.geometry.first_order_cuts(points, steps)
+        margins = self.margin(normals) + backoff
+        upper = offsets - margins
+        band = settings.CUT_FIXED_POINT_BAND
+        if band > 0 and isinstance(self.geometry, EllipseObstacle):  # near its fixed point: the cut there
+            upper = self.geometry.cuts_at_fixed_points(points, steps, normals, upper, margins, band)
+        return normals, upper
 
 
 def obstacle_rows(R: Rows, horizon: Horizon, layout: Layout, obstacles, tightening: dict[int, RobustTightening],
