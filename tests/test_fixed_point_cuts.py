@@ -94,6 +94,62 @@ def test_the_kernel_moves_the_same_rows(robot, method):
         np.testing.assert_allclose(c, c_ref, rtol=1e-12, atol=1e-12)
 
 
+def _chance_group(ctrl):
+    return next(g for g in ctrl.qp.obstacle_rows if g.first_order and isinstance(g.geometry, EllipseObstacle))
+
+
+def _fixed_points(g, k: int, backoff: float, rng):
+    """Per row of the group ``g``: a random ray, its fixed point ``p*`` from the row's own margin and the back-off
+    (bisection on ``g(p) = M |grad g(p)|``, not the code's closed form), the unit direction ``u`` and ``r*``."""
+    geo, steps = g.geometry, k + g.steps
+    m, a = geo.centers(steps), geo.semi_axes
+    angle = rng.uniform(0, 2 * np.pi, size=steps.size)
+    u = np.c_[np.cos(angle), np.sin(angle)]
+    normals, _ = geo.first_order_cuts(m + 2.0 * u * a, steps)  # (the normal is the ray's, at any radius)
+    M = g.margin(normals) + backoff
+    r_star = np.empty(steps.size)
+    for i in range(steps.size):
+        lo, hi = 1.0, 10.0
+        for _ in range(200):
+            mid = 0.5 * (lo + hi)
+            rel = mid * u[i]
+            lo, hi = (mid, hi) if rel @ rel - 1.0 < M[i] * np.linalg.norm(2 * rel / a) else (lo, mid)
+        r_star[i] = 0.5 * (lo + hi)
+    return m, a, u, r_star, normals
+
+
+@pytest.mark.parametrize("method", ["granularity", "single_rsmpc"])
+def test_the_qps_rows_move_to_the_fixed_point_with_the_rows_margin_and_back_off(robot, method, monkeypatch):
+    """The QP's own chance rows (NumPy path and compiled rows): at ``p*`` (found from the row's chance margin plus the
+    QP's back-off) the row is ``nᵀ p <= nᵀ p*``; at ``r* ± 0.5`` it is the same row, which the paper's cut is not;
+    with the band 0 both paths give the paper's cut (its offset minus margin and back-off)."""
+    ctrl = study_controller(robot, method, "paper")
+    qp, rng, k = ctrl.qp, np.random.default_rng(5), 9
+    g = _chance_group(ctrl)
+    m, a, u, r_star, normals = _fixed_points(g, k, qp.backoff, rng)
+    fused = FusedRows.of([g]) if _jit.kernel_choice() == "numba" else None
+    paths = [lambda p: g.halfspaces(p, k, qp.backoff)]
+    if fused is not None:
+        def compiled(p):
+            n, c = np.empty(p.size), np.empty(p.shape[0])
+            fused(p, k, qp.backoff, n, c)
+            return n.reshape(p.shape), c
+        paths.append(compiled)
+    at_fixed = np.einsum("ij,ij->i", normals, m + r_star[:, None] * u * a)
+    for path in paths:
+        for dr in (0.0, -0.5, 0.5):
+            n, c = path(m + (r_star + dr)[:, None] * u * a)
+            np.testing.assert_allclose(n, normals, rtol=0, atol=1e-12)
+            np.testing.assert_allclose(c, at_fixed, rtol=0, atol=1e-9)
+    monkeypatch.setattr(settings, "CUT_FIXED_POINT_BAND", 0.0)
+    p = m + (r_star + 0.5)[:, None] * u * a
+    n0, c0 = g.geometry.first_order_cuts(p, k + g.steps)
+    paper = c0 - g.margin(n0) - qp.backoff
+    assert np.abs(paper - at_fixed).min() > 1e-3  # (the paper's cut there is another row)
+    for path in paths:
+        np.testing.assert_allclose(path(p)[1], paper, rtol=0, atol=1e-12)
+
+
 def _loop(robot, monkeypatch, band: float, steps: int = 25):
     monkeypatch.setattr(settings, "CUT_FIXED_POINT_BAND", band)
     ctrl = study_controller(robot, "granularity", "paper", steps=[7, 33], side_choice=False)

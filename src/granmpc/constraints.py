@@ -232,22 +232,27 @@ class EllipseObstacle(Obstacle):
         the bound of the cut taken at that fixed point.
 
         Along the ray ``m + r u a`` (``|u| = 1``, unit coordinates) the cut's normal is the same, and the cut at the
-        point of radius ``r`` holds with equality there where ``r^2 - 1 = 2 M κ r`` (``M`` the margin, ``κ = |u / a|``):
-        at ``r* = M κ + sqrt((M κ)^2 + 1)``.  The paper's cut at ``r`` lies at ``(r^2 + 1) / (2 r) + ...``, so its
-        iterations approach ``r*`` by a factor ``(1 - 1 / r*^2) / 2`` per step (for a circle); the cut at the fixed
-        point is the row they converge to.  At the centre (no ray) the bound stays.
+        point of radius ``r`` holds with equality there where ``r^2 - 1 = 2 M κ r`` (``M`` the margin, ``κ = |u / a|
+        = |grad g| / (2 r)``): at ``r* = M κ + sqrt((M κ)^2 + 1)``.  The paper's cut at ``r > r*`` lies between ``r*``
+        and ``r`` (at ``(r^2 + 1) / (2 r) + M κ`` along the ray, in units of ``1 / κ``), so its iterations approach
+        ``r*`` by a factor ``(1 - 1 / r*^2) / 2`` per step (for a circle).  An active row at a fixed point (``r = r*``)
+        is the same row either way; an inactive one in the band (``r* < r <= r* + band``) is looser and stays inactive.
+        Where ``grad g`` vanishes (no ray) the bound stays, as in :meth:`first_order_cuts`.  (The compiled rows compute
+        ``κ`` the same way; at a point exactly on the band's edge the two may still decide differently in the last
+        bit, both giving a valid cut.)
         """
         p = np.asarray(points, dtype=float)
         m = self.centers(steps)
         rel = (p - m) / self.semi_axes
         r = np.sqrt(np.einsum("ij,ij->i", rel, rel))
-        ok = r > 1e-9
-        u = rel / np.where(ok, r, 1.0)[:, None]
-        kappa = np.sqrt(np.einsum("ij,ij->i", u / self.semi_axes, u / self.semi_axes))
-        mk = margins * kappa
+        grad = 2 * rel / self.semi_axes
+        grad_norm = np.sqrt(np.einsum("ij,ij->i", grad, grad))
+        ok = grad_norm > 1e-9  # (the rows of first_order_cuts: the supporting halfspace where grad g vanishes)
+        safe_r = np.where(ok, r, 1.0)
+        mk = margins * np.where(ok, grad_norm, 0.0) / (2.0 * safe_r)  # M κ
         r_star = mk + np.sqrt(mk * mk + 1.0)
         near = ok & (np.abs(r - r_star) <= band)
-        at_fixed = np.einsum("ij,ij->i", normals, m + r_star[:, None] * u * self.semi_axes)
+        at_fixed = np.einsum("ij,ij->i", normals, m + (r_star / safe_r)[:, None] * rel * self.semi_axes)
         return np.where(near, at_fixed, upper)
 
     def distance_function(self, points, steps):

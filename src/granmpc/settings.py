@@ -94,10 +94,10 @@ SCP_TOLERANCE = 1e-3
 RELINEARISED_DUAL = 1e-7
 #: a chance row of an ellipse (the paper's first-order cut, :attr:`ChanceObstacles.GRADIENT`) whose point lies within
 #: this distance (in the ellipse's unit coordinates) of the point of its ray where the cut holds with equality at its
-#: own point is linearised at that point (:mod:`granmpc.qp.obstacles`): the same normal, and the same row wherever
-#: the iterate is a fixed point already, without the paper's cut's slow contraction toward it; 0: the paper's cut at
-#: every point.  Beyond it the paper's cut stays (without a band a single start's cold first linearisation reaches
-#: another class; 0.3 to 3 give the same iterations: docs/performance.md)
+#: own point is linearised at that point (:mod:`granmpc.qp.obstacles`): the same normal, the same active rows at
+#: every fixed point of the iterations (the same converged plans), reached without the paper's cut's slow
+#: contraction toward it; 0: the paper's cut at every point.  Beyond it the paper's cut stays (without a band a single
+#: start's cold first linearisation reaches another class; 0.3 to 3 give the same QP counts: docs/performance.md)
 CUT_FIXED_POINT_BAND = 1.0
 #: sequential-convex iterations per step (10: converged; 1: real-time iteration)
 SCP_MAX_ITERATIONS = 10

@@ -8,8 +8,12 @@ becomes the supporting halfspace of the obstacle at the current linearisation po
 stochastic segment in the paper's form (:attr:`ChanceObstacles.GRADIENT`, the default) linearises
 the obstacle's own function ``g`` instead of taking the tangent (eq. (16) in eq. (20): the cut
 ``g(z_hat) + grad g^T (z - z_hat) >= gamma``, divided by ``||grad g||``, so the margin is the same
-expression in the cut's unit normal).  Only the coefficients and the upper bounds of these rows
-change after set-up.
+expression in the cut's unit normal).  For an ellipse, a point within
+:data:`~granmpc.settings.CUT_FIXED_POINT_BAND` of the fixed point on its ray from the centre (where the cut holds
+with equality at its own point) is linearised at that fixed point
+(:meth:`~granmpc.constraints.EllipseObstacle.cuts_at_fixed_points`): the same normal, and the same active rows at
+every fixed point of the iterations (the same converged plans), reached without the paper's cut's linear
+contraction.  Only the coefficients and the upper bounds of these rows change after set-up.
 """
 
 from __future__ import annotations
@@ -53,11 +57,11 @@ class ObstacleRows:
             normals, offsets = self.geometry.supporting_halfspaces(points, steps)
             return normals, offsets - self.margin(normals) - backoff
         normals, offsets = self.geometry.first_order_cuts(points, steps)
-        margins = self.margin(normals) + backoff
-        upper = offsets - margins
+        margins = self.margin(normals)
+        upper = offsets - margins - backoff
         band = settings.CUT_FIXED_POINT_BAND
         if band > 0 and isinstance(self.geometry, EllipseObstacle):  # near its fixed point: the cut there
-            upper = self.geometry.cuts_at_fixed_points(points, steps, normals, upper, margins, band)
+            upper = self.geometry.cuts_at_fixed_points(points, steps, normals, upper, margins + backoff, band)
         return normals, upper
 
 

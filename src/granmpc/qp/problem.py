@@ -457,8 +457,9 @@ class HorizonQP:
         values, upper = self._relinearised  # scratch
         self._halfspaces(new, k, values, upper)
         products = np.add.reduceat(values * new, self._flat_row_starts) + self._row_extras(x, new)
-        # (and every other row, linearised at x's own point, holds there without its back-off: the plan meets the
-        # obstacle constraints themselves, eq. (20) and (10) at its own points, as a plan that converged further)
+        # (and every other row, linearised at x's own point, holds there up to its back-off: the plan meets the
+        # obstacle constraints themselves, eq. (20) and (10) at its own points, as a plan that converged further; a
+        # chance row near its fixed point asks slightly more, its back-off inside the fixed point's margin)
         return bool(np.all(products[moved] <= upper[moved]) and np.all(products <= upper + self.backoff))
 
     def _row_extras(self, x: np.ndarray, positions: np.ndarray) -> np.ndarray | float:
