@@ -14,18 +14,19 @@ ELLIPSE = EllipseObstacle(center=[1.0, -0.5], semi_axes=[2.0, 0.8], coordinates=
 M = 0.37  # a row's margin and back-off
 
 
-def _fixed_radius(u: np.ndarray) -> float:
-    """The fixed point's radius on the unit-coordinate ray ``u``, solved from ``g(p) = M |grad g(p)|`` by bisection
+def _ray_root(u: np.ndarray, a: np.ndarray, margin: float) -> float:
+    """The radius on the unit-coordinate ray ``u`` (semi-axes ``a``) where ``g(p) = margin |grad g(p)|``, by bisection
     (not from the closed form the code uses)."""
-    def f(r):
-        p = ELLIPSE.center + r * u * ELLIPSE.semi_axes
-        rel = (p - ELLIPSE.center) / ELLIPSE.semi_axes
-        return (rel @ rel - 1.0) - M * np.linalg.norm(2 * rel / ELLIPSE.semi_axes)
     lo, hi = 1.0, 10.0
     for _ in range(200):
         mid = 0.5 * (lo + hi)
-        lo, hi = (mid, hi) if f(mid) < 0 else (lo, mid)
+        rel = mid * u
+        lo, hi = (mid, hi) if rel @ rel - 1.0 < margin * np.linalg.norm(2 * rel / a) else (lo, mid)
     return 0.5 * (lo + hi)
+
+
+def _fixed_radius(u: np.ndarray) -> float:
+    return _ray_root(u, ELLIPSE.semi_axes, M)
 
 
 def _bounds(r: float, u: np.ndarray, band: float):
@@ -107,14 +108,7 @@ def _fixed_points(g, k: int, backoff: float, rng):
     u = np.c_[np.cos(angle), np.sin(angle)]
     normals, _ = geo.first_order_cuts(m + 2.0 * u * a, steps)  # (the normal is the ray's, at any radius)
     M = g.margin(normals) + backoff
-    r_star = np.empty(steps.size)
-    for i in range(steps.size):
-        lo, hi = 1.0, 10.0
-        for _ in range(200):
-            mid = 0.5 * (lo + hi)
-            rel = mid * u[i]
-            lo, hi = (mid, hi) if rel @ rel - 1.0 < M[i] * np.linalg.norm(2 * rel / a) else (lo, mid)
-        r_star[i] = 0.5 * (lo + hi)
+    r_star = np.array([_ray_root(u[i], a, M[i]) for i in range(steps.size)])
     return m, a, u, r_star, normals
 
 
