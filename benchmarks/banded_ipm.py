@@ -2,7 +2,8 @@
 """A banded interior point against PIQP on the QPs of single-start closed loops (measured, not taken).
 
     python benchmarks/banded_ipm.py [--cases granularity:80,single_rmpc:80,granularity:160,single_rmpc:160]
-                                    [--refine 0|1]
+                                    [--refine 0|1] [--form kkt|eliminated] [--delta D] [--sigma S] [--s0 S0]
+                                    [--z0 Z0] [--eps E] [--gap G]
 
 The route to a step linear in the horizon that a Riccati recursion takes, reached from the QP as it is: the KKT
 matrix ``[[P + Gᵀ W G + σ I, Aᵀ], [A, −δ I]]`` (``A x = b`` the rows with ``l = u``, ``G`` the others, ``W`` the
@@ -11,6 +12,9 @@ reverse Cuthill–McKee order of its rows (set-up work) the factor stays in the 
 ``O(N)`` in the horizon with no stage reformulation (the rate rows, the hand-over and the tube's rows stay as they
 are).  Each solve runs Mehrotra's predictor-corrector, compiled with numba, with one step of iterative refinement
 per solve of the KKT system (``--refine 0``: none); where it does not reach its tolerance the QP goes to PIQP.
+``--form eliminated`` factorises the primal block alone, ``H + σI + GᵀWG + AᵀA/δ`` (the equality rows' multipliers
+eliminated, as PIQP's ``sparse_ldlt_cond``; ``δ = --delta``, the refinement then corrects toward ``δ = 0``);
+``--s0``, ``--z0``: the starting slacks' floor and multipliers; ``--eps``, ``--gap``: the stopping tolerances.
 
 For each case (method : N) a 40-step single-start closed loop on PIQP (disturbance seed 0) records every QP the
 controller's own back-end is handed (not the recovery's elastic QPs); each is then set up on both back-ends and
@@ -129,25 +133,41 @@ def kkt_apply(Q, E, G, w, dx, dy, ox, oy, gx):
 
 
 @njit(cache=True, nogil=True)
-def kkt_solve(band, perm, Q, E, G, w, rx, ry, dx, dy, work, refine):
-    """``(dx, dy)`` from the factor, with ``refine`` (0 or 1) steps of iterative refinement on the unregularised
-    matrix."""
-    n, nk = rx.size, perm.size
-    r, ox, oy, gx = work[0][:nk], work[1][:n], work[2][: ry.size], work[3][: G[0].size - 1]
+def kkt_solve(band, perm, Q, E, G, w, rx, ry, dx, dy, work, opt):
+    """``(dx, dy)`` from the factor, with ``opt[0]`` steps of iterative refinement on the unregularised matrix; a
+    factor of the primal block alone (``perm.size == rx.size``) is of ``H + σI + GᵀWG + AᵀA/δ`` (``δ = opt[1]``)."""
+    n, nk, me, refine = rx.size, perm.size, ry.size, int(opt[0])
+    r, ox, oy, gx = work[0][:nk], work[1][:n], work[2][:me], work[3][: G[0].size - 1]
+    cx, cy = work[10][:n], work[11][:me]
     for it in range(1 + refine):
+        for i in range(n):
+            cx[i] = rx[i] if it == 0 else rx[i] - ox[i]
+        for i in range(me):
+            cy[i] = ry[i] if it == 0 else ry[i] - oy[i]
+        if nk == n:
+            for i in range(me):
+                oy[i] = cy[i] / opt[1]
+            csr_tmv_add(E[0], E[1], E[2], oy, cx)
         for i in range(nk):
             j = perm[i]
-            if it == 0:
-                r[i] = rx[j] if j < n else ry[j - n]
-            else:
-                r[i] = rx[j] - ox[j] if j < n else ry[j - n] - oy[j - n]
+            r[i] = cx[j] if j < n else cy[j - n]
         band_solve(band[0], band[1], band[2], r)
-        for i in range(nk):
-            j = perm[i]
-            if j < n:
-                dx[j] = r[i] if it == 0 else dx[j] + r[i]
-            else:
-                dy[j - n] = r[i] if it == 0 else dy[j - n] + r[i]
+        if nk == n:
+            for i in range(n):
+                cx[perm[i]] = r[i]
+            csr_mv(E[0], E[1], E[2], cx, oy)
+            for i in range(n):
+                dx[i] = cx[i] if it == 0 else dx[i] + cx[i]
+            for i in range(me):
+                d = (oy[i] - cy[i]) / opt[1]
+                dy[i] = d if it == 0 else dy[i] + d
+        else:
+            for i in range(nk):
+                j = perm[i]
+                if j < n:
+                    dx[j] = r[i] if it == 0 else dx[j] + r[i]
+                else:
+                    dy[j - n] = r[i] if it == 0 else dy[j - n] + r[i]
         if it < refine:
             kkt_apply(Q, E, G, w, dx, dy, ox, oy, gx)
 
@@ -181,7 +201,7 @@ def residuals(Q, E, G, q, b, hl, hu, fl, fu, x, y, sl, zl, su, zu, rd, re, rl, r
 
 @njit(cache=True, nogil=True)
 def direction(band, perm, Q, E, G, w, rd, re, rl, ru, rcl, rcu, fl, fu, sl, zl, su, zu, dx, dy, dsl, dzl, dsu,
-              dzu, work, refine):
+              dzu, work, opt):
     """The Newton direction for the complementarity right-hand sides ``rcl``, ``rcu``; returns the largest step
     that keeps every slack and multiplier non-negative (``inf`` where none limits it)."""
     v, rx, ry = work[4][: G[0].size - 1], work[5][: rd.size], work[6][: re.size]
@@ -192,7 +212,7 @@ def direction(band, perm, Q, E, G, w, rd, re, rl, ru, rcl, rcu, fl, fu, sl, zl, 
     csr_tmv_add(G[0], G[1], G[2], v, rx)
     for i in range(ry.size):
         ry[i] = -re[i]
-    kkt_solve(band, perm, Q, E, G, w, rx, ry, dx, dy, work, refine)
+    kkt_solve(band, perm, Q, E, G, w, rx, ry, dx, dy, work, opt)
     gdx = work[7][: v.size]
     csr_mv(G[0], G[1], G[2], dx, gdx)
     alpha = np.inf
@@ -208,9 +228,10 @@ def direction(band, perm, Q, E, G, w, rd, re, rl, ru, rcl, rcu, fl, fu, sl, zl, 
 
 
 @njit(cache=True, nogil=True)
-def start(band, perm, sign, base, pairs, Q, E, G, q, b, hl, hu, fl, fu, x, y, sl, zl, su, zu, w, work, refine):
+def start(band, perm, sign, base, pairs, Q, E, G, q, b, hl, hu, fl, fu, x, y, sl, zl, su, zu, w, work, opt):
     """The starting point: ``x`` minimises the cost plus ``½ Σ (g_i x − bound)²`` over both finite bounds of every
-    row, subject to ``A x = b``; the slacks are its distances to the bounds, raised to at least 1; multipliers 1."""
+    row, subject to ``A x = b``; the slacks are its distances to the bounds, raised to at least ``opt[2]``; the
+    multipliers ``opt[3]``."""
     n = x.size
     rx, gx = work[5][:n], work[7][: hl.size]
     for i in range(hl.size):
@@ -221,12 +242,12 @@ def start(band, perm, sign, base, pairs, Q, E, G, q, b, hl, hu, fl, fu, x, y, sl
     csr_tmv_add(G[0], G[1], G[2], gx, rx)
     assemble(band[0], base, w, G[2], pairs[0], pairs[1], pairs[2], pairs[3])
     factor(band[0], band[1], band[2], sign, 1e-10)
-    kkt_solve(band, perm, Q, E, G, w, rx, b, x, y, work, refine)
+    kkt_solve(band, perm, Q, E, G, w, rx, b, x, y, work, opt)
     csr_mv(G[0], G[1], G[2], x, gx)
     for i in range(hl.size):
-        su[i] = max(hu[i] - gx[i], 1.0) if fu[i] > 0 else 1.0
-        sl[i] = max(gx[i] - hl[i], 1.0) if fl[i] > 0 else 1.0
-        zu[i], zl[i] = fu[i], fl[i]
+        su[i] = max(hu[i] - gx[i], opt[2]) if fu[i] > 0 else 1.0
+        sl[i] = max(gx[i] - hl[i], opt[2]) if fl[i] > 0 else 1.0
+        zu[i], zl[i] = fu[i] * opt[3], fl[i] * opt[3]
     for i in range(y.size):
         y[i] = 0.0
 
@@ -239,8 +260,8 @@ def ipm(band, perm, sign, base, pairs, Q, E, G, q, b, hl, hu, fl, fu, tol, max_i
     multipliers."""
     sl, zl, su, zu, w, rd, re, rl, ru, rcl, rcu, dsl, dzl, dsu, dzu, gx = state
     dx, dy = work[8][: x.size], work[9][: y.size]
-    refine = int(tol[3])
-    start(band, perm, sign, base, pairs, Q, E, G, q, b, hl, hu, fl, fu, x, y, sl, zl, su, zu, w, work, refine)
+    opt = tol[3:]
+    start(band, perm, sign, base, pairs, Q, E, G, q, b, hl, hu, fl, fu, x, y, sl, zl, su, zu, w, work, opt)
     for it in range(max_iter + 1):
         primal, dual, mu = residuals(Q, E, G, q, b, hl, hu, fl, fu, x, y, sl, zl, su, zu, rd, re, rl, ru, gx)
         if not (np.isfinite(primal) and np.isfinite(dual) and np.isfinite(mu)):
@@ -255,12 +276,12 @@ def ipm(band, perm, sign, base, pairs, Q, E, G, q, b, hl, hu, fl, fu, tol, max_i
             w[i] = fu[i] * zu[i] / su[i] + fl[i] * zl[i] / sl[i]
         assemble(band[0], base, w, G[2], pairs[0], pairs[1], pairs[2], pairs[3])
         factor(band[0], band[1], band[2], sign, 1e-12)
-        step(band, perm, Q, E, G, w, mu, fl, fu, x, y, state, dx, dy, work, refine)
+        step(band, perm, Q, E, G, w, mu, fl, fu, x, y, state, dx, dy, work, opt)
     return MAX_ITER, max_iter
 
 
 @njit(cache=True, nogil=True)
-def step(band, perm, Q, E, G, w, mu, fl, fu, x, y, state, dx, dy, work, refine):
+def step(band, perm, Q, E, G, w, mu, fl, fu, x, y, state, dx, dy, work, opt):
     """One predictor-corrector step from the current residuals (in ``state``)."""
     sl, zl, su, zu, w_, rd, re, rl, ru, rcl, rcu, dsl, dzl, dsu, dzu, gx = state
     m = 0.0
@@ -268,7 +289,7 @@ def step(band, perm, Q, E, G, w, mu, fl, fu, x, y, state, dx, dy, work, refine):
         rcu[i], rcl[i] = fu[i] * su[i] * zu[i], fl[i] * sl[i] * zl[i]
         m += fu[i] + fl[i]
     a = min(1.0, direction(band, perm, Q, E, G, w, rd, re, rl, ru, rcl, rcu, fl, fu, sl, zl, su, zu, dx, dy, dsl,
-                           dzl, dsu, dzu, work, refine))
+                           dzl, dsu, dzu, work, opt))
     mu_aff = 0.0
     for i in range(sl.size):
         mu_aff += (fu[i] * (su[i] + a * dsu[i]) * (zu[i] + a * dzu[i])
@@ -278,7 +299,7 @@ def step(band, perm, Q, E, G, w, mu, fl, fu, x, y, state, dx, dy, work, refine):
         rcu[i] = fu[i] * (su[i] * zu[i] + dsu[i] * dzu[i] - sigma * mu)
         rcl[i] = fl[i] * (sl[i] * zl[i] + dsl[i] * dzl[i] - sigma * mu)
     a = direction(band, perm, Q, E, G, w, rd, re, rl, ru, rcl, rcu, fl, fu, sl, zl, su, zu, dx, dy, dsl, dzl,
-                  dsu, dzu, work, refine)
+                  dsu, dzu, work, opt)
     a = min(1.0, 0.99 * a)
     for i in range(x.size):
         x[i] += a * dx[i]
@@ -293,11 +314,14 @@ def step(band, perm, Q, E, G, w, mu, fl, fu, x, y, state, dx, dy, work, refine):
         sl[i], zl[i] = (sl[i], zl[i]) if fl[i] > 0 else (1.0, 0.0)
 
 
-#: ``eps_primal``, ``eps_dual``: the residuals' inf-norms (absolute, relative to 1 + the largest bound or linear
-#: cost entry); ``eps_gap``: the mean complementarity; ``sigma``, ``delta``: the static regularisation of the primal
-#: and dual blocks; ``max_iter``: interior-point iterations before the QP goes to PIQP; ``refine``: steps of
-#: iterative refinement per solve of the KKT system (0 or 1)
-DEFAULT_SETTINGS = dict(eps_primal=1e-9, eps_dual=1e-9, eps_gap=1e-10, sigma=1e-10, delta=1e-10, max_iter=40, refine=1)
+#: ``form``: ``"kkt"`` (the quasi-definite matrix) or ``"eliminated"`` (the primal block with ``AᵀA/δ``);
+#: ``s0``, ``z0``: the starting slacks' floor and the starting multipliers; ``eps_primal``, ``eps_dual``: the
+#: residuals' inf-norms (absolute, relative to 1 + the largest bound or linear cost entry); ``eps_gap``: the mean
+#: complementarity; ``sigma``, ``delta``: the static regularisation of the primal and dual blocks; ``max_iter``:
+#: interior-point iterations before the QP goes to PIQP; ``refine``: steps of iterative refinement per solve of the
+#: KKT system (0 or 1)
+DEFAULT_SETTINGS = dict(eps_primal=1e-9, eps_dual=1e-9, eps_gap=1e-10, sigma=1e-10, delta=1e-10, max_iter=40,
+                        refine=1, form="kkt", s0=1.0, z0=1.0)
 
 
 def _pattern(M) -> sp.csr_matrix:
@@ -369,19 +393,24 @@ class BandedBackend(QPBackend):  # noqa: B024 - set up like the library's back-e
         Q = (Pu + sp.triu(Pu, 1, format="csr").T).tocsr()
         Q.sort_indices()
         self._Q = (Q.indptr.astype(np.int64), Q.indices.astype(np.int64), Q.data.astype(float))
-        K = _kkt_pattern(self._P, Ae, Gi)
+        elim = self.settings["form"] == "eliminated"
+        if elim:
+            Pp, Ap, Gp = _pattern(self._P), _pattern(Ae), _pattern(Gi)
+            K = (Pp + Pp.T + Gp.T @ Gp + Ap.T @ Ap + sp.eye(n)).tocsr()
+        else:
+            K = _kkt_pattern(self._P, Ae, Gi)
         perm, bw = _order(K)
         if bw > BANDED_BANDWIDTH:
             raise ValidationError(f"solver 'banded': the KKT matrix's bandwidth is {bw} in its best order found,"
                                   f" above BANDED_BANDWIDTH = {BANDED_BANDWIDTH}")
         self.bandwidth, self._perm = bw, perm
-        self._band(K, Pu.tocoo(), Ae.tocoo(), Gi, n, me)
+        self._band(K, Pu.tocoo(), Ae, Gi, n, me, elim)
         self._scratch(n, me, mi)
 
-    def _band(self, K, Pu, Ae, Gi, n: int, me: int) -> None:
+    def _band(self, K, Pu, Ae, Gi, n: int, me: int, elim: bool = False) -> None:
         """The envelope of the KKT matrix ``K`` (its pattern) in the order found; its fixed entries (the cost, the
         equality rows, the regularisation) and where each pair of non-zeros of an inequality row adds into it."""
-        nk = n + me
+        nk = n if elim else n + me
         iperm = np.empty(nk, dtype=np.int64)
         iperm[self._perm] = np.arange(nk)
         C = K.tocoo()
@@ -397,9 +426,14 @@ class BandedBackend(QPBackend):  # noqa: B024 - set up like the library's back-e
 
         base = np.zeros(rp[-1])
         np.add.at(base, flat(Pu.row, Pu.col), Pu.data)
-        np.add.at(base, flat(Ae.row + n, Ae.col), Ae.data)
+        if elim:
+            S = sp.triu(Ae.T @ Ae / self.settings["delta"]).tocoo()
+            np.add.at(base, flat(S.row, S.col), S.data)
+        else:
+            Ae = Ae.tocoo()
+            np.add.at(base, flat(Ae.row + n, Ae.col), Ae.data)
+            base[flat(np.arange(n, nk), np.arange(n, nk))] -= self.settings["delta"]
         base[flat(np.arange(n), np.arange(n))] += self.settings["sigma"]
-        base[flat(np.arange(n, nk), np.arange(n, nk))] -= self.settings["delta"]
         rows, a, b = [], [], []
         for i in range(Gi.shape[0]):
             p = np.arange(Gi.indptr[i], Gi.indptr[i + 1])
@@ -416,7 +450,7 @@ class BandedBackend(QPBackend):  # noqa: B024 - set up like the library's back-e
 
     def _scratch(self, n: int, me: int, mi: int) -> None:
         size = max(n + me, mi, 1)
-        self._work = np.zeros((10, size))
+        self._work = np.zeros((12, size))
         # sl, zl, su, zu, w, rd, re, rl, ru, rcl, rcu, dsl, dzl, dsu, dzu, gx (rd: one per variable, re: per equality)
         self._state = tuple(np.zeros(n if i == 5 else me if i == 6 else mi) for i in range(16))
         self._x, self._y, self._z = np.zeros(n), np.zeros(me), np.zeros(mi)
@@ -446,7 +480,7 @@ class BandedBackend(QPBackend):  # noqa: B024 - set up like the library's back-e
         scale_p = 1.0 + max(np.max(np.abs(b), initial=0.0), np.max(np.abs(hl), initial=0.0),
                             np.max(np.abs(hu), initial=0.0))
         tol = np.array([s["eps_primal"] * scale_p, s["eps_dual"] * (1.0 + np.max(np.abs(self._q), initial=0.0)),
-                        s["eps_gap"], float(s["refine"])])
+                        s["eps_gap"], float(s["refine"]), s["delta"], s["s0"], s["z0"]])
         status, iters = self._K.ipm(self._band_arrays, self._perm, self._sign, self._base, self._pairs,
                                     self._Q, self._E, G, self._q, b, hl, hu, fl, fu, tol, int(s["max_iter"]),
                                     self._x, self._y, self._z, self._work, self._state)
@@ -502,11 +536,11 @@ def record(method: str, N: int) -> list[tuple]:
     return qps
 
 
-def compare(method: str, N: int, refine: int) -> None:
+def compare(method: str, N: int, refine: int, extra=None) -> None:
     qps = record(method, N)
     errs, its, times, fallbacks = [], [], [], 0
     for P, q, A, l, u in qps:
-        banded, piqp = BandedBackend(refine=refine), PIQPBackend()
+        banded, piqp = BandedBackend(refine=refine, **(extra or {})), PIQPBackend()
         banded.setup(P, q, A, l, u)
         piqp.setup(P, q, A, l, u)
         rb, rp = banded.solve(), piqp.solve()
@@ -524,7 +558,8 @@ def compare(method: str, N: int, refine: int) -> None:
         errs.append(abs(rb.objective - rp.objective) / max(1.0, abs(rp.objective)))
     times, its = np.asarray(times), np.asarray(its, dtype=float)
     per_iter = times / its
-    print(f"{method} N = {N} (refinement {refine}): {len(qps)} QPs, {fallbacks} handed to PIQP; bandwidth"
+    print(f"{method} N = {N} ({dict(extra or {}, refine=refine)}): {len(qps)} QPs, {fallbacks} handed to PIQP;"
+          f" bandwidth"
           f" {banded.bandwidth}, envelope {banded.envelope}; objectives within {max(errs):.1e} (relative; median"
           f" {np.median(errs):.1e});"
           f" iterations per QP {its[:, 0].mean():.1f} / {its[:, 1].mean():.1f} (banded / PIQP); median ms per QP"
@@ -536,12 +571,21 @@ def compare(method: str, N: int, refine: int) -> None:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[1])
     ap.add_argument("--cases", default="granularity:80,single_rmpc:80,granularity:160,single_rmpc:160")
+    ap.add_argument("--form", choices=("kkt", "eliminated"), default="kkt")
+    ap.add_argument("--eps", type=float, default=1e-9, help="primal and dual tolerance")
+    ap.add_argument("--gap", type=float, default=1e-10, help="mean complementarity tolerance")
+    ap.add_argument("--s0", type=float, default=1.0, help="the starting slacks' floor")
+    ap.add_argument("--z0", type=float, default=1.0, help="the starting multipliers")
+    ap.add_argument("--delta", type=float, default=1e-10, help="the dual regularisation")
+    ap.add_argument("--sigma", type=float, default=1e-10, help="the primal regularisation")
     ap.add_argument("--refine", type=int, choices=(0, 1), default=1, help="iterative refinement steps per KKT solve")
     args = ap.parse_args()
     with threadpool_limits(1, user_api="blas"):
         for case in args.cases.split(","):
             method, N = case.split(":")
-            compare(method, int(N), args.refine)
+            compare(method, int(N), args.refine,
+                    dict(form=args.form, delta=args.delta, sigma=args.sigma, s0=args.s0, z0=args.z0,
+                         eps_primal=args.eps, eps_dual=args.eps, eps_gap=args.gap))
 
 
 if __name__ == "__main__":
