@@ -3,7 +3,7 @@
 
     python benchmarks/banded_ipm.py [--cases granularity:80,single_rmpc:80,granularity:160,single_rmpc:160]
                                     [--refine 0|1] [--form kkt|eliminated] [--delta D] [--sigma S] [--s0 S0]
-                                    [--z0 Z0] [--eps E] [--gap G]
+                                    [--z0 Z0] [--eps E] [--gap G] [--parts]
 
 The route to a step linear in the horizon that a Riccati recursion takes, reached from the QP as it is: the KKT
 matrix ``[[P + Gᵀ W G + σ I, Aᵀ], [A, −δ I]]`` (``A x = b`` the rows with ``l = u``, ``G`` the others, ``W`` the
@@ -14,7 +14,9 @@ are).  Each solve runs Mehrotra's predictor-corrector, compiled with numba, with
 per solve of the KKT system (``--refine 0``: none); where it does not reach its tolerance the QP goes to PIQP.
 ``--form eliminated`` factorises the primal block alone, ``H + σI + GᵀWG + AᵀA/δ`` (the equality rows' multipliers
 eliminated, as PIQP's ``sparse_ldlt_cond``; ``δ = --delta``, the refinement then corrects toward ``δ = 0``);
-``--s0``, ``--z0``: the starting slacks' floor and multipliers; ``--eps``, ``--gap``: the stopping tolerances.
+``--s0``, ``--z0``: the starting slacks' floor and multipliers; ``--eps``, ``--gap``: the stopping tolerances;
+``--parts``: instead, the compiled kernels' own times (assembly, factor, a solve with it, the residuals, a Newton
+direction, a product with ``G``) on one QP per case.
 
 For each case (method : N) a 40-step single-start closed loop on PIQP (disturbance seed 0) records every QP the
 controller's own back-end is handed (not the recovery's elastic QPs); each is then set up on both back-ends and
@@ -568,6 +570,42 @@ def compare(method: str, N: int, refine: int, extra=None) -> None:
           f" / {1e6 * np.median(per_iter[:, 1]):.1f}", flush=True)
 
 
+def parts(method: str, N: int, extra: dict) -> None:
+    """The kernels' own times on the sixth QP of the loop (its solution's weights), fastest of 300 calls each."""
+    K = sys.modules[__name__]
+    P, q, A, l, u = record(method, N)[5]
+    be = BandedBackend(**extra)
+    be.setup(P, q, A, l, u)
+    be.solve()
+    G = (be._G[0], be._G[1], be._A.data[be._gmap])
+    sl, zl, su, zu, w, rd, re, rl, ru, rcl, rcu, dsl, dzl, dsu, dzu, gx = be._state
+    hl, hu = be._l[be._iin], be._u[be._iin]
+    fl, fu = np.isfinite(hl).astype(float), np.isfinite(hu).astype(float)
+    hl, hu, b = np.where(fl > 0, hl, 0.0), np.where(fu > 0, hu, 0.0), be._l[be._ieq]
+    s = be.settings
+    opt = np.array([float(s["refine"]), s["delta"], s["s0"], s["z0"]])
+    env, rp, first = be._band_arrays
+    dx, dy = np.zeros(be._x.size), np.zeros(be._y.size)
+    calls = {"assembly": (K.assemble, env, be._base, w, G[2], *be._pairs),
+             "factor": (K.factor, env, rp, first, be._sign, 1e-12),
+             "solve with the factor": (K.band_solve, env, rp, first, np.ones(first.size)),
+             "residuals": (K.residuals, be._Q, be._E, G, be._q, b, hl, hu, fl, fu, be._x, be._y, sl, zl, su, zu, rd,
+                           re, rl, ru, gx),
+             "Newton direction": (K.direction, be._band_arrays, be._perm, be._Q, be._E, G, w, rd, re, rl, ru, rcl, rcu,
+                                  fl, fu, sl, zl, su, zu, dx, dy, dsl, dzl, dsu, dzu, be._work, opt),
+             "product with G": (K.csr_mv, G[0], G[1], G[2], be._x, gx)}
+    out = []
+    for name, (f, *args) in calls.items():
+        f(*args)
+        best = np.inf
+        for _ in range(300):
+            t0 = time.perf_counter()
+            f(*args)
+            best = min(best, time.perf_counter() - t0)
+        out.append(f"{name} {1e6 * best:.1f} µs")
+    print(f"{method} N = {N} ({extra}): envelope {be.envelope}, G {G[2].size} non-zeros; " + ", ".join(out))
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[1])
     ap.add_argument("--cases", default="granularity:80,single_rmpc:80,granularity:160,single_rmpc:160")
@@ -579,13 +617,17 @@ def main() -> None:
     ap.add_argument("--delta", type=float, default=1e-10, help="the dual regularisation")
     ap.add_argument("--sigma", type=float, default=1e-10, help="the primal regularisation")
     ap.add_argument("--refine", type=int, choices=(0, 1), default=1, help="iterative refinement steps per KKT solve")
+    ap.add_argument("--parts", action="store_true", help="the kernels' own times on one QP per case instead")
     args = ap.parse_args()
+    extra = dict(form=args.form, delta=args.delta, sigma=args.sigma, s0=args.s0, z0=args.z0, eps_primal=args.eps,
+                 eps_dual=args.eps, eps_gap=args.gap)
     with threadpool_limits(1, user_api="blas"):
         for case in args.cases.split(","):
             method, N = case.split(":")
-            compare(method, int(N), args.refine,
-                    dict(form=args.form, delta=args.delta, sigma=args.sigma, s0=args.s0, z0=args.z0,
-                         eps_primal=args.eps, eps_dual=args.eps, eps_gap=args.gap))
+            if args.parts:
+                parts(method, int(N), dict(extra, refine=args.refine))
+            else:
+                compare(method, int(N), args.refine, extra)
 
 
 if __name__ == "__main__":
