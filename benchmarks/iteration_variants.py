@@ -40,7 +40,7 @@ from threadpoolctl import threadpool_limits
 
 from granmpc import settings
 from granmpc.constraints import EllipseObstacle
-from granmpc.controller import RELINEARISED_DUAL, SOLUTION_PRESENT, QPStatus, SCPResult, Status
+from granmpc.controller import SOLUTION_PRESENT, Status
 from granmpc.qp.obstacles import ObstacleRows
 from granmpc.qp.shift import row_shift
 from granmpc.study.reproduction.paper import study_controller
@@ -148,44 +148,33 @@ def fixed_point_rows(near: float | None, state: dict | None = None):
     return halfspaces
 
 
-def iterate_with(ctrl, curvature: Curvature | None, counts: dict):
-    """The controller's ``_iterate`` with the curvature term before each solve (a copy of the library's loop)."""
+def hook_iterations(ctrl, curvature: Curvature | None, counts: dict) -> None:
+    """The controller's own iterations (``Controller._iterate``), hooked from outside: each run starts from the seeded
+    multipliers (``counts["seed"]``, consumed), the curvature term goes in between each linearisation and its solve
+    with the multipliers of the run's last solved QP, ``counts["later"]`` says whether the run has solved a QP, and
+    ``counts["unsolved"]`` counts the QPs the back-end did not solve."""
+    qp, iterate, linearise, solve = ctrl.qp, ctrl._iterate, ctrl.qp.linearise, ctrl.qp.solve
+    run = {}
+
     def _iterate(points, k, warm, known=None, limit=None):
-        qp = ctrl.qp
-        out = SCPResult(None, Status.MAX_ITERATIONS, QPStatus.SOLVED, 0, 0)
-        points = qp.flatten(points)
-        y, counts["seed"], counts["later"] = counts.get("seed"), None, False
-        for _ in range(ctrl.scp_max_iterations if limit is None else min(limit, ctrl.scp_max_iterations)):
-            if not qp.linearise(points, k):
-                out.status = Status.STALLED if out.solution is not None else None
-                out.qp_status, out.message = QPStatus.INFEASIBLE, qp.exclusion
-                break
-            if curvature is not None:
-                curvature.apply(points, y, k)
-            res = qp.solve(warm)
-            warm = None
-            out.qp_iterations += res.iterations
-            out.scp_iterations += 1
-            out.qp_status = res.status
-            if res.status not in SOLUTION_PRESENT:
-                counts["unsolved"] += 1
-                out.status = Status.STALLED if out.solution is not None else None
-                out.message = res.message
-                break
-            counts["later"] = True
-            new = qp.flat_positions(res.x)
-            moved = ctrl._difference(new, points)
-            out.solution, out.residual, out.duals, linearised_at, points, y = res.x, res.residual, res.y, points, new, \
-                res.y
-            if moved <= ctrl.scp_tolerance or (ctrl.relinearised_stop and qp.solves_relinearised(
-                    res.x, res.y, linearised_at, k, ctrl.scp_tolerance, RELINEARISED_DUAL)):
-                out.status = Status.OPTIMAL
-                break
-            if known and any(ctrl._difference(new, ep) <= ctrl.scp_tolerance for ep in known):
-                out.status, out.joined = Status.OPTIMAL, True
-                break
-        return out
-    return _iterate
+        run["y"], counts["seed"], counts["later"] = counts.get("seed"), None, False
+        return iterate(points, k, warm, known, limit)
+
+    def _linearise(points, k):
+        run["points"], run["k"] = points, k
+        return linearise(points, k)
+
+    def _solve(warm=None):
+        if curvature is not None:
+            curvature.apply(run["points"], run["y"], run["k"])
+        res = solve(warm)
+        if res.status in SOLUTION_PRESENT:
+            run["y"], counts["later"] = res.y, True
+        else:
+            counts["unsolved"] += 1
+        return res
+
+    ctrl._iterate, qp.linearise, qp.solve = _iterate, _linearise, _solve
 
 
 def controller(scen, method: str, N: int, variant: str, side_choice: bool, solver: str = "piqp"):
@@ -202,7 +191,7 @@ def controller(scen, method: str, N: int, variant: str, side_choice: bool, solve
         for ob in ctrl.qp.obstacle_rows:
             ob.halfspaces = types.MethodType(rows, ob)
         ctrl.qp._fused = None  # (the compiled pass would bypass the rows' own method)
-    ctrl._iterate = iterate_with(ctrl, curvature, counts)
+    hook_iterations(ctrl, curvature, counts)
     return ctrl, curvature, counts
 
 
