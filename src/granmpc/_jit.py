@@ -245,9 +245,10 @@ class CSCGradientNorm(_CSCPass):
 
     def __call__(self, x: np.ndarray) -> float:
         P = self._matrix(x)
-        self.kernel(P.indptr, P.indices, P.data, x, *self._free, self._Px)  # (writes P x into the scratch)
-        g = self._Px + self.q
-        return float(np.max(np.abs(g if self.columns is None else g[self.columns]), initial=0.0))
+        g = self._Px  # (scratch: P x, then |P x + q| in place)
+        self.kernel(P.indptr, P.indices, P.data, x, *self._free, g)
+        np.abs(np.add(g, self.q, out=g), out=g)
+        return float((g if self.columns is None else g[self.columns]).max(initial=0.0))
 
 
 class MovedRows:
