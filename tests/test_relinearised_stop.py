@@ -11,15 +11,8 @@ import pytest
 
 from granmpc.settings import RELINEARISED_DUAL
 from granmpc.study.reproduction.paper import study_controller
-from granmpc.study.scenario import load_scenario
 
 N = 80  #: a horizon on PIQP (``auto``), where the stop is on
-
-
-@pytest.fixture(scope="module")
-def robot():
-    scen = load_scenario("robot_paper")
-    return scen, scen.models["detailed"]
 
 
 def _controller(scen, stop: bool, solver: str = "auto"):
@@ -59,7 +52,7 @@ def _record_claims(scen, det, steps=30, solver="auto"):
 @pytest.mark.parametrize("solver", ["auto", "clarabel"])
 def test_an_accepted_iterate_solves_the_relinearised_qp(robot, solver):
     """Each claim of PIQP's (auto at N = 80) or Clarabel's loop against PIQP's own solve of the QP it is about."""
-    scen, det = robot
+    scen, det = robot, robot.models["detailed"]
     ctrl, claims = _record_claims(scen, det, solver=solver)
     assert len(claims) >= 3, "the loop should end some steps on the new stop"
     tol = ctrl.scp_tolerance
@@ -77,7 +70,7 @@ def test_an_accepted_iterate_solves_the_relinearised_qp(robot, solver):
 
 
 def test_an_active_row_that_moved_is_refused(robot):
-    scen, det = robot
+    scen = robot
     ctrl = _controller(scen, True)
     qp = ctrl.qp
     res = _converged(ctrl, scen)
@@ -116,7 +109,7 @@ def _converged(ctrl, scen):
 
 
 def test_the_loop_with_the_stop_keeps_the_plans_and_solves_fewer_qps(robot):
-    scen, det = robot
+    scen, det = robot, robot.models["detailed"]
     runs = {}
     for stop in (True, False):
         ctrl = _controller(scen, stop)
@@ -137,7 +130,7 @@ def test_the_rows_products_count_a_hand_over_rows_slack(robot):
     rows re-linearised at other points (position entries and the rest) equal those rows' own products ``A' x``."""
     from granmpc import Formulation
 
-    scen, det = robot
+    scen = robot
     ctrl = study_controller(scen, "granularity", "paper", steps=[7, N - 7], solver="auto", side_choice=False,
                             formulation=Formulation(handover=True))
     qp = ctrl.qp
