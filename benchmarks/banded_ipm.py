@@ -349,14 +349,6 @@ def _order(K) -> tuple[np.ndarray, int]:
     return perm, bw
 
 
-def kkt_bandwidth(P, A, l, u) -> int:
-    """The half-bandwidth of the QP's KKT matrix in a reverse Cuthill–McKee order (as :class:`BandedBackend`
-    factorises it)."""
-    A = sp.csc_matrix(A)
-    eq = np.isfinite(l) & (np.asarray(l) == np.asarray(u))
-    return _order(_kkt_pattern(P, A[eq], A[~eq]))[1]
-
-
 class BandedBackend(QPBackend):  # noqa: B024 - set up like the library's back-ends
     """The banded interior point; see the module docstring."""
 
