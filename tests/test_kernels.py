@@ -151,6 +151,15 @@ def test_the_second_stops_kernels_equal_numpy():
     y_nan = y.copy()
     y_nan[1] = np.nan
     assert np.isnan(moved(new, bad, y_nan, 1e-3))  # (no threshold accepts it)
+    # each entry's move times a scale (the tolerance graded along the horizon): the third row's 2e-3 move, taken at
+    # 0.4, is within 1e-3; ones give the unscaled verdicts exactly
+    scale = np.ones(8)
+    scale[4:7] = 0.4
+    assert moved(new, points, y, 1e-3, scale) == pytest.approx(abs(y[1]), rel=1e-15)
+    np.testing.assert_array_equal(moved.moved, [False, True, False, False])
+    assert moved(new, points, y, 1e-3, np.ones(8)) == moved(new, points, y, 1e-3)
+    with pytest.raises(ValueError, match="do not match"):
+        moved(new, points, y, 1e-3, scale[:7])
 
 
 def test_the_qp_objective_is_the_compiled_one_and_equals_numpy(robot):
@@ -191,6 +200,11 @@ def test_the_convergence_measure_and_the_push_equal_numpy():
     for n in (0, 1, 5, 168):
         a, b = rng.normal(size=n), rng.normal(size=n)
         assert diff(a, b) == float(np.abs(a - b).max(initial=0.0))
+        scale = rng.uniform(0.1, 1.0, size=n)  # (the graded tolerance's factors)
+        scaled = _jit.max_abs_difference(scale=scale)
+        assert scaled(a, b) == float((np.abs(a - b) * scale).max(initial=0.0))
+        assert _jit.max_abs_difference(False, scale)(a, b) == scaled(a, b)  # the NumPy path: the same number
+    assert np.isnan(_jit.max_abs_difference(scale=np.ones(2))(np.array([0.0, np.nan]), np.zeros(2)))
     push = _jit.compiled_push()
     assert push is not None
     flat, C, E = rng.normal(size=12), rng.normal(size=12), rng.uniform(0.5, 2.0, size=12)

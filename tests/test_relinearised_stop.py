@@ -22,9 +22,11 @@ def _controller(scen, stop: bool, solver: str = "auto"):
     return ctrl
 
 
-def _moved_rows(qp, x, points, tol):
-    """Per flat entry: whether its row's point moved by more than ``tol`` (as the stop measures it)."""
-    per_row = np.maximum.reduceat(np.abs(qp.flat_positions(x) - points), qp._flat_row_starts) > tol
+def _moved_rows(qp, x, points, tol, scale=None):
+    """Per flat entry: whether its row's point moved by more than ``tol`` (as the stop measures it: each entry's move
+    times ``scale``, the tolerance graded along the horizon)."""
+    step = np.abs(qp.flat_positions(x) - points) * (1.0 if scale is None else scale)
+    per_row = np.maximum.reduceat(step, qp._flat_row_starts) > tol
     sizes = np.diff(np.r_[qp._flat_row_starts, points.size])
     return np.repeat(per_row, sizes)
 
@@ -35,8 +37,8 @@ def _record_claims(scen, det, steps=30, solver="auto"):
     qp, claims = ctrl.qp, []
     test = qp.solves_relinearised
 
-    def recorded(x, y, points, k, tolerance, dual):
-        ok = test(x, y, points, k, tolerance, dual)
+    def recorded(x, y, points, k, tolerance, dual, scale=None):
+        ok = test(x, y, points, k, tolerance, dual, scale)
         if ok and len(claims) < 6:
             claims.append((k, qp._x0.copy(), x.copy(), points.copy(), qp.objective(x)))
         return ok
@@ -59,7 +61,7 @@ def test_an_accepted_iterate_solves_the_relinearised_qp(robot, solver):
     qp = ctrl.qp if solver == "auto" else _controller(scen, True, "piqp").qp  # (an independent PIQP solve)
     for k, x0, x, points, cost in claims:
         qp.set_initial_state(x0)
-        moved = _moved_rows(qp, x, points, tol)
+        moved = _moved_rows(qp, x, points, tol, ctrl._move_scale)
         assert moved.any()
         # the QP the claim is about: moved rows at x's positions, the others where they were linearised
         qp.linearise(np.where(moved, qp.flat_positions(x), points), k)

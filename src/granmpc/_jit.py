@@ -122,9 +122,15 @@ def scratch_like(a: np.ndarray) -> np.ndarray:
     return wide
 
 
-def max_abs_difference(compiled_kernel: bool = True):
-    """A function ``(a, b) -> max |a - b|`` (0 for empty vectors): compiled (unless ``compiled_kernel`` is false), or
-    NumPy's (the same number)."""
+def max_abs_difference(compiled_kernel: bool = True, scale: np.ndarray | None = None):
+    """A function ``(a, b) -> max |a - b|`` (0 for empty vectors), or with ``scale`` ``max |a - b| * scale`` (the
+    vectors' size that of ``scale``): compiled (unless ``compiled_kernel`` is false), or NumPy's (the same number)."""
+    if scale is not None:
+        scale = np.ascontiguousarray(scale, dtype=float)
+        kernel = compiled(_scaled_max_abs_difference) if compiled_kernel else None
+        if kernel is not None and works(kernel, np.zeros(scale.size), np.ones(scale.size), scale):
+            return lambda a, b: kernel(a, b, scale)
+        return lambda a, b: float((np.abs(a - b) * scale).max(initial=0.0))
     kernel = compiled(_max_abs_difference) if compiled_kernel else None
     if kernel is not None and works(kernel, np.zeros(2), np.ones(2)):
         return kernel
@@ -136,6 +142,15 @@ def _max_abs_difference(a, b):  # pragma: no cover - compiled by numba
     for i in range(a.size):
         d = abs(a[i] - b[i])
         if not d <= worst:  # (a NaN stays NaN, as in NumPy's max)
+            worst = d
+    return worst
+
+
+def _scaled_max_abs_difference(a, b, scale):  # pragma: no cover - compiled by numba
+    worst = 0.0
+    for i in range(a.size):
+        d = abs(a[i] - b[i]) * scale[i]
+        if not d <= worst:
             worst = d
     return worst
 
@@ -253,12 +268,13 @@ class CSCGradientNorm(_CSCPass):
 
 class MovedRows:
     """Which rows' points moved by more than a tolerance (each row's points a run of a flat vector starting at
-    ``starts[r]``), and the largest ``|y[rows[r]]|`` over those rows (``-1`` where none moved), in one compiled
-    pass; the mask is a scratch array, overwritten by the next call."""
+    ``starts[r]``; each entry's move times ``scale``, 1 unless given), and the largest ``|y[rows[r]]|`` over those
+    rows (``-1`` where none moved), in one compiled pass; the mask is a scratch array, overwritten by the next call."""
 
     def __init__(self, starts: np.ndarray, rows: np.ndarray, size: int, kernel):
         self.starts, self.rows, self.size, self.kernel = starts, rows, int(size), kernel
         self.moved = np.zeros(starts.size, dtype=np.bool_)
+        self.ones = np.ones(self.size)
         self._last_row = int(rows.max(initial=-1))
 
     @classmethod
@@ -272,10 +288,13 @@ class MovedRows:
         z, y = np.zeros(out.size), np.zeros(out._last_row + 1)
         return out if works(out, z, z, y, 1.0) else None  # loaded now, not at a step
 
-    def __call__(self, new: np.ndarray, points: np.ndarray, y: np.ndarray, tolerance: float) -> float:
-        if new.shape != (self.size,) or points.shape != (self.size,) or y.size <= self._last_row:
+    def __call__(self, new: np.ndarray, points: np.ndarray, y: np.ndarray, tolerance: float,
+                 scale: np.ndarray | None = None) -> float:
+        scale = self.ones if scale is None else scale
+        if new.shape != (self.size,) or points.shape != (self.size,) or scale.shape != (self.size,) \
+                or y.size <= self._last_row:
             raise ValueError("MovedRows: the vectors do not match the rows it was built for")
-        return float(self.kernel(self.starts, self.rows, new, points, y, float(tolerance), self.moved))
+        return float(self.kernel(self.starts, self.rows, new, points, y, float(tolerance), scale, self.moved))
 
 
 class _AtEntries:
@@ -367,14 +386,14 @@ def _quadratic(indptr, indices, data, q, x):  # pragma: no cover - compiled by n
     return 0.5 * quad + lin
 
 
-def _moved_rows(starts, rows, new, points, y, tolerance, moved):  # pragma: no cover - compiled by numba
+def _moved_rows(starts, rows, new, points, y, tolerance, scale, moved):  # pragma: no cover - compiled by numba
     worst = -1.0
     n = starts.size
     for r in range(n):
         end = starts[r + 1] if r + 1 < n else new.size
         hit = False
         for i in range(starts[r], end):
-            if not abs(new[i] - points[i]) <= tolerance:  # (a NaN counts as moved)
+            if not abs(new[i] - points[i]) * scale[i] <= tolerance:  # (a NaN counts as moved)
                 hit = True
                 break
         moved[r] = hit

@@ -4,9 +4,9 @@ At every step the controller solves eq. (21) by sequential convex programming: t
 obstacle constraints are replaced by supporting halfspaces at the current iterate
 (:mod:`granmpc.constraints`), the QP (:class:`~granmpc.qp.HorizonQP`, which owns its back-end)
 is solved with in-place updated numbers, and the halfspaces are re-linearised at the new solution
-until the predicted positions move less than ``scp_tolerance`` or ``scp_max_iterations`` is
-reached.  Every QP solution is feasible for the true non-convex constraints, so the plan of any
-completed iteration is safe.
+until the predicted positions move less than ``scp_tolerance`` (a tolerance that grows along the horizon beyond
+``scp_tolerance_steps``) or ``scp_max_iterations`` is reached.  Every QP solution is feasible for the true
+non-convex constraints, so the plan of any completed iteration is safe.
 
 The applied input is the paper's ``kappa(x0) = K x0 + nu0*`` in granmpc's sign convention:
 ``u = -K x0 + nu0*``.  If a QP fails inside a closed loop the controller does not raise: it
@@ -247,8 +247,9 @@ class Controller:
             # does, through the side choice)
             self._elastic = ElasticQP(self.qp)
             self._elastic.prepare()
-        # how far the linearisation points moved (compiled where the QP's kernels are)
-        self._difference = max_abs_difference(compiled_kernel=self.qp.compiled_kernels)
+        self._move_scale = move_scale(self.qp.position_steps, its.scp_tolerance_steps)
+        # how far the linearisation points moved (compiled where the QP's kernels are), graded along the horizon
+        self._difference = max_abs_difference(compiled_kernel=self.qp.compiled_kernels, scale=self._move_scale)
         self.reset()
 
     # ------------------------------------------------------------------ properties
@@ -675,7 +676,7 @@ class Controller:
             moved = self._difference(new, points)
             out.solution, out.residual, out.duals, linearised_at, points = res.x, res.residual, res.y, points, new
             if moved <= self.scp_tolerance or (self.relinearised_stop and qp.solves_relinearised(
-                    res.x, res.y, linearised_at, k, self.scp_tolerance, RELINEARISED_DUAL)):
+                    res.x, res.y, linearised_at, k, self.scp_tolerance, RELINEARISED_DUAL, self._move_scale)):
                 out.status = Status.OPTIMAL
                 break
             if known and any(self._difference(new, ep) <= self.scp_tolerance for ep in known):
@@ -797,3 +798,13 @@ def _project(U, u: np.ndarray) -> np.ndarray:
     res = minimize(lambda v: float((v - u) @ (v - u)), np.zeros_like(u), jac=lambda v: 2 * (v - u),
                    constraints=[{"type": "ineq", "fun": lambda v: h - H @ v, "jac": lambda v: -H}], method="SLSQP")
     return res.x
+
+
+def move_scale(steps: np.ndarray, full_steps: int | None) -> np.ndarray | None:
+    """Per flat position, the factor its move is taken times in the iterations' stop (:class:`Iterations`
+    ``scp_tolerance_steps``): ``full_steps / j`` at a horizon step ``j`` beyond ``full_steps``, 1 before it, so that
+    step ``j``'s points need only move less than ``scp_tolerance * j / full_steps``; ``None`` where every factor is 1
+    (the plain test)."""
+    if full_steps is None or steps.size == 0 or steps.max() <= full_steps:
+        return None
+    return full_steps / np.maximum(steps, full_steps).astype(float)

@@ -28,6 +28,7 @@ from .settings import (
     RPI_EPSILON,
     SCP_MAX_ITERATIONS,
     SCP_TOLERANCE,
+    SCP_TOLERANCE_STEPS,
     ChanceObstacles,
     EnlargementCoordinates,
     RobustObstacles,
@@ -101,6 +102,10 @@ class Iterations:
     ----------
     scp_tolerance : float
         Stop when the predicted positions move less than this (∞-norm, in position units).
+    scp_tolerance_steps : int or None
+        The horizon steps over which ``scp_tolerance`` holds in full; the positions of a later step ``j`` need only
+        move less than ``scp_tolerance * j / scp_tolerance_steps``.  ``None``: the full tolerance at every step.  At
+        a horizon of at most this many steps the iterations are the same either way.
     scp_max_iterations : int
         Iterations per start (10: converged; 1: real-time iteration).
     shift_warm_start : bool
@@ -113,6 +118,7 @@ class Iterations:
     """
 
     scp_tolerance: float = SCP_TOLERANCE
+    scp_tolerance_steps: int | None = SCP_TOLERANCE_STEPS
     scp_max_iterations: int = SCP_MAX_ITERATIONS
     shift_warm_start: bool = True
     side_choice: SideChoice | None = SideChoice()
@@ -122,6 +128,9 @@ class Iterations:
         if not _number(self.scp_tolerance) or not self.scp_tolerance > 0:
             raise ValidationError(f"iterations.scp_tolerance must be a positive number; got {self.scp_tolerance!r}")
         object.__setattr__(self, "scp_tolerance", float(self.scp_tolerance))
+        if self.scp_tolerance_steps is not None:
+            object.__setattr__(self, "scp_tolerance_steps",
+                               positive_integer(self.scp_tolerance_steps, "iterations.scp_tolerance_steps"))
         object.__setattr__(self, "scp_max_iterations",
                            positive_integer(self.scp_max_iterations, "iterations.scp_max_iterations"))
         if not (is_bool(self.shift_warm_start) or self.shift_warm_start in (0, 1)):

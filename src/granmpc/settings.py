@@ -11,8 +11,9 @@ from enum import StrEnum
 from .errors import ValidationError
 
 __all__ = ["SolverName", "RobustObstacles", "ChanceObstacles", "EnlargementCoordinates", "DEFAULT_SOLVER",
-           "CONDENSED_LIMIT", "FIXED_ROWS_CONDENSED_LIMIT", "RPI_EPSILON", "BACKOFF", "SCP_TOLERANCE", "SQP_TOLERANCE",
-           "RELINEARISED_DUAL", "CUT_FIXED_POINT_BAND", "SCP_MAX_ITERATIONS", "SQP_MAX_ITERATIONS",
+           "CONDENSED_LIMIT", "FIXED_ROWS_CONDENSED_LIMIT", "RPI_EPSILON", "BACKOFF", "SCP_TOLERANCE",
+           "SCP_TOLERANCE_STEPS", "SQP_TOLERANCE", "RELINEARISED_DUAL", "CUT_FIXED_POINT_BAND", "SCP_MAX_ITERATIONS",
+           "SQP_MAX_ITERATIONS",
            "RESIDUAL_TOLERANCE", "SCREEN_TOLERANCE", "LIFT_REGULARISATION", "HANDOVER_PENALTY", "AUTO_TUBE_ROWS",
            "AUTO_TUBE_GENERATORS", "TubeSet", "VIOLATION_TOLERANCE",
            "STATE_RANGE", "choice"]
@@ -88,6 +89,12 @@ RESIDUAL_TOLERANCE = 1e-7
 SCREEN_TOLERANCE = 1e-6
 #: sequential-convex iterations stop when the predicted positions move less than this (inf-norm)
 SCP_TOLERANCE = 1e-3
+#: the horizon steps over which that tolerance holds in full; beyond them the positions of step j are converged to
+#: SCP_TOLERANCE * j / SCP_TOLERANCE_STEPS (``Iterations.scp_tolerance_steps``; None: the full tolerance at every
+#: step).  The first input of a plan is insensitive to how far its distant points slide (the decay of sensitivity
+#: along an optimal control horizon), while those slides set a long horizon's iteration count; 20 is the paper's
+#: horizon, at which the iterations are exactly as with the full tolerance everywhere (docs/performance.md)
+SCP_TOLERANCE_STEPS = 20
 #: the sequential-convex iterations also stop where the last QP's solution solves the QP re-linearised at its own
 #: positions (:meth:`~granmpc.qp.problem.HorizonQP.solves_relinearised`): every row whose point moved had a
 #: multiplier of at most this times the cost's gradient and holds re-linearised

@@ -337,6 +337,12 @@ class HorizonQP:
         """:meth:`positions` of ``x`` flat: every group's ``(N_j + 1, d)`` points raveled, one after the other."""
         return x[self._flat_cols]
 
+    @property
+    def position_steps(self) -> np.ndarray:
+        """The horizon step (0 to N) of every entry of :meth:`flat_positions`."""
+        return np.concatenate([np.repeat(ob.steps, ob.cols.shape[1]) for ob in self.obstacle_rows] or
+                              [np.zeros(0, int)])
+
     def flatten(self, points: list[np.ndarray] | np.ndarray) -> np.ndarray:
         """Per-group points (a list) as one flat vector (as :meth:`flat_positions`); a flat vector as it is."""
         if isinstance(points, np.ndarray):
@@ -426,7 +432,7 @@ class HorizonQP:
         return float(np.abs(g if self._gradient_columns is None else g[self._gradient_columns]).max(initial=0.0))
 
     def solves_relinearised(self, x: np.ndarray, y: np.ndarray | None, points: np.ndarray, k: int,
-                            tolerance: float, dual: float) -> bool:
+                            tolerance: float, dual: float, scale: np.ndarray | None = None) -> bool:
         """Whether ``x``, the solution (multipliers ``y``) of the rows linearised at the flat ``points``, also solves
         the QP linearised at points within ``tolerance`` of its own positions.
 
@@ -439,16 +445,18 @@ class HorizonQP:
         sequential-convex stop), without solving it.  It also asks that every other row, re-linearised at ``x``'s
         position, hold there up to the back-off: a binding row linearised up to ``tolerance`` away keeps its cut, but
         the chance margin of its normal can differ there by a few 10⁻⁴ (:mod:`granmpc.qp.obstacles`), which a further
-        iteration would mend."""
+        iteration would mend.  ``scale``: each flat position's move is taken times it (the graded tolerance,
+        :meth:`position_steps`)."""
         rows = self._obstacle_row_ids
         if rows.size == 0 or y is None or y.size != self.n_constraints:
             return False
         new = self.flat_positions(x)
         if self._moved_rows is not None:
-            worst = self._moved_rows(new, points, y, tolerance)
+            worst = self._moved_rows(new, points, y, tolerance, scale)
             moved = self._moved_rows.moved
         else:
-            moved = ~(np.maximum.reduceat(np.abs(new - points), self._flat_row_starts) <= tolerance)  # (NaN: moved)
+            step = np.abs(new - points) if scale is None else np.abs(new - points) * scale
+            moved = ~(np.maximum.reduceat(step, self._flat_row_starts) <= tolerance)  # (NaN: moved)
             worst = float(np.abs(y[rows[moved]]).max(initial=-1.0))  # (a NaN multiplier: NaN)
         if worst < 0.0:  # no point moved by more than the tolerance
             return True
