@@ -1,11 +1,12 @@
 """The iterations' tolerance graded along the horizon against the same tolerance at every step, side by side.
 
-    python benchmarks/graded_tolerance.py [--methods granularity,single_rsmpc,single_rmpc] [--horizons 20,40,80,160]
-                                          [--rounds 2] [--side-choice] [--json FILE]
+    python benchmarks/graded_tolerance.py [--scenario robot_paper] [--methods granularity,single_rsmpc,single_rmpc]
+                                          [--horizons 20,40,80,160] [--rounds 2] [--side-choice] [--json FILE]
 
-Two copies of each controller (the paper's robot, back-end ``auto``, the bench's ``Ns = 7``): one with the default
-``Iterations(scp_tolerance_steps=20)`` (the positions of a step ``j`` beyond 20 converged to ``10⁻³ j / 20``), one
-with ``scp_tolerance_steps=None`` (``10⁻³`` at every step).  Rounds of two 40-step closed loops each (the bench's
+Two copies of each controller (the paper's robot with its published tightening, or another bundled scenario with
+its own; back-end ``auto``, the bench's ``Ns = 7``): one with ``Iterations(scp_tolerance_steps=20)`` (the positions
+of a step ``j`` beyond 20 converged to ``10⁻³ j / 20``), one with the default ``scp_tolerance_steps=None``
+(``10⁻³`` at every step).  Rounds of two 40-step closed loops each (the bench's
 episodes and noise), the copies' steps interleaved in alternating order, after one warm-up round; BLAS on one thread,
 CPU time.  Prints per case the QPs per step (mean, median, p90), the median and mean CPU time per step of both, the
 closed-loop cost's relative change, the largest difference of the applied inputs and the steps without a plan.
@@ -35,7 +36,7 @@ def _record() -> dict:
 
 def loops(scen, ctrls: dict, records: dict, steps: int = 40) -> None:
     """Two episodes (seeds 0 and 1) of every controller, their steps interleaved in alternating order."""
-    det = scen.models["detailed"]
+    det = next(iter(ctrls.values())).model  # (the robot's "detailed" model; the vehicle's "car")
     cost = next(iter(ctrls.values())).horizon.segments[0].cost
     Q, R, r = cost.Q, cost.R, cost.reference
     names = list(ctrls)
@@ -57,18 +58,23 @@ def loops(scen, ctrls: dict, records: dict, steps: int = 40) -> None:
                 xs[n] = det.A @ x + det.B @ u + rngs[n].uniform(det.disturbance.lower, det.disturbance.upper)
 
 
+def controller(scen, tt, method: str, N: int, side_choice: bool, full: int | None):
+    its = Iterations(side_choice=SideChoice() if side_choice else None, scp_tolerance_steps=full)
+    if tt is None:  # (a scenario of its own: its own tightening)
+        return scen.controller(method, _steps(method, N), solver="auto", iterations=its)
+    return study_controller(scen, method, "paper", tightening=tt, solver="auto", steps=_steps(method, N),
+                            iterations=its)
+
+
 def case(scen, tt, method: str, N: int, rounds: int, side_choice: bool) -> dict:
-    ctrls = {name: study_controller(scen, method, "paper", tightening=tt, solver="auto", steps=_steps(method, N),
-                                    iterations=Iterations(side_choice=SideChoice() if side_choice else None,
-                                                          scp_tolerance_steps=full))
-             for name, full in VARIANTS.items()}
+    ctrls = {name: controller(scen, tt, method, N, side_choice, full) for name, full in VARIANTS.items()}
     loops(scen, ctrls, {n: _record() for n in ctrls})  # warm-up (compiled kernels, caches)
     records = {n: _record() for n in ctrls}
     for _ in range(rounds):
         loops(scen, ctrls, records)
     p, g = records["plain"], records["graded"]
     du = float(max(np.abs(a - b).max() for a, b in zip(p["inputs"], g["inputs"])))
-    row = {"method": method, "N": N, "side_choice": side_choice, "input_difference": du,
+    row = {"scenario": scen.name, "method": method, "N": N, "side_choice": side_choice, "input_difference": du,
            "cost_change": g["cost"] / p["cost"] - 1.0}
     for name, rec in records.items():
         q, c = np.array(rec["qps"]), np.array(rec["cpu"])
@@ -80,20 +86,22 @@ def case(scen, tt, method: str, N: int, rounds: int, side_choice: bool) -> dict:
 
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--methods", default="granularity,single_rsmpc,single_rmpc")
+    ap.add_argument("--scenario", default="robot_paper", help="a bundled scenario (robot_paper, vehicle_overtaking)")
+    ap.add_argument("--methods", default=None, help="comma-separated (default: the scenario's)")
     ap.add_argument("--horizons", default="20,40,80,160")
     ap.add_argument("--rounds", type=int, default=2)
     ap.add_argument("--side-choice", action="store_true", help="controllers with the side choice (default: single)")
     ap.add_argument("--json", default=None, help="also write the rows to this file")
     a = ap.parse_args(argv)
-    scen = load_scenario("robot_paper")
-    tt = study_tightening(scen, "paper")
+    scen = load_scenario(a.scenario)
+    tt = study_tightening(scen, "paper") if a.scenario == "robot_paper" else None
+    methods = a.methods.split(",") if a.methods else list(scen.methods)
     rows = []
     print("| method | N | QPs/step mean: plain → graded | median | p90 | median CPU ms | mean CPU ms | cost change |"
           " largest input difference | steps without a plan |\n|---|---|---|---|---|---|---|---|---|---|")
     with threadpool_limits(limits=BLAS_THREADS, user_api="blas"):
         for N in (int(n) for n in a.horizons.split(",")):
-            for method in a.methods.split(","):
+            for method in methods:
                 r = case(scen, tt, method, N, a.rounds, a.side_choice)
                 rows.append(r)
                 p, g = r["plain"], r["graded"]

@@ -1,4 +1,4 @@
-"""The iterations' tolerance graded along the horizon (``Iterations.scp_tolerance_steps``).
+"""The iterations' tolerance graded along the horizon (``Iterations.scp_tolerance_steps``, off by default).
 
 Over the first ``scp_tolerance_steps`` horizon steps the positions must move less than ``scp_tolerance``; a later
 step ``j``'s less than ``scp_tolerance * j / scp_tolerance_steps``.  At the paper's horizon nothing changes; at a
@@ -15,8 +15,8 @@ from granmpc.settings import SCP_TOLERANCE_STEPS
 from granmpc.study.reproduction.paper import study_controller
 
 
-def test_the_option_is_checked_and_none_turns_it_off():
-    assert Iterations().scp_tolerance_steps == SCP_TOLERANCE_STEPS == 20
+def test_the_option_is_checked_and_off_by_default():
+    assert Iterations().scp_tolerance_steps is SCP_TOLERANCE_STEPS is None
     assert Iterations(scp_tolerance_steps=40.0).scp_tolerance_steps == 40
     assert Iterations(scp_tolerance_steps=None).scp_tolerance_steps is None
     for bad in (0, -3, 2.5, "20", True):
@@ -36,9 +36,11 @@ def test_the_scale_is_one_up_to_the_full_steps_and_falls_as_one_over_the_step_be
 
 
 def test_at_the_papers_horizon_the_iterations_are_the_plain_ones(robot):
-    """N = 20 (the study): no step beyond 20, so the stop compares with the compiled plain difference."""
+    """N = 20 (the study): no step beyond 20, so with the option on the stop compares with the compiled plain
+    difference; off (the default) at every horizon."""
+    assert study_controller(robot, "granularity", "paper", steps=[7, 73])._move_scale is None
     for method in ("granularity", "single_rsmpc", "single_rmpc"):
-        ctrl = study_controller(robot, method, "paper")
+        ctrl = study_controller(robot, method, "paper", iterations=Iterations(scp_tolerance_steps=20))
         assert ctrl.qp.position_steps.max() == 20 and ctrl._move_scale is None
         assert type(ctrl._difference).__name__ == "CPUDispatcher"
 
@@ -63,7 +65,7 @@ def _loop(robot, steps_option, N=80, steps=30):
 def test_a_long_horizon_solves_fewer_qps_for_the_same_inputs(robot):
     """Single-model RMPC at N = 80 (its plans' last points slide along the moving obstacle's far-future position):
     fewer QPs in all and a lower median, the applied inputs and the closed-loop cost the same to the tolerance."""
-    graded, u_g, q_g, c_g = _loop(robot, SCP_TOLERANCE_STEPS)
+    graded, u_g, q_g, c_g = _loop(robot, 20)
     plain, u_p, q_p, c_p = _loop(robot, None)
     assert graded._move_scale is not None and plain._move_scale is None
     assert graded._move_scale.min() == pytest.approx(20 / 80)

@@ -104,8 +104,10 @@ class Iterations:
         Stop when the predicted positions move less than this (∞-norm, in position units).
     scp_tolerance_steps : int or None
         The horizon steps over which ``scp_tolerance`` holds in full; the positions of a later step ``j`` need only
-        move less than ``scp_tolerance * j / scp_tolerance_steps``.  ``None``: the full tolerance at every step.  At
-        a horizon of at most this many steps the iterations are the same either way.
+        move less than ``scp_tolerance * j / scp_tolerance_steps``.  ``None`` (the default): the full tolerance at
+        every step.  At a horizon of at most this many steps the iterations are the same either way.  It saves QPs
+        where a long plan's distant points slide without changing the plan's class, and costs closed-loop quality
+        where that slide is how a single start reaches a cheaper class (docs/performance.md).
     scp_max_iterations : int
         Iterations per start (10: converged; 1: real-time iteration).
     shift_warm_start : bool

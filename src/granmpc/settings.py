@@ -89,12 +89,12 @@ RESIDUAL_TOLERANCE = 1e-7
 SCREEN_TOLERANCE = 1e-6
 #: sequential-convex iterations stop when the predicted positions move less than this (inf-norm)
 SCP_TOLERANCE = 1e-3
-#: the horizon steps over which that tolerance holds in full; beyond them the positions of step j are converged to
-#: SCP_TOLERANCE * j / SCP_TOLERANCE_STEPS (``Iterations.scp_tolerance_steps``; None: the full tolerance at every
-#: step).  The first input of a plan is insensitive to how far its distant points slide (the decay of sensitivity
-#: along an optimal control horizon), while those slides set a long horizon's iteration count; 20 is the paper's
-#: horizon, at which the iterations are exactly as with the full tolerance everywhere (docs/performance.md)
-SCP_TOLERANCE_STEPS = 20
+#: the horizon steps over which that tolerance holds in full (``Iterations.scp_tolerance_steps``): beyond them the
+#: positions of step j need only move less than SCP_TOLERANCE * j / steps.  None (the default): the full tolerance
+#: at every step.  Off by default: on the robot at N = 80 a graded tolerance of 20 steps saves a single start's QPs
+#: at the same closed loops, but on the overtaking vehicle a single start's distant points slide toward a cheaper
+#: class over several steps, and stopping that slide early made its closed loops 11-17 % dearer (docs/performance.md)
+SCP_TOLERANCE_STEPS: int | None = None
 #: the sequential-convex iterations also stop where the last QP's solution solves the QP re-linearised at its own
 #: positions (:meth:`~granmpc.qp.problem.HorizonQP.solves_relinearised`): every row whose point moved had a
 #: multiplier of at most this times the cost's gradient and holds re-linearised
