@@ -72,3 +72,26 @@ def test_a_long_horizon_solves_fewer_qps_for_the_same_inputs(robot):
     assert q_g.sum() < 0.9 * q_p.sum() and np.median(q_g) < np.median(q_p)
     assert np.abs(u_g - u_p).max() <= 1e-3  # the inputs: within the iterations' own tolerance
     assert c_g == pytest.approx(c_p, rel=1e-6)
+
+
+def test_the_numpy_paths_give_the_same_graded_loop(robot):
+    """With the option on, the compiled scaled kernels (the stop's difference, the second stop's moved rows) and their
+    NumPy paths make the same loop: the same QPs per step and the same inputs."""
+    from granmpc._jit import max_abs_difference
+
+    runs = []
+    for numpy_path in (False, True):
+        ctrl = study_controller(robot, "single_rmpc", "paper", steps=[80], side_choice=False,
+                                iterations=Iterations(side_choice=None, scp_tolerance_steps=20))
+        if numpy_path:
+            ctrl.qp._moved_rows = ctrl.qp._gradient_norm = None
+            ctrl._difference = max_abs_difference(False, ctrl._move_scale)
+        det, x, rng, us, qps = robot.models["detailed"], robot.initial_state.copy(), np.random.default_rng(0), [], []
+        for k in range(12):
+            u, info = ctrl.step(x, k)
+            us.append(u)
+            qps.append(info.scp_iterations)
+            x = det.A @ x + det.B @ u + rng.uniform(det.disturbance.lower, det.disturbance.upper)
+        runs.append((np.array(us), qps))
+    assert runs[0][1] == runs[1][1]
+    np.testing.assert_allclose(runs[0][0], runs[1][0], atol=1e-9)
