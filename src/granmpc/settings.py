@@ -13,10 +13,8 @@ from .errors import ValidationError
 __all__ = ["SolverName", "RobustObstacles", "ChanceObstacles", "EnlargementCoordinates", "DEFAULT_SOLVER",
            "CONDENSED_LIMIT", "FIXED_ROWS_CONDENSED_LIMIT", "RPI_EPSILON", "BACKOFF", "SCP_TOLERANCE",
            "SCP_TOLERANCE_STEPS", "SQP_TOLERANCE", "RELINEARISED_DUAL", "CUT_FIXED_POINT_BAND", "SCP_MAX_ITERATIONS",
-           "SQP_MAX_ITERATIONS",
-           "RESIDUAL_TOLERANCE", "SCREEN_TOLERANCE", "LIFT_REGULARISATION", "HANDOVER_PENALTY", "AUTO_TUBE_ROWS",
-           "AUTO_TUBE_GENERATORS", "TubeSet", "VIOLATION_TOLERANCE",
-           "STATE_RANGE", "choice"]
+           "SQP_MAX_ITERATIONS", "RESIDUAL_TOLERANCE", "SCREEN_TOLERANCE", "LIFT_REGULARISATION", "HANDOVER_PENALTY",
+           "AUTO_TUBE_ROWS", "AUTO_TUBE_GENERATORS", "TubeSet", "VIOLATION_TOLERANCE", "STATE_RANGE", "choice"]
 
 
 class SolverName(StrEnum):
@@ -93,7 +91,8 @@ SCP_TOLERANCE = 1e-3
 #: positions of step j need only move less than SCP_TOLERANCE * j / steps.  None (the default): the full tolerance
 #: at every step.  Off by default: on the robot at N = 80 a graded tolerance of 20 steps saves a single start's QPs
 #: at the same closed loops, but on the overtaking vehicle a single start's distant points slide toward a cheaper
-#: class over several steps, and stopping that slide early made its closed loops 11-17 % dearer (docs/performance.md)
+#: class over several steps, and stopping that slide early made single-model RMPC's closed loops 9.8 % (N = 40) and
+#: 10 % (N = 80) dearer (``benchmarks/graded_tolerance.py --scenario vehicle_overtaking``, docs/performance.md)
 SCP_TOLERANCE_STEPS: int | None = None
 #: the sequential-convex iterations also stop where the last QP's solution solves the QP re-linearised at its own
 #: positions (:meth:`~granmpc.qp.problem.HorizonQP.solves_relinearised`): every row whose point moved had a
